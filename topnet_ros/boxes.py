@@ -1,0 +1,75 @@
+"""Rotated bird's-eye-view boxes in the sensor frame.
+
+Frame: the cloud's sensor frame (x forward, y left, z up, metres). A box is centred at
+(x, y, z) (z is the centre of its vertical extent), ``length`` runs along the heading ``yaw``
+(radians, counter-clockwise from +x), ``width`` across it, ``height`` along z.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+BOX_FIELDS = ('x', 'y', 'z', 'length', 'width', 'height', 'yaw')
+
+
+@dataclass(frozen=True)
+class Boxes:
+    """N rotated boxes as parallel arrays; ``label`` and ``score`` are set for detections.
+
+    Attributes:
+        data: (N, 7) float64 [x, y, z, length, width, height, yaw] in the sensor frame.
+        label: (N,) int64 class index into the class names of the config, -1 where unknown.
+        score: (N,) float32 in [0, 1]; 1 for ground truth.
+    """
+
+    data: np.ndarray
+    label: np.ndarray = field(default=None)  # type: ignore[assignment]
+    score: np.ndarray = field(default=None)  # type: ignore[assignment]
+
+    def __post_init__(self) -> None:
+        data = np.asarray(self.data, dtype=np.float64).reshape(-1, 7)
+        n = len(data)
+        label = np.full(n, -1, np.int64) if self.label is None else np.asarray(self.label)
+        score = np.ones(n, np.float32) if self.score is None else np.asarray(self.score)
+        label = label.astype(np.int64).reshape(-1)
+        score = score.astype(np.float32).reshape(-1)
+        if len(label) != n or len(score) != n:
+            raise ValueError(f'Boxes: {n} boxes but {len(label)} labels and {len(score)} scores')
+        object.__setattr__(self, 'data', data)
+        object.__setattr__(self, 'label', label)
+        object.__setattr__(self, 'score', score)
+
+    @classmethod
+    def empty(cls) -> Boxes:
+        """No boxes."""
+        return cls(np.zeros((0, 7)))
+
+    def __len__(self) -> int:
+        return len(self.data)
+
+    def __getitem__(self, index: np.ndarray | slice | int) -> Boxes:
+        """A subset (boolean mask, index array or slice); an int keeps one box."""
+        if isinstance(index, int | np.integer):
+            index = slice(int(index), int(index) + 1)
+        return Boxes(self.data[index], self.label[index], self.score[index])
+
+    @staticmethod
+    def concat(parts: list[Boxes]) -> Boxes:
+        """All boxes of ``parts``, in order."""
+        if not parts:
+            return Boxes.empty()
+        return Boxes(
+            np.concatenate([p.data for p in parts]),
+            np.concatenate([p.label for p in parts]),
+            np.concatenate([p.score for p in parts]),
+        )
+
+    x = property(lambda self: self.data[:, 0], doc='(N,) centre x, m')
+    y = property(lambda self: self.data[:, 1], doc='(N,) centre y, m')
+    z = property(lambda self: self.data[:, 2], doc='(N,) centre z, m')
+    length = property(lambda self: self.data[:, 3], doc='(N,) length along yaw, m')
+    width = property(lambda self: self.data[:, 4], doc='(N,) width, m')
+    height = property(lambda self: self.data[:, 5], doc='(N,) height, m')
+    yaw = property(lambda self: self.data[:, 6], doc='(N,) heading, rad, CCW from +x')

@@ -1,0 +1,1 @@
+"""topnet_ros.detector."""
