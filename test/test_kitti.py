@@ -1,0 +1,224 @@
+"""KITTI object layout: readers, writers, calibration and camera <-> velodyne boxes."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from topnet_ros.boxes import Boxes
+from topnet_ros.data.kitti import (
+    KITTI_IMAGE_SIZE,
+    Calibration,
+    KittiObject,
+    boxes_to_objects,
+    default_calibration,
+    format_label,
+    list_frames,
+    objects_to_boxes,
+    read_calib,
+    read_label,
+    read_velodyne,
+    resolve_split_dir,
+    write_calib,
+    write_label,
+    write_velodyne,
+)
+from topnet_ros.errors import DataError
+
+CLASSES = ('Car', 'Pedestrian', 'Cyclist', 'Truck', 'Misc', 'Tram')
+FRAMES = ('000001', '000003', '000004')
+
+
+def test_read_sample_label_values(kitti_samples: Path) -> None:
+    objects = read_label(kitti_samples / 'training' / 'label_2' / '000001.txt')
+    assert [o.type for o in objects][:3] == ['Truck', 'Car', 'Cyclist']
+    truck = objects[0]
+    assert truck.bbox == (599.41, 156.40, 629.75, 189.25)
+    assert truck.dimensions == (2.85, 2.63, 12.34)
+    assert truck.location == (0.47, 1.49, 69.44)
+    assert truck.rotation_y == -1.56 and truck.occluded == 0 and truck.score is None
+    assert objects[3].type == 'DontCare' and objects[3].occluded == -1
+
+
+@pytest.mark.parametrize('frame', FRAMES)
+def test_sample_label_write_read_round_trip(kitti_samples: Path, tmp_path: Path,
+                                            frame: str) -> None:  # fmt: skip
+    source = kitti_samples / 'training' / 'label_2' / f'{frame}.txt'
+    objects = read_label(source)
+    write_label(tmp_path / 'out.txt', objects)
+    assert read_label(tmp_path / 'out.txt') == objects
+    # Two-decimal KITTI values are written back exactly as KITTI writes them.
+    ours = [line.split() for line in (tmp_path / 'out.txt').read_text().splitlines()]
+    theirs = [line.split() for line in source.read_text().splitlines() if line.strip()]
+    for a, b in zip(ours, theirs, strict=True):
+        assert a[0] == b[0] and [float(x) for x in a[1:]] == [float(x) for x in b[1:]]
+
+
+def test_result_file_round_trip_with_score(tmp_path: Path) -> None:
+    obj = KittiObject('Car', -1, -1, 0.123456789, (1.5, 2.25, 100.125, 200.0), (1.5, 1.6, 3.9),
+                      (1.0, 1.7, 20.0), -1.2345678901, score=0.87654321)  # fmt: skip
+    write_label(tmp_path / 'r.txt', [obj])
+    line = (tmp_path / 'r.txt').read_text().split()
+    assert len(line) == 16
+    assert read_label(tmp_path / 'r.txt') == [obj]
+
+
+def test_empty_label_file_is_no_objects(tmp_path: Path) -> None:
+    (tmp_path / 'e.txt').write_text('')
+    assert read_label(tmp_path / 'e.txt') == []
+    assert format_label([]) == ''
+
+
+def test_malformed_label_names_file_and_line(tmp_path: Path) -> None:
+    path = tmp_path / 'bad.txt'
+    path.write_text('Car 0 0 0 1 2 3 4 1 1 1 1 1 1 0\nCar 0 0 zero 1 2 3 4 1 1 1 1 1 1 0\n')
+    with pytest.raises(DataError, match=r'bad\.txt:2'):
+        read_label(path)
+    path.write_text('Car 0 0 0 1 2 3\n')
+    with pytest.raises(DataError, match=r'bad\.txt:1: expected 15 fields'):
+        read_label(path)
+    with pytest.raises(DataError, match='missing.txt: label file not found'):
+        read_label(tmp_path / 'missing.txt')
+
+
+def test_calib_reads_sample_and_round_trips(kitti_samples: Path, tmp_path: Path) -> None:
+    calib = read_calib(kitti_samples / 'training' / 'calib' / '000001.txt')
+    assert calib.P2.shape == (3, 4) and calib.R0_rect.shape == (3, 3)
+    assert calib.P2[0, 0] == pytest.approx(721.5377)
+    assert calib.Tr_velo_to_cam[2, 3] == pytest.approx(-0.2717806)
+    write_calib(tmp_path / 'c.txt', calib)
+    again = read_calib(tmp_path / 'c.txt')
+    for key in ('P0', 'P1', 'P2', 'P3', 'R0_rect', 'Tr_velo_to_cam', 'Tr_imu_to_velo'):
+        np.testing.assert_array_equal(getattr(again, key), getattr(calib, key))
+    # The default calibration is this real file, every key.
+    default = default_calibration()
+    for key in ('P0', 'P1', 'P2', 'P3', 'R0_rect', 'Tr_velo_to_cam', 'Tr_imu_to_velo'):
+        np.testing.assert_allclose(getattr(default, key), getattr(calib, key), rtol=1e-12)
+
+
+def test_malformed_calib_names_file_line_and_key(tmp_path: Path) -> None:
+    path = tmp_path / 'calib.txt'
+    write_calib(path, default_calibration())
+    lines = path.read_text().splitlines()
+    path.write_text('\n'.join(lines[:4] + ['R0_rect: 1 0 0 0 1 0 0 0'] + lines[5:]) + '\n')
+    with pytest.raises(DataError, match=r'calib\.txt:5: R0_rect needs 9 values, got 8'):
+        read_calib(path)
+    path.write_text('\n'.join(lines[:6]) + '\n')
+    with pytest.raises(DataError, match='calib lacks Tr_imu_to_velo'):
+        read_calib(path)
+
+
+def test_velodyne_round_trip_and_bad_size(kitti_samples: Path, tmp_path: Path) -> None:
+    points = read_velodyne(kitti_samples / 'training' / 'velodyne' / '000001.bin')
+    assert points.dtype == np.float32 and points.shape == (1924288 // 16, 4)
+    # Reflectance in [0, 1], most points within the 80 m range.
+    assert points[:, 3].min() >= 0 and points[:, 3].max() <= 1
+    write_velodyne(tmp_path / 'v.bin', points)
+    np.testing.assert_array_equal(read_velodyne(tmp_path / 'v.bin'), points)
+    (tmp_path / 'bad.bin').write_bytes(b'\0' * 20)
+    with pytest.raises(DataError, match='bad.bin: 20 bytes'):
+        read_velodyne(tmp_path / 'bad.bin')
+
+
+def test_velo_cam_points_round_trip(kitti_samples: Path) -> None:
+    calib = read_calib(kitti_samples / 'training' / 'calib' / '000003.txt')
+    points = read_velodyne(kitti_samples / 'training' / 'velodyne' / '000003.bin')[:, :3]
+    cam = calib.velo_to_cam(points)
+    # Velodyne x forward ~ camera z, velodyne y left ~ camera -x, velodyne z up ~ camera -y.
+    assert np.corrcoef(points[:, 0], cam[:, 2])[0, 1] > 0.999
+    assert np.corrcoef(points[:, 1], -cam[:, 0])[0, 1] > 0.999
+    np.testing.assert_allclose(calib.cam_to_velo(cam), points, atol=1e-9)
+
+
+@pytest.mark.parametrize('frame', FRAMES)
+def test_camera_velodyne_box_round_trip(kitti_samples: Path, frame: str) -> None:
+    calib = read_calib(kitti_samples / 'training' / 'calib' / f'{frame}.txt')
+    objects = [o for o in read_label(kitti_samples / 'training' / 'label_2' / f'{frame}.txt')
+               if o.type != 'DontCare']  # fmt: skip
+    boxes = objects_to_boxes(objects, calib, CLASSES)
+    assert len(boxes) == len(objects)
+    # Hand check of one box: centre z = converted bottom z + h / 2, yaw = -ry - pi / 2.
+    o = objects[0]
+    bottom = calib.cam_to_velo(np.array([o.location]))[0]
+    assert boxes.z[0] == pytest.approx(bottom[2] + o.dimensions[0] / 2)
+    assert boxes.x[0] == pytest.approx(bottom[0]) and boxes.y[0] == pytest.approx(bottom[1])
+    expected_yaw = math.remainder(-o.rotation_y - math.pi / 2, 2 * math.pi)
+    assert math.remainder(boxes.yaw[0] - expected_yaw, 2 * math.pi) == pytest.approx(0)
+    np.testing.assert_array_equal(boxes.length, [o.dimensions[2] for o in objects])
+    np.testing.assert_array_equal(boxes.width, [o.dimensions[1] for o in objects])
+    back = boxes_to_objects(boxes, calib, CLASSES)
+    for a, b in zip(back, objects, strict=True):
+        assert a.type == b.type and a.truncated == -1 and a.occluded == -1 and a.score == 1
+        np.testing.assert_allclose(a.location, b.location, atol=1e-9)
+        np.testing.assert_allclose(a.dimensions, b.dimensions, atol=1e-12)
+        assert math.remainder(a.rotation_y - b.rotation_y, 2 * math.pi) == pytest.approx(0)
+        # alpha is KITTI's rotation_y - atan2(x, z); labels give it to 2 decimals.
+        assert abs(math.remainder(a.alpha - b.alpha, 2 * math.pi)) < 0.006
+        # The projected 2D box agrees with the annotated one where it is not clipped.
+        if b.truncated == 0 and 5 < b.bbox[0] and b.bbox[2] < KITTI_IMAGE_SIZE[0] - 5:
+            np.testing.assert_allclose(a.bbox, b.bbox, atol=1.0)
+
+
+def test_labels_outside_classes_get_minus_one(kitti_samples: Path) -> None:
+    calib = read_calib(kitti_samples / 'training' / 'calib' / '000001.txt')
+    objects = read_label(kitti_samples / 'training' / 'label_2' / '000001.txt')
+    boxes = objects_to_boxes(objects, calib, ('Car',))
+    assert list(boxes.label) == [0 if o.type == 'Car' else -1 for o in objects]
+    assert objects_to_boxes([], calib, ('Car',)).data.shape == (0, 7)
+    with pytest.raises(DataError, match='label -1'):
+        boxes_to_objects(boxes, calib, ('Car',))
+
+
+def test_box_behind_camera_gets_empty_2d_box() -> None:
+    calib = default_calibration()
+    boxes = Boxes(np.array([[-10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0],
+                            [10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0]]), label=[0, 0])  # fmt: skip
+    objects = boxes_to_objects(boxes, calib, ('Car',))
+    assert objects[0].bbox == (0.0, 0.0, 0.0, 0.0)
+    x1, y1, x2, y2 = objects[1].bbox
+    # 10 m ahead, 1.8 m wide: about f * 1.8 / 10 = 130 px wide around the principal point.
+    assert 110 < x2 - x1 < 190 and x1 < 609.6 < x2 and 0 <= y1 < y2 <= KITTI_IMAGE_SIZE[1] - 1
+
+
+def test_projection_matches_hand_computation() -> None:
+    calib = default_calibration()
+    point = np.array([[20.0, 1.0, -0.5]])
+    uv, depth = calib.project_velo_to_image(point)
+    hom = calib.velo_to_image_matrix() @ np.array([20.0, 1.0, -0.5, 1.0])
+    np.testing.assert_allclose(uv[0], hom[:2] / hom[2])
+    assert depth[0] == pytest.approx(hom[2])
+    uv, depth = calib.project_velo_to_image(np.array([[-5.0, 0.0, 0.0]]))
+    assert depth[0] < 0 and np.isnan(uv).all()
+
+
+def test_split_dirs_and_frame_lists(kitti_samples: Path, tmp_path: Path) -> None:
+    split = resolve_split_dir(kitti_samples)
+    assert split == kitti_samples / 'training'
+    assert resolve_split_dir(split) == split
+    assert list_frames(split) == list(FRAMES)
+    root = tmp_path / 'kitti'
+    (root / 'training' / 'velodyne').mkdir(parents=True)
+    for f in ('000002', '000000', '000001'):
+        (root / 'training' / 'velodyne' / f'{f}.bin').write_bytes(b'')
+    (root / 'ImageSets').mkdir()
+    (root / 'ImageSets' / 'val.txt').write_text('000001\n000002\n')
+    split = resolve_split_dir(root)
+    assert list_frames(split) == ['000000', '000001', '000002']
+    assert list_frames(split, 'val') == ['000001', '000002']
+    assert list_frames(split, root / 'ImageSets' / 'val.txt') == ['000001', '000002']
+    with pytest.raises(DataError, match='train.txt: image set file not found'):
+        list_frames(split, 'train')
+    with pytest.raises(DataError, match='neither it nor'):
+        resolve_split_dir(tmp_path / 'nothing')
+
+
+def test_calibration_rejects_wrong_shapes() -> None:
+    default = default_calibration()
+    values = {k: getattr(default, k) for k in ('P0', 'P1', 'P2', 'P3', 'R0_rect',
+                                                'Tr_velo_to_cam', 'Tr_imu_to_velo')}  # fmt: skip
+    values['R0_rect'] = np.eye(4)
+    with pytest.raises(DataError, match='R0_rect needs 3x3'):
+        Calibration(**values)
