@@ -1,0 +1,58 @@
+"""Training augmentation of the paper (section 4.C): flip about x, rotate about the sensor.
+
+Applied to the points and the boxes *before* gridding, so that the grid of an augmented scan
+is exactly the grid of a scan taken from the augmented pose (ray casting included). Inputs are
+never modified; new arrays are returned.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from topnet_ros.boxes import Boxes
+
+
+@dataclass(frozen=True)
+class Augmentation:
+    """One draw: mirror y (flip about the x axis), then rotate by ``angle_rad`` about z."""
+
+    flip: bool = False
+    angle_rad: float = 0.0
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator, max_angle_deg: float = 15.0) -> Augmentation:
+        """A random flip (p = 0.5) and a rotation uniform in [-max, max] degrees."""
+        flip = bool(rng.random() < 0.5)
+        angle = math.radians(float(rng.uniform(-max_angle_deg, max_angle_deg)))
+        return cls(flip=flip, angle_rad=angle)
+
+    def _rotation(self) -> np.ndarray:
+        c, s = math.cos(self.angle_rad), math.sin(self.angle_rad)
+        return np.array([[c, -s], [s, c]])
+
+    def apply_points(self, points: np.ndarray) -> np.ndarray:
+        """(N, >=2) points (x, y first, in the sensor frame) -> a transformed copy, same dtype."""
+        out = np.array(points, copy=True)
+        xy = out[:, :2].astype(np.float64)
+        if self.flip:
+            xy[:, 1] = -xy[:, 1]
+        out[:, :2] = xy @ self._rotation().T
+        return out
+
+    def apply_boxes(self, boxes: Boxes) -> Boxes:
+        """Boxes moved with the points: centres transformed, yaw mirrored then rotated."""
+        data = boxes.data.copy()
+        if self.flip:
+            data[:, 1] = -data[:, 1]
+            data[:, 6] = -data[:, 6]
+        data[:, :2] = data[:, :2] @ self._rotation().T
+        data[:, 6] = wrap_angle(data[:, 6] + self.angle_rad)
+        return Boxes(data, boxes.label.copy(), boxes.score.copy())
+
+
+def wrap_angle(angle_rad: np.ndarray) -> np.ndarray:
+    """Angles wrapped into [-pi, pi)."""
+    return (np.asarray(angle_rad) + math.pi) % (2 * math.pi) - math.pi
