@@ -13,9 +13,8 @@ def test_counts_fields_and_final_line_on_a_pipe() -> None:
         for i in range(4):
             bar.update(1, loss=0.5 / (i + 1))
     lines = stream.getvalue().splitlines()
-    # The first update draws (interval elapsed since 0), the last one (count == total) too,
-    # and close() once more; nothing in between with a huge interval.
-    assert lines[0].startswith('simulate: 1/4 frames')
+    # With a huge interval only the final count is drawn, and close() does not repeat it.
+    assert len(lines) == 1
     assert lines[-1].startswith('simulate: 4/4 frames 100.0%')
     assert 'loss=0.125' in lines[-1]
     assert bar.count == 4 and bar.rate > 0

@@ -33,6 +33,7 @@ class Progress:
         self.fields: dict[str, str] = {}
         self._start = time.monotonic()
         self._last_draw = 0.0
+        self._drawn_count = -1
         self._log_every_s = log_every_s
         self._tty = bool(getattr(self.stream, 'isatty', lambda: False)())
 
@@ -72,6 +73,7 @@ class Progress:
     def _draw(self, final: bool) -> None:
         if not self.enabled:
             return
+        self._drawn_count = self.count
         if self._tty:
             self.stream.write('\r' + self.line().ljust(100)[:160] + ('\n' if final else ''))
         else:
@@ -79,6 +81,7 @@ class Progress:
         self.stream.flush()
 
     def close(self) -> None:
-        """Draw the final state once."""
-        self._draw(final=True)
+        """Draw the final state once (a pipe gets no repeat of a line already written)."""
+        if self._tty or self._drawn_count != self.count:
+            self._draw(final=True)
         self.enabled = False
