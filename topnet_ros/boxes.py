@@ -221,7 +221,9 @@ def _convex_intersection_area(pa: torch.Tensor, pb: torch.Tensor) -> torch.Tenso
     angle = torch.atan2(rel[..., 1], rel[..., 0])
     angle = torch.where(valid, angle, torch.full_like(angle, 10.0))  # invalid ones last
     order = angle.argsort(dim=1)
-    rel = rel.gather(1, order[..., None].expand(-1, -1, 2))
+    # The area is taken relative to a corner of a (an exact input value, unlike the mean):
+    # small numbers for precision, and exact results where the corners are exact.
+    rel = (pts - pa[:, :1, :]).gather(1, order[..., None].expand(-1, -1, 2))
     valid = valid.gather(1, order)
     # Invalid slots repeat the first point, so the closing edge runs back to it.
     rel = torch.where(valid[..., None], rel, rel[:, :1, :])
