@@ -1,0 +1,330 @@
+"""Boxes -> vision_msgs/Detection3DArray, visualization_msgs/MarkerArray, vision_msgs/LabelInfo.
+
+Boxes (topnet_ros.boxes) are rotated boxes in the cloud's sensor frame: (N, 7) float64
+[x, y, z, length, width, height, yaw] with z the centre of the vertical extent, length along
+the heading yaw (radians, counter-clockwise about +z from +x), a class index per box into
+``class_names`` and a score in [0, 1]. The messages carry the cloud's header, so the boxes
+stay in its frame and at its stamp.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from msg_adapters.errors import MessageError
+from msg_adapters.families import MessageFamily, make_header
+from topnet_ros.boxes import Boxes
+
+DETECTION3D_ARRAY = 'vision_msgs/msg/Detection3DArray'
+MARKER_ARRAY = 'visualization_msgs/msg/MarkerArray'
+LABEL_INFO = 'vision_msgs/msg/LabelInfo'
+
+# visualization_msgs/Marker constants.
+LINE_LIST, TEXT_VIEW_FACING = 5, 9
+ADD, DELETEALL = 0, 3
+
+# RGB in [0, 1] by lower-case class name, as drawn in the paper: cars green, cyclists
+# aquamarine, pedestrians cyan.
+CLASS_COLOURS: dict[str, tuple[float, float, float]] = {
+    'car': (0.0, 1.0, 0.0),
+    'cyclist': (127 / 255, 1.0, 212 / 255),
+    'pedestrian': (0.0, 1.0, 1.0),
+}
+OTHER_COLOUR = (1.0, 0.5, 0.0)  # any other class
+
+# Corner k of a box, in the box frame, is (+-length/2, +-width/2, +-height/2) with the signs
+# from the bits of k = 4 * (z > 0) + 2 * (y > 0) + (x > 0); edges join corners one bit apart.
+_CORNER_SIGNS = np.array(
+    [[sx, sy, sz] for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)], dtype=np.float64
+)
+_EDGES = (
+    (0, 1), (2, 3), (4, 5), (6, 7),  # along length
+    (0, 2), (1, 3), (4, 6), (5, 7),  # along width
+    (0, 4), (1, 5), (2, 6), (3, 7),  # vertical
+)  # fmt: skip
+
+
+def class_colour(name: str) -> tuple[float, float, float]:
+    """The RGB colour (each in [0, 1]) that markers of class ``name`` are drawn in."""
+    return CLASS_COLOURS.get(name.lower(), OTHER_COLOUR)
+
+
+def yaw_to_quaternion(yaw_rad: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of a rotation by ``yaw_rad`` about +z."""
+    return (0.0, 0.0, math.sin(yaw_rad / 2), math.cos(yaw_rad / 2))
+
+
+def quaternion_to_yaw(x: float, y: float, z: float, w: float) -> float:
+    """The rotation about +z (radians, in [-pi, pi]) of a quaternion (its heading)."""
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _check_boxes(boxes: Boxes, class_names: Sequence[str]) -> list[str]:
+    if not isinstance(boxes, Boxes):
+        raise MessageError(f'boxes must be topnet_ros.boxes.Boxes, got {type(boxes).__name__}')
+    names = [str(n) for n in class_names]
+    bad = (boxes.label < 0) | (boxes.label >= len(names))
+    if bad.any():
+        raise MessageError(
+            f'box labels {sorted(set(boxes.label[bad].tolist()))} are not indices into the '
+            f'{len(names)} class names {names}'
+        )
+    if not np.isfinite(boxes.data).all() or not np.isfinite(boxes.score).all():
+        raise MessageError('boxes hold NaN or inf values')
+    return names
+
+
+def _point(family: MessageFamily, x: float, y: float, z: float) -> Any:
+    return family.new('geometry_msgs/msg/Point', x=float(x), y=float(y), z=float(z))
+
+
+def _box_pose(family: MessageFamily, box: np.ndarray) -> Any:
+    qx, qy, qz, qw = yaw_to_quaternion(float(box[6]))
+    return family.new(
+        'geometry_msgs/msg/Pose',
+        position=_point(family, box[0], box[1], box[2]),
+        orientation=family.new('geometry_msgs/msg/Quaternion', x=qx, y=qy, z=qz, w=qw),
+    )
+
+
+def to_detection3d_array(
+    boxes: Boxes, class_names: Sequence[str], header: Any, family: MessageFamily
+) -> Any:
+    """Boxes as a vision_msgs/Detection3DArray (one Detection3D per box, in order).
+
+    Each detection has the array's header, one hypothesis (class_id = the class name,
+    score) whose pose is the box pose with zero covariance, and a bbox with centre (x, y, z),
+    orientation yaw about +z and size (length, width, height) in metres; id is ''.
+
+    Args:
+        boxes: detections in the frame of ``header``; every label indexes ``class_names``.
+        class_names: class name by label index.
+        header: std_msgs/Header of ``family``, normally the cloud's.
+        family: the message family to build with.
+    """
+    names = _check_boxes(boxes, class_names)
+    detections = []
+    for box, label, score in zip(boxes.data, boxes.label, boxes.score):
+        hypothesis = family.new(
+            'vision_msgs/msg/ObjectHypothesis', class_id=names[int(label)], score=float(score)
+        )
+        pose_cov = family.new(
+            'geometry_msgs/msg/PoseWithCovariance',
+            pose=_box_pose(family, box),
+            covariance=family.fixed(np.zeros(36), np.float64),
+        )
+        bbox = family.new(
+            'vision_msgs/msg/BoundingBox3D',
+            center=_box_pose(family, box),
+            size=family.new(
+                'geometry_msgs/msg/Vector3', x=float(box[3]), y=float(box[4]), z=float(box[5])
+            ),
+        )
+        result = family.new(
+            'vision_msgs/msg/ObjectHypothesisWithPose', hypothesis=hypothesis, pose=pose_cov
+        )
+        detections.append(
+            family.new(
+                'vision_msgs/msg/Detection3D', header=header, results=[result], bbox=bbox, id=''
+            )
+        )
+    return family.new(DETECTION3D_ARRAY, header=header, detections=detections)
+
+
+def from_detection3d_array(msg: Any, class_names: Sequence[str]) -> Boxes:
+    """A Detection3DArray of either family back to Boxes (in the message's frame).
+
+    Each detection's best-scoring hypothesis gives label and score; centre, size and the
+    heading (yaw of the bbox orientation) come from the bbox.
+
+    Raises:
+        MessageError: a detection without hypotheses, or a class_id not in class_names.
+    """
+    index = {str(name): k for k, name in enumerate(class_names)}
+    n = len(msg.detections)
+    data = np.zeros((n, 7), np.float64)
+    label = np.zeros(n, np.int64)
+    score = np.zeros(n, np.float32)
+    for k, det in enumerate(msg.detections):
+        if not det.results:
+            raise MessageError(f'detection {k} has no hypothesis (results is empty)')
+        best = max(det.results, key=lambda r: float(r.hypothesis.score)).hypothesis
+        class_id = str(best.class_id)
+        if class_id not in index:
+            raise MessageError(f'detection {k} has class_id {class_id!r}, not in {list(index)}')
+        centre, size, q = det.bbox.center.position, det.bbox.size, det.bbox.center.orientation
+        yaw = quaternion_to_yaw(float(q.x), float(q.y), float(q.z), float(q.w))
+        data[k] = (centre.x, centre.y, centre.z, size.x, size.y, size.z, yaw)
+        label[k] = index[class_id]
+        score[k] = float(best.score)
+    return Boxes(data, label, score)
+
+
+def box_edges(box: np.ndarray) -> np.ndarray:
+    """(24, 3) float64 end points of the 12 edges of a box, in the box's own frame.
+
+    Args:
+        box: (7,) [x, y, z, length, width, height, yaw]; only the size is used, since the
+            marker's pose carries centre and yaw.
+    """
+    corners = _CORNER_SIGNS * (0.5 * np.asarray(box[3:6], dtype=np.float64))
+    return corners[np.asarray(_EDGES).reshape(-1)]
+
+
+def _colour(family: MessageFamily, rgb: tuple[float, float, float], alpha: float = 1.0) -> Any:
+    r, g, b = rgb
+    return family.new('std_msgs/msg/ColorRGBA', r=r, g=g, b=b, a=alpha)
+
+
+def _marker(family: MessageFamily, header: Any, **fields: Any) -> Any:
+    """A Marker with the empty defaults for everything not given."""
+    empty_header = make_header(family, 0, '')
+    defaults = dict(
+        header=header,
+        ns='',
+        id=0,
+        type=0,
+        action=ADD,
+        pose=family.new(
+            'geometry_msgs/msg/Pose',
+            position=_point(family, 0.0, 0.0, 0.0),
+            orientation=family.new('geometry_msgs/msg/Quaternion', x=0.0, y=0.0, z=0.0, w=1.0),
+        ),
+        scale=family.new('geometry_msgs/msg/Vector3', x=0.0, y=0.0, z=0.0),
+        color=_colour(family, (0.0, 0.0, 0.0), 0.0),
+        lifetime=family.new('builtin_interfaces/msg/Duration', sec=0, nanosec=0),
+        frame_locked=False,
+        points=[],
+        colors=[],
+        texture_resource='',
+        texture=family.new(
+            'sensor_msgs/msg/CompressedImage',
+            header=empty_header,
+            format='',
+            data=family.sequence(np.zeros(0, np.uint8), np.uint8),
+        ),
+        uv_coordinates=[],
+        text='',
+        mesh_resource='',
+        mesh_file=family.new(
+            'visualization_msgs/msg/MeshFile',
+            filename='',
+            data=family.sequence(np.zeros(0, np.uint8), np.uint8),
+        ),
+        mesh_use_embedded_materials=False,
+    )
+    unknown = sorted(set(fields) - set(defaults))
+    if unknown:
+        raise MessageError(f'unknown Marker fields {unknown}')
+    defaults.update(fields)
+    return family.new('visualization_msgs/msg/Marker', **defaults)
+
+
+def to_marker_array(
+    boxes: Boxes,
+    class_names: Sequence[str],
+    header: Any,
+    family: MessageFamily,
+    ns: str = 'topnet',
+    line_width: float = 0.1,
+    text_size: float = 0.8,
+    lifetime_s: float = 0.0,
+) -> Any:
+    """Boxes as an RViz visualization_msgs/MarkerArray.
+
+    The first marker is a DELETEALL in namespace ``ns`` so that boxes of the previous scan
+    vanish; then per box ``k`` a LINE_LIST of its 12 edges (id 2k; pose = box centre and yaw,
+    points in the box frame, ``scale.x`` = line width) and a TEXT_VIEW_FACING label
+    '<class> <score>' above the box (id 2k + 1; ``scale.z`` = text height), both in the class
+    colour (CLASS_COLOURS: cars green, cyclists aquamarine, pedestrians cyan).
+
+    Args:
+        boxes: detections in the frame of ``header``.
+        class_names: class name by label index.
+        header: std_msgs/Header of ``family``, normally the cloud's.
+        family: the message family to build with.
+        ns: marker namespace.
+        line_width: edge width, metres.
+        text_size: label height, metres.
+        lifetime_s: marker lifetime in seconds, 0 for until deleted.
+    """
+    names = _check_boxes(boxes, class_names)
+    if not (line_width > 0 and text_size > 0 and lifetime_s >= 0):
+        raise MessageError(
+            f'need line_width > 0, text_size > 0, lifetime_s >= 0; got {line_width}, '
+            f'{text_size}, {lifetime_s}'
+        )
+    lifetime_ns = round(lifetime_s * 1e9)
+    sec, nanosec = divmod(lifetime_ns, 1_000_000_000)
+
+    def lifetime() -> Any:
+        return family.new('builtin_interfaces/msg/Duration', sec=sec, nanosec=nanosec)
+
+    markers = [_marker(family, header, ns=ns, action=DELETEALL)]
+    for k, (box, label, score) in enumerate(zip(boxes.data, boxes.label, boxes.score)):
+        name = names[int(label)]
+        rgb = class_colour(name)
+        edges = box_edges(box)
+        markers.append(
+            _marker(
+                family,
+                header,
+                ns=ns,
+                id=2 * k,
+                type=LINE_LIST,
+                pose=_box_pose(family, box),
+                scale=family.new('geometry_msgs/msg/Vector3', x=float(line_width), y=0.0, z=0.0),
+                color=_colour(family, rgb),
+                lifetime=lifetime(),
+                points=[_point(family, *p) for p in edges],
+            )
+        )
+        top = float(box[2] + box[5] / 2 + text_size)
+        markers.append(
+            _marker(
+                family,
+                header,
+                ns=ns,
+                id=2 * k + 1,
+                type=TEXT_VIEW_FACING,
+                pose=family.new(
+                    'geometry_msgs/msg/Pose',
+                    position=_point(family, box[0], box[1], top),
+                    orientation=family.new(
+                        'geometry_msgs/msg/Quaternion', x=0.0, y=0.0, z=0.0, w=1.0
+                    ),
+                ),
+                scale=family.new('geometry_msgs/msg/Vector3', x=0.0, y=0.0, z=float(text_size)),
+                color=_colour(family, rgb),
+                lifetime=lifetime(),
+                text=f'{name} {float(score):.2f}',
+            )
+        )
+    return family.new(MARKER_ARRAY, markers=markers)
+
+
+def to_label_info(
+    class_names: Sequence[str], header: Any, family: MessageFamily, threshold: float
+) -> Any:
+    """The class map as vision_msgs/LabelInfo: class_id = label index, class_name = name.
+
+    Args:
+        class_names: class name by label index (at most 65536, class_id is uint16).
+        header: std_msgs/Header of ``family``.
+        family: the message family to build with.
+        threshold: the score threshold detections are published above, in [0, 1].
+    """
+    names = [str(n) for n in class_names]
+    if len(names) > 65536:
+        raise MessageError(f'{len(names)} classes do not fit LabelInfo (uint16 class_id)')
+    if not 0.0 <= float(threshold) <= 1.0:
+        raise MessageError(f'threshold must be in [0, 1], got {threshold}')
+    class_map = [
+        family.new('vision_msgs/msg/VisionClass', class_id=k, class_name=name)
+        for k, name in enumerate(names)
+    ]
+    return family.new(LABEL_INFO, header=header, class_map=class_map, threshold=float(threshold))
