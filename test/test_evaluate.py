@@ -508,7 +508,9 @@ def test_cli_split_selects_frames(tmp_path: Path, capsys: pytest.CaptureFixture[
     (tmp_path / 'val.txt').write_text('000000\n000001\n')
     rc = cli.main(['eval', '--gt', str(labels), '--results', str(results), '--split',
                    str(tmp_path / 'val.txt')])  # fmt: skip
-    assert rc == 0 and '2 frames' in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert rc == 0 and '2 frames' in printed
+    assert 'note: 3 result files have no frame among these labels' in printed  # 5 written
 
 
 def test_cli_errors_name_the_problem(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:

@@ -657,6 +657,9 @@ def run(args: argparse.Namespace) -> int:
     frames, gt, det = read_frames(args.gt, args.results, args.split)
     result = evaluate(gt, det)
     print(f'{len(frames)} frames from {args.gt}, detections from {args.results}')
+    unscored = {p.stem for p in args.results.glob('*.txt')} - set(frames)
+    if unscored:
+        print(f'note: {len(unscored)} result files have no frame among these labels; not scored')
     print(result.table())
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
