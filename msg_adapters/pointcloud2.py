@@ -331,14 +331,19 @@ def _copy_blocks(
 def _drop_nonfinite(
     points: np.ndarray, n: int, source: str | None, zero_copy: bool
 ) -> tuple[np.ndarray, CloudStats]:
-    # One reduction over the whole array first: clouds are mostly all finite.
-    if np.isfinite(points).all():
+    # One reduction over the whole array first: many clouds are all finite.
+    finite = np.isfinite(points)
+    if finite.all():
         if zero_copy:
             points = points.view()
             points.flags.writeable = False
         return points, CloudStats(n, 0, source, zero_copy)
-    keep = np.isfinite(points).all(axis=1)
-    points = points[keep]
+    # A row's four flags read as one uint32 are 0x01010101 when all are True (any byte
+    # order); rows moved as single 16-byte items. Both avoid numpy's slow per-row paths
+    # (an axis-1 reduction over 4 values, boolean indexing of 2-D rows).
+    keep = finite.view(np.uint32).reshape(-1) == 0x01010101
+    kept = np.ascontiguousarray(points).view('V16').reshape(-1)[keep]
+    points = kept.view(np.float32).reshape(-1, 4)
     return points, CloudStats(n, n - len(points), source, False)
 
 

@@ -233,6 +233,15 @@ def test_nonfinite_points_are_dropped_and_counted(family, name: str) -> None:
     assert len(points) == n - dropped and not stats.zero_copy
 
 
+def test_a_cloud_of_only_nonfinite_points_decodes_to_nothing(family) -> None:
+    layout = LAYOUTS['organized_4x5']
+    values = random_values(layout)
+    values['y'] = [[math.nan]] * (layout.height * layout.width)
+    points, stats = to_xyzi(make_cloud(family, layout, values))
+    assert points.shape == (0, 4) and points.dtype == np.float32
+    assert stats.n_dropped_nonfinite == stats.n_points_in == 20
+
+
 @pytest.mark.parametrize('name', ['row_step_padding', 'organized_4x5', 'velodyne_unaligned_22'])
 def test_small_blocks_cover_every_point(family, name: str, monkeypatch) -> None:
     # Blocks smaller than a row and not dividing it exercise the block edges.
