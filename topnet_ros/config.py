@@ -83,6 +83,123 @@ class GridSpec:
             raise ConfigError(f'GridSpec: bad fields {sorted(data)}: {err}') from None
 
 
+# Every layer a GridMap holds (topnet_ros.grid), in the order renderers show them.
+GRID_LAYERS: tuple[str, ...] = (
+    'intensity', 'z_min', 'z_max', 'detections', 'observations', 'path_length', 'decay_rate'
+)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class FeatureSet:
+    """Which grid layers a network sees (paper, Table 1), and how they become its input.
+
+    ``layers`` are GridMap layer names in channel order. ``GridMap.to_tensor`` maps every
+    layer to [0, 1] with the constants below, so a checkpoint that stores its FeatureSet
+    normalises exactly as it was trained:
+
+    - ``intensity``: ``clip(mean reflectance / intensity_max, 0, 1)``; empty cells 0. KITTI
+      reflectance is already in [0, 1]; a 0-255 driver needs its cloud scaled first.
+    - ``z_min``, ``z_max``: height above the nominal ground, ``h = z + sensor_height`` (m),
+      mapped linearly from ``height_range_m`` to [0, 1] and clipped; empty cells 0 (so an
+      empty cell reads like "at or below the lowest height", as in the paper's 8-bit maps).
+    - ``detections``, ``observations``: ``clip(log1p(n) / log1p(n_max), 0, 1)`` with
+      ``detections_max`` / ``observations_max``: counts span four decades near the sensor.
+    - ``path_length`` (no paper net uses it): ``clip(log1p(L / cell_size) /
+      log1p(observations_max), 0, 1)``, L in cell widths reads like a ray count.
+    - ``decay_rate`` (lambda, 1/m): ``1 - exp(-lambda * cell_size)``, the probability that a
+      ray crossing one whole cell is reflected in it; 0 where no ray reached.
+
+    ``remove_ground`` drops points less than ``ground_clearance_m`` above the fitted ground
+    plane from the point layers (intensity, z, detections). ``ground_rays`` says whether those
+    ground points still cast rays (observations, path_length): yes by default, because a ray
+    that reaches the road is the evidence that the space above it is free.
+    """
+
+    name: str
+    layers: tuple[str, ...]
+    remove_ground: bool = False
+    ground_rays: bool = True
+    ground_clearance_m: float = 0.2
+    intensity_max: float = 1.0
+    height_range_m: tuple[float, float] = (-0.5, 2.5)
+    detections_max: float = 64.0
+    observations_max: float = 2048.0
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, 'layers', tuple(str(v) for v in self.layers))
+        object.__setattr__(self, 'height_range_m', tuple(float(v) for v in self.height_range_m))
+        for field in ('ground_clearance_m', 'intensity_max', 'detections_max',
+                      'observations_max'):  # fmt: skip
+            object.__setattr__(self, field, float(getattr(self, field)))
+        if not self.name:
+            raise ConfigError('FeatureSet: name must not be empty')
+        if not self.layers:
+            raise ConfigError(f'FeatureSet {self.name}: layers must not be empty')
+        unknown = [v for v in self.layers if v not in GRID_LAYERS]
+        if unknown:
+            raise ConfigError(
+                f'FeatureSet {self.name}: unknown layers {unknown}; known: {list(GRID_LAYERS)}'
+            )
+        if len(set(self.layers)) != len(self.layers):
+            raise ConfigError(f'FeatureSet {self.name}: repeated layer in {list(self.layers)}')
+        if len(self.height_range_m) != 2 or not all(map(math.isfinite, self.height_range_m)):
+            raise ConfigError(f'FeatureSet {self.name}: height_range_m must be a finite pair')
+        lo, hi = self.height_range_m
+        if hi <= lo:
+            raise ConfigError(f'FeatureSet {self.name}: height_range_m must have max > min')
+        for field in ('intensity_max', 'detections_max', 'observations_max'):
+            value = getattr(self, field)
+            if not (math.isfinite(value) and value > 0):
+                raise ConfigError(f'FeatureSet {self.name}: {field} must be > 0, got {value}')
+        if not math.isfinite(self.ground_clearance_m):
+            raise ConfigError(f'FeatureSet {self.name}: ground_clearance_m must be finite')
+
+    @property
+    def channels(self) -> int:
+        """Number of network input channels."""
+        return len(self.layers)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain types, for checkpoints and YAML."""
+        return dataclass_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> FeatureSet:
+        """Inverse of to_dict; unknown keys are an error."""
+        try:
+            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+        except TypeError as err:
+            raise ConfigError(f'FeatureSet: bad fields {sorted(data)}: {err}') from None
+
+
+_F1_LAYERS = ('intensity', 'z_min', 'z_max', 'detections', 'observations')
+
+# The paper's feature configurations (Table 1), by the names the paper gives them.
+FEATURE_SETS: dict[str, FeatureSet] = {
+    'F1': FeatureSet('F1', _F1_LAYERS),
+    'F2': FeatureSet('F2', ('intensity', 'z_min', 'z_max', 'decay_rate')),
+    'F3': FeatureSet('F3', ('intensity', 'detections', 'observations')),
+    'F1*': FeatureSet('F1*', _F1_LAYERS, remove_ground=True),
+}
+
+
+def feature_set(name: str | FeatureSet) -> FeatureSet:
+    """A FeatureSet by its paper name ('F1', 'F2', 'F3', 'F1*'; 'F1star' is 'F1*').
+
+    A FeatureSet passes through unchanged; names are case-insensitive.
+    """
+    if isinstance(name, FeatureSet):
+        return name
+    if not isinstance(name, str):
+        raise ConfigError(f'feature set must be a name or a FeatureSet, got {type(name).__name__}')
+    key = name.strip().upper().replace('STAR', '*')
+    if key not in FEATURE_SETS:
+        raise ConfigError(
+            f'unknown feature set {name!r}; known: {sorted(FEATURE_SETS)} (or F1star)'
+        )
+    return FEATURE_SETS[key]
+
+
 def dataclass_to_dict(obj: Any) -> dict[str, Any]:
     """A frozen config dataclass as plain types (tuples become lists)."""
 
@@ -94,3 +211,288 @@ def dataclass_to_dict(obj: Any) -> dict[str, Any]:
         return value
 
     return plain(asdict(obj))
+
+
+# ---------------------------------------------------------------------------------------------
+# The detector and the model (topnet_ros.detector): section 4 of the paper, with the TF Object
+# Detection API's Faster R-CNN defaults where the paper is silent.
+
+META_ARCHITECTURES = ('faster_rcnn', 'rfcn')
+BACKBONES = ('resnet18', 'resnet50', 'resnet101', 'light', 'inception_v2')
+BOX_HEADS = ('resnet_conv5', 'light')
+BOX_ENCODINGS = ('B1', 'B2', 'B3')
+NMS_KINDS = ('rotated', 'axis_aligned')
+NORM_KINDS = ('batch', 'frozen', 'group')
+# Scale factors of the rotated codes (B1: the lab's [10, 10, 5, 5, 5, 5]; B2 and B3 by analogy:
+# positions x10, log extents x5, angle x5).
+ROTATED_CODE_WEIGHTS: dict[str, tuple[float, ...]] = {
+    'B1': (10.0, 10.0, 5.0, 5.0, 5.0, 5.0),
+    'B2': (10.0, 10.0, 5.0, 5.0, 5.0),
+    'B3': (10.0, 10.0, 10.0, 10.0, 5.0),
+}
+# The paper trains one network on these (Van merged into Car, Person_sitting into Pedestrian).
+PAPER_CLASSES = ('Car', 'Pedestrian', 'Cyclist', 'Truck', 'Misc', 'Tram')
+# Prior box heights (m, KITTI label means) where a detection's cells hold no height.
+CLASS_HEIGHTS_M: dict[str, float] = {
+    'Car': 1.56, 'Van': 2.21, 'Truck': 3.25, 'Pedestrian': 1.76, 'Person_sitting': 1.27,
+    'Cyclist': 1.74, 'Tram': 3.53, 'Misc': 1.91,
+}  # fmt: skip
+_DEFAULT_HEIGHT_M = 1.7
+
+
+def _choice(owner: str, field_name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ConfigError(f'{owner}: {field_name} must be one of {list(allowed)}, got {value!r}')
+
+
+@dataclass(frozen=True)
+class DetectorConfig:
+    """The two-stage detector: extractor, anchors, RPN, second stage, losses, postprocess.
+
+    Defaults are the paper's Net 1 (Faster R-CNN, ResNet-101, B1). Distances are metres,
+    strides in grid cells. ``light_*`` fields apply to the 'light' backbone and box head only.
+    ``rotated_code_weights`` left empty take the encoding's ROTATED_CODE_WEIGHTS.
+    """
+
+    meta_architecture: str = 'faster_rcnn'
+    backbone: str = 'resnet101'
+    norm: str = 'batch'
+    feature_stride: int = 16
+    light_widths: tuple[int, ...] = (24, 32, 64, 128)
+    light_blocks: tuple[int, ...] = (0, 1, 2, 2)
+    light_channels: int = 96
+    # Anchors (size = sqrt(area); ratio = extent along x / extent along y), axis-aligned.
+    anchor_sizes_m: tuple[float, ...] = (1.75, 2.5, 9.0, 22.0)
+    anchor_ratios: tuple[float, ...] = (1.0, 2.0, 0.5)
+    # First stage.
+    rpn_channels: int = 512
+    rpn_positive_iou: float = 0.7
+    rpn_negative_iou: float = 0.3
+    rpn_batch_size: int = 256
+    rpn_positive_fraction: float = 0.5
+    rpn_nms_iou: float = 0.7
+    rpn_pre_nms_train: int = 2000
+    rpn_pre_nms_test: int = 1000
+    rpn_post_nms_train: int = 300
+    rpn_post_nms_test: int = 300
+    rpn_min_size_m: float = 0.05
+    # Second stage.
+    crop_size: int = 14
+    box_head: str = 'resnet_conv5'
+    light_head_channels: int = 48
+    light_head_hidden: int = 256
+    roi_batch_size: int = 64
+    roi_positive_fraction: float = 0.25
+    roi_positive_iou: float = 0.5
+    add_gt_proposals: bool = False
+    box_encoding: str = 'B1'
+    heading_classifier: bool = False
+    axis_code_weights: tuple[float, ...] = (10.0, 10.0, 5.0, 5.0)
+    rotated_code_weights: tuple[float, ...] = ()
+    # Loss weights: L_rpn + L_cls + 2 L_loc1 + 2 L_loc2 (+ heading).
+    rpn_objectness_weight: float = 1.0
+    rpn_box_weight: float = 2.0
+    classification_weight: float = 1.0
+    axis_box_weight: float = 2.0
+    rotated_box_weight: float = 2.0
+    heading_weight: float = 1.0
+    # Postprocess.
+    score_threshold: float = 0.3
+    nms: str = 'axis_aligned'
+    nms_iou: float = 0.6
+    max_detections: int = 100
+
+    def __post_init__(self) -> None:
+        owner = 'DetectorConfig'
+        for name in ('light_widths', 'light_blocks'):
+            object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
+        for name in ('anchor_sizes_m', 'anchor_ratios', 'axis_code_weights',
+                     'rotated_code_weights'):  # fmt: skip
+            object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
+        if not self.rotated_code_weights and self.box_encoding in ROTATED_CODE_WEIGHTS:
+            object.__setattr__(
+                self, 'rotated_code_weights', ROTATED_CODE_WEIGHTS[self.box_encoding]
+            )
+        _choice(owner, 'meta_architecture', self.meta_architecture, META_ARCHITECTURES)
+        _choice(owner, 'backbone', self.backbone, BACKBONES)
+        _choice(owner, 'norm', self.norm, NORM_KINDS)
+        _choice(owner, 'box_head', self.box_head, BOX_HEADS)
+        _choice(owner, 'box_encoding', self.box_encoding, BOX_ENCODINGS)
+        _choice(owner, 'nms', self.nms, NMS_KINDS)
+        if self.backbone != 'light' and self.feature_stride != 16:
+            raise ConfigError(f'{owner}: the ResNets end at feature_stride 16, got '
+                              f'{self.feature_stride}')  # fmt: skip
+        if self.feature_stride not in (8, 16):
+            raise ConfigError(f'{owner}: feature_stride must be 8 or 16, got '
+                              f'{self.feature_stride}')  # fmt: skip
+        if self.box_head == 'resnet_conv5' and not self.backbone.startswith('resnet'):
+            raise ConfigError(f'{owner}: box_head resnet_conv5 needs a ResNet backbone, got '
+                              f'{self.backbone!r}')  # fmt: skip
+        if len(self.light_widths) != 4 or len(self.light_blocks) != 4:
+            raise ConfigError(f'{owner}: light_widths and light_blocks need 4 values each')
+        if not self.anchor_sizes_m or not self.anchor_ratios:
+            raise ConfigError(f'{owner}: anchor_sizes_m and anchor_ratios must not be empty')
+        if any(not (v > 0) for v in (*self.anchor_sizes_m, *self.anchor_ratios)):
+            raise ConfigError(f'{owner}: anchor sizes and ratios must be > 0')
+        if len(self.axis_code_weights) != 4:
+            raise ConfigError(f'{owner}: axis_code_weights needs 4 values')
+        expected = len(ROTATED_CODE_WEIGHTS[self.box_encoding])
+        if len(self.rotated_code_weights) != expected:
+            got = len(self.rotated_code_weights)
+            raise ConfigError(f'{owner}: rotated_code_weights needs {expected} values for '
+                              f'{self.box_encoding}, got {got}')  # fmt: skip
+        if any(not (w > 0) for w in (*self.axis_code_weights, *self.rotated_code_weights)):
+            raise ConfigError(f'{owner}: code weights must be > 0')
+        counts = ('light_channels', 'rpn_channels', 'rpn_batch_size', 'rpn_pre_nms_train',
+                  'rpn_pre_nms_test', 'rpn_post_nms_train', 'rpn_post_nms_test', 'crop_size',
+                  'light_head_channels', 'light_head_hidden', 'roi_batch_size',
+                  'max_detections')  # fmt: skip
+        for name in counts:
+            if int(getattr(self, name)) < 1:
+                raise ConfigError(f'{owner}: {name} must be >= 1, got {getattr(self, name)}')
+        if self.crop_size % 2:
+            raise ConfigError(f'{owner}: crop_size must be even (2 x 2 max-pool), got '
+                              f'{self.crop_size}')  # fmt: skip
+        unit = ('rpn_positive_iou', 'rpn_negative_iou', 'rpn_positive_fraction', 'rpn_nms_iou',
+                'roi_positive_fraction', 'roi_positive_iou', 'score_threshold',
+                'nms_iou')  # fmt: skip
+        for name in unit:
+            value = float(getattr(self, name))
+            if not 0.0 <= value <= 1.0:
+                raise ConfigError(f'{owner}: {name} must be in [0, 1], got {value}')
+        if self.rpn_negative_iou > self.rpn_positive_iou:
+            raise ConfigError(f'{owner}: rpn_negative_iou must be <= rpn_positive_iou')
+        weights = ('rpn_objectness_weight', 'rpn_box_weight', 'classification_weight',
+                   'axis_box_weight', 'rotated_box_weight', 'heading_weight')  # fmt: skip
+        for name in weights:
+            value = float(getattr(self, name))
+            if not (math.isfinite(value) and value >= 0):
+                raise ConfigError(f'{owner}: {name} must be >= 0, got {value}')
+        if not (math.isfinite(self.rpn_min_size_m) and self.rpn_min_size_m >= 0):
+            raise ConfigError(f'{owner}: rpn_min_size_m must be >= 0 m')
+
+    @property
+    def implemented(self) -> bool:
+        """False for the configurations whose preset exists but whose code does not yet."""
+        return self.meta_architecture == 'faster_rcnn' and self.backbone != 'inception_v2'
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain types, for checkpoints and YAML."""
+        return dataclass_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> DetectorConfig:
+        """Inverse of to_dict; unknown keys are an error."""
+        try:
+            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+        except TypeError as err:
+            raise ConfigError(f'DetectorConfig: bad fields {sorted(data)}: {err}') from None
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything a model file carries besides its weights: grid, features, detector, classes.
+
+    ``features`` is a FEATURE_SETS name (stored canonical: 'F1star' becomes 'F1*');
+    ``class_names`` index the ``label`` of Boxes; ``class_heights_m`` (left empty: the
+    CLASS_HEIGHTS_M priors) give a detection its height where its cells hold none.
+    """
+
+    name: str = 'default'
+    grid: GridSpec = GridSpec()
+    features: str = 'F1'
+    detector: DetectorConfig = DetectorConfig()
+    class_names: tuple[str, ...] = ('Car', 'Pedestrian', 'Cyclist')
+    class_heights_m: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.grid, GridSpec) or not isinstance(self.detector, DetectorConfig):
+            raise ConfigError('ModelConfig: grid must be a GridSpec, detector a DetectorConfig')
+        object.__setattr__(self, 'features', feature_set(self.features).name)
+        object.__setattr__(self, 'class_names', tuple(str(c) for c in self.class_names))
+        if not self.class_names or len(set(self.class_names)) != len(self.class_names):
+            raise ConfigError(f'ModelConfig {self.name}: class_names must be non-empty and '
+                              f'unique, got {list(self.class_names)}')  # fmt: skip
+        heights = tuple(float(h) for h in self.class_heights_m) or tuple(
+            CLASS_HEIGHTS_M.get(c, _DEFAULT_HEIGHT_M) for c in self.class_names
+        )
+        if len(heights) != len(self.class_names) or any(not (h > 0) for h in heights):
+            raise ConfigError(f'ModelConfig {self.name}: class_heights_m needs one height > 0 '
+                              f'per class ({len(self.class_names)})')  # fmt: skip
+        object.__setattr__(self, 'class_heights_m', heights)
+
+    @property
+    def feature_set(self) -> FeatureSet:
+        """The FeatureSet named by ``features`` (the one in this code's FEATURE_SETS)."""
+        return feature_set(self.features)
+
+    @property
+    def num_classes(self) -> int:
+        """K, the number of object classes (the classifier has K + 1 outputs)."""
+        return len(self.class_names)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain types, for checkpoints and YAML."""
+        return dataclass_to_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> ModelConfig:
+        """Inverse of to_dict; unknown keys are an error."""
+        try:
+            fields = dict(data)
+            fields['grid'] = GridSpec.from_dict(fields.pop('grid', {}))
+            fields['detector'] = DetectorConfig.from_dict(fields.pop('detector', {}))
+            for key in ('class_names', 'class_heights_m'):
+                if key in fields:
+                    fields[key] = tuple(fields[key])
+            return cls(**fields)
+        except (TypeError, AttributeError) as err:
+            raise ConfigError(f'ModelConfig: bad fields {sorted(data)}: {err}') from None
+
+
+def _paper_net(name: str, **changes: Any) -> ModelConfig:
+    grid = GridSpec.preset(changes.pop('cell_size', 0.15))
+    features = changes.pop('features', 'F1')
+    detector = DetectorConfig(**changes)
+    return ModelConfig(name, grid, features, detector, PAPER_CLASSES)
+
+
+# The paper's Table 2, one parameter varied at a time from Net 1, plus `default`: a light net
+# for one CPU thread (F1 at 0.15 m, B1 with the heading classifier, stride 8, rotated NMS).
+MODEL_PRESETS: dict[str, ModelConfig] = {
+    'net1': _paper_net('net1'),
+    'net2': _paper_net('net2', meta_architecture='rfcn'),
+    'net3': _paper_net('net3', backbone='inception_v2', box_head='light'),
+    'net4': _paper_net('net4', features='F2'),
+    'net5': _paper_net('net5', cell_size=0.10),
+    'net6': _paper_net('net6', box_encoding='B2'),
+    'net7': _paper_net('net7', features='F3'),
+    'net8': _paper_net('net8', features='F1*'),
+    'default': ModelConfig(
+        'default',
+        GridSpec.preset(0.15),
+        'F1',
+        DetectorConfig(
+            backbone='light',
+            feature_stride=8,
+            anchor_sizes_m=(1.0, 1.75, 2.5, 4.5),
+            rpn_channels=64,
+            rpn_pre_nms_test=600,
+            rpn_post_nms_test=100,
+            box_head='light',
+            add_gt_proposals=True,
+            heading_classifier=True,
+            nms='rotated',
+            nms_iou=0.3,
+        ),
+        ('Car', 'Pedestrian', 'Cyclist'),
+    ),
+}
+
+
+def model_preset(name: str) -> ModelConfig:
+    """A ModelConfig by preset name ('net1'..'net8', 'default'), case-insensitive."""
+    key = str(name).strip().lower()
+    if key not in MODEL_PRESETS:
+        raise ConfigError(f'unknown model preset {name!r}; known: {list(MODEL_PRESETS)}')
+    return MODEL_PRESETS[key]
