@@ -263,15 +263,15 @@ def _match_frame(
     fn = 0
     n_scores = 0
     for i in range(ng):
-        if ignored_gt[g0 + i] == -1:
+        if ignored_gt[g0 + i] == _OTHER:
             continue
         det_idx = -1
-        valid_detection = -10000000.0
+        valid_detection = _NO_DETECTION
         max_overlap = 0.0
         assigned_ignored_det = False
         for j in range(nd):
             idet = ignored_det[d0 + j]
-            if idet == -1 or assigned[j] or below[j]:
+            if idet == _OTHER or assigned[j] or below[j]:
                 continue
             overlap = iou[p0 + j * ng + i]
             if not compute_fp and overlap > min_overlap and score[d0 + j] > valid_detection:
@@ -279,23 +279,23 @@ def _match_frame(
                 valid_detection = score[d0 + j]
             elif (compute_fp and overlap > min_overlap and (overlap > max_overlap or
                                                             assigned_ignored_det)
-                  and idet == 0):  # fmt: skip
+                  and idet == _VALID):  # fmt: skip
                 max_overlap = overlap
                 det_idx = j
                 valid_detection = 1.0
                 assigned_ignored_det = False
-            elif (compute_fp and overlap > min_overlap and valid_detection == -10000000.0
-                  and idet == 1):  # fmt: skip
+            elif (compute_fp and overlap > min_overlap and valid_detection == _NO_DETECTION
+                  and idet == _IGNORED):  # fmt: skip
                 det_idx = j
                 valid_detection = 1.0
                 assigned_ignored_det = True
-        if valid_detection == -10000000.0 and ignored_gt[g0 + i] == 0:
+        if valid_detection == _NO_DETECTION and ignored_gt[g0 + i] == _VALID:
             fn += 1
-        elif valid_detection != -10000000.0 and (
-            ignored_gt[g0 + i] == 1 or ignored_det[d0 + det_idx] == 1
+        elif valid_detection != _NO_DETECTION and (
+            ignored_gt[g0 + i] == _IGNORED or ignored_det[d0 + det_idx] == _IGNORED
         ):
             assigned[det_idx] = True
-        elif valid_detection != -10000000.0:
+        elif valid_detection != _NO_DETECTION:
             tp += 1
             tp_scores[n_scores] = score[d0 + det_idx]
             n_scores += 1
@@ -303,7 +303,7 @@ def _match_frame(
     if compute_fp:
         for j in range(nd):
             idet = ignored_det[d0 + j]
-            if not (assigned[j] or idet == -1 or idet == 1 or below[j]):
+            if not (assigned[j] or idet == _OTHER or idet == _IGNORED or below[j]):
                 fp += 1
         # Detections on DontCare areas (overlap relative to the detection's area) are no FP.
         nstuff = 0
@@ -312,7 +312,7 @@ def _match_frame(
                 continue
             for j in range(nd):
                 idet = ignored_det[d0 + j]
-                if assigned[j] or idet == -1 or idet == 1 or below[j]:
+                if assigned[j] or idet == _OTHER or idet == _IGNORED or below[j]:
                     continue
                 if inter_over_det[p0 + j * ng + i] > min_overlap:
                     assigned[j] = True
