@@ -165,7 +165,7 @@ def to_xyzi(
     Args:
         msg: the cloud. Any PointField datatype, offsets, padding, point_step and row_step
             padding, height > 1, big-endian data and count > 1 fields (element 0 is used for
-            x, y, z and intensity). The message is never modified.
+            x, y, z and intensity; a count of 0 reads as 1). The message is never modified.
         intensity_field: the field to read intensity from; by default the first of
             'intensity', 'i', 'reflectance' present. A cloud with none gets intensity 0
             (logged once per process; ``stats.intensity_source`` is None).
@@ -214,9 +214,9 @@ def to_xyzi(
     big = bool(msg.is_bigendian)
     order = '>' if big else '<'
 
-    native_float = big != _LITTLE_HOST
+    host_order = big != _LITTLE_HOST
     if (
-        native_float
+        host_order
         and scale is None
         and point_step == 16
         and row_step == 16 * width
