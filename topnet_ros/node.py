@@ -81,6 +81,7 @@ class DetectorNode(Node):
         if self.config.target_frame:
             self._start_tf()
         self.tf_failures = 0
+        self.qos_incompatible = 0
         self._slot: Any = None
         self._cv = threading.Condition()
         self._stop = False
@@ -98,11 +99,9 @@ class DetectorNode(Node):
         for name, default in defaults.items():
             descriptor = ParameterDescriptor(description=descriptions[name], read_only=True)
             if isinstance(default, list):
-                param = self.declare_parameter(name, Parameter.Type.STRING_ARRAY, descriptor)
-                value = param.value
-                values[name] = default if value is None else list(value)
-            else:
-                values[name] = self.declare_parameter(name, default, descriptor).value
+                # Typed explicitly: an empty list would not tell rclpy its element type.
+                descriptor.type = Parameter.Type.STRING_ARRAY.value
+            values[name] = self.declare_parameter(name, default, descriptor).value
         return NodeConfig.from_parameters(values)
 
     def _report_model(self) -> None:
@@ -165,6 +164,7 @@ class DetectorNode(Node):
 
     # --- callbacks ----------------------------------------------------------------------
     def _on_incompatible_qos(self, event: Any) -> None:
+        self.qos_incompatible += 1
         self.get_logger().warning(
             'a points publisher offers QoS this subscription cannot match (policy '
             f'{event.last_policy_kind}); a best_effort subscription matches every publisher, '

@@ -1,0 +1,49 @@
+"""config/detector.yaml, the README's parameter table and NodeConfig tell one story."""
+
+from __future__ import annotations
+
+import re
+import sys
+from pathlib import Path
+
+import yaml
+
+from topnet_ros.node_core import NodeConfig, parameter_descriptions
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / 'tools'))
+import node_params  # noqa: E402
+
+
+def flatten(tree: dict, prefix: str = '') -> dict:
+    out = {}
+    for key, value in tree.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, dict):
+            out.update(flatten(value, f'{name}.'))
+        else:
+            out[name] = value
+    return out
+
+
+def test_yaml_lists_every_parameter_with_its_default() -> None:
+    data = yaml.safe_load((ROOT / 'config' / 'detector.yaml').read_text())
+    params = flatten(data['/**']['ros__parameters'])
+    assert params == NodeConfig().parameters()
+    assert (ROOT / 'config' / 'detector.yaml').read_text() == node_params.yaml_text()
+
+
+def test_readme_table_matches() -> None:
+    readme = (ROOT / 'README.md').read_text()
+    block = re.search(
+        re.escape(node_params.BEGIN) + r'\n(.*?)\n' + re.escape(node_params.END), readme, re.S
+    )
+    assert block, 'README has no parameter table'
+    assert block.group(1) == node_params.markdown_table()
+    names = re.findall(r'^\| `([^`]+)` \|', block.group(1), re.M)
+    assert names == list(parameter_descriptions())
+
+
+def test_every_parameter_is_described() -> None:
+    for name, text in parameter_descriptions().items():
+        assert len(text) > 10, name
