@@ -1,0 +1,511 @@
+"""topnet kitti2bag: KITTI object frames and a raw drive, made here, to rosbag2 and back."""
+
+from __future__ import annotations
+
+import calendar
+import math
+import struct
+import zlib
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rosbags')
+
+from msg_adapters.detections import from_detection3d_array
+from msg_adapters.families import as_array, stamp_to_ns
+from msg_adapters.pointcloud2 import to_xyzi
+from topnet_ros import kitti2bag
+from topnet_ros.cli import main as topnet_main
+from topnet_ros.data.kitti import (
+    Calibration,
+    default_calibration,
+    objects_to_boxes,
+    parse_label_line,
+    read_label,
+    write_calib,
+    write_velodyne,
+)
+from topnet_ros.errors import DataError
+from topnet_ros.replay import read_messages
+
+LABELS = [
+    'Car 0.00 0 1.85 387.63 181.54 423.81 203.12 1.67 1.87 3.69 -16.53 2.39 58.49 1.57\n'
+    'Pedestrian 0.00 1 0.30 700.00 150.00 720.00 210.00 1.80 0.60 0.80 2.00 1.60 12.00 0.20\n'
+    'DontCare -1 -1 -10 503.89 169.71 590.61 190.13 -1 -1 -1 -1000 -1000 -1000 -10\n',
+    'Cyclist 0.00 3 -1.65 676.60 163.95 688.98 193.93 1.86 0.60 2.02 4.59 1.32 45.84 -1.55\n',
+    '',  # a frame without objects
+]
+
+
+def png_bytes(width: int, height: int, seed: int = 0) -> bytes:
+    """A real RGB PNG (signature, IHDR, IDAT, IEND with CRCs), written plainly."""
+    rng = np.random.default_rng(seed)
+    rows = rng.integers(0, 256, (height, width * 3), dtype=np.uint8)
+    raw = b''.join(b'\x00' + row.tobytes() for row in rows)
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        crc = zlib.crc32(kind + data) & 0xFFFFFFFF
+        return struct.pack('>I', len(data)) + kind + data + struct.pack('>I', crc)
+
+    ihdr = struct.pack('>IIBBBBB', width, height, 8, 2, 0, 0, 0)
+    return (b'\x89PNG\r\n\x1a\n' + chunk(b'IHDR', ihdr) + chunk(b'IDAT', zlib.compress(raw))
+            + chunk(b'IEND', b''))  # fmt: skip
+
+
+def scan(seed: int, n: int = 3000) -> np.ndarray:
+    """(n, 4) float32 points in front of the sensor with intensity in [0, 1]."""
+    rng = np.random.default_rng(seed)
+    pts = np.column_stack([rng.uniform(2, 40, n), rng.uniform(-15, 15, n),
+                           rng.uniform(-1.8, 0.5, n), rng.uniform(0, 1, n)])  # fmt: skip
+    return pts.astype(np.float32)
+
+
+def other_calibration() -> Calibration:
+    """The default calibration with the velodyne 20 cm further back (another drive)."""
+    calib = default_calibration()
+    tr = calib.Tr_velo_to_cam.copy()
+    tr[2, 3] -= 0.2
+    return replace(calib, Tr_velo_to_cam=tr)
+
+
+def make_object_layout(
+    root: Path, frames: tuple[str, ...] = ('000000', '000001', '000007')
+) -> Path:
+    """A KITTI object root (training/) of a few frames; the last has another calibration."""
+    split = root / 'training'
+    for k, name in enumerate(frames):
+        write_velodyne(split / 'velodyne' / f'{name}.bin', scan(k))
+        calib = other_calibration() if k == len(frames) - 1 else default_calibration()
+        write_calib(split / 'calib' / f'{name}.txt', calib)
+        (split / 'label_2').mkdir(parents=True, exist_ok=True)
+        (split / 'label_2' / f'{name}.txt').write_text(LABELS[k % len(LABELS)])
+        if k != 1:  # frame 1 has no image
+            (split / 'image_2').mkdir(parents=True, exist_ok=True)
+            (split / 'image_2' / f'{name}.png').write_bytes(png_bytes(12, 5, k))
+    return root
+
+
+def decode_all(bag: Path) -> dict[str, list[tuple[int, object]]]:
+    topics: dict[str, list[tuple[int, object]]] = {}
+    names = [kitti2bag.CLOUD_TOPIC, kitti2bag.TF_STATIC_TOPIC, kitti2bag.IMAGE_TOPIC,
+             kitti2bag.CAMERA_INFO_TOPIC, kitti2bag.GROUND_TRUTH_TOPIC, kitti2bag.LABEL_TOPIC,
+             kitti2bag.CALIB_TOPIC, kitti2bag.FRAME_ID_TOPIC]  # fmt: skip
+    for topic, log_ns, msg in read_messages(bag, names):
+        topics.setdefault(topic, []).append((log_ns, msg))
+    return topics
+
+
+@pytest.mark.parametrize('storage', ['mcap', 'sqlite3'])
+def test_object_layout_round_trip(tmp_path: Path, storage: str) -> None:
+    root = make_object_layout(tmp_path / 'kitti')
+    bag = tmp_path / 'out.bag'
+    summary = kitti2bag.convert(root, bag, storage=storage, progress=False)
+    assert summary.frames == 3 and summary.source == 'object'
+    ext = '.mcap' if storage == 'mcap' else '.db3'
+    assert (bag / 'metadata.yaml').is_file() and list(bag.glob(f'*{ext}'))
+    got = decode_all(bag)
+    split = root / 'training'
+    names = ['000000', '000001', '000007']
+    stamps = [1_000_000_000 + k * 100_000_000 for k in range(3)]  # 10 Hz
+
+    clouds = got[kitti2bag.CLOUD_TOPIC]
+    assert [t for t, _ in clouds] == stamps
+    for k, (t, msg) in enumerate(clouds):
+        assert stamp_to_ns(msg.header) == t and msg.header.frame_id == 'velo_link'
+        assert [f.name for f in msg.fields] == ['x', 'y', 'z', 'intensity']
+        assert all(f.datatype == 7 for f in msg.fields)  # FLOAT32
+        points, _ = to_xyzi(msg)
+        np.testing.assert_array_equal(points, scan(k))
+
+    assert [m.data for _, m in got[kitti2bag.FRAME_ID_TOPIC]] == names
+    assert [t for t, _ in got[kitti2bag.FRAME_ID_TOPIC]] == stamps
+    labels = got[kitti2bag.LABEL_TOPIC]
+    assert [m.data for _, m in labels] == LABELS and [t for t, _ in labels] == stamps
+    calibs = got[kitti2bag.CALIB_TOPIC]
+    assert [m.data for _, m in calibs] == [(split / 'calib' / f'{n}.txt').read_text()
+                                           for n in names]  # fmt: skip
+
+    # Ground truth: the label's boxes in velo_link, DontCare dropped, class_id the type.
+    for k, (t, msg) in enumerate(got[kitti2bag.GROUND_TRUTH_TOPIC]):
+        assert t == stamps[k] and stamp_to_ns(msg.header) == t
+        assert msg.header.frame_id == 'velo_link'
+        calib = other_calibration() if k == 2 else default_calibration()
+        want = objects_to_boxes(read_label(split / 'label_2' / f'{names[k]}.txt'), calib,
+                                kitti2bag.KITTI_TYPES)  # fmt: skip
+        want = want[want.label >= 0]
+        boxes = from_detection3d_array(msg, kitti2bag.KITTI_TYPES)
+        np.testing.assert_allclose(boxes.data, want.data, atol=1e-9)
+        np.testing.assert_array_equal(boxes.label, want.label)
+    assert len(got[kitti2bag.GROUND_TRUTH_TOPIC][0][1].detections) == 2
+    assert len(got[kitti2bag.GROUND_TRUTH_TOPIC][2][1].detections) == 0
+
+    # /tf_static again when the calibration changes (frame 3 is from another drive).
+    tf = got[kitti2bag.TF_STATIC_TOPIC]
+    assert [t for t, _ in tf] == [stamps[0], stamps[2]]
+
+    # Images: the PNG bytes verbatim, at the cloud stamp, with a camera_info each.
+    images = got[kitti2bag.IMAGE_TOPIC]
+    assert [t for t, _ in images] == [stamps[0], stamps[2]]
+    for (_, msg), k in zip(images, (0, 2)):
+        assert msg.format == 'png' and msg.header.frame_id == 'camera_color_left'
+        assert as_array(msg.data, np.uint8).tobytes() == png_bytes(12, 5, k)
+    infos = got[kitti2bag.CAMERA_INFO_TOPIC]
+    assert [(m.width, m.height) for _, m in infos] == [(12, 5), (12, 5)]
+    np.testing.assert_array_equal(
+        as_array(infos[0][1].k, np.float64).reshape(3, 3), default_calibration().P2[:, :3]
+    )
+
+
+def test_tf_static_is_transient_local(tmp_path: Path) -> None:
+    root = make_object_layout(tmp_path / 'kitti')
+    bag = tmp_path / 'out.bag'
+    kitti2bag.convert(root, bag, progress=False)
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag) as reader:
+        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+    assert qos['/tf_static'][0].durability.name == 'TRANSIENT_LOCAL'
+    assert qos['/tf_static'][0].reliability.name == 'RELIABLE'
+    assert qos['/kitti/velo/pointcloud'][0].durability.name == 'VOLATILE'
+
+
+def quaternion_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
+    return np.array([
+        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+    ])  # fmt: skip
+
+
+def test_rotation_to_quaternion_recovers_known_rotations() -> None:
+    rng = np.random.default_rng(3)
+    quats = rng.normal(size=(200, 4))
+    # Include the rotations by pi about each axis, where w = 0 (the hard cases).
+    quats = np.vstack([quats, [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]])
+    for q in quats:
+        q = q / np.linalg.norm(q)
+        q = -q if q[3] < 0 else q
+        got = kitti2bag.rotation_to_quaternion(quaternion_matrix(*q))
+        assert np.allclose(got, q, atol=1e-12) or np.allclose(got, -q, atol=1e-12)
+
+
+def test_tf_tree_projects_like_the_calibration(tmp_path: Path) -> None:
+    """velo point -> camera_color_left via the bag's /tf_static, then camera_info's P: the
+    same pixel as KITTI's own P2 @ R0_rect @ Tr_velo_to_cam."""
+    root = make_object_layout(tmp_path / 'kitti')
+    bag = tmp_path / 'out.bag'
+    kitti2bag.convert(root, bag, progress=False)
+    got = decode_all(bag)
+    tf = got[kitti2bag.TF_STATIC_TOPIC][0][1]
+    frames = {(t.header.frame_id, t.child_frame_id): t.transform for t in tf.transforms}
+    assert set(frames) == {('imu_link', 'velo_link'), ('velo_link', 'camera_color_left')}
+
+    def matrix(transform: object) -> np.ndarray:
+        r, t = transform.rotation, transform.translation
+        m = np.eye(4)
+        m[:3, :3] = quaternion_matrix(r.x, r.y, r.z, r.w)
+        m[:3, 3] = (t.x, t.y, t.z)
+        return m
+
+    calib = default_calibration()
+    points = scan(9, 50)[:, :3].astype(np.float64)
+    cam_from_velo = np.linalg.inv(matrix(frames[('velo_link', 'camera_color_left')]))
+    p_cam = points @ cam_from_velo[:3, :3].T + cam_from_velo[:3, 3]
+    info = got[kitti2bag.CAMERA_INFO_TOPIC][0][1]
+    p = as_array(info.p, np.float64).reshape(3, 4)
+    hom = p_cam @ p[:, :3].T + p[:, 3]
+    uv = hom[:, :2] / hom[:, 2:]
+    want_uv, depth = calib.project_velo_to_image(points)
+    front = depth > 1
+    # KITTI's rotations have 7 digits and are orthonormalised for the quaternion.
+    np.testing.assert_allclose(uv[front], want_uv[front], atol=0.01)
+    imu = np.linalg.inv(matrix(frames[('imu_link', 'velo_link')]))
+    np.testing.assert_allclose(imu[:3, 3], calib.Tr_imu_to_velo[:, 3], atol=1e-6)
+
+
+def test_ids_select_frames_and_bad_ids_fail(tmp_path: Path) -> None:
+    root = make_object_layout(tmp_path / 'kitti')
+    frames = kitti2bag.object_frames(root, ids='1-7')
+    assert [f.frame_id for f in frames] == ['000001', '000007']
+    assert [f.frame_id for f in kitti2bag.object_frames(root, ids='0,7')] == ['000000', '000007']
+    assert kitti2bag.parse_ids('3-5, 9') == [(3, 5), (9, 9)]
+    for bad in ('5-3', 'a-b', '1-', ''):
+        with pytest.raises(DataError, match='--ids'):
+            kitti2bag.parse_ids(bad)
+    with pytest.raises(DataError, match='no velodyne scans'):
+        kitti2bag.object_frames(root, ids='100-200')
+
+
+def test_refuses_to_overwrite_without_force(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    root = make_object_layout(tmp_path / 'kitti')
+    bag = tmp_path / 'out.bag'
+    argv = ['kitti2bag', str(root), str(bag), '--no-progress']
+    assert topnet_main(argv) == 0
+    before = (bag / 'metadata.yaml').read_text()
+    assert topnet_main(argv) == 1
+    assert 'exists; pass --force' in capsys.readouterr().err
+    assert (bag / 'metadata.yaml').read_text() == before
+    assert topnet_main([*argv, '--ids', '0', '--force']) == 0
+    assert len(decode_all(bag)[kitti2bag.CLOUD_TOPIC]) == 1
+    # --force never removes a folder that is not a bag.
+    precious = tmp_path / 'precious'
+    precious.mkdir()
+    (precious / 'notes.txt').write_text('keep me')
+    assert topnet_main(['kitti2bag', str(root), str(precious), '--force', '--no-progress']) == 1
+    assert (precious / 'notes.txt').read_text() == 'keep me'
+
+
+# ---------------------------------------------------------------------------------------------
+# Raw drives
+
+RAW_STAMPS = ['2011-09-26 13:02:25.964389445', '2011-09-26 13:02:26.074898137',
+              '2011-09-26 13:02:26.185420834']  # fmt: skip
+IMAGE_STAMPS = ['2011-09-26 13:02:25.951199337', '2011-09-26 13:02:26.055980456',
+                '2011-09-26 13:02:26.160738412']  # fmt: skip
+# One car, driving away along +x over frames 0..2; it is visible from frame 0 on.
+CAR = {'h': 1.52, 'w': 1.63, 'l': 4.10}
+CAR_POSES = [(10.0 + 1.5 * k, 2.0, -1.65, 0.1 * k) for k in range(3)]
+
+
+def _numbers(values: np.ndarray) -> str:
+    return ' '.join(repr(float(v)) for v in np.asarray(values).reshape(-1))
+
+
+def tracklet_xml(first_frame: int = 0) -> str:
+    poses = ''.join(
+        f'<item class_id="3" tracking_level="0" version="2"><tx>{tx}</tx><ty>{ty}</ty>'
+        f'<tz>{tz}</tz><rx>0</rx><ry>0</ry><rz>{rz}</rz><state>1</state>'
+        f'<occlusion>{min(k, 1)}</occlusion><occlusion_kf>0</occlusion_kf>'
+        f'<truncation>0</truncation><amt_occlusion>-1</amt_occlusion>'
+        f'<amt_occlusion_kf>-1</amt_occlusion_kf><amt_border_l>-1</amt_border_l>'
+        f'<amt_border_r>-1</amt_border_r><amt_border_kf>-1</amt_border_kf></item>\n'
+        for k, (tx, ty, tz, rz) in enumerate(CAR_POSES)
+    )
+    return (
+        '<?xml version="1.0" encoding="UTF-8" standalone="yes" ?>\n'
+        '<!DOCTYPE boost_serialization>\n'
+        '<boost_serialization signature="serialization::archive" version="9">\n'
+        '<tracklets class_id="0" tracking_level="0" version="0">\n'
+        '<count>1</count><item_version>1</item_version>\n'
+        '<item class_id="1" tracking_level="0" version="1">\n'
+        f'<objectType>Car</objectType><h>{CAR["h"]}</h><w>{CAR["w"]}</w><l>{CAR["l"]}</l>\n'
+        f'<first_frame>{first_frame}</first_frame>\n'
+        '<poses class_id="2" tracking_level="0" version="0">\n'
+        f'<count>{len(CAR_POSES)}</count><item_version>2</item_version>\n'
+        f'{poses}</poses><finished>1</finished></item>\n'
+        '</tracklets>\n</boost_serialization>\n'
+    )
+
+
+def make_raw_drive(root: Path) -> Path:
+    """A KITTI raw date folder with calib files and one synced drive of 3 scans."""
+    date = root / '2011_09_26'
+    drive = date / '2011_09_26_drive_0005_sync'
+    c = default_calibration()
+    cam_lines = ['calib_time: 09-Jan-2012 13:57:47', 'corner_dist: 9.950000e-02']
+    for k in range(4):
+        cam_lines += [f'S_0{k}: 1.392000e+03 5.120000e+02', f'K_0{k}: ' + _numbers(np.eye(3)),
+                      f'D_0{k}: 0 0 0 0 0', f'S_rect_0{k}: 1.242000e+03 3.750000e+02',
+                      f'R_rect_0{k}: ' + _numbers(c.R0_rect if k == 0 else np.eye(3)),
+                      f'P_rect_0{k}: ' + _numbers(getattr(c, f'P{k}'))]  # fmt: skip
+    date.mkdir(parents=True)
+    (date / 'calib_cam_to_cam.txt').write_text('\n'.join(cam_lines) + '\n')
+    (date / 'calib_velo_to_cam.txt').write_text(
+        'calib_time: 15-Mar-2012 11:37:16\n'
+        f'R: {_numbers(c.Tr_velo_to_cam[:, :3])}\nT: {_numbers(c.Tr_velo_to_cam[:, 3])}\n'
+        'delta_f: 0.000000e+00 0.000000e+00\ndelta_c: 0.000000e+00 0.000000e+00\n'
+    )
+    (date / 'calib_imu_to_velo.txt').write_text(
+        'calib_time: 25-May-2012 16:47:16\n'
+        f'R: {_numbers(c.Tr_imu_to_velo[:, :3])}\nT: {_numbers(c.Tr_imu_to_velo[:, 3])}\n'
+    )
+    velo = drive / 'velodyne_points'
+    for k in range(3):
+        write_velodyne(velo / 'data' / f'{k:010d}.bin', scan(20 + k, 2000))
+        (drive / 'image_02' / 'data').mkdir(parents=True, exist_ok=True)
+        (drive / 'image_02' / 'data' / f'{k:010d}.png').write_bytes(png_bytes(8, 4, k))
+    (velo / 'timestamps.txt').write_text('\n'.join(RAW_STAMPS) + '\n')
+    (drive / 'image_02' / 'timestamps.txt').write_text('\n'.join(IMAGE_STAMPS) + '\n')
+    (drive / 'tracklet_labels.xml').write_text(tracklet_xml())
+    return drive
+
+
+def expected_ns(text: str) -> int:
+    """A timestamps.txt line -> ns, computed another way (calendar.timegm on the fields)."""
+    date, time = text.split()
+    hms, frac = time.split('.')
+    fields = [int(v) for v in date.split('-')] + [int(v) for v in hms.split(':')]
+    return calendar.timegm(tuple(fields) + (0, 0, 0)) * 10**9 + int(frac)
+
+
+def test_raw_drive_round_trip(tmp_path: Path) -> None:
+    drive = make_raw_drive(tmp_path)
+    bag = tmp_path / 'raw.bag'
+    summary = kitti2bag.convert(drive, bag, progress=False)
+    assert summary.source == 'raw' and summary.frames == 3
+    got = decode_all(bag)
+    stamps = [expected_ns(s) for s in RAW_STAMPS]
+    assert stamps[0] == 1317042145964389445  # nanosecond precision kept
+    clouds = got[kitti2bag.CLOUD_TOPIC]
+    assert [t for t, _ in clouds] == stamps
+    assert [stamp_to_ns(m.header) for _, m in clouds] == stamps
+    for k, (_, msg) in enumerate(clouds):
+        np.testing.assert_array_equal(to_xyzi(msg)[0], scan(20 + k, 2000))
+    assert [m.data for _, m in got[kitti2bag.FRAME_ID_TOPIC]] == [f'{k:010d}' for k in range(3)]
+    images = got[kitti2bag.IMAGE_TOPIC]
+    assert [t for t, _ in images] == [expected_ns(s) for s in IMAGE_STAMPS]
+    assert [stamp_to_ns(m.header) for _, m in images] == [expected_ns(s) for s in IMAGE_STAMPS]
+
+    calib = default_calibration()
+    for k, (t, msg) in enumerate(got[kitti2bag.GROUND_TRUTH_TOPIC]):
+        tx, ty, tz, rz = CAR_POSES[k]
+        assert t == stamps[k]
+        boxes = from_detection3d_array(msg, kitti2bag.KITTI_TYPES)
+        want = [tx, ty, tz + CAR['h'] / 2, CAR['l'], CAR['w'], CAR['h'], rz]
+        np.testing.assert_allclose(boxes.data, [want], atol=1e-9)
+        assert list(boxes.label) == [kitti2bag.KITTI_TYPES.index('Car')]
+
+    # label_2 lines: the tracklet in rectified camera coordinates (bottom centre), with
+    # rotation_y = -rz - pi/2 and the occlusion state of the tracklet.
+    for k, (_, msg) in enumerate(got[kitti2bag.LABEL_TOPIC]):
+        lines = msg.data.splitlines()
+        assert len(lines) == 1
+        obj = parse_label_line(lines[0])
+        tx, ty, tz, rz = CAR_POSES[k]
+        tr = np.vstack([calib.Tr_velo_to_cam, [0, 0, 0, 1]])
+        want_loc = calib.R0_rect @ (tr @ [tx, ty, tz, 1])[:3]
+        assert obj.type == 'Car' and obj.occluded == min(k, 1) and obj.truncated == 0.0
+        np.testing.assert_allclose(obj.location, want_loc, atol=1e-9)
+        np.testing.assert_allclose(obj.dimensions, (CAR['h'], CAR['w'], CAR['l']))
+        want_ry = math.remainder(-rz - math.pi / 2, 2 * math.pi)
+        assert math.isclose(obj.rotation_y, want_ry, abs_tol=1e-9)
+        x1, y1, x2, y2 = obj.bbox
+        assert 0 <= x1 < x2 <= 1241 and 0 <= y1 < y2 <= 374
+    # The raw calibration becomes an object-format calib text equal to the matrices written.
+    calib_text = got[kitti2bag.CALIB_TOPIC][0][1].data
+    path = tmp_path / 'calib.txt'
+    path.write_text(calib_text)
+    from topnet_ros.data.kitti import read_calib
+
+    back = read_calib(path)
+    for key in ('P0', 'P2', 'R0_rect', 'Tr_velo_to_cam', 'Tr_imu_to_velo'):
+        np.testing.assert_array_equal(getattr(back, key), getattr(calib, key))
+
+
+def test_raw_drive_errors_name_the_file(tmp_path: Path) -> None:
+    drive = make_raw_drive(tmp_path)
+    (drive / 'velodyne_points' / 'timestamps.txt').write_text(RAW_STAMPS[0] + '\n')
+    with pytest.raises(DataError, match='only 1 stamps'):
+        kitti2bag.raw_frames(drive)
+    (drive / 'velodyne_points' / 'timestamps.txt').write_text('yesterday\n')
+    with pytest.raises(DataError, match=r'timestamps.txt:1'):
+        kitti2bag.raw_frames(drive)
+    (drive / 'velodyne_points' / 'timestamps.txt').write_text('\n'.join(RAW_STAMPS))
+    (drive.parent / 'calib_velo_to_cam.txt').unlink()
+    with pytest.raises(DataError, match='calib_velo_to_cam.txt not found'):
+        kitti2bag.raw_frames(drive)
+
+
+def test_tracklet_truncation_from_the_image_border() -> None:
+    """A tracklet marked truncated gets the part of its projected box outside the image."""
+    calib = default_calibration()
+    # Close and to the left: its projection crosses the left image border.
+    pose = kitti2bag.TrackletPose('Car', 1.5, 1.6, 4.0, 6.0, 4.5, -1.7, 0.0, 0, 1)
+    hidden = replace(pose, truncation=2)  # out of the image: no label line
+    objects = kitti2bag.tracklet_label_objects([pose, hidden], calib)
+    assert len(objects) == 1
+    # Yaw 0: the box is axis-aligned, x 4..8, y 3.7..5.3, z -1.7..-0.2 (bottom at tz).
+    corners = np.array([[x, y, z] for x in (4.0, 8.0) for y in (3.7, 5.3) for z in (-1.7, -0.2)])
+    uv, _ = calib.project_velo_to_image(corners)
+    full = np.ptp(uv[:, 0]) * np.ptp(uv[:, 1])
+    u1, v1 = np.clip(uv.min(axis=0), 0, [1241, 374])
+    u2, v2 = np.clip(uv.max(axis=0), 0, [1241, 374])
+    want = 1 - (u2 - u1) * (v2 - v1) / full
+    assert 0.05 < want < 0.95
+    assert objects[0].truncated == round(want, 2)
+
+
+def test_timestamps_keep_every_nanosecond(tmp_path: Path) -> None:
+    path = tmp_path / 'timestamps.txt'
+    path.write_text('2011-09-26 13:02:25.964389445\n1970-01-01 00:00:01.000000001\n'
+                    '1970-01-01 00:00:02.5\n')  # fmt: skip
+    assert kitti2bag.parse_timestamps(path) == [1317042145964389445, 1_000_000_001, 2_500_000_000]
+
+
+def test_converted_bag_reads_with_the_independent_mcap_reader(tmp_path: Path) -> None:
+    from mcap.reader import make_reader
+
+    root = make_object_layout(tmp_path / 'kitti')
+    bag = tmp_path / 'out.bag'
+    kitti2bag.convert(root, bag, progress=False)
+    (mcap_file,) = bag.glob('*.mcap')
+    counts: dict[str, int] = {}
+    frame_ids, clouds = [], []
+    with mcap_file.open('rb') as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        schemas = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
+        for _schema, channel, message in reader.iter_messages(log_time_order=True):
+            counts[channel.topic] = counts.get(channel.topic, 0) + 1
+            assert channel.message_encoding == 'cdr'
+            if channel.topic == kitti2bag.FRAME_ID_TOPIC:
+                # std_msgs/String in CDR: encapsulation header, uint32 length with NUL, bytes.
+                data = message.data
+                assert data[:4] == b'\x00\x01\x00\x00'
+                (length,) = struct.unpack_from('<I', data, 4)
+                frame_ids.append((message.log_time, data[8 : 8 + length - 1].decode()))
+            if channel.topic == kitti2bag.CLOUD_TOPIC:
+                clouds.append(bytes(message.data))
+    assert schemas[kitti2bag.CLOUD_TOPIC].name == 'sensor_msgs/msg/PointCloud2'
+    assert schemas[kitti2bag.CLOUD_TOPIC].encoding == 'ros2msg'
+    assert 'float32 x' not in schemas[kitti2bag.CLOUD_TOPIC].data.decode()  # fields, not points
+    assert schemas[kitti2bag.GROUND_TRUTH_TOPIC].name == 'vision_msgs/msg/Detection3DArray'
+    assert counts == {
+        kitti2bag.TF_STATIC_TOPIC: 2, kitti2bag.CLOUD_TOPIC: 3, kitti2bag.GROUND_TRUTH_TOPIC: 3,
+        kitti2bag.LABEL_TOPIC: 3, kitti2bag.CALIB_TOPIC: 3, kitti2bag.FRAME_ID_TOPIC: 3,
+        kitti2bag.IMAGE_TOPIC: 2, kitti2bag.CAMERA_INFO_TOPIC: 2,
+    }  # fmt: skip
+    assert frame_ids == [(1_000_000_000, '000000'), (1_100_000_000, '000001'),
+                         (1_200_000_000, '000007')]  # fmt: skip
+    # The cloud's data array is the scan's float32 bytes, found whole in the payload.
+    for k, payload in enumerate(clouds):
+        assert scan(k).astype('<f4').tobytes() in payload
+
+
+@pytest.mark.ros
+def test_cloud_deserialises_with_rclpy(tmp_path: Path) -> None:
+    """rclpy's own CDR deserialiser reads the converted cloud back to the same points."""
+    serialization = pytest.importorskip('rclpy.serialization')
+    sensor_msgs = pytest.importorskip('sensor_msgs.msg')
+    from mcap.reader import make_reader
+
+    root = make_object_layout(tmp_path / 'kitti')
+    bag = tmp_path / 'out.bag'
+    kitti2bag.convert(root, bag, progress=False)
+    (mcap_file,) = bag.glob('*.mcap')
+    with mcap_file.open('rb') as f:
+        messages = list(make_reader(f).iter_messages(topics=[kitti2bag.CLOUD_TOPIC]))
+    msg = serialization.deserialize_message(messages[1][2].data, sensor_msgs.PointCloud2)
+    assert msg.header.frame_id == 'velo_link' and msg.width == 3000
+    np.testing.assert_array_equal(to_xyzi(msg)[0], scan(1))
+
+
+def test_real_kitti_samples(kitti_samples: Path, tmp_path: Path) -> None:
+    bag = tmp_path / 'samples.bag'
+    summary = kitti2bag.convert(kitti_samples, bag, progress=False)
+    assert summary.frames == 3
+    got = decode_all(bag)
+    names = [m.data for _, m in got[kitti2bag.FRAME_ID_TOPIC]]
+    assert names == ['000001', '000003', '000004']
+    for name, (_, msg) in zip(names, got[kitti2bag.LABEL_TOPIC]):
+        assert msg.data == (kitti_samples / 'training' / 'label_2' / f'{name}.txt').read_text()
+    for name, (_, msg) in zip(names, got[kitti2bag.IMAGE_TOPIC]):
+        png = (kitti_samples / 'training' / 'image_2' / f'{name}.png').read_bytes()
+        assert as_array(msg.data, np.uint8).tobytes() == png
+    width, height = kitti2bag.png_size(png)
+    assert (width, height) == (got[kitti2bag.CAMERA_INFO_TOPIC][-1][1].width,
+                               got[kitti2bag.CAMERA_INFO_TOPIC][-1][1].height)  # fmt: skip
+    assert 1200 < width < 1250 and 370 <= height <= 376

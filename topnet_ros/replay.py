@@ -1,0 +1,695 @@
+"""``topnet replay``: run the detector over the PointCloud2 of a rosbag2 bag, write a new bag.
+
+The clouds go through :class:`~topnet_ros.node_core.NodeCore` exactly as the node sends them
+(same configuration, same pipeline loading, same messages), so a replayed bag holds what the
+node would have published: ``/detections``, ``/detections/markers``, ``/grid/<layer>``,
+``/grid_map`` and ``/label_info``, each output at the log time of its input cloud and with the
+cloud's header. Input bags may be mcap or sqlite3 and are decoded with the message definitions
+they carry (the Jazzy typestore where they carry none).
+
+This module also holds the bag input/output shared by ``topnet kitti2bag`` and
+``topnet eval --bag`` (:class:`BagWriter`, :func:`prepare_output`, :func:`read_messages`): it
+and kitti2bag are the only modules of topnet_ros that import rosbags.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import signal
+import sys
+import threading
+from collections.abc import Callable, Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from rosbags.interfaces import (
+    Connection,
+    MessageDefinitionFormat,
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
+from rosbags.rosbag2 import Reader, StoragePlugin, Writer
+from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+
+from msg_adapters.families import RosbagsFamily
+from msg_adapters.typestore import jazzy_typestore
+from topnet_ros.errors import ConfigError, DataError
+
+POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
+DETECTIONS_TOPIC = '/detections'
+MARKERS_TOPIC = '/detections/markers'
+GRID_TOPIC_PREFIX = '/grid/'
+GRID_MAP_TOPIC = '/grid_map'
+LABEL_INFO_TOPIC = '/label_info'
+STORAGES: dict[str, StoragePlugin] = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
+# What a stored message's bytes may start with: the CDR encapsulation header (little or
+# big endian plain CDR).
+_CDR_HEADERS = (b'\x00\x01\x00\x00', b'\x00\x00\x00\x00')
+
+# rmw's "infinite" duration, which ros2 bag records for deadline, lifespan and lease.
+_INFINITE = QosTime(sec=9223372036, nsec=854775807)
+
+
+def qos_profile(depth: int, *, transient_local: bool = False) -> Qos:
+    """The offered QoS of a reliable publisher (transient_local for latched topics)."""
+    return Qos(
+        history=QosHistory.KEEP_LAST,
+        depth=depth,
+        reliability=QosReliability.RELIABLE,
+        durability=QosDurability.TRANSIENT_LOCAL if transient_local else QosDurability.VOLATILE,
+        deadline=_INFINITE,
+        lifespan=_INFINITE,
+        liveliness=QosLiveliness.AUTOMATIC,
+        liveliness_lease_duration=_INFINITE,
+        avoid_ros_namespace_conventions=False,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Bag input and output
+
+
+def prepare_output(path: str | Path, force: bool) -> Path:
+    """Check that ``path`` may be written as a new bag, removing an old bag with ``force``.
+
+    Only a folder that looks like a rosbag2 bag (metadata.yaml, .mcap or .db3 files and
+    nothing else) is removed, so a mistyped path never deletes unrelated data.
+
+    Raises:
+        DataError: ``path`` exists and ``force`` is False, or it is not a bag.
+    """
+    path = Path(path)
+    if not path.exists():
+        try:
+            path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise DataError(f'{path}: cannot create its parent folder: {err}') from None
+        return path
+    if not force:
+        raise DataError(f'{path} exists; pass --force to overwrite it')
+    entries = list(path.iterdir()) if path.is_dir() else None
+    bag_like = entries is not None and all(
+        e.is_file() and (e.name == 'metadata.yaml' or e.suffix in ('.mcap', '.db3', '.zstd'))
+        for e in entries
+    )
+    if not bag_like:
+        raise DataError(f'{path} exists and is not a rosbag2 bag folder; not removing it')
+    shutil.rmtree(path)
+    return path
+
+
+class BagWriter:
+    """A rosbag2 writer (format version 9) whose topics are added on first write.
+
+    Args:
+        path: the bag folder to create (must not exist; see :func:`prepare_output`).
+        storage: 'mcap' (default) or 'sqlite3'.
+        typestore: the rosbags typestore messages are serialised with (Jazzy by default).
+    """
+
+    def __init__(self, path: str | Path, storage: str = 'mcap', typestore: Any = None) -> None:
+        if storage not in STORAGES:
+            raise ConfigError(f'storage must be one of {list(STORAGES)}, got {storage!r}')
+        self.path = Path(path)
+        self.typestore = typestore if typestore is not None else jazzy_typestore()
+        self._writer = Writer(self.path, version=9, storage_plugin=STORAGES[storage])
+        self._writer.open()
+        self._connections: dict[tuple[str, str], Connection] = {}
+        self.counts: dict[str, int] = {}
+
+    def _connection(
+        self, topic: str, msgtype: str, qos: Qos, msgdef: str | None, digest: str | None
+    ) -> Connection:
+        key = (topic, msgtype)
+        conn = self._connections.get(key)
+        if conn is None:
+            if msgdef is not None and digest:
+                conn = self._writer.add_connection(
+                    topic, msgtype, msgdef=msgdef, rihs01=digest, offered_qos_profiles=[qos]
+                )
+            else:
+                conn = self._writer.add_connection(
+                    topic, msgtype, typestore=self.typestore, offered_qos_profiles=[qos]
+                )
+            self._connections[key] = conn
+        return conn
+
+    def write(
+        self, topic: str, msgtype: str, log_time_ns: int, msg: Any, qos: Qos | None = None
+    ) -> None:
+        """Serialise ``msg`` (a message of this writer's typestore) onto ``topic``."""
+        conn = self._connection(topic, msgtype, qos or qos_profile(10), None, None)
+        self._writer.write(conn, int(log_time_ns), self.typestore.serialize_cdr(msg, msgtype))
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def write_raw(
+        self,
+        topic: str,
+        msgtype: str,
+        log_time_ns: int,
+        data: bytes | memoryview,
+        *,
+        msgdef: str | None,
+        digest: str | None,
+        qos: Qos,
+    ) -> None:
+        """Copy already serialised CDR bytes, with the definition they were written with."""
+        conn = self._connection(topic, msgtype, qos, msgdef, digest)
+        self._writer.write(conn, int(log_time_ns), data)
+        self.counts[topic] = self.counts.get(topic, 0) + 1
+
+    def close(self) -> None:
+        """Finish the bag (index, summary and metadata.yaml): it is then complete and valid."""
+        if self._writer.storage is not None:
+            self._writer.close()
+
+    def __enter__(self) -> BagWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+class BagReader:
+    """A rosbag2 bag (folder with metadata.yaml, or a lone .mcap/.db3 file), opened.
+
+    Messages decode with the definitions the bag carries, as rosbags' AnyReader does; types
+    a bag stores without a definition (rosbag2 before format 8) fall back to Jazzy's. Unlike
+    AnyReader this takes a folder named ``*.bag`` as rosbag2 (AnyReader reads any ``.bag``
+    as ROS 1).
+
+    Raises:
+        DataError: the path is missing or not a readable rosbag2 bag.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        if not self.path.exists():
+            raise DataError(f'{self.path}: bag not found')
+        try:
+            self._reader = Reader(self.path)
+            self._reader.open()
+        except Exception as err:  # rosbags raises several error types for unreadable bags
+            raise DataError(f'{self.path}: cannot open as a rosbag2 bag: {err}') from None
+        self.connections: list[Connection] = list(self._reader.connections)
+        try:
+            self.typestore = _bag_typestore(self.connections)
+        except Exception as err:
+            self._reader.close()
+            raise DataError(f'{self.path}: bad message definitions: {err}') from None
+
+    def messages(
+        self, connections: Iterable[Connection] = ()
+    ) -> Iterator[tuple[Connection, int, Any]]:
+        """(connection, log time ns, raw CDR bytes) in log-time order."""
+        return self._reader.messages(connections=list(connections))
+
+    def deserialize(self, raw: bytes | memoryview, msgtype: str) -> Any:
+        """Decode CDR bytes with the bag's definition of ``msgtype``."""
+        return self.typestore.deserialize_cdr(raw, msgtype)
+
+    def close(self) -> None:
+        """Close the bag."""
+        if self._reader.is_open:
+            self._reader.close()
+
+    def __enter__(self) -> BagReader:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _bag_typestore(connections: Iterable[Connection]) -> Any:
+    """A typestore of the definitions stored with ``connections`` (Jazzy's where none)."""
+    jazzy = jazzy_typestore()
+    types: dict[str, Any] = {}
+    for conn in connections:
+        fmt, text = conn.msgdef.format, conn.msgdef.data
+        if fmt == MessageDefinitionFormat.MSG:
+            types.update(get_types_from_msg(text, conn.msgtype))
+        elif fmt == MessageDefinitionFormat.IDL:
+            # Several IDL files concatenated, each after a '=' * 80 line and an 'IDL: ' line.
+            sep = '=' * 80 + '\n'
+            if text.startswith(sep + 'IDL: '):
+                parts = [part.split('\n', 1)[1] for part in text.split(sep)[1:]]
+            else:
+                parts = [text]
+            for part in parts:
+                types.update(get_types_from_idl(part))
+        elif conn.msgtype in jazzy.fielddefs:
+            types[conn.msgtype] = jazzy.fielddefs[conn.msgtype]
+        else:
+            raise DataError(f'topic {conn.topic}: {conn.msgtype} has no stored definition and is '
+                            'not a ROS 2 Jazzy type')  # fmt: skip
+    typestore = get_typestore(Stores.EMPTY)
+    typestore.register(types)
+    return typestore
+
+
+def open_reader(path: str | Path) -> BagReader:
+    """An opened :class:`BagReader` of the rosbag2 bag ``path`` (mcap or sqlite3)."""
+    return BagReader(path)
+
+
+def read_messages(path: str | Path, topics: Iterable[str]) -> Iterator[tuple[str, int, Any]]:
+    """Decoded messages of ``topics`` in log-time order: (topic, log time ns, message).
+
+    Topics the bag lacks are skipped. Messages are rosbags dataclasses of the bag's own
+    definitions.
+
+    Raises:
+        DataError: the bag cannot be opened, or a message cannot be decoded (naming its topic
+            and log time).
+    """
+    wanted = set(topics)
+    reader = open_reader(path)
+    try:
+        conns = [c for c in reader.connections if c.topic in wanted]
+        if not conns:
+            return
+        for conn, log_ns, raw in reader.messages(connections=conns):
+            try:
+                msg = reader.deserialize(raw, conn.msgtype)
+            except Exception as err:
+                raise DataError(
+                    f'{path}: message on {conn.topic} at {log_ns} ns cannot be decoded: {err}'
+                ) from None
+            yield conn.topic, log_ns, msg
+    finally:
+        reader.close()
+
+
+def _connection_qos(conn: Connection) -> Qos:
+    profiles = getattr(conn.ext, 'offered_qos_profiles', None) or []
+    return profiles[0] if profiles else qos_profile(10)
+
+
+def _connection_msgdef(conn: Connection) -> tuple[str | None, str | None]:
+    """The definition text and hash to copy a connection with (None: use the typestore)."""
+    if conn.msgdef.format == MessageDefinitionFormat.NONE or not conn.digest:
+        return None, None
+    return conn.msgdef.data, conn.digest
+
+
+# ---------------------------------------------------------------------------------------------
+# Replay
+
+
+@dataclass
+class ReplaySummary:
+    """What one replay did.
+
+    Attributes:
+        in_bag, out_bag: the bags.
+        topic: the PointCloud2 topic replayed.
+        clouds_total: clouds on ``topic`` in the input bag.
+        clouds_read: clouds taken from the bag (processed or rejected).
+        processed: clouds that produced outputs.
+        rejected: clouds NodeCore refused (bad field layout, ...): no outputs, like the node.
+        copied: input messages copied (``copy_input``).
+        first_stamp_ns, last_stamp_ns: header stamps of the first and last processed cloud.
+        stopped: None when the whole bag was replayed, else why it stopped early.
+        errors: the first few rejection messages.
+        counts: messages written per output topic.
+    """
+
+    in_bag: Path
+    out_bag: Path
+    topic: str
+    clouds_total: int
+    clouds_read: int = 0
+    processed: int = 0
+    rejected: int = 0
+    copied: int = 0
+    first_stamp_ns: int | None = None
+    last_stamp_ns: int | None = None
+    stopped: str | None = None
+    errors: list[str] = field(default_factory=list)
+    counts: dict[str, int] = field(default_factory=dict)
+
+    def report(self) -> str:
+        """A few lines for the terminal: how far it got, and where the outputs are."""
+        lines = [
+            f'{self.processed}/{self.clouds_total} clouds of {self.topic} replayed into '
+            f'{self.out_bag}' + (f' ({self.rejected} rejected)' if self.rejected else '')
+        ]
+        if self.first_stamp_ns is not None:
+            lines.append(f'  stamps {_fmt_stamp(self.first_stamp_ns)} .. '
+                         f'{_fmt_stamp(self.last_stamp_ns)}')  # fmt: skip
+        lines.extend(f'  rejected: {e}' for e in self.errors)
+        if self.stopped is not None:
+            lines.append(
+                f'  stopped early after {self.clouds_read} of {self.clouds_total} clouds: '
+                f'{self.stopped}; {self.out_bag} is a complete bag of everything before it'
+            )
+        lines.append('  written: ' + ', '.join(f'{t} {n}' for t, n in self.counts.items()))
+        return '\n'.join(lines)
+
+
+def _fmt_stamp(stamp_ns: int | None) -> str:
+    if stamp_ns is None:
+        return '-'
+    sec, ns = divmod(stamp_ns, 1_000_000_000)
+    return f'{sec}.{ns:09d} s'
+
+
+def cloud_topic(connections: Iterable[Connection], topic: str | None) -> str:
+    """The PointCloud2 topic to replay: ``topic`` (checked) or the bag's only one.
+
+    Raises:
+        DataError: ``topic`` is absent or not a PointCloud2, or there are zero or several
+            PointCloud2 topics and none was named.
+    """
+    conns = list(connections)
+    clouds = sorted({c.topic for c in conns if c.msgtype == POINTCLOUD2})
+    if topic is not None:
+        types = {c.msgtype for c in conns if c.topic == topic}
+        if not types:
+            raise DataError(f'the bag has no topic {topic!r}; PointCloud2 topics: {clouds}')
+        if POINTCLOUD2 not in types:
+            raise DataError(f'topic {topic!r} holds {sorted(types)}, not {POINTCLOUD2}')
+        return topic
+    if not clouds:
+        raise DataError(f'the bag holds no {POINTCLOUD2} topic')
+    if len(clouds) > 1:
+        raise DataError(
+            f'the bag holds several PointCloud2 topics {clouds}; pick one with --topic'
+        )
+    return clouds[0]
+
+
+def output_topics(config: Any) -> list[str]:
+    """The topics a replay with NodeConfig ``config`` writes."""
+    topics = [DETECTIONS_TOPIC, LABEL_INFO_TOPIC]
+    if config.publish_markers:
+        topics.append(MARKERS_TOPIC)
+    topics += [GRID_TOPIC_PREFIX + name for name in config.publish_layers]
+    if config.publish_grid_map:
+        topics.append(GRID_MAP_TOPIC)
+    return topics
+
+
+class _Interrupt:
+    """Turns the first Ctrl-C into a flag checked between clouds (so no message is cut).
+
+    A second Ctrl-C raises KeyboardInterrupt as usual. Outside the main thread signals cannot
+    be caught; KeyboardInterrupt then stops the replay the same way.
+    """
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old: Any = None
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __enter__(self) -> _Interrupt:
+        if threading.current_thread() is threading.main_thread():
+            self._old = signal.signal(signal.SIGINT, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+
+
+def replay_bag(
+    in_bag: str | Path,
+    out_bag: str | Path,
+    core: Any,
+    *,
+    topic: str | None = None,
+    copy_input: bool = False,
+    force: bool = False,
+    storage: str = 'mcap',
+    progress: bool = True,
+    stream: TextIO | None = None,
+    on_output: Callable[[Any], None] | None = None,
+) -> ReplaySummary:
+    """Run every cloud of ``topic`` in ``in_bag`` through ``core``, writing ``out_bag``.
+
+    Args:
+        in_bag: a rosbag2 bag (mcap or sqlite3).
+        out_bag: the bag to create (an existing one is replaced only with ``force``).
+        core: a :class:`~topnet_ros.node_core.NodeCore` of a RosbagsFamily (its typestore
+            serialises the outputs).
+        topic: the PointCloud2 topic (default: the bag's only one).
+        copy_input: also copy every input message (raw, with its definition and QoS),
+            except on topics the replay writes itself.
+        force: replace an existing ``out_bag``.
+        storage: 'mcap' or 'sqlite3' for ``out_bag``.
+        progress: draw a progress bar with scans/s on ``stream``.
+        stream: where the progress bar goes (stderr by default).
+        on_output: called with each NodeOutput (tests, benchmarks).
+
+    Returns:
+        A :class:`ReplaySummary`. A Ctrl-C or a cloud that cannot be decoded stops the
+        replay early (``summary.stopped`` says why); ``out_bag`` is then still a complete,
+        readable bag of everything processed before.
+
+    Raises:
+        DataError: the input cannot be opened, has no such topic, or ``out_bag`` exists.
+    """
+    from topnet_ros.progress import Progress
+
+    in_bag, out_bag = Path(in_bag), Path(out_bag)
+    if out_bag.resolve() == in_bag.resolve():
+        raise DataError(f'{out_bag}: the output bag cannot be the input bag')
+    reader = open_reader(in_bag)
+    writer: BagWriter | None = None
+    try:
+        name = cloud_topic(reader.connections, topic)
+        cloud_conns = [c for c in reader.connections if c.topic == name]
+        summary = ReplaySummary(in_bag, out_bag, name, sum(c.msgcount for c in cloud_conns))
+        written = set(output_topics(core.config))
+        if copy_input:
+            conns = [c for c in reader.connections if c.topic not in written]
+        else:
+            conns = cloud_conns
+        prepare_output(out_bag, force)
+        writer = BagWriter(out_bag, storage, core.family.typestore)
+        bar = Progress(summary.clouds_total, 'scans', desc='replay', stream=stream,
+                       enabled=progress)  # fmt: skip
+        with _Interrupt() as interrupt, bar:
+            _replay_loop(
+                reader, writer, core, conns, name, summary, interrupt, bar, on_output, copy_input
+            )
+    finally:
+        if writer is not None:
+            writer.close()
+            summary.counts = dict(writer.counts)
+        reader.close()
+    return summary
+
+
+def _replay_loop(
+    reader: BagReader,
+    writer: BagWriter,
+    core: Any,
+    conns: list[Connection],
+    cloud_topic_name: str,
+    summary: ReplaySummary,
+    interrupt: _Interrupt,
+    bar: Any,
+    on_output: Callable[[Any], None] | None,
+    copy_input: bool,
+) -> None:
+    messages = reader.messages(connections=conns)
+    index = 0
+    while True:
+        if interrupt.requested:
+            summary.stopped = 'interrupted (Ctrl-C)'
+            return
+        try:
+            item = next(messages, None)
+        except KeyboardInterrupt:
+            summary.stopped = 'interrupted (Ctrl-C)'
+            return
+        except Exception as err:  # a damaged file: rosbags and the storages raise many types
+            summary.stopped = f'the input bag is unreadable after message {index}: {err}'
+            return
+        if item is None:
+            return
+        conn, log_ns, raw = item
+        index += 1
+        if conn.topic != cloud_topic_name:
+            _copy(writer, conn, log_ns, raw)
+            summary.copied += 1
+            continue
+        summary.clouds_read += 1
+        try:
+            if bytes(raw[:4]) not in _CDR_HEADERS:
+                raise ValueError(f'not CDR data (starts with {bytes(raw[:4]).hex()})')
+            msg = reader.deserialize(raw, conn.msgtype)
+        except Exception as err:
+            summary.stopped = (
+                f'cloud {summary.clouds_read} ({conn.topic} at log time {_fmt_stamp(log_ns)}) '
+                f'is corrupt: {err}'
+            )
+            summary.clouds_read -= 1
+            return
+        if copy_input:
+            _copy(writer, conn, log_ns, raw)
+            summary.copied += 1
+        try:
+            out = core.process(msg)
+        except KeyboardInterrupt:
+            summary.clouds_read -= 1
+            summary.stopped = 'interrupted (Ctrl-C)'
+            return
+        if out.error is not None:
+            summary.rejected += 1
+            if len(summary.errors) < 5:
+                summary.errors.append(f'cloud {summary.clouds_read}: {out.error}')
+        else:
+            _write_outputs(writer, core, out, log_ns, summary)
+        if on_output is not None:
+            on_output(out)
+        bar.update(1, det=out.n_detections)
+
+
+def _copy(writer: BagWriter, conn: Connection, log_ns: int, raw: bytes | memoryview) -> None:
+    msgdef, digest = _connection_msgdef(conn)
+    writer.write_raw(conn.topic, conn.msgtype, log_ns, raw, msgdef=msgdef, digest=digest,
+                     qos=_connection_qos(conn))  # fmt: skip
+
+
+def _write_outputs(
+    writer: BagWriter, core: Any, out: Any, log_ns: int, summary: ReplaySummary
+) -> None:
+    """The messages of one NodeOutput, with the node's topics and QoS, at the cloud's time."""
+    if summary.processed == 0:
+        # The node publishes its class map once, latched; the bag gets it before the first
+        # detections so a late subscriber of a played bag still receives it.
+        latched = qos_profile(1, transient_local=True)
+        info = core.label_info(out.stamp_ns)
+        writer.write(LABEL_INFO_TOPIC, 'vision_msgs/msg/LabelInfo', log_ns, info, latched)
+        summary.first_stamp_ns = out.stamp_ns
+    writer.write(DETECTIONS_TOPIC, 'vision_msgs/msg/Detection3DArray', log_ns, out.detections,
+                 qos_profile(10))  # fmt: skip
+    if out.markers is not None:
+        writer.write(MARKERS_TOPIC, 'visualization_msgs/msg/MarkerArray', log_ns, out.markers,
+                     qos_profile(10))  # fmt: skip
+    for layer, grid in out.grids.items():
+        writer.write(GRID_TOPIC_PREFIX + layer, 'nav_msgs/msg/OccupancyGrid', log_ns, grid,
+                     qos_profile(5))  # fmt: skip
+    if out.grid_map is not None:
+        writer.write(GRID_MAP_TOPIC, 'grid_map_msgs/msg/GridMap', log_ns, out.grid_map,
+                     qos_profile(5))  # fmt: skip
+    summary.processed += 1
+    summary.last_stamp_ns = out.stamp_ns
+
+
+# ---------------------------------------------------------------------------------------------
+# Configuration and the command
+
+
+def flatten_parameters(values: Mapping[str, Any], prefix: str = '') -> dict[str, Any]:
+    """Nested ROS parameter dicts ({'score_threshold': {'car': 0.5}}) -> dotted names."""
+    out: dict[str, Any] = {}
+    for key, value in values.items():
+        name = f'{prefix}{key}'
+        if isinstance(value, Mapping):
+            out.update(flatten_parameters(value, f'{name}.'))
+        else:
+            out[name] = value
+    return out
+
+
+def load_node_config(params: str | Path | None = None, model: str | Path | None = None) -> Any:
+    """The NodeConfig of a ROS 2 parameter file (``/**: ros__parameters: ...``), or defaults.
+
+    Args:
+        params: a YAML file as given to ``ros2 run ... --params-file`` (config/detector.yaml);
+            the first ``ros__parameters`` block is used.
+        model: overrides ``model_path``.
+
+    Raises:
+        ConfigError: unreadable file, no ros__parameters block, or bad parameter values.
+    """
+    from topnet_ros.node_core import NodeConfig
+
+    values: dict[str, Any] = {}
+    if params is not None:
+        import yaml
+
+        path = Path(params)
+        try:
+            doc = yaml.safe_load(path.read_text())
+        except (OSError, yaml.YAMLError) as err:
+            raise ConfigError(f'{path}: cannot read the parameter file: {err}') from None
+        block = None
+        if isinstance(doc, Mapping):
+            block = next((v['ros__parameters'] for v in doc.values()
+                          if isinstance(v, Mapping) and 'ros__parameters' in v), None)  # fmt: skip
+        if not isinstance(block, Mapping):
+            raise ConfigError(f'{path}: no "<node>: ros__parameters:" block')
+        values = flatten_parameters(block)
+    if model is not None:
+        values['model_path'] = str(model)
+    return NodeConfig.from_parameters(values)
+
+
+def load_pipeline(config: Any) -> Any:
+    """The Pipeline of ``config.model_path`` (built-in model when empty), as the node loads it."""
+    from topnet_ros.pipeline import Pipeline, default_model_path
+
+    path = config.model_path or str(default_model_path())
+    return Pipeline.from_checkpoint(
+        path, device=config.device, score_thresholds=config.score_thresholds(),
+        nms_iou=config.nms_iou, sensor_height=config.sensor_height,
+    )  # fmt: skip
+
+
+def make_core(pipeline: Any, config: Any) -> Any:
+    """A NodeCore for replay: ``pipeline`` and ``config`` with the Jazzy rosbags family."""
+    from topnet_ros.node_core import NodeCore
+
+    return NodeCore(pipeline, config, RosbagsFamily(jazzy_typestore()))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags of ``topnet replay``."""
+    parser.add_argument('in_bag', metavar='IN_BAG', type=Path, help='rosbag2 bag (mcap/sqlite3)')
+    parser.add_argument('out_bag', metavar='OUT_BAG', type=Path, help='bag to write')
+    parser.add_argument('--topic', metavar='T',
+                        help='PointCloud2 topic (default: the bag\'s only one)')  # fmt: skip
+    parser.add_argument('--model', metavar='M', type=Path,
+                        help='model file (default: model_path of --params, else the built-in '
+                             'model)')  # fmt: skip
+    parser.add_argument('--params', metavar='YAML', type=Path,
+                        help='node parameter file (config/detector.yaml format)')  # fmt: skip
+    parser.add_argument('--copy-input', action='store_true',
+                        help='also copy the input topics (labels among them)')  # fmt: skip
+    parser.add_argument('--storage', choices=tuple(STORAGES), default='mcap',
+                        help='storage of OUT_BAG (default mcap)')  # fmt: skip
+    parser.add_argument('--force', action='store_true', help='overwrite OUT_BAG')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+def run(args: argparse.Namespace) -> int:
+    """``topnet replay``: 0 when the whole bag was replayed, 130 on Ctrl-C, 1 on corrupt input."""
+    config = load_node_config(args.params, args.model)
+    # Check the bags before paying for the model.
+    if args.out_bag.exists() and not args.force:
+        raise DataError(f'{args.out_bag} exists; pass --force to overwrite it')
+    open_reader(args.in_bag).close()
+    core = make_core(load_pipeline(config), config)
+    summary = replay_bag(
+        args.in_bag, args.out_bag, core, topic=args.topic, copy_input=args.copy_input,
+        force=args.force, storage=args.storage, progress=not args.no_progress,
+    )  # fmt: skip
+    print(summary.report())
+    sys.stdout.flush()
+    if summary.stopped is None:
+        return 0
+    return 130 if summary.stopped.startswith('interrupted') else 1
