@@ -1,0 +1,52 @@
+"""Balanced sampling of positive and negative candidates for a loss.
+
+At most ``batch_size * positive_fraction`` positives are drawn at random; negatives fill the
+rest of the batch (so an image without objects trains on ``batch_size`` negatives), as in the
+TF Object Detection API's balanced sampler. Draws use torch's global generator unless one is
+given, so a training run that saves torch's RNG state resumes with the same draws.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from topnet_ros.errors import ConfigError
+
+
+class BalancedSampler:
+    """Draws a batch of positives and negatives from match labels.
+
+    Args:
+        batch_size: candidates per image in the loss.
+        positive_fraction: the largest share of positives in the batch.
+    """
+
+    def __init__(self, batch_size: int, positive_fraction: float) -> None:
+        if batch_size < 1 or not 0.0 < positive_fraction <= 1.0:
+            raise ConfigError(f'sampler: need batch_size >= 1 and 0 < positive_fraction <= 1, '
+                              f'got {batch_size} and {positive_fraction}')  # fmt: skip
+        self.batch_size = batch_size
+        self.positive_fraction = positive_fraction
+
+    def __call__(
+        self, positive: Tensor, negative: Tensor, generator: torch.Generator | None = None
+    ) -> tuple[Tensor, Tensor]:
+        """Sample indices.
+
+        Args:
+            positive: (N,) bool, candidates that may be drawn as positives.
+            negative: (N,) bool, candidates that may be drawn as negatives.
+            generator: a CPU generator; torch's global one when None.
+
+        Returns:
+            (P,) and (Q,) int64 indices of the drawn positives and negatives, P + Q <=
+            batch_size, P <= batch_size * positive_fraction.
+        """
+        pos = positive.nonzero().squeeze(1)
+        neg = negative.nonzero().squeeze(1)
+        num_pos = min(pos.numel(), int(self.batch_size * self.positive_fraction))
+        num_neg = min(neg.numel(), self.batch_size - num_pos)
+        pick_pos = torch.randperm(pos.numel(), generator=generator)[:num_pos].to(pos.device)
+        pick_neg = torch.randperm(neg.numel(), generator=generator)[:num_neg].to(neg.device)
+        return pos[pick_pos], neg[pick_neg]

@@ -1,0 +1,75 @@
+"""Ground truth of one frame as the detector's losses take it."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+from topnet_ros import boxes as box_ops
+from topnet_ros.boxes import Boxes
+from topnet_ros.errors import DataError
+
+
+@dataclass(frozen=True)
+class FrameTargets:
+    """Ground-truth boxes of one frame in the sensor frame.
+
+    Attributes:
+        boxes: (M, 5) float32 [x, y, length, width, yaw] (metres, radians CCW from +x).
+        labels: (M,) int64 class indices in [0, K).
+    """
+
+    boxes: Tensor
+    labels: Tensor
+
+    def __post_init__(self) -> None:
+        if self.boxes.dim() != 2 or self.boxes.shape[1] != 5:
+            raise DataError(f'FrameTargets: boxes must be (M, 5), got {tuple(self.boxes.shape)}')
+        if self.labels.shape != (self.boxes.shape[0],):
+            raise DataError(f'FrameTargets: {self.boxes.shape[0]} boxes but labels of shape '
+                            f'{tuple(self.labels.shape)}')  # fmt: skip
+        if self.labels.dtype != torch.int64:
+            object.__setattr__(self, 'labels', self.labels.long())
+        if self.boxes.dtype != torch.float32:
+            object.__setattr__(self, 'boxes', self.boxes.float())
+        if self.boxes.numel() and not bool(torch.isfinite(self.boxes).all()):
+            raise DataError('FrameTargets: boxes hold NaN or inf')
+        if self.boxes.numel() and bool((self.boxes[:, 2:4] <= 0).any()):
+            raise DataError('FrameTargets: box length and width must be > 0 m')
+
+    @classmethod
+    def from_boxes(
+        cls, boxes: Boxes, num_classes: int, device: torch.device | str = 'cpu'
+    ) -> FrameTargets:
+        """From labelled Boxes (labels index the model's class names).
+
+        Raises:
+            DataError: a label outside [0, num_classes).
+        """
+        bad = (boxes.label < 0) | (boxes.label >= num_classes)
+        if bad.any():
+            raise DataError(f'FrameTargets: labels {sorted(set(boxes.label[bad].tolist()))} are '
+                            f'not class indices in [0, {num_classes})')  # fmt: skip
+        data = torch.as_tensor(boxes.bev(), dtype=torch.float32)
+        labels = torch.as_tensor(boxes.label, dtype=torch.int64)
+        return cls(data.to(device), labels.to(device))
+
+    @classmethod
+    def empty(cls, device: torch.device | str = 'cpu') -> FrameTargets:
+        """A frame without objects."""
+        return cls(torch.zeros((0, 5), device=device), torch.zeros(0, dtype=torch.int64,
+                                                                    device=device))  # fmt: skip
+
+    def __len__(self) -> int:
+        return int(self.boxes.shape[0])
+
+    @property
+    def hulls(self) -> Tensor:
+        """(M, 4) float32 [x1, y1, x2, y2] axis-aligned hulls (the paper's v targets)."""
+        return box_ops.axis_aligned_hull(self.boxes)
+
+    def to(self, device: torch.device | str) -> FrameTargets:
+        """The same targets on ``device``."""
+        return FrameTargets(self.boxes.to(device), self.labels.to(device))
