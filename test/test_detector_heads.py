@@ -1,0 +1,231 @@
+"""Second stage: box codes, crops, losses and decoding through the heads."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from topnet_ros import boxes as box_ops
+from topnet_ros.config import GridSpec
+from topnet_ros.detector.backbone import LightBoxHead
+from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
+from topnet_ros.detector.matcher import Matcher
+from topnet_ros.detector.postprocess import Postprocessor
+from topnet_ros.detector.roi_heads import (
+    BoxPredictor,
+    RoIBatch,
+    RoICrop,
+    RoIHeadOutput,
+    RoIHeads,
+    heading_choice,
+)
+from topnet_ros.detector.sampler import BalancedSampler
+from topnet_ros.detector.targets import FrameTargets
+
+WEIGHTS = {
+    'B1': (10.0, 10.0, 5.0, 5.0, 5.0, 5.0),
+    'B2': (10.0, 10.0, 5.0, 5.0, 5.0),
+    'B3': (10.0, 10.0, 10.0, 10.0, 5.0),
+}
+SPEC = GridSpec((0.0, 24.0), (-12.0, 12.0), 0.15)
+
+
+def test_axis_aligned_codes_by_hand() -> None:
+    coder = AxisAlignedCoder()
+    ref = torch.tensor([[0.0, 0.0, 4.0, 2.0]])
+    box = torch.tensor([[1.0, 0.0, 5.0, 4.0]])  # centre (3, 2) vs (2, 1); 4 x 4 vs 4 x 2
+    codes = coder.encode(box, ref)
+    expected = torch.tensor([[10 * 1 / 4, 10 * 1 / 2, 0.0, 5 * math.log(2.0)]])
+    torch.testing.assert_close(codes, expected)
+    torch.testing.assert_close(coder.decode(codes, ref), box)
+
+
+def test_decode_clamps_wild_log_terms() -> None:
+    coder = AxisAlignedCoder()
+    out = coder.decode(torch.tensor([[0.0, 0.0, 1e4, 1e4]]), torch.tensor([[0.0, 0.0, 1.0, 1.0]]))
+    assert bool(torch.isfinite(out).all())
+
+
+def test_b1_codes_by_hand() -> None:
+    # Proposal 3 m x 4 m: centre (1.5, 2), diagonal 5. Box centre (2.5, 2), 4 x 2 m, yaw pi/4.
+    coder = RotatedCoder('B1', WEIGHTS['B1'])
+    codes = coder.encode(torch.tensor([[2.5, 2.0, 4.0, 2.0, math.pi / 4]]),
+                         torch.tensor([[0.0, 0.0, 3.0, 4.0]]))  # fmt: skip
+    expected = torch.tensor([[10 * 0.2, 0.0, 5 * math.log(0.8), 5 * math.log(0.4), 5.0, 0.0]])
+    torch.testing.assert_close(codes, expected, atol=1e-6, rtol=1e-6)
+
+
+def heads(encoding: str, heading: bool, add_gt: bool = True) -> RoIHeads:
+    coder = RotatedCoder(encoding, WEIGHTS[encoding])
+    return RoIHeads(
+        RoICrop(SPEC, 8, 14),
+        LightBoxHead(8, 7, 4, 16),
+        BoxPredictor(16, 3, coder.code_size, heading),
+        Matcher(0.5, 0.5, force_match=False),
+        BalancedSampler(64, 0.25),
+        AxisAlignedCoder(),
+        coder,
+        add_gt,
+    )
+
+
+GT = FrameTargets(
+    torch.tensor([[6.0, 2.0, 3.9, 1.6, 2.6], [15.0, -4.0, 0.8, 0.6, -1.2],
+                  [9.0, -7.0, 1.8, 0.6, 1.5]]),
+    torch.tensor([0, 1, 2]),
+)  # fmt: skip
+
+
+def perfect_output(roi_heads: RoIHeads, batch: RoIBatch, logit: float = 20.0) -> RoIHeadOutput:
+    """The predictions a perfect second stage would make for ``batch``."""
+    r, k = batch.rois.shape[0], 3
+    cls = torch.full((r, k + 1), -logit)
+    cls[torch.arange(r), batch.labels] = logit
+    axis = torch.zeros(r, k, 4)
+    rot = torch.zeros(r, k, roi_heads.rotated_coder.code_size)
+    heading = torch.zeros(r, k, 2)
+    pos = (batch.labels > 0).nonzero().squeeze(1)
+    c = batch.labels[pos] - 1
+    gt = batch.boxes[pos]
+    axis[pos, c] = roi_heads.axis_coder.encode(box_ops.axis_aligned_hull(gt), batch.rois[pos])
+    rot[pos, c] = roi_heads.rotated_coder.encode(gt, batch.rois[pos])
+    signs = torch.stack([torch.cos(gt[:, 4]) > 0, torch.sin(gt[:, 4]) > 0], dim=1)
+    heading[pos, c] = torch.where(signs, logit, -logit)
+    return RoIHeadOutput(cls, axis, rot, heading)
+
+
+@pytest.mark.parametrize('encoding', ['B1', 'B2', 'B3'])
+def test_encodings_through_the_heads(encoding: str) -> None:
+    torch.manual_seed(0)
+    roi_heads = heads(encoding, heading=True)
+    # Proposals: jittered copies of the hulls, so that every box has positives.
+    hulls = GT.hulls
+    proposals = torch.cat([hulls + 0.1 * torch.randn(3, 4) for _ in range(5)])
+    batch = roi_heads.select([proposals], [GT])
+    assert batch.labels is not None and batch.boxes is not None
+    assert set(batch.labels[batch.labels > 0].tolist()) == {1, 2, 3}
+    # A perfect prediction costs (almost) nothing: only the softmax and BCE floors remain.
+    out = perfect_output(roi_heads, batch)
+    losses = roi_heads.loss(out, batch)
+    assert losses.axis_box.item() == pytest.approx(0.0, abs=1e-8)
+    assert losses.rotated_box.item() == pytest.approx(0.0, abs=1e-8)
+    assert losses.classification.item() < 1e-6 and losses.heading.item() < 1e-6
+    # Decoding it gives back every ground-truth box, heading included (B2 codes the yaw
+    # itself; B1 and B3 fold it by pi and the heading classifier restores it).
+    post = Postprocessor(roi_heads.axis_coder, roi_heads.rotated_coder, (0.5, 0.5, 0.5),
+                         'rotated', 0.5, 100, (1.5, 1.7, 1.7))  # fmt: skip
+    dets = post(out, RoIBatch(batch.rois, batch.per_image, None, None))[0]
+    assert len(dets) == 3
+    order = np.argsort(dets.label)
+    assert dets.label[order].tolist() == [0, 1, 2]
+    bev = dets.bev()[order]
+    want = GT.boxes.double().numpy()
+    np.testing.assert_allclose(bev[:, :4], want[:, :4], atol=1e-4)
+    yaw_error = np.angle(np.exp(1j * (bev[:, 4] - want[:, 4])))
+    np.testing.assert_allclose(yaw_error, 0.0, atol=1e-4)
+
+
+def test_without_heading_classifier_b1_yaw_is_folded() -> None:
+    roi_heads = heads('B1', heading=False)
+    batch = roi_heads.select([GT.hulls], [GT])
+    out = perfect_output(roi_heads, batch)
+    out = RoIHeadOutput(out.cls_logits, out.axis_deltas, out.rotated_deltas, None)
+    post = Postprocessor(roi_heads.axis_coder, roi_heads.rotated_coder, (0.5,) * 3, 'rotated',
+                         0.5, 100, (1.5,) * 3)  # fmt: skip
+    dets = post(out, RoIBatch(batch.rois, batch.per_image))[0]
+    order = np.argsort(dets.label)
+    folded = box_ops.fold_yaw(GT.boxes[:, 4].double()).numpy()
+    np.testing.assert_allclose(dets.yaw[order], folded, atol=1e-4)
+    assert np.all((dets.yaw >= -math.pi / 2) & (dets.yaw < math.pi / 2))
+
+
+def test_only_positives_pay_box_losses_and_classes_pick_their_codes() -> None:
+    roi_heads = heads('B1', heading=True)
+    batch = roi_heads.select([GT.hulls], [GT])
+    out = perfect_output(roi_heads, batch)
+    # Garbage in the codes of the wrong classes and of background RoIs changes nothing.
+    axis, rot = out.axis_deltas.clone(), out.rotated_deltas.clone()
+    wrong = torch.ones_like(axis, dtype=torch.bool)
+    pos = (batch.labels > 0).nonzero().squeeze(1)
+    wrong[pos, batch.labels[pos] - 1] = False
+    axis[wrong] = 7.0
+    rot[wrong.any(dim=2)] = -3.0
+    noisy = RoIHeadOutput(out.cls_logits, axis, rot, out.heading_logits)
+    losses = roi_heads.loss(noisy, batch)
+    assert losses.axis_box.item() == pytest.approx(0.0, abs=1e-8)
+    assert losses.rotated_box.item() == pytest.approx(0.0, abs=1e-8)
+
+
+def test_second_stage_sampling_quarter_positives() -> None:
+    torch.manual_seed(1)
+    roi_heads = heads('B1', heading=False, add_gt=False)
+    hulls = GT.hulls
+    near = torch.cat([hulls + 0.05 * torch.randn(3, 4) for _ in range(20)])  # 60 positives
+    far = torch.tensor([[18.0, 8.0, 20.0, 10.0]]).repeat(100, 1)  # 100 negatives
+    batch = roi_heads.select([torch.cat([near, far])], [GT])
+    assert batch.per_image == (64,)
+    assert int((batch.labels > 0).sum()) == 16
+    iou = box_ops.box_iou(batch.rois, hulls).max(dim=1).values
+    assert bool((iou[batch.labels > 0] >= 0.5).all()) and bool(
+        (iou[batch.labels == 0] < 0.5).all()
+    )
+
+
+def test_ground_truth_hulls_join_the_proposals_when_asked() -> None:
+    batch = heads('B1', heading=False, add_gt=True).select([torch.zeros((0, 4))], [GT])
+    assert int((batch.labels > 0).sum()) == 3
+    batch = heads('B1', heading=False, add_gt=False).select([torch.zeros((0, 4))], [GT])
+    assert batch.rois.shape == (0, 4)
+
+
+def test_crop_samples_bilinearly_at_bin_centres_then_max_pools() -> None:
+    # A feature map that is linear in position: channel 0 = row index, channel 1 = column.
+    rows, cols = 20, 20
+    feats = torch.zeros(1, 2, rows, cols)
+    feats[0, 0] = torch.arange(rows, dtype=torch.float32)[:, None]
+    feats[0, 1] = torch.arange(cols, dtype=torch.float32)[None, :]
+    crop = RoICrop(SPEC, 8, 14)  # feature cell = 1.2 m
+    roi = torch.tensor([[4.0, -6.0, 10.0, 1.0]])
+    out = crop(feats, roi, (1,))
+    assert out.shape == (1, 2, 7, 7)
+    # Plain reference: sample i sits at x1 + (i + 0.5) (x2 - x1) / 14; in feature cells
+    # u = (x - x_min) / 1.2, and bilinear on a linear map gives u - 0.5 (cell centres at
+    # index + 0.5). The 2 x 2 max keeps the larger of each pair of samples.
+    x1, y1, x2, y2 = roi[0].tolist()
+    for a in range(7):
+        u = (x1 + (2 * a + 1 + 0.5) * (x2 - x1) / 14 - SPEC.x_range[0]) / 1.2 - 0.5
+        v = (y1 + (2 * a + 1 + 0.5) * (y2 - y1) / 14 - SPEC.y_range[0]) / 1.2 - 0.5
+        assert out[0, 0, a, 0].item() == pytest.approx(u, abs=1e-5)
+        assert out[0, 1, 0, a].item() == pytest.approx(v, abs=1e-5)
+
+
+def test_crop_keeps_rois_with_their_images() -> None:
+    feats = torch.stack([torch.full((1, 20, 20), 1.0), torch.full((1, 20, 20), 2.0)])
+    rois = torch.tensor([[4.0, -6.0, 10.0, 1.0]] * 3)
+    out = RoICrop(SPEC, 8, 14)(feats, rois, (1, 2))
+    assert out[:, 0, 3, 3].tolist() == [1.0, 2.0, 2.0]
+
+
+def test_heading_choice_picks_the_direction_the_logits_favour() -> None:
+    # Folded yaw 0.3: cos > 0 expected -> 0.3; cos < 0 expected -> 0.3 - pi.
+    folded = torch.tensor([0.3, 0.3])
+    logits = torch.tensor([[10.0, 0.0], [-10.0, 0.0]])
+    torch.testing.assert_close(heading_choice(folded, logits),
+                               torch.tensor([0.3, 0.3 - math.pi]))  # fmt: skip
+    # Driving along +y, slightly backwards: yaw pi/2 + 0.05 folds to -pi/2 + 0.05. Its cos
+    # sign is ill-defined (weight |cos| ~ 0.05 in training), its sin sign clear.
+    folded = box_ops.fold_yaw(torch.tensor([math.pi / 2 + 0.05]))
+    got = heading_choice(folded, torch.tensor([[0.5, 8.0]]))
+    assert got.item() == pytest.approx(math.pi / 2 + 0.05, abs=1e-6)
+
+
+def test_predictor_shapes() -> None:
+    out = BoxPredictor(16, 6, 5, heading=False)(torch.zeros(7, 16))
+    assert out.cls_logits.shape == (7, 7)
+    assert out.axis_deltas.shape == (7, 6, 4) and out.rotated_deltas.shape == (7, 6, 5)
+    assert out.heading_logits is None
+    assert BoxPredictor(16, 6, 6, heading=True)(torch.zeros(7, 16)).heading_logits.shape == (
+        7, 6, 2)  # fmt: skip

@@ -1,0 +1,185 @@
+"""The whole detector: presets, shapes, empty ground truth, a gradient step that learns."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+import torch
+
+from topnet_ros.boxes import Boxes
+from topnet_ros.config import (
+    MODEL_PRESETS,
+    DetectorConfig,
+    GridSpec,
+    ModelConfig,
+    model_preset,
+)
+from topnet_ros.detector.model import DetectorOutput, TopNetDetector
+from topnet_ros.detector.targets import FrameTargets
+from topnet_ros.errors import ConfigError, DataError
+
+SMALL_GRID = GridSpec((0.0, 24.0), (-12.0, 12.0), 0.15)  # 160 x 160 cells
+
+
+def small_config(**changes: object) -> ModelConfig:
+    """The default preset's architecture, narrower, on a small grid (fast tests)."""
+    det = dataclasses.replace(
+        model_preset('default').detector, light_widths=(8, 16, 16, 32), light_channels=32,
+        rpn_channels=32, light_head_channels=16, light_head_hidden=64, rpn_post_nms_test=50,
+    )  # fmt: skip
+    det = dataclasses.replace(det, **changes)
+    return ModelConfig('small', SMALL_GRID, 'F1', det, ('Car', 'Pedestrian', 'Cyclist'))
+
+
+def frame() -> tuple[torch.Tensor, FrameTargets]:
+    """A grid tensor with a car, a pedestrian and a cyclist drawn as raised blocks of cells."""
+    boxes = torch.tensor([[8.0, 3.0, 3.9, 1.6, 0.0], [14.0, -5.0, 0.8, 0.6, 0.0],
+                          [18.0, 4.0, 1.8, 0.6, 1.5708]])  # fmt: skip
+    image = torch.zeros(1, 5, *SMALL_GRID.shape)
+    for x, y, length, width, yaw in boxes.tolist():
+        ex, ey = (length, width) if abs(yaw) < 0.1 else (width, length)
+        r0, r1 = int((x - ex / 2) / 0.15), int((x + ex / 2) / 0.15)
+        c0, c1 = int((y - ey / 2 + 12) / 0.15), int((y + ey / 2 + 12) / 0.15)
+        image[0, :, r0:r1, c0:c1] = torch.tensor([0.3, 0.2, 0.6, 0.5, 0.7])[:, None, None]
+    return image, FrameTargets(boxes, torch.tensor([0, 1, 2]))
+
+
+def test_every_preset_exists_and_round_trips() -> None:
+    assert list(MODEL_PRESETS) == [f'net{i}' for i in range(1, 9)] + ['default']
+    for name, config in MODEL_PRESETS.items():
+        assert ModelConfig.from_dict(config.to_dict()) == config, name
+    assert model_preset('NET5').grid.shape == (600, 600)
+    assert model_preset('net4').features == 'F2' and model_preset('net8').features == 'F1*'
+    assert model_preset('net6').detector.box_encoding == 'B2'
+    paper = ('Car', 'Pedestrian', 'Cyclist', 'Truck', 'Misc', 'Tram')
+    assert all(model_preset(f'net{i}').class_names == paper for i in range(1, 9))
+    default = model_preset('default')
+    assert default.detector.heading_classifier and default.detector.box_encoding == 'B1'
+    assert default.grid.cell_size == 0.15 and default.features == 'F1'
+    assert not any(model_preset(f'net{i}').detector.heading_classifier for i in range(1, 9))
+
+
+@pytest.mark.parametrize(('name', 'what'), [('net2', 'rfcn'), ('net3', 'Inception')])
+def test_unimplemented_presets_fail_clearly(name: str, what: str) -> None:
+    with pytest.raises(ConfigError, match=what):
+        TopNetDetector(model_preset(name))
+
+
+def test_unknown_preset_and_bad_fields_are_refused() -> None:
+    with pytest.raises(ConfigError, match='unknown model preset'):
+        model_preset('net9')
+    with pytest.raises(ConfigError, match='feature_stride'):
+        DetectorConfig(backbone='resnet50', feature_stride=8)
+    with pytest.raises(ConfigError, match='box_encoding'):
+        DetectorConfig(box_encoding='B4')
+    with pytest.raises(ConfigError, match='bad fields'):
+        ModelConfig.from_dict({**model_preset('default').to_dict(), 'colour': 'red'})
+
+
+def test_feature_alias_is_stored_canonically() -> None:
+    config = ModelConfig(features='F1star')
+    assert config.features == 'F1*'
+    assert config.feature_set.remove_ground
+
+
+def test_net1_builds_resnet101_with_its_conv5_head() -> None:
+    model = TopNetDetector(model_preset('net1'))
+    # ResNet-101 conv1-conv4 ends in 1024 channels; conv5 on the crops in 2048.
+    assert model.backbone.out_channels == 1024
+    assert model.roi_heads.head.out_channels == 2048
+    assert model.roi_heads.predictor.cls.out_features == 7
+
+
+def test_forward_shapes_and_one_return_type() -> None:
+    torch.manual_seed(0)
+    model = TopNetDetector(small_config())
+    image, target = frame()
+    model.eval()
+    with torch.no_grad():
+        out = model(image)
+    assert isinstance(out, DetectorOutput)
+    assert out.rpn.objectness.shape == (1, 20 * 20 * 12)
+    assert len(out.proposals) == 1 and out.proposals[0].shape[0] <= 50
+    r = out.rois.rois.shape[0]
+    assert out.rois.labels is None and r == out.proposals[0].shape[0]
+    assert out.roi.cls_logits.shape == (r, 4) and out.roi.rotated_deltas.shape == (r, 3, 6)
+    assert out.roi.heading_logits.shape == (r, 3, 2)
+    model.train()
+    out_train = model(image, [target])
+    assert isinstance(out_train, DetectorOutput)
+    assert out_train.rois.labels is not None and out_train.rois.rois.shape[0] == 64
+    dets = model.eval().postprocess(out, score_thresholds=(0.0, 0.0, 0.0))
+    assert isinstance(dets[0], Boxes) and len(dets[0]) <= 100
+
+
+def test_wrong_input_is_refused() -> None:
+    model = TopNetDetector(small_config())
+    with pytest.raises(DataError, match=r'\(B, 5, 160, 160\)'):
+        model(torch.zeros(1, 4, 160, 160))
+    with pytest.raises(DataError, match='targets'):
+        model(torch.zeros(2, 5, 160, 160), [frame()[1]])
+
+
+def test_empty_ground_truth_gives_no_box_loss_and_trains() -> None:
+    torch.manual_seed(0)
+    model = TopNetDetector(small_config()).train()
+    image = frame()[0]
+    empty = FrameTargets.empty()
+    out = model(image, [empty])
+    assert out.rois.labels is not None and int((out.rois.labels > 0).sum()) == 0
+    losses = model.loss(out, [empty])
+    assert losses.rpn_box.item() == 0.0
+    assert losses.axis_box.item() == 0.0 and losses.rotated_box.item() == 0.0
+    assert losses.heading.item() == 0.0
+    assert losses.rpn_objectness.item() > 0 and losses.classification.item() > 0
+    losses.total.backward()
+    grads = [p.grad for p in model.parameters() if p.grad is not None]
+    assert grads and all(bool(torch.isfinite(g).all()) for g in grads)
+
+
+def test_empty_and_full_frames_in_one_batch() -> None:
+    torch.manual_seed(0)
+    model = TopNetDetector(small_config()).train()
+    image, target = frame()
+    images = torch.cat([image, torch.zeros_like(image)])
+    targets = [target, FrameTargets.empty()]
+    out = model(images, targets)
+    assert len(out.rois.per_image) == 2
+    losses = model.loss(out, targets)
+    assert all(v == v for v in losses.as_floats().values())  # no NaN
+
+
+@pytest.mark.parametrize(('backbone', 'steps'), [('light', 6), ('resnet18', 2)])
+def test_gradient_steps_lower_the_loss_on_one_frame(backbone: str, steps: int) -> None:
+    torch.manual_seed(0)
+    changes = (
+        {}
+        if backbone == 'light'
+        else dict(backbone='resnet18', feature_stride=16, box_head='resnet_conv5', rpn_channels=32)
+    )
+    model = TopNetDetector(small_config(**changes)).train()
+    image, target = frame()
+    optimiser = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)
+    losses = []
+    for step in range(steps + 1):
+        torch.manual_seed(123)  # the same anchor and RoI draws at every step
+        total = model.loss(model(image, [target]), [target]).total
+        losses.append(total.item())
+        if step < steps:
+            optimiser.zero_grad()
+            total.backward()
+            optimiser.step()
+    assert losses[1] < losses[0], losses  # one step already helps
+    assert losses[-1] < 0.9 * losses[0], losses
+
+
+def test_bf16_autocast_forward_is_close_to_fp32() -> None:
+    torch.manual_seed(0)
+    model = TopNetDetector(small_config()).eval()
+    image = frame()[0]
+    with torch.inference_mode():
+        fp32 = model.rpn(model.backbone(image)).objectness
+        with torch.autocast('cpu', dtype=torch.bfloat16):
+            bf16 = model.rpn(model.backbone(image)).objectness.float()
+    assert (bf16 - fp32).abs().max().item() < 0.05 * max(fp32.abs().max().item(), 1.0)

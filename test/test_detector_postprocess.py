@@ -1,0 +1,153 @@
+"""Postprocess: thresholds, NMS (against topnet_ros.boxes' plain NMS), heights from the grid."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from topnet_ros import boxes as box_ops
+from topnet_ros.boxes import Boxes
+from topnet_ros.config import GridSpec
+from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
+from topnet_ros.detector.postprocess import Postprocessor, heights_from_grid, rotated_nms
+from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput
+
+SPEC = GridSpec((0.0, 24.0), (-12.0, 12.0), 0.15)
+
+
+def random_boxes(seed: int, n: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    centres = torch.rand(n, 2, generator=g) * 8.0
+    sizes = torch.rand(n, 2, generator=g) * 3.0 + 0.4
+    yaw = (torch.rand(n, 1, generator=g) * 2 - 1) * math.pi
+    scores = torch.rand(n, generator=g)
+    labels = torch.randint(0, 3, (n,), generator=g)
+    return torch.cat([centres, sizes, yaw], dim=1).double(), scores, labels
+
+
+@pytest.mark.parametrize('seed', range(6))
+@pytest.mark.parametrize('threshold', [0.1, 0.3, 0.7])
+def test_rotated_nms_equals_the_plain_one(seed: int, threshold: float) -> None:
+    boxes, scores, labels = random_boxes(seed, 120)
+    for lab in (None, labels):
+        want = box_ops.nms_rotated(boxes, scores, threshold, labels=lab)
+        got = rotated_nms(boxes, scores, threshold, labels=lab)
+        assert got.tolist() == want.tolist()
+
+
+def test_rotated_nms_keeps_crossed_boxes_that_axis_aligned_nms_drops() -> None:
+    # Two thin diagonal boxes crossing at right angles: rotated IoU small, hull IoU 1.
+    boxes = torch.tensor([[5.0, 0.0, 6.0, 0.5, math.pi / 4], [5.0, 0.0, 6.0, 0.5, -math.pi / 4]])
+    scores = torch.tensor([0.9, 0.8])
+    assert rotated_nms(boxes, scores, 0.3).tolist() == [0, 1]
+    assert box_ops.nms(box_ops.axis_aligned_hull(boxes), scores, 0.3).tolist() == [0]
+
+
+def output_for(probs: list[list[float]], codes: torch.Tensor) -> RoIHeadOutput:
+    logits = torch.log(torch.tensor(probs))
+    r = logits.shape[0]
+    return RoIHeadOutput(logits, torch.zeros(r, 3, 4), codes, torch.zeros(r, 3, 2))
+
+
+def post(thresholds: tuple[float, ...] = (0.5, 0.5, 0.5), nms: str = 'rotated',
+         max_detections: int = 100) -> Postprocessor:  # fmt: skip
+    return Postprocessor(AxisAlignedCoder(), RotatedCoder('B1', (10, 10, 5, 5, 5, 5)),
+                         thresholds, nms, 0.3, max_detections, (1.5, 1.8, 1.7))  # fmt: skip
+
+
+def two_rois() -> RoIBatch:
+    return RoIBatch(torch.tensor([[2.0, -1.0, 6.0, 1.0], [10.0, 3.0, 11.0, 4.0]]), (2,))
+
+
+def test_per_class_thresholds_and_prior_heights() -> None:
+    # RoI 0: Car 0.7; RoI 1: Pedestrian 0.45, Cyclist 0.35 (background takes the rest).
+    probs = [[0.1, 0.7, 0.1, 0.1], [0.1, 0.1, 0.45, 0.35]]
+    codes = torch.zeros(2, 3, 6)
+    codes[..., 5] = 5.0  # cos 2 yaw = 1: yaw 0; box = the RoI's centre, diagonal-sized
+    dets = post((0.5, 0.4, 0.3))(output_for(probs, codes), two_rois(), ground_z_m=-1.73)[0]
+    assert dets.label.tolist() == [0, 1, 2]
+    np.testing.assert_allclose(dets.score, [0.7, 0.45, 0.35], rtol=1e-6)
+    # Prior heights standing on the ground at z = -1.73.
+    np.testing.assert_allclose(dets.height, [1.5, 1.8, 1.7])
+    np.testing.assert_allclose(dets.z, [-1.73 + 0.75, -1.73 + 0.9, -1.73 + 0.85])
+    # Centre of the RoI, length and width its diagonal (log terms 0).
+    diagonal = math.sqrt(20.0)
+    np.testing.assert_allclose(dets.data[0, [0, 1, 3, 4]], [4.0, 0.0, diagonal, diagonal],
+                               rtol=1e-6)  # fmt: skip
+    assert len(post((0.8, 0.8, 0.8))(output_for(probs, codes), two_rois())[0]) == 0
+
+
+def test_nms_is_per_class_and_max_detections_caps() -> None:
+    rois = RoIBatch(torch.tensor([[2.0, -1.0, 6.0, 1.0]] * 3), (3,))
+    probs = [[0.05, 0.9, 0.03, 0.02], [0.05, 0.8, 0.1, 0.05], [0.3, 0.03, 0.65, 0.02]]
+    codes = torch.zeros(3, 3, 6)
+    codes[..., 5] = 5.0
+    out = output_for(probs, codes)
+    # RoIs 0 and 1 decode to the same Car: one survives; RoI 2, a Pedestrian at the same
+    # place, is kept (classes do not suppress each other).
+    dets = post()(out, rois)[0]
+    assert dets.label.tolist() == [0, 1]
+    dets = post(nms='axis_aligned')(out, rois)[0]
+    assert dets.label.tolist() == [0, 1]
+    assert len(post(max_detections=1)(out, rois)[0]) == 1
+
+
+def car_grid() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    z_min = np.full(SPEC.shape, np.nan, np.float32)
+    z_max = np.full(SPEC.shape, np.nan, np.float32)
+    occupied = np.zeros(SPEC.shape, bool)
+    # Cells of x in [8.1, 11.1), y in [-0.9, 0.9): a car from z = -1.6 to z = -0.2.
+    rows, cols = slice(54, 74), slice(74, 86)
+    z_min[rows, cols], z_max[rows, cols], occupied[rows, cols] = -1.6, -0.2, True
+    z_max[60, 80] = 0.1  # its highest point
+    # A tree beside it, outside the box.
+    z_min[54:60, 90:95], z_max[54:60, 90:95], occupied[54:60, 90:95] = -1.7, 3.0, True
+    return z_min, z_max, occupied
+
+
+def test_heights_from_the_z_layers_inside_the_box() -> None:
+    z_min, z_max, occupied = car_grid()
+    dets = Boxes(np.array([[9.6, 0.0, 0.0, 3.2, 2.0, 1.0, 0.0]]), np.array([0]), np.array([0.9]))
+    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56,), None, -1.73)
+    # Bottom: the ground (-1.73) is below the lowest point (-1.6); top: 0.1.
+    assert out.height[0] == pytest.approx(0.1 + 1.73)
+    assert out.z[0] == pytest.approx(-1.73 + (0.1 + 1.73) / 2)
+    np.testing.assert_array_equal(out.data[:, [0, 1, 3, 4, 6]], dets.data[:, [0, 1, 3, 4, 6]])
+
+
+def test_heights_stand_on_the_fitted_plane() -> None:
+    z_min, z_max, occupied = car_grid()
+    dets = Boxes(np.array([[9.6, 0.0, 0.0, 3.2, 2.0, 1.0, 0.0]]), np.array([0]), np.array([0.9]))
+    # Plane z = -1.5 + 0.01 x: at x = 9.6 the ground is at -1.404, above the lowest point.
+    plane = (0.01, 0.0, -1.0, -1.5)
+    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56,), plane, -1.73)
+    assert out.height[0] == pytest.approx(0.1 + 1.6)
+    assert out.z[0] == pytest.approx(-1.6 + 1.7 / 2)
+
+
+def test_rotated_box_takes_only_the_cells_inside_it() -> None:
+    z_min, z_max, occupied = car_grid()
+    # Rotated by 90 degrees, 3.3 m long, the box covers y in [-1.65, 1.65], x in [8.6, 10.6]:
+    # the tree cells with centres y = 1.575, x >= 8.625 are inside. 3.0 m long, it stops at
+    # y = 1.5 and the tree is out.
+    yaw = math.pi / 2
+    dets = Boxes(np.array([[9.6, 0.0, 0.0, 3.3, 2.0, 1.0, yaw]]), np.array([0]), np.array([0.9]))
+    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56,), None, -1.73)
+    assert out.height[0] == pytest.approx(3.0 + 1.73)
+    narrow = Boxes(np.array([[9.6, 0.0, 0.0, 3.0, 2.0, 1.0, yaw]]), np.array([0]), np.array([0.9]))
+    out = heights_from_grid(narrow, SPEC, z_min, z_max, occupied, (1.56,), None, -1.73)
+    assert out.height[0] == pytest.approx(0.1 + 1.73)
+
+
+def test_box_without_points_keeps_its_prior() -> None:
+    z_min, z_max, occupied = car_grid()
+    dets = Boxes(np.array([[20.0, -8.0, 0.0, 0.8, 0.6, 1.0, 0.3], [9.6, 0.0, 0.0, 3.2, 2.0, 1.0,
+                                                                  0.0]]),
+                 np.array([1, 0]), np.array([0.5, 0.9]))  # fmt: skip
+    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76), None, -1.73)
+    assert out.height[0] == pytest.approx(1.76) and out.z[0] == pytest.approx(-1.73 + 0.88)
+    assert out.height[1] == pytest.approx(1.83)
+    assert len(heights_from_grid(Boxes.empty(), SPEC, z_min, z_max, occupied, (1.56,))) == 0

@@ -1,0 +1,247 @@
+"""From second-stage predictions to rotated Boxes: scores, decoding, NMS, heights.
+
+``Postprocessor`` turns a RoIHeadOutput into Boxes per image: softmax scores, per-class score
+thresholds, the rotated code u decoded against its RoI (heading resolved by the heading
+classifier where the model has one), then NMS per class, rotated (exact polygon IoU) or
+axis-aligned on the decoded v boxes as in the paper's lab code. z and height come from class
+priors on a flat ground; ``heights_from_grid`` replaces them with what the grid's z layers
+hold inside each box.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from topnet_ros import boxes as box_ops
+from topnet_ros.boxes import Boxes
+from topnet_ros.config import GridSpec
+from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
+from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput, heading_choice
+from topnet_ros.errors import ConfigError
+
+# Candidates (RoI, class) kept by score before NMS: bounds its cost at low thresholds.
+MAX_NMS_CANDIDATES = 1000
+# Heights below this (m) are a box with points in one thin slice: use the class prior.
+MIN_HEIGHT_M = 0.3
+
+
+class Postprocessor:
+    """Decodes, thresholds and suppresses second-stage predictions.
+
+    Args:
+        axis_coder, rotated_coder: the coders the heads were trained with.
+        score_thresholds: (K,) per-class minimum score (a detection needs score > it).
+        nms: 'rotated' or 'axis_aligned'.
+        nms_iou: IoU above which the lower-scoring box of a class is dropped.
+        max_detections: boxes kept per image, best first.
+        class_heights_m: (K,) prior heights.
+    """
+
+    def __init__(
+        self,
+        axis_coder: AxisAlignedCoder,
+        rotated_coder: RotatedCoder,
+        score_thresholds: Sequence[float],
+        nms: str,
+        nms_iou: float,
+        max_detections: int,
+        class_heights_m: Sequence[float],
+    ) -> None:
+        if len(score_thresholds) != len(class_heights_m):
+            raise ConfigError(f'postprocess: {len(score_thresholds)} score thresholds for '
+                              f'{len(class_heights_m)} classes')  # fmt: skip
+        if nms not in ('rotated', 'axis_aligned'):
+            raise ConfigError(f"postprocess: nms must be 'rotated' or 'axis_aligned', got {nms!r}")
+        if not 0.0 <= nms_iou <= 1.0 or any(not 0.0 <= t <= 1.0 for t in score_thresholds):
+            raise ConfigError('postprocess: nms_iou and score thresholds must be in [0, 1]')
+        self.axis_coder = axis_coder
+        self.rotated_coder = rotated_coder
+        self.score_thresholds = tuple(float(t) for t in score_thresholds)
+        self.nms = nms
+        self.nms_iou = float(nms_iou)
+        self.max_detections = int(max_detections)
+        self.class_heights_m = tuple(float(h) for h in class_heights_m)
+
+    def __call__(
+        self, output: RoIHeadOutput, batch: RoIBatch, ground_z_m: float = -1.73
+    ) -> list[Boxes]:
+        """Detections per image, best first, with prior z and height on ground ``ground_z_m``."""
+        probs = torch.softmax(output.cls_logits.float(), dim=1)[:, 1:]  # (R, K)
+        thresholds = torch.tensor(self.score_thresholds, device=probs.device)
+        heights = torch.tensor(self.class_heights_m, dtype=torch.float64)
+        result = []
+        start = 0
+        for count in batch.per_image:
+            sl = slice(start, start + count)
+            start += count
+            result.append(self._image(output, batch.rois[sl], probs[sl], sl, thresholds,
+                                      heights, ground_z_m))  # fmt: skip
+        return result
+
+    def _image(
+        self,
+        output: RoIHeadOutput,
+        rois: Tensor,
+        probs: Tensor,
+        sl: slice,
+        thresholds: Tensor,
+        heights: Tensor,
+        ground_z_m: float,
+    ) -> Boxes:
+        roi_idx, cls_idx = (probs > thresholds).nonzero(as_tuple=True)
+        scores = probs[roi_idx, cls_idx]
+        if scores.numel() > MAX_NMS_CANDIDATES:
+            scores, top = scores.topk(MAX_NMS_CANDIDATES)
+            roi_idx, cls_idx = roi_idx[top], cls_idx[top]
+        if scores.numel() == 0:
+            return Boxes.empty()
+        ref = rois[roi_idx]
+        codes = output.rotated_deltas[sl][roi_idx, cls_idx]
+        bev = self.rotated_coder.decode(codes, ref)  # (N, 5)
+        if output.heading_logits is not None and self.rotated_coder.folds_heading:
+            yaw = heading_choice(bev[:, 4], output.heading_logits[sl][roi_idx, cls_idx])
+        else:
+            yaw = box_ops.wrap_yaw(bev[:, 4])
+        bev = torch.cat([bev[:, :4], yaw[:, None]], dim=1)
+        if self.nms == 'rotated':
+            keep = rotated_nms(bev, scores, self.nms_iou, labels=cls_idx)
+        else:
+            axis = self.axis_coder.decode(output.axis_deltas[sl][roi_idx, cls_idx], ref)
+            keep = box_ops.nms(axis, scores, self.nms_iou, labels=cls_idx)
+        keep = keep[: self.max_detections]
+        bev = bev[keep].double().cpu()
+        labels = cls_idx[keep].cpu()
+        height = heights[labels]
+        z = ground_z_m + height / 2
+        data = torch.stack([bev[:, 0], bev[:, 1], z, bev[:, 2], bev[:, 3], height, bev[:, 4]],
+                           dim=1)  # fmt: skip
+        return Boxes(data.numpy(), labels.numpy(), scores[keep].cpu().numpy())
+
+
+def rotated_nms(
+    boxes: Tensor, scores: Tensor, iou_threshold: float, labels: Tensor | None = None
+) -> Tensor:
+    """Greedy NMS on exact rotated IoU, computing it only for pairs that could exceed it.
+
+    The same result as ``topnet_ros.boxes.nms_rotated``. A rotated intersection is at most
+    the intersection of the two axis-aligned hulls, so ``IoU <= h / (A + B - h)`` with ``h``
+    the hull intersection and ``A``, ``B`` the box areas: pairs whose bound is at or below
+    the threshold cannot suppress each other and skip the exact polygon clipping, which is
+    what costs (some microseconds a pair).
+
+    Args:
+        boxes: (N, 5) [x, y, length, width, yaw].
+        scores: (N,).
+        iou_threshold: a box is dropped if its IoU with a kept, better box exceeds this.
+        labels: (N,) optional classes; boxes of different classes never suppress each other.
+
+    Returns:
+        (K,) int64 indices of the kept boxes, by decreasing score.
+    """
+    n = boxes.shape[0]
+    if n == 0:
+        return torch.zeros(0, dtype=torch.int64, device=boxes.device)
+    order = torch.argsort(scores, descending=True, stable=True)
+    b = boxes[order].double()
+    hull = box_ops.axis_aligned_hull(b)
+    lo = torch.maximum(hull[:, None, :2], hull[None, :, :2])
+    hi = torch.minimum(hull[:, None, 2:], hull[None, :, 2:])
+    inter = (hi - lo).clamp(min=0).prod(dim=-1)  # (N, N) hull intersections
+    area = b[:, 2] * b[:, 3]
+    rest = area[:, None] + area[None, :] - inter
+    bound = torch.where(rest > 0, inter / rest.clamp(min=1e-300), torch.inf)
+    pairs = torch.triu(bound > iou_threshold, diagonal=1)  # better box i, worse box j
+    if labels is not None:
+        lab = labels[order]
+        pairs &= lab[:, None] == lab[None, :]
+    ii, jj = pairs.nonzero(as_tuple=True)  # row-major: grouped by i
+    suppress = box_ops.rotated_iou_pairs(b[ii], b[jj]) > iou_threshold
+    ii, jj = ii[suppress].cpu().numpy(), jj[suppress].cpu().numpy()
+    starts = np.searchsorted(ii, np.arange(n + 1))
+    alive = np.ones(n, dtype=bool)
+    # Over candidates in score order (at most MAX_NMS_CANDIDATES), not points or cells.
+    for i in range(n):
+        if alive[i]:
+            alive[jj[starts[i] : starts[i + 1]]] = False
+    return order[torch.from_numpy(np.flatnonzero(alive)).to(order.device)]
+
+
+def heights_from_grid(
+    detections: Boxes,
+    spec: GridSpec,
+    z_min: np.ndarray,
+    z_max: np.ndarray,
+    occupied: np.ndarray,
+    class_heights_m: Sequence[float],
+    ground_plane: tuple[float, float, float, float] | None = None,
+    ground_z_m: float = -1.73,
+) -> Boxes:
+    """z and height of each box from the z layers of the cells whose centre lies inside it.
+
+    The top is the highest z_max, the bottom the lowest z_min of the occupied cells in the
+    box, lowered to the ground (the fitted plane at the box centre, else ``ground_z_m``)
+    where that is lower, since KITTI boxes stand on the ground and points within 0.2 m of it
+    may have been removed. A box without occupied cells, or only a thin slice of them, keeps
+    its class prior height standing on the ground.
+
+    Args:
+        detections: boxes in the sensor frame; label indexes ``class_heights_m``.
+        spec: the grid of the layers.
+        z_min, z_max: (rows, cols) float32 layers, metres in the sensor frame.
+        occupied: (rows, cols) bool or counts, cells holding points.
+        class_heights_m: (K,) prior heights.
+        ground_plane: (a, b, c, d) with a x + b y + c z + d = 0, or None.
+        ground_z_m: ground height where no plane is known (minus the sensor height).
+
+    Returns:
+        Boxes with z (centre) and height replaced, everything else unchanged.
+    """
+    n = len(detections)
+    if n == 0:
+        return detections
+    data = detections.data.copy()
+    x, y = data[:, 0], data[:, 1]
+    if ground_plane is not None and abs(ground_plane[2]) > 1e-6:
+        a, b, c, d = ground_plane
+        ground = -(a * x + b * y + d) / c
+    else:
+        ground = np.full(n, ground_z_m)
+    prior = np.asarray(class_heights_m, dtype=np.float64)[np.clip(detections.label, 0, None)]
+    hulls = box_ops.axis_aligned_hull(torch.from_numpy(detections.bev())).numpy()
+    cell, x0, y0 = spec.cell_size, spec.x_range[0], spec.y_range[0]
+    # Cell index windows of the hulls, clipped to the grid: (N,) each.
+    i0 = np.clip(np.floor((hulls[:, 0] - x0) / cell), 0, spec.rows).astype(np.int64)
+    i1 = np.clip(np.ceil((hulls[:, 2] - x0) / cell), 0, spec.rows).astype(np.int64)
+    j0 = np.clip(np.floor((hulls[:, 1] - y0) / cell), 0, spec.cols).astype(np.int64)
+    j1 = np.clip(np.ceil((hulls[:, 3] - y0) / cell), 0, spec.cols).astype(np.int64)
+    top = np.full(n, -np.inf)
+    bottom = np.full(n, np.inf)
+    cos, sin = np.cos(data[:, 6]), np.sin(data[:, 6])
+    # One small window per box (a few hundred cells): the loop runs over detections only.
+    for k in range(n):
+        occ = occupied[i0[k] : i1[k], j0[k] : j1[k]]
+        if not occ.any():
+            continue
+        ii, jj = np.nonzero(occ)
+        dx = x0 + (ii + i0[k] + 0.5) * cell - x[k]
+        dy = y0 + (jj + j0[k] + 0.5) * cell - y[k]
+        inside = (np.abs(cos[k] * dx + sin[k] * dy) <= data[k, 3] / 2) & (
+            np.abs(-sin[k] * dx + cos[k] * dy) <= data[k, 4] / 2
+        )
+        if inside.any():
+            rows, cols = ii[inside] + i0[k], jj[inside] + j0[k]
+            top[k] = float(z_max[rows, cols].max())
+            bottom[k] = float(z_min[rows, cols].min())
+    seen = np.isfinite(top)
+    bottom = np.where(seen, np.minimum(bottom, ground), ground)
+    height = np.where(seen, top - bottom, prior)
+    thin = ~seen | (height < MIN_HEIGHT_M)
+    height = np.where(thin, prior, height)
+    bottom = np.where(thin, ground, bottom)
+    data[:, 2] = bottom + height / 2
+    data[:, 5] = height
+    return Boxes(data, detections.label, detections.score)

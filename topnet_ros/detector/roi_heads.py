@@ -1,0 +1,270 @@
+"""The second stage: crops of the proposals, the box head, class scores and box codes, losses.
+
+Per RoI the predictor gives K + 1 class logits (0 is background, class ``c`` is ``c + 1``),
+per class an axis-aligned code v (Faster R-CNN, target: the hull of the rotated box) and a
+rotated code u (B1, B2 or B3 against the RoI), and optionally per class two heading logits.
+
+The heading classifier resolves the pi ambiguity of B1 and B3: its two logits say whether the
+heading has a positive x component and a positive y component. Each is trained with weight
+|cos yaw| and |sin yaw|, so the one that is ill-defined for a box (x for a box driving along y)
+barely counts; at decoding, of the two headings the folded yaw allows, the one that agrees
+better with both is taken (see postprocess). A single forward/backward bin would flip boxes
+near its boundary.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from topnet_ros import boxes as box_ops
+from topnet_ros.config import GridSpec
+from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
+from topnet_ros.detector.matcher import BELOW_NEGATIVE, Matcher
+from topnet_ros.detector.sampler import BalancedSampler
+from topnet_ros.detector.targets import FrameTargets
+
+
+@dataclass(frozen=True)
+class RoIBatch:
+    """RoIs of a batch, image after image, with their targets when sampled for a loss.
+
+    Attributes:
+        rois: (R, 4) float32 [x1, y1, x2, y2] metres, the RoIs of image 0 first.
+        per_image: RoIs of each image, summing to R.
+        labels: (R,) int64, 0 for background, c + 1 for class c; None without targets.
+        boxes: (R, 5) float32 [x, y, length, width, yaw] of the matched ground truth (zeros
+            for background); None without targets.
+    """
+
+    rois: Tensor
+    per_image: tuple[int, ...]
+    labels: Tensor | None = None
+    boxes: Tensor | None = None
+
+    @property
+    def batch_index(self) -> Tensor:
+        """(R,) int64 image of each RoI."""
+        counts = torch.tensor(self.per_image, device=self.rois.device)
+        return torch.repeat_interleave(torch.arange(len(self.per_image),
+                                                    device=self.rois.device), counts)  # fmt: skip
+
+
+@dataclass(frozen=True)
+class RoIHeadOutput:
+    """Second-stage predictions, one row per RoI of the RoIBatch.
+
+    Attributes:
+        cls_logits: (R, K + 1), column 0 background.
+        axis_deltas: (R, K, 4) axis-aligned codes per class.
+        rotated_deltas: (R, K, D) rotated codes per class (D = 6 for B1, 5 for B2, B3).
+        heading_logits: (R, K, 2) logits of cos(yaw) > 0 and sin(yaw) > 0, or None.
+    """
+
+    cls_logits: Tensor
+    axis_deltas: Tensor
+    rotated_deltas: Tensor
+    heading_logits: Tensor | None
+
+
+@dataclass(frozen=True)
+class RoILosses:
+    """Second-stage loss terms, each a mean over the sampled RoIs of the batch."""
+
+    classification: Tensor
+    axis_box: Tensor
+    rotated_box: Tensor
+    heading: Tensor
+
+
+class RoICrop(nn.Module):
+    """Crop-and-resize of axis-aligned RoIs from the feature map, then a 2 x 2 max-pool.
+
+    Bilinear samples (``grid_sample``) at the centres of a ``crop_size`` x ``crop_size``
+    lattice over each RoI, in the feature geometry of topnet_ros.detector.anchors: feature
+    cell (r, c) spans the grid cells [r s, (r + 1) s) x [c s, (c + 1) s). Samples outside the
+    map read 0.
+    """
+
+    def __init__(self, spec: GridSpec, stride: int, crop_size: int = 14) -> None:
+        super().__init__()
+        self.spec = spec
+        self.stride = stride
+        self.crop_size = crop_size
+
+    def forward(self, features: Tensor, rois: Tensor, per_image: tuple[int, ...]) -> Tensor:
+        """(B, C, H, W) features, (R, 4) RoIs -> (R, C, crop / 2, crop / 2) float32."""
+        _, channels, rows, cols = features.shape
+        n = self.crop_size
+        step = self.stride * self.spec.cell_size
+        t = (torch.arange(n, device=rois.device, dtype=torch.float32) + 0.5) / n  # (n,)
+        # Sample positions in feature cells, then in grid_sample's [-1, 1] (map corners).
+        u = (rois[:, 0:1] + t * (rois[:, 2:3] - rois[:, 0:1]) - self.spec.x_range[0]) / step
+        v = (rois[:, 1:2] + t * (rois[:, 3:4] - rois[:, 1:2]) - self.spec.y_range[0]) / step
+        gu = (2 / rows) * u - 1  # (R, n) along H
+        gv = (2 / cols) * v - 1  # (R, n) along W
+        grid = torch.stack(
+            [gv[:, None, :].expand(-1, n, n), gu[:, :, None].expand(-1, n, n)], dim=-1
+        )  # (R, n, n, 2), [..., 0] along W
+        crops = []
+        start = 0
+        for b, count in enumerate(per_image):
+            if count == 0:
+                continue
+            # The RoIs of an image stacked along H: one grid_sample call per image; float32
+            # sampling, as bf16 positions would be off by a tenth of a feature cell.
+            part = grid[start : start + count].reshape(1, count * n, n, 2)
+            start += count
+            out = F.grid_sample(features[b : b + 1].float(), part, mode='bilinear',
+                                padding_mode='zeros', align_corners=False)  # fmt: skip
+            # 2 x 2 max-pool as two elementwise maxima over a view: F.max_pool2d on this tall,
+            # narrow map is some 20 times slower on a CPU. Each RoI is a block of n (even)
+            # rows, so no window straddles two RoIs.
+            out = out.view(channels, count * n // 2, 2, n // 2, 2)
+            out = torch.maximum(out[:, :, 0], out[:, :, 1])  # (C, R n / 2, n / 2, 2)
+            out = torch.maximum(out[..., 0], out[..., 1])  # (C, R n / 2, n / 2)
+            crops.append(out.view(channels, count, n // 2, n // 2).transpose(0, 1))
+        if not crops:
+            return features.new_zeros((0, channels, n // 2, n // 2), dtype=torch.float32)
+        return torch.cat(crops).contiguous()  # (R, C, n / 2, n / 2)
+
+
+class BoxPredictor(nn.Module):
+    """Linear layers from the head's features to class logits, box codes and heading logits."""
+
+    def __init__(
+        self, in_features: int, num_classes: int, rotated_code_size: int, heading: bool
+    ) -> None:
+        super().__init__()
+        self.num_classes = num_classes
+        self.rotated_code_size = rotated_code_size
+        self.cls = nn.Linear(in_features, num_classes + 1)
+        self.axis = nn.Linear(in_features, num_classes * 4)
+        self.rotated = nn.Linear(in_features, num_classes * rotated_code_size)
+        self.heading = nn.Linear(in_features, num_classes * 2) if heading else None
+        for layer, std in ((self.cls, 0.01), (self.axis, 0.001), (self.rotated, 0.001),
+                           (self.heading, 0.01)):  # fmt: skip
+            if layer is not None:
+                nn.init.normal_(layer.weight, std=std)
+                nn.init.zeros_(layer.bias)
+
+    def forward(self, x: Tensor) -> RoIHeadOutput:
+        """(R, F) -> RoIHeadOutput (float32)."""
+        r, k = x.shape[0], self.num_classes
+        heading = None if self.heading is None else self.heading(x).float().view(r, k, 2)
+        return RoIHeadOutput(
+            self.cls(x).float(),
+            self.axis(x).float().view(r, k, 4),
+            self.rotated(x).float().view(r, k, self.rotated_code_size),
+            heading,
+        )
+
+
+class RoIHeads(nn.Module):
+    """Sampling of RoIs for training, crops, box head, predictor and losses.
+
+    Args:
+        crop: the crop-and-resize module.
+        head: (R, C, 7, 7) -> (R, F) box head (ResNet conv5 or the light head).
+        predictor: the box predictor.
+        matcher: RoI-to-box assignment on hull IoU (0.5, no forced match).
+        sampler: 64 RoIs per image, a quarter positives.
+        axis_coder: codes of v.
+        rotated_coder: codes of u.
+        add_gt_proposals: in training, also use the ground-truth hulls as RoIs.
+    """
+
+    def __init__(
+        self,
+        crop: RoICrop,
+        head: nn.Module,
+        predictor: BoxPredictor,
+        matcher: Matcher,
+        sampler: BalancedSampler,
+        axis_coder: AxisAlignedCoder,
+        rotated_coder: RotatedCoder,
+        add_gt_proposals: bool,
+    ) -> None:
+        super().__init__()
+        self.crop = crop
+        self.head = head
+        self.predictor = predictor
+        self.matcher = matcher
+        self.sampler = sampler
+        self.axis_coder = axis_coder
+        self.rotated_coder = rotated_coder
+        self.add_gt_proposals = add_gt_proposals
+
+    @torch.no_grad()
+    def select(self, proposals: list[Tensor], targets: list[FrameTargets] | None) -> RoIBatch:
+        """RoIs for the head: all proposals, or (with targets) a sample with its targets."""
+        if targets is None:
+            rois = torch.cat(proposals) if proposals else torch.zeros((0, 4))
+            return RoIBatch(rois, tuple(p.shape[0] for p in proposals))
+        rois, labels, boxes, counts = [], [], [], []
+        for props, target in zip(proposals, targets):
+            target = target.to(props.device)
+            hulls = target.hulls
+            candidates = torch.cat([props, hulls]) if self.add_gt_proposals else props
+            matches = self.matcher(box_ops.box_iou(hulls, candidates))
+            pos, neg = self.sampler(matches >= 0, matches == BELOW_NEGATIVE)
+            picked = torch.cat([pos, neg])
+            gt = matches[pos]
+            rois.append(candidates[picked])
+            labels.append(torch.cat([target.labels[gt] + 1, torch.zeros_like(neg)]))
+            boxes.append(torch.cat([target.boxes[gt], target.boxes.new_zeros((neg.numel(), 5))]))
+            counts.append(picked.numel())
+        return RoIBatch(torch.cat(rois), tuple(counts), torch.cat(labels), torch.cat(boxes))
+
+    def forward(self, features: Tensor, batch: RoIBatch) -> RoIHeadOutput:
+        """Predictions for every RoI of ``batch`` from (B, C, H, W) features."""
+        crops = self.crop(features, batch.rois, batch.per_image)  # (R, C, 7, 7)
+        return self.predictor(self.head(crops))
+
+    def loss(self, output: RoIHeadOutput, batch: RoIBatch) -> RoILosses:
+        """Softmax cross entropy, smooth L1 on v and u of the true class, heading BCE."""
+        if batch.labels is None or batch.boxes is None:
+            raise ValueError('RoIHeads.loss needs a RoIBatch sampled with targets')
+        count = max(batch.labels.numel(), 1)
+        cls = F.cross_entropy(output.cls_logits, batch.labels, reduction='sum') / count
+        pos = (batch.labels > 0).nonzero().squeeze(1)
+        cls_idx = batch.labels[pos] - 1
+        gt, rois = batch.boxes[pos], batch.rois[pos]
+        axis_pred = output.axis_deltas[pos, cls_idx]  # (P, 4)
+        axis_target = self.axis_coder.encode(box_ops.axis_aligned_hull(gt), rois)
+        axis = F.smooth_l1_loss(axis_pred, axis_target, beta=1.0, reduction='sum') / count
+        rot_pred = output.rotated_deltas[pos, cls_idx]  # (P, D)
+        rot_target = self.rotated_coder.encode(gt, rois)
+        rot = F.smooth_l1_loss(rot_pred, rot_target, beta=1.0, reduction='sum') / count
+        if output.heading_logits is None:
+            heading = cls.new_zeros(())
+        else:
+            logits = output.heading_logits[pos, cls_idx]  # (P, 2)
+            c, s = torch.cos(gt[:, 4]), torch.sin(gt[:, 4])
+            signs = torch.stack([c > 0, s > 0], dim=1).to(logits.dtype)
+            weights = torch.stack([c.abs(), s.abs()], dim=1)
+            heading = (
+                F.binary_cross_entropy_with_logits(logits, signs, weight=weights, reduction='sum')
+                / count
+            )
+        return RoILosses(cls, axis, rot, heading)
+
+
+def heading_choice(folded_yaw: Tensor, heading_logits: Tensor) -> Tensor:
+    """The heading from a yaw folded modulo pi and the two heading logits.
+
+    Args:
+        folded_yaw: (N,) yaw in [-pi/2, pi/2), radians.
+        heading_logits: (N, 2) logits of cos(yaw) > 0 and sin(yaw) > 0.
+
+    Returns:
+        (N,) yaw in [-pi, pi): ``folded_yaw`` or ``folded_yaw + pi``, whichever direction
+        agrees better with the expected signs (2 sigmoid - 1) of cos and sin.
+    """
+    expected = 2 * torch.sigmoid(heading_logits) - 1  # (N, 2) in (-1, 1)
+    agree = expected[:, 0] * torch.cos(folded_yaw) + expected[:, 1] * torch.sin(folded_yaw)
+    return box_ops.wrap_yaw(torch.where(agree >= 0, folded_yaw, folded_yaw + math.pi))
