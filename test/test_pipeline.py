@@ -1,0 +1,170 @@
+"""Pipeline: points -> grid -> tensor -> detections, from a model file that is the authority."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from topnet_ros.boxes import Boxes
+from topnet_ros.config import GridSpec, ModelConfig, feature_set, model_preset
+from topnet_ros.detector.checkpoint import model_file_dict, save_checkpoint, save_model
+from topnet_ros.detector.model import TopNetDetector
+from topnet_ros.detector.postprocess import heights_from_grid
+from topnet_ros.errors import ConfigError, DataError, ModelError
+from topnet_ros.grid import build_grid
+from topnet_ros.pipeline import Pipeline, PipelineResult, class_thresholds, default_model_path
+
+SPEC = GridSpec((0.0, 12.0), (-6.0, 6.0), 0.15)
+STAGES = {'grid', 'tensor', 'network', 'postprocess', 'heights', 'total'}
+
+
+def tiny_config(features: str = 'F1') -> ModelConfig:
+    det = dataclasses.replace(
+        model_preset('default').detector, light_widths=(4, 8, 8, 16), light_channels=16,
+        rpn_channels=16, light_head_channels=8, light_head_hidden=32,
+    )  # fmt: skip
+    return ModelConfig('tiny', SPEC, features, det, ('Car', 'Pedestrian', 'Cyclist'))
+
+
+@pytest.fixture(scope='module')
+def model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    torch.manual_seed(0)
+    return save_model(tmp_path_factory.mktemp('m') / 'tiny.pt', TopNetDetector(tiny_config()))
+
+
+def scan(seed: int = 0) -> np.ndarray:
+    """Ground points and a box-shaped object, (N, 4) float32."""
+    rng = np.random.default_rng(seed)
+    ground = np.column_stack([rng.uniform(1, 12, 3000), rng.uniform(-6, 6, 3000),
+                              np.full(3000, -1.73), rng.uniform(0, 0.3, 3000)])  # fmt: skip
+    car = np.column_stack([rng.uniform(5, 9, 800), rng.uniform(-1, 1, 800),
+                           rng.uniform(-1.7, -0.3, 800), rng.uniform(0, 1, 800)])  # fmt: skip
+    return np.concatenate([ground, car]).astype(np.float32)
+
+
+def test_result_and_properties(model_file: Path) -> None:
+    pipe = Pipeline.from_checkpoint(model_file, score_thresholds=0.0, precision='fp32')
+    assert pipe.class_names == ('Car', 'Pedestrian', 'Cyclist')
+    assert pipe.grid_spec == SPEC and pipe.feature_set.name == 'F1'
+    assert pipe.source == str(model_file)
+    result = pipe(scan(), fov=None)
+    assert isinstance(result, PipelineResult) and isinstance(result.detections, Boxes)
+    assert result.grid.spec == SPEC
+    assert set(result.timings_ms) == STAGES
+    assert all(v >= 0 for v in result.timings_ms.values())
+    assert result.timings_ms['total'] >= result.timings_ms['network']
+    dets = result.detections
+    assert 0 < len(dets) <= 100
+    assert set(dets.label.tolist()) <= {0, 1, 2}
+    assert np.all(np.diff(dets.score) <= 0)
+
+
+def test_pipeline_equals_the_stages_run_by_hand(model_file: Path) -> None:
+    pipe = Pipeline.from_checkpoint(model_file, score_thresholds=(0.0, 0.1, 0.2), precision='fp32')
+    points = scan(1)
+    got = pipe(points, fov=None).detections
+    grid = build_grid(points, SPEC, 'F1', fov=None)
+    model = pipe.model
+    with torch.no_grad():
+        out = model(torch.from_numpy(grid.to_tensor())[None])
+    dets = model.postprocess(out, (0.0, 0.1, 0.2), ground_z_m=-1.73)[0]
+    layers = grid.layers
+    want = heights_from_grid(dets, SPEC, layers['z_min'], layers['z_max'],
+                             layers['detections'] > 0, model.config.class_heights_m)  # fmt: skip
+    np.testing.assert_allclose(got.data, want.data, rtol=1e-5, atol=1e-5)
+    np.testing.assert_array_equal(got.label, want.label)
+    assert pipe.detect(grid).data.shape == got.data.shape
+
+
+def test_bf16_pipeline_runs(model_file: Path) -> None:
+    pipe = Pipeline.from_checkpoint(model_file, score_thresholds=0.0, precision='bf16')
+    assert pipe.autocast_dtype == torch.bfloat16
+    assert len(pipe(scan(), fov=None).detections) > 0
+
+
+def test_mismatched_grid_or_features_are_refused(model_file: Path) -> None:
+    with pytest.raises(ModelError, match=r'tiny\.pt was trained on GridSpec.*requested'):
+        Pipeline.from_checkpoint(model_file, grid_spec=GridSpec.preset(0.10))
+    with pytest.raises(ModelError, match='trained with features F1.*F2.*requested'):
+        Pipeline.from_checkpoint(model_file, features='F2')
+    pipe = Pipeline.from_checkpoint(model_file, grid_spec=SPEC, features='F1')
+    other = build_grid(scan(), SPEC, 'F3', fov=None)
+    with pytest.raises(ModelError, match='does not fit'):
+        pipe.detect(other)
+
+
+def test_normalisation_comes_from_the_file(tmp_path: Path) -> None:
+    content = model_file_dict(TopNetDetector(tiny_config()))
+    content['feature_set'] = {**content['feature_set'], 'detections_max': 16.0}
+    path = save_checkpoint(tmp_path / 'n.pt', content)
+    pipe = Pipeline.from_checkpoint(path)
+    result = pipe(scan(), fov=None)
+    assert result.grid.features.detections_max == 16.0
+    # A caller asking for the code's F1 (another normalisation) is refused.
+    with pytest.raises(ModelError):
+        Pipeline.from_checkpoint(path, features=feature_set('F1'))
+
+
+def test_bad_model_files_name_the_file(tmp_path: Path) -> None:
+    bad = tmp_path / 'garbage.pt'
+    bad.write_bytes(b'\x00' * 100)
+    with pytest.raises(ModelError, match='garbage.pt'):
+        Pipeline.from_checkpoint(bad)
+    with pytest.raises(ModelError, match='absent.pt'):
+        Pipeline.from_checkpoint(tmp_path / 'absent.pt')
+
+
+def test_model_and_config_must_agree() -> None:
+    model = TopNetDetector(tiny_config())
+    with pytest.raises(ModelError):
+        Pipeline(model, tiny_config('F3'))
+    assert Pipeline(model, tiny_config(), device='cpu').device.type == 'cpu'
+
+
+def test_bad_points_are_refused(model_file: Path) -> None:
+    pipe = Pipeline.from_checkpoint(model_file)
+    with pytest.raises(DataError, match=r'\(N, 4\)'):
+        pipe(np.zeros((10, 3), np.float32))
+    with pytest.raises(DataError):
+        pipe(np.zeros((10, 4), np.int32))
+    nan = scan()
+    nan[5, 0] = np.nan
+    with pytest.raises(ValueError):
+        pipe(nan)
+    assert len(pipe(np.zeros((0, 4), np.float32)).detections) >= 0  # an empty scan works
+
+
+def test_class_thresholds() -> None:
+    names = ('Car', 'Pedestrian', 'Cyclist')
+    assert class_thresholds(None, names, 0.3) == (0.3, 0.3, 0.3)
+    assert class_thresholds(0.5, names, 0.3) == (0.5, 0.5, 0.5)
+    assert class_thresholds((0.1, 0.2, 0.3), names, 0.3) == (0.1, 0.2, 0.3)
+    # A node passes every KITTI class; those the model lacks are ignored.
+    assert class_thresholds({'Car': 0.7, 'Truck': 0.1}, names, 0.3) == (0.7, 0.3, 0.3)
+    with pytest.raises(ConfigError, match='Lorry'):
+        class_thresholds({'Lorry': 0.2}, names, 0.3)
+    with pytest.raises(ConfigError):
+        class_thresholds((0.1, 0.2), names, 0.3)
+    with pytest.raises(ConfigError):
+        class_thresholds(1.5, names, 0.3)
+
+
+def test_default_model_path_is_in_the_package() -> None:
+    path = default_model_path()
+    assert path.name == 'default.pt' and path.parent.name == 'models'
+
+
+def test_real_kitti_scans(kitti_samples: Path, tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    path = save_model(tmp_path / 'default.pt', TopNetDetector(model_preset('default')))
+    pipe = Pipeline.from_checkpoint(path, score_thresholds=0.0)
+    for scan_file in sorted((kitti_samples / 'training' / 'velodyne').glob('*.bin')):
+        points = np.fromfile(scan_file, dtype=np.float32).reshape(-1, 4)
+        result = pipe(points)
+        assert result.grid.spec.shape == (400, 400)
+        assert set(result.timings_ms) == STAGES
+        assert np.all(np.isfinite(result.detections.data))
