@@ -1,0 +1,435 @@
+"""topnet replay: bags made here (kitti2bag and plain rosbags writers) through NodeCore."""
+
+from __future__ import annotations
+
+import os
+import signal
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+
+pytest.importorskip('rosbags')
+
+from rosbags.rosbag2 import StoragePlugin, Writer
+from test_kitti2bag import make_object_layout, make_raw_drive, scan
+
+from msg_adapters.detections import from_detection3d_array
+from msg_adapters.families import RosbagsFamily, make_header, stamp_to_ns
+from msg_adapters.pointcloud2 import FLOAT64, UINT16, from_xyzi, to_xyzi
+from msg_adapters.typestore import jazzy_typestore
+from topnet_ros import kitti2bag, replay
+from topnet_ros.boxes import Boxes
+from topnet_ros.cli import main as topnet_main
+from topnet_ros.config import GridSpec, feature_set
+from topnet_ros.errors import DataError
+from topnet_ros.grid import build_grid
+from topnet_ros.node_core import NodeConfig, NodeCore
+
+FRAMES5 = ('000000', '000001', '000002', '000003', '000004')
+CLASSES = ('Car', 'Pedestrian', 'Cyclist')
+
+
+class StandInPipeline:
+    """A test double with the Pipeline's call signature, for the replay mechanics only.
+
+    It grids the scan for real (on a small grid) and makes one box per third of the points
+    (sorted by x) at their mean, so the boxes depend on every point of the cloud.
+    """
+
+    class_names = CLASSES
+    grid_spec = GridSpec((0.0, 40.0), (-20.0, 20.0), 0.5)
+    feature_set = feature_set('F1')
+    source = 'test double'
+
+    def __init__(self, on_call: Any = None) -> None:
+        self.calls = 0
+        self.on_call = on_call
+
+    def __call__(
+        self, points: np.ndarray, *, fov: Any = None, origin_xy: tuple[float, float] = (0, 0)
+    ) -> SimpleNamespace:
+        self.calls += 1
+        if self.on_call is not None:
+            self.on_call(self.calls)
+        grid = build_grid(points, self.grid_spec, self.feature_set, fov=fov, origin_xy=origin_xy)
+        order = np.argsort(points[:, 0], kind='stable')
+        rows = []
+        for k, part in enumerate(np.array_split(points[order], 3)):
+            if len(part) == 0:
+                continue
+            x, y, z = part[:, :3].astype(np.float64).mean(axis=0)
+            yaw = float(np.mod(part[:, 3].mean(), 1.0)) * 2 * np.pi - np.pi  # [-pi, pi)
+            rows.append((x, y, z, 4.0, 1.8, 1.5, yaw, k % 3, 0.5 + 0.1 * k))
+        table = np.array(rows).reshape(-1, 9)
+        boxes = Boxes(table[:, :7], table[:, 7], table[:, 8])
+        return SimpleNamespace(grid=grid, detections=boxes, timings_ms={'grid': 0.0})
+
+
+def rosbags_core(pipeline: Any = None, config: NodeConfig | None = None) -> NodeCore:
+    return replay.make_core(pipeline or StandInPipeline(), config or NodeConfig())
+
+
+def outputs(bag: Path) -> dict[str, list[tuple[int, Any]]]:
+    """Every message of ``bag`` by topic: [(log time, decoded message), ...]."""
+    with replay.BagReader(bag) as reader:
+        topics = {c.topic for c in reader.connections}
+    got: dict[str, list[tuple[int, Any]]] = {t: [] for t in topics}
+    for topic, log_ns, msg in replay.read_messages(bag, topics):
+        got[topic].append((log_ns, msg))
+    return got
+
+
+def direct_boxes(pipeline: Any, cloud: Any, config: NodeConfig) -> Boxes:
+    """What calling the pipeline on the decoded cloud gives, with the node's fov and origin."""
+    from topnet_ros.grid.fov import AngleFov
+
+    points, _ = to_xyzi(cloud)
+    fov = AngleFov(config.fov_min_deg, config.fov_max_deg) if config.fov == 'angle' else None
+    origin = (config.sensor_origin_x, config.sensor_origin_y)
+    return pipeline(points, fov=fov, origin_xy=origin).detections
+
+
+def assert_replayed(in_bag: Path, out_bag: Path, n: int, pipeline: Any = None) -> None:
+    """One output set per input cloud, in order, at its stamp, with the pipeline's boxes."""
+    pipeline = pipeline or StandInPipeline()
+    config = NodeConfig()
+    clouds = outputs(in_bag)[kitti2bag.CLOUD_TOPIC]
+    got = outputs(out_bag)
+    dets = got[replay.DETECTIONS_TOPIC]
+    assert len(clouds) == len(dets) == n
+    assert [t for t, _ in dets] == [t for t, _ in clouds]
+    assert [stamp_to_ns(m.header) for _, m in dets] == [stamp_to_ns(c.header) for _, c in clouds]
+    assert {m.header.frame_id for _, m in dets} == {'velo_link'}
+    for (_, cloud), (_, det) in zip(clouds, dets):
+        want = direct_boxes(pipeline, cloud, config)
+        boxes = from_detection3d_array(det, CLASSES)
+        assert len(boxes) == len(want) > 0
+        np.testing.assert_allclose(boxes.data, want.data, rtol=1e-12, atol=1e-9)
+        np.testing.assert_array_equal(boxes.label, want.label)
+        np.testing.assert_allclose(boxes.score, want.score, rtol=1e-6)
+    for layer in config.publish_layers:
+        grids = got[replay.GRID_TOPIC_PREFIX + layer]
+        assert [t for t, _ in grids] == [t for t, _ in clouds]
+    assert len(got[replay.MARKERS_TOPIC]) == len(got[replay.GRID_MAP_TOPIC]) == n
+    (label_info,) = got[replay.LABEL_INFO_TOPIC]
+    assert [c.class_name for c in label_info[1].class_map] == list(CLASSES)
+
+
+def test_replay_object_bag(tmp_path: Path) -> None:
+    in_bag = tmp_path / 'in.bag'
+    kitti2bag.convert(make_object_layout(tmp_path / 'kitti'), in_bag, progress=False)
+    out_bag = tmp_path / 'out.bag'
+    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), progress=False)
+    assert (summary.processed, summary.clouds_total, summary.stopped) == (3, 3, None)
+    assert_replayed(in_bag, out_bag, 3)
+    # Without --copy-input nothing of the input is in the output.
+    assert not any(t.startswith('/kitti') for t in outputs(out_bag))
+
+
+def test_replay_writes_what_node_core_builds(tmp_path: Path) -> None:
+    """Replay is NodeCore.process: every output message is, byte for byte, NodeCore's."""
+    in_bag = tmp_path / 'in.bag'
+    kitti2bag.convert(make_object_layout(tmp_path / 'kitti'), in_bag, progress=False)
+    out_bag = tmp_path / 'out.bag'
+    replay.replay_bag(in_bag, out_bag, rosbags_core(), progress=False)
+    with replay.BagReader(out_bag) as reader:
+        written: dict[str, list[bytes]] = {}
+        for conn, _, raw in reader.messages():
+            written.setdefault(conn.topic, []).append(bytes(raw))
+    typestore = jazzy_typestore()
+    core = rosbags_core()
+    for k, (_, cloud) in enumerate(outputs(in_bag)[kitti2bag.CLOUD_TOPIC]):
+        out = core.process(cloud)
+        expected = {
+            replay.DETECTIONS_TOPIC: (out.detections, 'vision_msgs/msg/Detection3DArray'),
+            replay.MARKERS_TOPIC: (out.markers, 'visualization_msgs/msg/MarkerArray'),
+            replay.GRID_MAP_TOPIC: (out.grid_map, 'grid_map_msgs/msg/GridMap'),
+        }
+        for layer, grid in out.grids.items():
+            expected[replay.GRID_TOPIC_PREFIX + layer] = (grid, 'nav_msgs/msg/OccupancyGrid')
+        assert len(expected) == 3 + len(NodeConfig().publish_layers)
+        for topic, (msg, msgtype) in expected.items():
+            assert written[topic][k] == bytes(typestore.serialize_cdr(msg, msgtype)), topic
+    label_info = core.label_info(1_000_000_000)
+    assert written[replay.LABEL_INFO_TOPIC] == [
+        bytes(typestore.serialize_cdr(label_info, 'vision_msgs/msg/LabelInfo'))
+    ]
+
+
+def test_replay_raw_drive_bag(tmp_path: Path) -> None:
+    in_bag = tmp_path / 'raw_in.bag'
+    kitti2bag.convert(make_raw_drive(tmp_path / 'raw'), in_bag, progress=False)
+    out_bag = tmp_path / 'raw_out.bag'
+    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), progress=False)
+    assert summary.processed == 3
+    assert_replayed(in_bag, out_bag, 3)
+    # The nanosecond stamps of the drive carry through.
+    stamps = [stamp_to_ns(m.header) for _, m in outputs(out_bag)[replay.DETECTIONS_TOPIC]]
+    assert stamps[0] == 1317042145964389445
+    assert summary.first_stamp_ns == stamps[0] and summary.last_stamp_ns == stamps[-1]
+
+
+def odd_cloud(points: np.ndarray, stamp_ns: int, frame: str) -> Any:
+    """A cloud laid out unlike KITTI's: float64 x y z, a uint16 intensity, padding."""
+    family = RosbagsFamily(jazzy_typestore())
+    n = len(points)
+    dtype = np.dtype({'names': ['x', 'y', 'z', 'intensity'],
+                      'formats': ['<f8', '<f8', '<f8', '<u2'],
+                      'offsets': [0, 8, 16, 28], 'itemsize': 32})  # fmt: skip
+    arr = np.zeros(n, dtype)
+    for k, name in enumerate(('x', 'y', 'z')):
+        arr[name] = points[:, k]
+    arr['intensity'] = np.round(points[:, 3] * 1000)
+    fields = [family.new('sensor_msgs/msg/PointField', name=name, offset=off, datatype=dt,
+                         count=1)
+              for name, off, dt in (('x', 0, FLOAT64), ('y', 8, FLOAT64), ('z', 16, FLOAT64),
+                                    ('intensity', 28, UINT16))]  # fmt: skip
+    return family.new(
+        'sensor_msgs/msg/PointCloud2', header=make_header(family, stamp_ns, frame), height=1,
+        width=n, fields=fields, is_bigendian=False, point_step=32, row_step=32 * n,
+        data=family.sequence(arr.view(np.uint8), np.uint8), is_dense=True,
+    )  # fmt: skip
+
+
+def write_bag(path: Path, messages: list[tuple[str, str, int, Any]], storage: str) -> None:
+    """A bag written with plain rosbags: (topic, msgtype, log time, message or raw bytes)."""
+    typestore = jazzy_typestore()
+    plugin = StoragePlugin.SQLITE3 if storage == 'sqlite3' else StoragePlugin.MCAP
+    with Writer(path, version=9, storage_plugin=plugin) as writer:
+        conns: dict[str, Any] = {}
+        for topic, msgtype, log_ns, msg in messages:
+            if topic not in conns:
+                conns[topic] = writer.add_connection(topic, msgtype, typestore=typestore)
+            raw = msg if isinstance(msg, bytes) else typestore.serialize_cdr(msg, msgtype)
+            writer.write(conns[topic], log_ns, raw)
+
+
+def test_replay_any_bag_picks_the_topic(tmp_path: Path) -> None:
+    """A sqlite3 bag of two PointCloud2 topics with another layout and a non-cloud topic."""
+    family = RosbagsFamily(jazzy_typestore())
+    msgs = []
+    for k in range(4):
+        t = 5_000_000_000 + k * 50_000_000
+        msgs.append(('/lidar_a', replay.POINTCLOUD2, t, odd_cloud(scan(k, 500), t, 'lidar_a')))
+        other = from_xyzi(scan(10 + k, 700), make_header(family, t + 1, 'b'), family)
+        msgs.append(('/lidar_b', replay.POINTCLOUD2, t + 1, other))
+        msgs.append(('/note', 'std_msgs/msg/String', t + 2,
+                     family.new('std_msgs/msg/String', data=f'note {k}')))  # fmt: skip
+    in_bag = tmp_path / 'any.bag'
+    write_bag(in_bag, msgs, 'sqlite3')
+    with pytest.raises(DataError, match='several PointCloud2 topics'):
+        replay.replay_bag(in_bag, tmp_path / 'x.bag', rosbags_core(), progress=False)
+    with pytest.raises(DataError, match=r"topic '/note' holds \['std_msgs/msg/String'\]"):
+        replay.replay_bag(in_bag, tmp_path / 'x.bag', rosbags_core(), topic='/note',
+                          progress=False)  # fmt: skip
+    with pytest.raises(DataError, match='no topic'):
+        replay.replay_bag(in_bag, tmp_path / 'x.bag', rosbags_core(), topic='/nothing',
+                          progress=False)  # fmt: skip
+    assert not (tmp_path / 'x.bag').exists()
+
+    out_bag = tmp_path / 'out.bag'
+    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), topic='/lidar_a',
+                                storage='sqlite3', progress=False)  # fmt: skip
+    assert summary.processed == 4 and list(out_bag.glob('*.db3'))
+    pipeline = StandInPipeline()
+    dets = outputs(out_bag)[replay.DETECTIONS_TOPIC]
+    assert [t for t, _ in dets] == [m[2] for m in msgs if m[0] == '/lidar_a']
+    for k, (_, det) in enumerate(dets):
+        assert det.header.frame_id == 'lidar_a'
+        want = direct_boxes(pipeline, odd_cloud(scan(k, 500), 0, 'lidar_a'), NodeConfig())
+        np.testing.assert_allclose(from_detection3d_array(det, CLASSES).data, want.data,
+                                   atol=1e-9)  # fmt: skip
+
+
+def test_copy_input_copies_every_input_message(tmp_path: Path) -> None:
+    in_bag = tmp_path / 'in.bag'
+    kitti2bag.convert(make_object_layout(tmp_path / 'kitti'), in_bag, progress=False)
+    out_bag = tmp_path / 'out.bag'
+    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), copy_input=True,
+                                progress=False)  # fmt: skip
+    with replay.BagReader(in_bag) as reader:
+        raw_in = [(c.topic, t, bytes(d)) for c, t, d in reader.messages()]
+        qos_in = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+    with replay.BagReader(out_bag) as reader:
+        raw_out = [(c.topic, t, bytes(d)) for c, t, d in reader.messages()
+                   if c.topic.startswith('/kitti') or c.topic == '/tf_static']  # fmt: skip
+        qos_out = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+    assert summary.copied == len(raw_in)
+    assert sorted(raw_out) == sorted(raw_in)  # byte for byte, at the same log times
+    assert qos_out['/tf_static'] == qos_in['/tf_static']
+    assert_replayed(in_bag, out_bag, 3)
+
+
+def test_replaying_a_replayed_bag_does_not_duplicate_outputs(tmp_path: Path) -> None:
+    in_bag = tmp_path / 'in.bag'
+    kitti2bag.convert(make_object_layout(tmp_path / 'kitti'), in_bag, progress=False)
+    once, twice = tmp_path / 'once.bag', tmp_path / 'twice.bag'
+    replay.replay_bag(in_bag, once, rosbags_core(), copy_input=True, progress=False)
+    replay.replay_bag(once, twice, rosbags_core(), copy_input=True, progress=False)
+    got = outputs(twice)
+    assert len(got[replay.DETECTIONS_TOPIC]) == 3 and len(got[replay.LABEL_INFO_TOPIC]) == 1
+    assert len(got[kitti2bag.LABEL_TOPIC]) == 3
+
+
+def five_frame_bag(tmp_path: Path) -> Path:
+    in_bag = tmp_path / 'in5.bag'
+    kitti2bag.convert(make_object_layout(tmp_path / 'kitti5', FRAMES5), in_bag, progress=False)
+    return in_bag
+
+
+def assert_valid_partial(out_bag: Path, n: int) -> None:
+    """A finished bag (metadata.yaml, mcap summary) holding exactly the first n outputs."""
+    from mcap.reader import make_reader
+
+    assert (out_bag / 'metadata.yaml').is_file()
+    dets = outputs(out_bag)[replay.DETECTIONS_TOPIC]
+    assert [stamp_to_ns(m.header) for _, m in dets] == [
+        1_000_000_000 + k * 100_000_000 for k in range(n)
+    ]
+    (mcap_file,) = out_bag.glob('*.mcap')
+    with mcap_file.open('rb') as f:
+        summary = make_reader(f).get_summary()
+    assert summary is not None  # the file was finished, index and all
+    counts = {
+        summary.channels[c].topic: v for c, v in summary.statistics.channel_message_counts.items()
+    }
+    assert counts[replay.DETECTIONS_TOPIC] == n
+
+
+def test_ctrl_c_leaves_a_valid_bag_of_what_was_done(tmp_path: Path) -> None:
+    in_bag = five_frame_bag(tmp_path)
+
+    def ctrl_c(call: int) -> None:
+        if call == 3:  # a real SIGINT to this process, mid-way through the third scan
+            os.kill(os.getpid(), signal.SIGINT)
+
+    out_bag = tmp_path / 'out.bag'
+    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(StandInPipeline(ctrl_c)),
+                                progress=False)  # fmt: skip
+    assert summary.stopped == 'interrupted (Ctrl-C)'
+    assert (summary.processed, summary.clouds_read, summary.clouds_total) == (3, 3, 5)
+    assert 'stopped early after 3 of 5 clouds: interrupted' in summary.report()
+    assert_valid_partial(out_bag, 3)
+    # The handler is gone again: Python's own Ctrl-C handling is back.
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
+def test_keyboard_interrupt_inside_the_pipeline(tmp_path: Path) -> None:
+    """Where no handler can be installed (not the main thread), KeyboardInterrupt stops it."""
+    in_bag = five_frame_bag(tmp_path)
+
+    def interrupt(call: int) -> None:
+        if call == 4:
+            raise KeyboardInterrupt
+
+    out_bag = tmp_path / 'out.bag'
+    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(StandInPipeline(interrupt)),
+                                progress=False)  # fmt: skip
+    assert summary.stopped == 'interrupted (Ctrl-C)' and summary.processed == 3
+    assert_valid_partial(out_bag, 3)
+
+
+def kitti_like_messages(n: int) -> list[tuple[str, str, int, Any]]:
+    family = RosbagsFamily(jazzy_typestore())
+    msgs = []
+    for k in range(n):
+        t = 1_000_000_000 + k * 100_000_000
+        cloud = from_xyzi(scan(k), make_header(family, t, 'velo_link'), family)
+        msgs.append((kitti2bag.CLOUD_TOPIC, replay.POINTCLOUD2, t, cloud))
+    return msgs
+
+
+def test_corrupt_cloud_stops_with_a_valid_bag(tmp_path: Path) -> None:
+    msgs = kitti_like_messages(5)
+    raw = bytes(jazzy_typestore().serialize_cdr(msgs[2][3], replay.POINTCLOUD2))
+    msgs[2] = (*msgs[2][:3], raw[: len(raw) // 2])  # cut off mid-way through its data
+    in_bag = tmp_path / 'corrupt.bag'
+    write_bag(in_bag, msgs, 'mcap')
+    out_bag = tmp_path / 'out.bag'
+    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), progress=False)
+    assert summary.processed == 2 and summary.clouds_read == 2
+    assert summary.stopped.startswith('cloud 3 (/kitti/velo/pointcloud at log time 1.2')
+    assert 'corrupt' in summary.stopped
+    assert_valid_partial(out_bag, 2)
+
+
+def test_cli_reports_how_far_it_got(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                    capsys: pytest.CaptureFixture) -> None:  # fmt: skip
+    msgs = kitti_like_messages(4)
+    msgs[3] = (*msgs[3][:3], b'\x00\x01\x00\x00' + b'\xff' * 40)
+    in_bag = tmp_path / 'corrupt.bag'
+    write_bag(in_bag, msgs, 'mcap')
+    monkeypatch.setattr(replay, 'load_pipeline', lambda config: StandInPipeline())
+    out_bag = tmp_path / 'out.bag'
+    assert topnet_main(['replay', str(in_bag), str(out_bag), '--no-progress']) == 1
+    text = capsys.readouterr().out
+    assert '3/4 clouds of /kitti/velo/pointcloud replayed' in text
+    assert 'stopped early after 3 of 4 clouds: cloud 4' in text
+    assert_valid_partial(out_bag, 3)
+
+
+def test_bad_cloud_is_rejected_and_the_replay_goes_on(tmp_path: Path) -> None:
+    """Like the node: a cloud NodeCore refuses gets no outputs, the next ones do."""
+    msgs = kitti_like_messages(4)
+    bad = msgs[1][3]
+    bad.row_step = bad.row_step * 2  # claims twice the data it has
+    in_bag = tmp_path / 'bad.bag'
+    write_bag(in_bag, msgs, 'mcap')
+    out_bag = tmp_path / 'out.bag'
+    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), progress=False)
+    assert (summary.processed, summary.rejected, summary.stopped) == (3, 1, None)
+    assert 'cloud 2: bad cloud' in summary.errors[0]
+    dets = outputs(out_bag)[replay.DETECTIONS_TOPIC]
+    assert [t for t, _ in dets] == [msgs[k][2] for k in (0, 2, 3)]
+
+
+def test_refuses_to_overwrite_out_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                      capsys: pytest.CaptureFixture) -> None:  # fmt: skip
+    in_bag = tmp_path / 'in.bag'
+    write_bag(in_bag, kitti_like_messages(2), 'mcap')
+    out_bag = tmp_path / 'out.bag'
+    monkeypatch.setattr(replay, 'load_pipeline', lambda config: StandInPipeline())
+    argv = ['replay', str(in_bag), str(out_bag), '--no-progress']
+    assert topnet_main(argv) == 0
+    first = (out_bag / 'metadata.yaml').read_text()
+    assert topnet_main(argv) == 1
+    assert 'exists; pass --force to overwrite it' in capsys.readouterr().err
+    assert (out_bag / 'metadata.yaml').read_text() == first
+    assert topnet_main([*argv, '--force']) == 0
+    assert len(outputs(out_bag)[replay.DETECTIONS_TOPIC]) == 2
+    with pytest.raises(DataError, match='cannot be the input bag'):
+        replay.replay_bag(in_bag, in_bag, rosbags_core(), force=True, progress=False)
+
+
+def test_progress_bar_counts_scans(tmp_path: Path) -> None:
+    import io
+
+    in_bag = tmp_path / 'in.bag'
+    write_bag(in_bag, kitti_like_messages(3), 'mcap')
+    stream = io.StringIO()
+    replay.replay_bag(in_bag, tmp_path / 'out.bag', rosbags_core(), stream=stream)
+    last = stream.getvalue().strip().splitlines()[-1]
+    assert last.startswith('replay: 3/3 scans 100.0%') and 'scans/s' in last
+
+
+def test_params_file_sets_the_node_config(tmp_path: Path) -> None:
+    params = tmp_path / 'params.yaml'
+    params.write_text('/**:\n  ros__parameters:\n    fov: \'off\'\n    publish_markers: false\n'
+                      '    score_threshold:\n      car: 0.7\n')  # fmt: skip
+    config = replay.load_node_config(params, model='m.pt')
+    assert (config.fov, config.publish_markers, config.score_threshold_car) == ('off', False, 0.7)
+    assert config.model_path == 'm.pt'
+    in_bag = tmp_path / 'in.bag'
+    write_bag(in_bag, kitti_like_messages(2), 'mcap')
+    out_bag = tmp_path / 'out.bag'
+    replay.replay_bag(in_bag, out_bag, rosbags_core(config=config), progress=False)
+    got = outputs(out_bag)
+    assert replay.MARKERS_TOPIC not in got and len(got[replay.DETECTIONS_TOPIC]) == 2
+    (tmp_path / 'bad.yaml').write_text('fov: off\n')
+    from topnet_ros.errors import ConfigError
+
+    with pytest.raises(ConfigError, match='ros__parameters'):
+        replay.load_node_config(tmp_path / 'bad.yaml')
