@@ -46,19 +46,26 @@ def test_fit_recovers_a_tilted_offset_road_among_clutter() -> None:
     assert np.linalg.norm(plane[:3]) == pytest.approx(1.0)
     assert math.degrees(math.acos(plane[:3] @ truth[:3])) < 0.1
     assert abs(plane[3] - truth[3]) < 0.005
-    assert fit.inliers > 5000 and fit.candidates <= 10000
+    # At most 3000 evenly strided candidates; two thirds of the band is road.
+    assert fit.candidates <= 3000 and fit.inliers > 0.6 * fit.candidates
 
 
 def test_fit_is_a_minimum_of_the_cauchy_objective() -> None:
     xyz, _ = tilted_scene(seed=1)
-    fit = fit_ground_plane(xyz)
+    fit = fit_ground_plane(xyz, max_points=100000)  # every point in the band takes part
     used = xyz[np.abs(xyz[:, 2] + 1.73) < 1.0]
-    best = cauchy_cost(used, np.array(fit.plane))
-    rng = np.random.default_rng(2)
-    for _ in range(20):
-        nudged = np.array(fit.plane) + rng.normal(0.0, [2e-3, 2e-3, 0.0, 3e-3])
-        nudged[:3] /= np.linalg.norm(nudged[:3])
-        assert cauchy_cost(used, nudged) > best
+    plane = np.array(fit.plane)
+    best = cauchy_cost(used, plane)
+
+    def moved(tilt_x: float, tilt_y: float, offset: float) -> float:
+        normal = plane[:3] + np.array([tilt_x, tilt_y, 0.0])
+        normal /= np.linalg.norm(normal)
+        return cauchy_cost(used, np.append(normal, plane[3] + offset))
+
+    for delta in np.eye(3) * 1e-4:
+        up, down = moved(*delta), moved(*-delta)
+        assert up > best and down > best  # a minimum along each parameter
+        assert abs(up - down) < 0.05 * (up + down - 2 * best)  # gradient ~ 0 (central diff.)
 
 
 def test_fit_falls_back_to_the_nominal_plane() -> None:
