@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 from pathlib import Path
@@ -433,3 +434,117 @@ def test_params_file_sets_the_node_config(tmp_path: Path) -> None:
 
     with pytest.raises(ConfigError, match='ros__parameters'):
         replay.load_node_config(tmp_path / 'bad.yaml')
+
+
+# ---------------------------------------------------------------------------------------------
+# topnet eval --bag
+
+
+class OraclePipeline(StandInPipeline):
+    """A test double that 'detects' exactly the given boxes of each scan (keyed by its points)."""
+
+    def __init__(self, boxes_by_scan: dict[bytes, Boxes]) -> None:
+        super().__init__()
+        self.boxes_by_scan = boxes_by_scan
+
+    def __call__(self, points: np.ndarray, **kwargs: Any) -> SimpleNamespace:
+        result = super().__call__(points, **kwargs)
+        result.detections = self.boxes_by_scan[np.ascontiguousarray(points).tobytes()]
+        return result
+
+
+def replayed_kitti_bag(tmp_path: Path) -> tuple[Path, Path, dict[str, Boxes]]:
+    """An object layout, its bag, and a replay of it by an oracle: (root, out bag, boxes)."""
+    from topnet_ros.data.kitti import objects_to_boxes, read_calib, read_label
+
+    root = make_object_layout(tmp_path / 'kitti')
+    split = root / 'training'
+    in_bag = tmp_path / 'in.bag'
+    kitti2bag.convert(root, in_bag, progress=False)
+    boxes, by_scan = {}, {}
+    for k, name in enumerate(('000000', '000001', '000007')):
+        calib = read_calib(split / 'calib' / f'{name}.txt')
+        gt = objects_to_boxes(read_label(split / 'label_2' / f'{name}.txt'), calib, CLASSES)
+        gt = gt[gt.label >= 0]
+        boxes[name] = Boxes(gt.data, gt.label, np.full(len(gt), 0.9))
+        by_scan[scan(k).tobytes()] = boxes[name]
+    out_bag = tmp_path / 'out.bag'
+    core = rosbags_core(OraclePipeline(by_scan))
+    replay.replay_bag(in_bag, out_bag, core, copy_input=True, progress=False)
+    return root, out_bag, boxes
+
+
+def test_eval_bag_pairs_labels_with_detections(tmp_path: Path) -> None:
+    from topnet_ros.bag_eval import read_bag_frames
+    from topnet_ros.data.kitti import boxes_to_objects, read_calib, read_label
+    from topnet_ros.evaluate import evaluate
+
+    root, out_bag, boxes = replayed_kitti_bag(tmp_path)
+    split = root / 'training'
+    what, frames, gt, det = read_bag_frames(out_bag)
+    assert frames == ['000000', '000001', '000007'] and what.startswith('3 frames of')
+    ref_gt = [read_label(split / 'label_2' / f'{f}.txt') for f in frames]
+    assert gt == ref_gt  # the label files, verbatim
+    ref_det = [boxes_to_objects(boxes[f], read_calib(split / 'calib' / f'{f}.txt'), CLASSES)
+               for f in frames]  # fmt: skip
+    assert [len(d) for d in det] == [len(d) for d in ref_det] == [2, 1, 0]
+    for got_frame, ref_frame in zip(det, ref_det):
+        for a, b in zip(got_frame, ref_frame):
+            assert a.type == b.type
+            np.testing.assert_allclose(a.location, b.location, atol=1e-9)
+            np.testing.assert_allclose(a.bbox, b.bbox, atol=1e-6)
+            assert math.isclose(a.rotation_y, b.rotation_y, abs_tol=1e-9)
+            assert math.isclose(a.score, 0.9, rel_tol=1e-6)
+    got, ref = evaluate(gt, det), evaluate(ref_gt, ref_det)
+    assert got.to_json_dict() == ref.to_json_dict()
+    # One moderate pedestrian, found. The devkit fills as many of its 41 recall samples as
+    # there are score thresholds (one here), so AP11 = 1/11 of perfect (the car is too small
+    # in the image to count at any difficulty).
+    assert got.classes['Pedestrian'].ap11[1] == pytest.approx(100 / 11, abs=1e-3)
+
+
+def test_eval_bag_command(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    import json
+
+    _, out_bag, _ = replayed_kitti_bag(tmp_path)
+    result = tmp_path / 'ap.json'
+    assert topnet_main(['eval', '--bag', str(out_bag), '--json', str(result)]) == 0
+    text = capsys.readouterr().out
+    assert '3 frames of' in text and 'Car' in text
+    scores = json.loads(result.read_text())
+    assert scores['Pedestrian']['bev']['ap11'][1] == pytest.approx(100 / 11, abs=1e-3)
+    ids = tmp_path / 'ids.txt'
+    ids.write_text('000001\n')
+    assert topnet_main(['eval', '--bag', str(out_bag), '--split', str(ids)]) == 0
+    assert '1 frames of' in capsys.readouterr().out
+
+
+def test_eval_bag_needs_labels_and_detections(tmp_path: Path) -> None:
+    from topnet_ros.bag_eval import read_bag_frames
+
+    in_bag = tmp_path / 'in.bag'
+    kitti2bag.convert(make_object_layout(tmp_path / 'kitti'), in_bag, progress=False)
+    with pytest.raises(DataError, match='not a replayed bag'):
+        read_bag_frames(in_bag)
+    out_bag = tmp_path / 'out.bag'
+    replay.replay_bag(in_bag, out_bag, rosbags_core(), progress=False)
+    with pytest.raises(DataError, match='--copy-input'):
+        read_bag_frames(out_bag)
+
+
+def test_eval_bag_leaves_out_frames_without_detections(tmp_path: Path) -> None:
+    from topnet_ros.bag_eval import read_bag_frames
+
+    in_bag = five_frame_bag(tmp_path)
+
+    def reject(call: int) -> None:
+        if call == 2:
+            raise ValueError('a degenerate scan')  # NodeCore rejects it, like the node
+
+    out_bag = tmp_path / 'out.bag'
+    core = rosbags_core(StandInPipeline(reject))
+    summary = replay.replay_bag(in_bag, out_bag, core, copy_input=True, progress=False)
+    assert summary.rejected == 1
+    what, frames, _, _ = read_bag_frames(out_bag)
+    assert frames == ['000000', '000002', '000003', '000004']
+    assert '1 labelled frames have no detections' in what
