@@ -112,20 +112,29 @@ def test_heights_from_the_z_layers_inside_the_box() -> None:
     z_min, z_max, occupied = car_grid()
     dets = Boxes(np.array([[9.6, 0.0, 0.0, 3.2, 2.0, 1.0, 0.0]]), np.array([0]), np.array([0.9]))
     out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56,), None, -1.73)
-    # Bottom: the ground (-1.73) is below the lowest point (-1.6); top: 0.1.
-    assert out.height[0] == pytest.approx(0.1 + 1.73)
-    assert out.z[0] == pytest.approx(-1.73 + (0.1 + 1.73) / 2)
+    # Without a ground plane the lowest point (-1.6) is the bottom; top: 0.1.
+    assert out.height[0] == pytest.approx(0.1 + 1.6)
+    assert out.z[0] == pytest.approx(-1.6 + (0.1 + 1.6) / 2)
     np.testing.assert_array_equal(out.data[:, [0, 1, 3, 4, 6]], dets.data[:, [0, 1, 3, 4, 6]])
 
 
 def test_heights_stand_on_the_fitted_plane() -> None:
     z_min, z_max, occupied = car_grid()
     dets = Boxes(np.array([[9.6, 0.0, 0.0, 3.2, 2.0, 1.0, 0.0]]), np.array([0]), np.array([0.9]))
-    # Plane z = -1.5 + 0.01 x: at x = 9.6 the ground is at -1.404, above the lowest point.
+    # Ground removed: plane z = -1.9 + 0.01 x is at -1.804 at x = 9.6, below the lowest
+    # point left (-1.6), so the box reaches down to it.
+    plane = (0.01, 0.0, -1.0, -1.9)
+    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56,), plane, -1.73)
+    assert out.height[0] == pytest.approx(0.1 + 1.804)
+    assert out.z[0] == pytest.approx(-1.804 + (0.1 + 1.804) / 2)
+    # A plane above the lowest point does not lift the bottom.
     plane = (0.01, 0.0, -1.0, -1.5)
     out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56,), plane, -1.73)
     assert out.height[0] == pytest.approx(0.1 + 1.6)
-    assert out.z[0] == pytest.approx(-1.6 + 1.7 / 2)
+    # A box without points stands on the plane: at x = 20 it is at -1.3.
+    empty = Boxes(np.array([[20.0, -8.0, 0.0, 0.8, 0.6, 1.0, 0.3]]), np.array([0]))
+    out = heights_from_grid(empty, SPEC, z_min, z_max, occupied, (1.56,), plane, -1.73)
+    assert out.z[0] == pytest.approx(-1.3 + 0.78)
 
 
 def test_rotated_box_takes_only_the_cells_inside_it() -> None:
@@ -136,10 +145,10 @@ def test_rotated_box_takes_only_the_cells_inside_it() -> None:
     yaw = math.pi / 2
     dets = Boxes(np.array([[9.6, 0.0, 0.0, 3.3, 2.0, 1.0, yaw]]), np.array([0]), np.array([0.9]))
     out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56,), None, -1.73)
-    assert out.height[0] == pytest.approx(3.0 + 1.73)
+    assert out.height[0] == pytest.approx(3.0 + 1.7)
     narrow = Boxes(np.array([[9.6, 0.0, 0.0, 3.0, 2.0, 1.0, yaw]]), np.array([0]), np.array([0.9]))
     out = heights_from_grid(narrow, SPEC, z_min, z_max, occupied, (1.56,), None, -1.73)
-    assert out.height[0] == pytest.approx(0.1 + 1.73)
+    assert out.height[0] == pytest.approx(0.1 + 1.6)
 
 
 def test_box_without_points_keeps_its_prior() -> None:
@@ -149,5 +158,19 @@ def test_box_without_points_keeps_its_prior() -> None:
                  np.array([1, 0]), np.array([0.5, 0.9]))  # fmt: skip
     out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76), None, -1.73)
     assert out.height[0] == pytest.approx(1.76) and out.z[0] == pytest.approx(-1.73 + 0.88)
-    assert out.height[1] == pytest.approx(1.83)
+    assert out.height[1] == pytest.approx(1.7)
     assert len(heights_from_grid(Boxes.empty(), SPEC, z_min, z_max, occupied, (1.56,))) == 0
+
+
+def test_a_beam_or_two_is_not_an_extent() -> None:
+    z_min, z_max, occupied = car_grid()
+    # A far pedestrian hit by one beam: points at z -0.6 .. -0.3, 0.3 m < half its 1.76 m prior.
+    z_min[150, 40], z_max[150, 40], occupied[150, 40] = -0.6, -0.3, True
+    centre_x, centre_y = 150.5 * 0.15, -12 + 40.5 * 0.15
+    dets = Boxes(np.array([[centre_x, centre_y, 0.0, 0.8, 0.6, 1.0, 0.0]]), np.array([1]))
+    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76), None, -1.73)
+    assert out.height[0] == pytest.approx(1.76) and out.z[0] == pytest.approx(-1.73 + 0.88)
+    # Hit from -1.2 to -0.3 m (more than half the prior): its own extent.
+    z_min[150, 40] = -1.2
+    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76), None, -1.73)
+    assert out.height[0] == pytest.approx(0.9) and out.z[0] == pytest.approx(-0.75)

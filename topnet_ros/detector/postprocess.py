@@ -25,8 +25,9 @@ from topnet_ros.errors import ConfigError
 
 # Candidates (RoI, class) kept by score before NMS: bounds its cost at low thresholds.
 MAX_NMS_CANDIDATES = 1000
-# Heights below this (m) are a box with points in one thin slice: use the class prior.
-MIN_HEIGHT_M = 0.3
+# A box whose points span less than this share of its class prior height was hit by a beam
+# or two (far away, or mostly occluded): its extent says little, the prior says more.
+MIN_HEIGHT_SHARE = 0.5
 
 
 class Postprocessor:
@@ -183,10 +184,13 @@ def heights_from_grid(
     """z and height of each box from the z layers of the cells whose centre lies inside it.
 
     The top is the highest z_max, the bottom the lowest z_min of the occupied cells in the
-    box, lowered to the ground (the fitted plane at the box centre, else ``ground_z_m``)
-    where that is lower, since KITTI boxes stand on the ground and points within 0.2 m of it
-    may have been removed. A box without occupied cells, or only a thin slice of them, keeps
-    its class prior height standing on the ground.
+    box. With a fitted ground plane (ground removed from the grid, so the lowest 0.2 m of an
+    object are gone) the bottom is lowered to the plane at the box centre where that is lower:
+    KITTI boxes stand on the ground. Without one the cells keep their ground points and the
+    lowest point is the local ground, which a flat nominal ground would misplace on a slope.
+    A box without occupied cells, or whose points span less than half its class prior height
+    (a beam or two far away), keeps the prior height, standing on the plane or at
+    ``ground_z_m``.
 
     Args:
         detections: boxes in the sensor frame; label indexes ``class_heights_m``.
@@ -205,8 +209,9 @@ def heights_from_grid(
         return detections
     data = detections.data.copy()
     x, y = data[:, 0], data[:, 1]
-    if ground_plane is not None and abs(ground_plane[2]) > 1e-6:
-        a, b, c, d = ground_plane
+    plane = ground_plane is not None and abs(ground_plane[2]) > 1e-6
+    if plane:
+        a, b, c, d = ground_plane  # type: ignore[misc]
         ground = -(a * x + b * y + d) / c
     else:
         ground = np.full(n, ground_z_m)
@@ -237,9 +242,9 @@ def heights_from_grid(
             top[k] = float(z_max[rows, cols].max())
             bottom[k] = float(z_min[rows, cols].min())
     seen = np.isfinite(top)
-    bottom = np.where(seen, np.minimum(bottom, ground), ground)
+    bottom = np.where(seen, np.minimum(bottom, ground) if plane else bottom, ground)
     height = np.where(seen, top - bottom, prior)
-    thin = ~seen | (height < MIN_HEIGHT_M)
+    thin = ~seen | (height < MIN_HEIGHT_SHARE * prior)
     height = np.where(thin, prior, height)
     bottom = np.where(thin, ground, bottom)
     data[:, 2] = bottom + height / 2
