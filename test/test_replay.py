@@ -548,3 +548,69 @@ def test_eval_bag_leaves_out_frames_without_detections(tmp_path: Path) -> None:
     what, frames, _, _ = read_bag_frames(out_bag)
     assert frames == ['000000', '000002', '000003', '000004']
     assert '1 labelled frames have no detections' in what
+
+
+# ---------------------------------------------------------------------------------------------
+# The real pipeline
+
+
+def tiny_model_file(path: Path) -> Path:
+    """A randomly initialised small detector on a 12 m x 12 m grid, saved as a model file."""
+    import dataclasses
+
+    import torch
+
+    from topnet_ros.config import ModelConfig, model_preset
+    from topnet_ros.detector.checkpoint import save_model
+    from topnet_ros.detector.model import TopNetDetector
+
+    det = dataclasses.replace(
+        model_preset('default').detector, light_widths=(4, 8, 8, 16), light_channels=16,
+        rpn_channels=16, light_head_channels=8, light_head_hidden=32,
+    )  # fmt: skip
+    config = ModelConfig('tiny', GridSpec((0.0, 12.0), (-6.0, 6.0), 0.15), 'F1', det, CLASSES)
+    torch.manual_seed(0)
+    return save_model(path, TopNetDetector(config))
+
+
+def near_scan(seed: int) -> np.ndarray:
+    """Ground and a box-shaped object inside the tiny model's grid, (N, 4) float32."""
+    rng = np.random.default_rng(seed)
+    ground = np.column_stack([rng.uniform(1, 12, 3000), rng.uniform(-6, 6, 3000),
+                              np.full(3000, -1.73), rng.uniform(0, 0.3, 3000)])  # fmt: skip
+    car = np.column_stack([rng.uniform(5, 9, 800), rng.uniform(-1, 1, 800),
+                           rng.uniform(-1.7, -0.3, 800), rng.uniform(0, 1, 800)])  # fmt: skip
+    return np.concatenate([ground, car]).astype(np.float32)
+
+
+def test_replay_with_the_real_pipeline(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """topnet replay --model M: the boxes of calling the Pipeline of M directly, per cloud."""
+    pytest.importorskip('torch')
+    from topnet_ros.pipeline import Pipeline
+
+    model = tiny_model_file(tmp_path / 'tiny.pt')
+    family = RosbagsFamily(jazzy_typestore())
+    msgs = []
+    for k in range(3):
+        t = 2_000_000_000 + k * 100_000_000
+        cloud = from_xyzi(near_scan(k), make_header(family, t, 'velo_link'), family)
+        msgs.append((kitti2bag.CLOUD_TOPIC, replay.POINTCLOUD2, t, cloud))
+    in_bag = tmp_path / 'in.bag'
+    write_bag(in_bag, msgs, 'mcap')
+    # Random weights score low: take every box, so that there are boxes to compare.
+    params = tmp_path / 'params.yaml'
+    thresholds = ''.join(f'      {c}: 0.0\n' for c in ('car', 'pedestrian', 'cyclist'))
+    params.write_text('/**:\n  ros__parameters:\n    score_threshold:\n' + thresholds)
+    out_bag = tmp_path / 'out.bag'
+    argv = ['replay', str(in_bag), str(out_bag), '--model', str(model), '--params', str(params),
+            '--no-progress']  # fmt: skip
+    assert topnet_main(argv) == 0
+    assert '3/3 clouds of /kitti/velo/pointcloud replayed' in capsys.readouterr().out
+
+    config = NodeConfig(score_threshold_car=0.0, score_threshold_pedestrian=0.0,
+                        score_threshold_cyclist=0.0)  # fmt: skip
+    pipeline = Pipeline.from_checkpoint(
+        model, score_thresholds={'Car': 0.0, 'Pedestrian': 0.0, 'Cyclist': 0.0},
+        sensor_height=config.sensor_height,
+    )  # fmt: skip
+    assert_replayed(in_bag, out_bag, 3, pipeline)

@@ -640,14 +640,10 @@ def load_node_config(params: str | Path | None = None, model: str | Path | None 
 
 
 def load_pipeline(config: Any) -> Any:
-    """The Pipeline of ``config.model_path`` (built-in model when empty), as the node loads it."""
-    from topnet_ros.pipeline import Pipeline, default_model_path
+    """The Pipeline of ``config`` exactly as the node loads it (node_core.load_pipeline)."""
+    from topnet_ros.node_core import load_pipeline as node_load_pipeline
 
-    path = config.model_path or str(default_model_path())
-    return Pipeline.from_checkpoint(
-        path, device=config.device, score_thresholds=config.score_thresholds(),
-        nms_iou=config.nms_iou, sensor_height=config.sensor_height,
-    )  # fmt: skip
+    return node_load_pipeline(config)
 
 
 def make_core(pipeline: Any, config: Any) -> Any:
