@@ -183,3 +183,17 @@ def test_bf16_autocast_forward_is_close_to_fp32() -> None:
         with torch.autocast('cpu', dtype=torch.bfloat16):
             bf16 = model.rpn(model.backbone(image)).objectness.float()
     assert (bf16 - fp32).abs().max().item() < 0.05 * max(fp32.abs().max().item(), 1.0)
+
+
+@pytest.mark.parametrize('norm', ['batch', 'frozen', 'group'])
+def test_every_norm_trains_at_batch_size_one_and_infers_per_image(norm: str) -> None:
+    torch.manual_seed(0)
+    model = TopNetDetector(small_config(norm=norm)).train()
+    image, target = frame()
+    model.loss(model(image, [target]), [target]).total.backward()
+    model.eval()
+    with torch.no_grad():
+        alone = model.backbone(image)
+        batched = model.backbone(torch.cat([image, torch.rand_like(image)]))[:1]
+    # In eval mode an image's features do not depend on what else is in the batch.
+    torch.testing.assert_close(alone, batched, rtol=1e-4, atol=1e-5)
