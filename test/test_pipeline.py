@@ -135,7 +135,9 @@ def test_bad_points_are_refused(model_file: Path) -> None:
     nan[5, 0] = np.nan
     with pytest.raises(ValueError):
         pipe(nan)
-    assert len(pipe(np.zeros((0, 4), np.float32)).detections) >= 0  # an empty scan works
+    empty = pipe(np.zeros((0, 4), np.float32))  # an empty scan is a scan
+    assert empty.grid.layers['detections'].sum() == 0
+    pipe.warm_up()
 
 
 def test_class_thresholds() -> None:

@@ -228,6 +228,11 @@ class Pipeline:
         """The feature set (and normalisation) the model was trained with."""
         return self._feature_set
 
+    def warm_up(self) -> None:
+        """Run one empty scan, so that the first real one does not pay for kernel loading
+        (numba's cached gridding kernels, oneDNN's convolution plans)."""
+        self(np.zeros((0, 4), dtype=np.float32))
+
     def _sync(self) -> None:
         if self.device.type == 'cuda':
             torch.cuda.synchronize(self.device)
