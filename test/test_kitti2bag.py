@@ -509,3 +509,30 @@ def test_real_kitti_samples(kitti_samples: Path, tmp_path: Path) -> None:
     assert (width, height) == (got[kitti2bag.CAMERA_INFO_TOPIC][-1][1].width,
                                got[kitti2bag.CAMERA_INFO_TOPIC][-1][1].height)  # fmt: skip
     assert 1200 < width < 1250 and 370 <= height <= 376
+
+
+def test_interrupted_or_failed_conversion_leaves_a_readable_bag(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    root = make_object_layout(tmp_path / 'kitti')
+    # A scan that is not a whole number of points: the conversion stops there.
+    (root / 'training' / 'velodyne' / '000001.bin').write_bytes(b'\x00' * 10)
+    bag = tmp_path / 'bad.bag'
+    with pytest.raises(DataError, match='stopped after 1 of 3 frames'):
+        kitti2bag.convert(root, bag, progress=False)
+    assert [m.data for _, m in decode_all(bag)[kitti2bag.FRAME_ID_TOPIC]] == ['000000']
+
+    calls = []
+
+    def interrupted(path: Path) -> np.ndarray:
+        calls.append(path)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return scan(0)
+
+    monkeypatch.setattr(kitti2bag, 'read_velodyne', interrupted)
+    bag = tmp_path / 'interrupted.bag'
+    with pytest.raises(KeyboardInterrupt):
+        kitti2bag.convert(root, bag, progress=False)
+    got = decode_all(bag)
+    assert len(got[kitti2bag.CLOUD_TOPIC]) == 1 and len(got[kitti2bag.LABEL_TOPIC]) == 1

@@ -62,7 +62,13 @@ from topnet_ros.data.kitti import (
     resolve_split_dir,
 )
 from topnet_ros.errors import DataError
-from topnet_ros.replay import STORAGES, BagWriter, prepare_output, qos_profile
+from topnet_ros.replay import (
+    STORAGES,
+    BagWriter,
+    add_output_arguments,
+    prepare_output,
+    qos_profile,
+)
 
 CLOUD_TOPIC = '/kitti/velo/pointcloud'
 TF_STATIC_TOPIC = '/tf_static'
@@ -583,8 +589,8 @@ def write_frames(
 ) -> ConversionSummary:
     """Write ``frames`` as a rosbag2 bag (topics in the module docstring).
 
-    A Ctrl-C stops at a frame boundary and still closes the bag, so it holds the frames so
-    far and is readable.
+    A Ctrl-C or a bad input file still closes the bag before the error goes on: the bag is
+    readable and holds the frames before it (the one interrupted possibly in part).
     """
     from topnet_ros.progress import Progress
 
@@ -628,6 +634,9 @@ def write_frames(
             print(f'kitti2bag: interrupted after {done} of {len(frames)} frames; '
                   f'{out_bag} holds them', file=sys.stderr)  # fmt: skip
             raise
+        except DataError as err:
+            raise DataError(f'{err}; stopped after {done} of {len(frames)} frames, which '
+                            f'{out_bag} holds') from None  # fmt: skip
         finally:
             counts = dict(bag.counts)
     return ConversionSummary(out_bag, source, done, counts)
@@ -688,10 +697,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='object split under KITTI_DIR (default training)')  # fmt: skip
     parser.add_argument('--ids', metavar='A-B',
                         help='frame numbers: A-B inclusive, A, or a comma list')  # fmt: skip
-    parser.add_argument('--storage', choices=tuple(STORAGES), default='mcap',
-                        help='bag storage (default mcap)')  # fmt: skip
-    parser.add_argument('--force', action='store_true', help='overwrite OUT_BAG')
-    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+    add_output_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -666,6 +666,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help='node parameter file (config/detector.yaml format)')  # fmt: skip
     parser.add_argument('--copy-input', action='store_true',
                         help='also copy the input topics (labels among them)')  # fmt: skip
+    add_output_arguments(parser)
+
+
+def add_output_arguments(parser: argparse.ArgumentParser) -> None:
+    """--storage, --force and --no-progress, as the bag-writing commands share them."""
     parser.add_argument('--storage', choices=tuple(STORAGES), default='mcap',
                         help='storage of OUT_BAG (default mcap)')  # fmt: skip
     parser.add_argument('--force', action='store_true', help='overwrite OUT_BAG')
