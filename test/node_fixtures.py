@@ -1,0 +1,32 @@
+"""Shared helpers of the node tests: a small model file and KITTI-like clouds."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+
+def random_model_file(path: Path, seed: int = 0) -> Path:
+    """The `default` preset with random weights (it emits boxes at a score threshold of 0)."""
+    import torch
+
+    from topnet_ros.config import model_preset
+    from topnet_ros.detector.checkpoint import save_model
+    from topnet_ros.detector.model import TopNetDetector
+
+    torch.manual_seed(seed)
+    return save_model(path, TopNetDetector(model_preset('default')))
+
+
+def street_cloud(seed: int = 0, n: int = 20000) -> np.ndarray:
+    """(n, 4) float32: a ground plane 1.73 m below the sensor and two box-shaped objects."""
+    rng = np.random.default_rng(seed)
+    ground = np.c_[rng.uniform(2, 60, n // 2), rng.uniform(-30, 30, n // 2),
+                   np.full(n // 2, -1.73), rng.uniform(0, 0.4, n // 2)]  # fmt: skip
+    k = n - n // 2
+    car = np.c_[rng.uniform(10, 14, k // 2), rng.uniform(-3, -1, k // 2),
+                rng.uniform(-1.7, -0.3, k // 2), rng.uniform(0, 1, k // 2)]  # fmt: skip
+    wall = np.c_[rng.uniform(20, 40, k - k // 2), np.full(k - k // 2, 8.0),
+                 rng.uniform(-1.7, 2.0, k - k // 2), rng.uniform(0, 1, k - k // 2)]  # fmt: skip
+    return np.concatenate([ground, car, wall]).astype(np.float32)

@@ -1,0 +1,276 @@
+"""The detector node with the venv's real rclpy: in process and as the console script."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+from node_fixtures import random_model_file, street_cloud
+
+rclpy = pytest.importorskip('rclpy')
+pytest.importorskip('vision_msgs.msg')
+pytestmark = pytest.mark.ros
+
+from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
+from nav_msgs.msg import OccupancyGrid  # noqa: E402
+from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.parameter import Parameter, parameter_dict_from_yaml_file  # noqa: E402
+from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
+from sensor_msgs.msg import PointCloud2  # noqa: E402
+from vision_msgs.msg import Detection3DArray, LabelInfo  # noqa: E402
+from visualization_msgs.msg import MarkerArray  # noqa: E402
+
+from msg_adapters.families import RclpyFamily, make_header, stamp_to_ns  # noqa: E402
+from msg_adapters.pointcloud2 import from_xyzi  # noqa: E402
+from topnet_ros.node import DetectorNode  # noqa: E402
+from topnet_ros.node_core import NodeConfig  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+CLASSES = ('car', 'pedestrian', 'cyclist')
+RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+BEST_EFFORT = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+LATCHED = QoSProfile(
+    depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
+)
+
+
+@pytest.fixture(scope='module')
+def model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return random_model_file(tmp_path_factory.mktemp('model') / 'random.pt')
+
+
+@pytest.fixture()
+def context():
+    ctx = rclpy.Context()
+    rclpy.init(context=ctx)
+    yield ctx
+    rclpy.try_shutdown(context=ctx)
+
+
+def overrides(model_file: Path, **values: object) -> list[Parameter]:
+    params = {'model_path': str(model_file), **{f'score_threshold.{c}': 0.0 for c in CLASSES}}
+    params.update(values)
+    return [Parameter(k, value=v) for k, v in params.items()]
+
+
+def cloud_msg(seed: int, stamp_ns: int) -> PointCloud2:
+    family = RclpyFamily()
+    return from_xyzi(street_cloud(seed), make_header(family, stamp_ns, 'velo_link'), family)
+
+
+class Probe:
+    """A test node that publishes clouds and records what the detector sends back."""
+
+    def __init__(self, context, qos: QoSProfile = RELIABLE, namespace: str = '') -> None:
+        self.node = rclpy.create_node('probe', context=context, namespace=namespace)
+        self.got: dict[str, list] = {}
+        self.pub = self.node.create_publisher(PointCloud2, 'points', qos)
+        for topic, kind, profile in (
+            ('detections', Detection3DArray, RELIABLE),
+            ('detections/markers', MarkerArray, RELIABLE),
+            ('grid/observations', OccupancyGrid, RELIABLE),
+            ('label_info', LabelInfo, LATCHED),
+            ('/diagnostics', DiagnosticArray, RELIABLE),
+        ):
+            self.got[topic] = []
+            self.node.create_subscription(kind, topic, self.got[topic].append, profile)
+
+    def wait(self, executor, until: Callable[[], bool], timeout: float = 20.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while not until() and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0.05)
+        return until()
+
+
+def spin_up(context, node, probe) -> SingleThreadedExecutor:
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(probe.node)
+    # Discovery: wait until the detector sees the probe's publisher and subscriptions.
+    probe.wait(executor, lambda: node.sub_points.get_publisher_count() > 0
+               and node.pub_detections.get_subscription_count() > 0)  # fmt: skip
+    return executor
+
+
+def test_node_publishes_every_output_with_the_cloud_stamp(context, model_file) -> None:
+    node = DetectorNode(
+        context=context, parameter_overrides=overrides(model_file, qos_reliability='reliable')
+    )
+    probe = Probe(context)
+    executor = spin_up(context, node, probe)
+    stamps = [1_700_000_000_000_000_000 + k * 100_000_000 for k in range(3)]
+    for k, stamp in enumerate(stamps):
+        probe.pub.publish(cloud_msg(k, stamp))
+        assert probe.wait(executor, lambda n=k + 1: len(probe.got['detections']) >= n)
+    assert probe.wait(executor, lambda: len(probe.got['grid/observations']) >= 3)
+    assert probe.wait(executor, lambda: probe.got['label_info'] and probe.got['/diagnostics'])
+    assert [stamp_to_ns(m.header) for m in probe.got['detections']] == stamps
+    assert all(m.header.frame_id == 'velo_link' for m in probe.got['detections'])
+    assert [stamp_to_ns(m.header) for m in probe.got['grid/observations']] == stamps
+    markers = probe.got['detections/markers'][-1].markers
+    assert markers[0].action == 3  # DELETEALL first
+    assert len(markers) == 1 + 2 * len(probe.got['detections'][-1].detections) > 1
+    info = probe.got['label_info'][0]
+    assert [c.class_name for c in info.class_map] == list(node.pipeline.class_names)
+    values = {kv.key: kv.value for kv in probe.got['/diagnostics'][-1].status[0].values}
+    assert int(values['clouds_processed']) >= 1 and values['bad_clouds'] == '0'
+    assert 'latency_network_ms_p95' in values
+    executor.shutdown()
+    node.destroy_node()
+
+
+def test_malformed_clouds_are_survived_and_counted(context, model_file) -> None:
+    node = DetectorNode(
+        context=context, parameter_overrides=overrides(model_file, qos_reliability='reliable')
+    )
+    probe = Probe(context)
+    executor = spin_up(context, node, probe)
+    good = cloud_msg(0, 10**18)
+    bad_kinds = []
+    for k in range(6):
+        bad = cloud_msg(0, 10**18 + (k + 1) * 10**8)
+        if k % 3 == 0:
+            bad.data = bad.data[:64]  # shorter than row_step * height
+        elif k % 3 == 1:
+            bad.fields = bad.fields[1:]  # no x
+        else:
+            bad.point_step = 8  # fields past point_step
+        bad_kinds.append(bad)
+    for bad in bad_kinds:
+        probe.pub.publish(bad)
+        probe.wait(executor, lambda: False, timeout=0.15)
+    good.header.stamp.sec += 10
+    probe.pub.publish(good)
+    assert probe.wait(executor, lambda: len(probe.got['detections']) >= 1)
+    assert probe.wait(executor, lambda: node.core.bad + node.core.dropped >= 6, timeout=5.0)
+    assert node.core.bad >= 1 and node.core.processed == 1
+    assert node.core.bad + node.core.dropped == 6  # none lost silently
+    executor.shutdown()
+    node.destroy_node()
+
+
+def test_default_best_effort_subscription_takes_a_reliable_publisher(context, model_file):
+    node = DetectorNode(context=context, parameter_overrides=overrides(model_file))
+    assert node.config.qos_reliability == 'best_effort'
+    probe = Probe(context, qos=RELIABLE)
+    executor = spin_up(context, node, probe)
+    for k in range(5):  # small clouds: best effort loses the large ones here, not these
+        probe.pub.publish(cloud_msg(k, 10**18 + k * 10**8))
+        if probe.wait(executor, lambda: len(probe.got['detections']) >= 1, timeout=2.0):
+            break
+    assert probe.got['detections']
+    executor.shutdown()
+    node.destroy_node()
+
+
+def test_reliable_subscription_reports_a_best_effort_publisher(context, model_file) -> None:
+    node = DetectorNode(
+        context=context, parameter_overrides=overrides(model_file, qos_reliability='reliable')
+    )
+    probe = Probe(context, qos=BEST_EFFORT)
+    executor = SingleThreadedExecutor(context=context)
+    executor.add_node(node)
+    executor.add_node(probe.node)
+    assert probe.wait(executor, lambda: node.qos_incompatible > 0, timeout=10.0)
+    probe.pub.publish(cloud_msg(0, 10**18))
+    probe.wait(executor, lambda: False, timeout=0.5)
+    assert not probe.got['detections']  # no match: nothing arrives, but the node said why
+    executor.shutdown()
+    node.destroy_node()
+
+
+def test_parameters_from_the_shipped_yaml(context, model_file) -> None:
+    params = parameter_dict_from_yaml_file(str(ROOT / 'config' / 'detector.yaml'), True)
+    from_yaml = [Parameter.from_parameter_msg(p) for p in params.values()]
+    assert {p.name for p in from_yaml} == set(NodeConfig().parameters())
+    mine = {'model_path': str(model_file), 'score_threshold.car': 0.25}
+    changed = [p for p in from_yaml if p.name not in mine]
+    changed += [Parameter(name, value=value) for name, value in mine.items()]
+    node = DetectorNode(context=context, parameter_overrides=changed)
+    assert node.config == NodeConfig(model_path=str(model_file), score_threshold_car=0.25)
+    assert node.get_parameter('score_threshold.car').value == 0.25
+    assert node.get_parameter('publish_layers').value == list(NodeConfig().publish_layers)
+    node.destroy_node()
+
+
+def test_invalid_parameter_fails_at_start(context, model_file) -> None:
+    from topnet_ros.errors import ConfigError
+
+    with pytest.raises(ConfigError, match='qos_reliability'):
+        DetectorNode(context=context, parameter_overrides=overrides(model_file,
+                     qos_reliability='sometimes'))  # fmt: skip
+
+
+def _env() -> dict[str, str]:
+    return dict(os.environ, PYTHONUNBUFFERED='1')
+
+
+def test_console_script_detects_and_stops_on_sigint(context, model_file) -> None:
+    script = Path(sys.executable).parent / 'detector'
+    assert script.exists(), 'the console script is installed with the package'
+    proc = subprocess.Popen(
+        [str(script), '--ros-args', '-p', f'model_path:={model_file}',
+         '-p', 'qos_reliability:=reliable', '-p', 'score_threshold.car:=0.0',
+         '-r', 'points:=/lidar/points', '-r', '__ns:=/perception'],
+        env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )  # fmt: skip
+    try:
+        probe = Probe(context, namespace='/perception')
+        probe.pub = probe.node.create_publisher(PointCloud2, '/lidar/points', RELIABLE)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(probe.node)
+        got = False
+        for k in range(60):
+            probe.pub.publish(cloud_msg(k, 10**18 + k * 10**8))
+            if probe.wait(executor, lambda: bool(probe.got['detections']), timeout=0.5):
+                got = True
+                break
+        assert got, 'no detections from the console script'
+        assert probe.got['detections'][0].header.frame_id == 'velo_link'
+        executor.shutdown()
+    finally:
+        proc.send_signal(signal.SIGINT)
+        out, _ = proc.communicate(timeout=30)
+    assert proc.returncode == 0, out
+    assert 'classes' in out and 'features F1' in out
+
+
+def test_console_script_refuses_a_missing_model(tmp_path: Path) -> None:
+    script = Path(sys.executable).parent / 'detector'
+    missing = tmp_path / 'nope.pt'
+    result = subprocess.run(
+        [str(script), '--ros-args', '-p', f'model_path:={missing}'],
+        env=_env(), capture_output=True, text=True, timeout=60,
+    )  # fmt: skip
+    assert result.returncode == 1
+    assert str(missing) in result.stderr and 'does not exist' in result.stderr
+
+
+def test_outputs_follow_subscriptions(context, model_file) -> None:
+    node = DetectorNode(context=context, parameter_overrides=overrides(model_file))
+    want = node._wanted()
+    assert not (want.detections or want.markers or want.layers or want.grid_map)
+    probe = Probe(context)
+    executor = spin_up(context, node, probe)
+    want = node._wanted()
+    assert want.detections and want.markers and want.layers == ('observations',)
+    assert not want.grid_map
+    executor.shutdown()
+    node.destroy_node()
+    assert np.isfinite(node.core.monitor.rate_hz())
+
+
+def test_declared_parameters_are_the_config_fields(context, model_file) -> None:
+    node = DetectorNode(context=context, parameter_overrides=overrides(model_file))
+    declared = {name: node.get_parameter(name).value for name in NodeConfig().parameters()}
+    assert declared == node.config.parameters()
+    descriptor = node.describe_parameter('score_threshold.car')
+    assert 'Car' in descriptor.description and descriptor.read_only
+    node.destroy_node()
