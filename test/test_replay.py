@@ -380,11 +380,19 @@ def test_bad_cloud_is_rejected_and_the_replay_goes_on(tmp_path: Path) -> None:
     in_bag = tmp_path / 'bad.bag'
     write_bag(in_bag, msgs, 'mcap')
     out_bag = tmp_path / 'out.bag'
-    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), progress=False)
-    assert (summary.processed, summary.rejected, summary.stopped) == (3, 1, None)
+
+    def crash(call: int) -> None:
+        if call == 2:  # the third cloud (the second reaching the pipeline)
+            raise RuntimeError('an internal failure')
+
+    core = rosbags_core(StandInPipeline(crash))
+    summary = replay.replay_bag(in_bag, out_bag, core, progress=False)
+    assert (summary.processed, summary.rejected, summary.stopped) == (2, 2, None)
     assert 'cloud 2: bad cloud' in summary.errors[0]
+    assert "cloud 3: internal error: RuntimeError('an internal failure')" in summary.errors[1]
+    assert core.bad == 2  # counted as the node counts them, for /diagnostics
     dets = outputs(out_bag)[replay.DETECTIONS_TOPIC]
-    assert [t for t, _ in dets] == [msgs[k][2] for k in (0, 2, 3)]
+    assert [t for t, _ in dets] == [msgs[k][2] for k in (0, 3)]
 
 
 def test_refuses_to_overwrite_out_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,

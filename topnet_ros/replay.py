@@ -546,15 +546,25 @@ def _replay_loop(
             summary.clouds_read -= 1
             summary.stopped = 'interrupted (Ctrl-C)'
             return
+        except Exception as err:  # as in the node: one cloud never ends the run
+            core.bad += 1
+            core.last_error = f'internal error: {err!r}'
+            _reject(summary, core.last_error)
+            bar.update(1)
+            continue
         if out.error is not None:
-            summary.rejected += 1
-            if len(summary.errors) < 5:
-                summary.errors.append(f'cloud {summary.clouds_read}: {out.error}')
+            _reject(summary, out.error)
         else:
             _write_outputs(writer, core, out, log_ns, summary)
         if on_output is not None:
             on_output(out)
         bar.update(1, det=out.n_detections)
+
+
+def _reject(summary: ReplaySummary, error: str) -> None:
+    summary.rejected += 1
+    if len(summary.errors) < 5:
+        summary.errors.append(f'cloud {summary.clouds_read}: {error}')
 
 
 def _copy(writer: BagWriter, conn: Connection, log_ns: int, raw: bytes | memoryview) -> None:
