@@ -1,0 +1,391 @@
+"""Synthetic KITTI: LiDAR scans of random street scenes, written in KITTI's object layout.
+
+``topnet simulate OUT --frames N --seed S`` writes OUT/training/{velodyne, label_2, calib}
+and OUT/ImageSets/{train, val}.txt, so every KITTI tool (train, eval, kitti2bag, replay,
+render) runs on it. A frame depends only on (seed, frame index): the same command gives the
+same bytes, with one process or many (``--jobs``).
+
+Each frame's files are written under temporary names and renamed into place, the velodyne
+scan last: a frame is listed (frames are the scans in velodyne/) only once its label and
+calib are whole, so an interrupted run leaves only whole frames. ``--resume`` skips frames
+already there.
+
+The scene, sensor and labelling live in :mod:`topnet_ros.data.sim`; this module puts a frame
+together (:func:`simulate_frame`) and writes data sets (:func:`simulate_dataset`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from topnet_ros.data import kitti
+from topnet_ros.data.sim import materials as mt
+from topnet_ros.data.sim import raycast as rc
+from topnet_ros.data.sim.labels import (
+    FrameLabels,
+    LabelRules,
+    label_scene,
+    quantise_box,
+    sensor_to_world_box,
+    world_to_sensor_box,
+)
+from topnet_ros.data.sim.scene import Scene, SceneConfig, generate_scene
+from topnet_ros.data.sim.sensor import Hdl64, SensorPose
+from topnet_ros.errors import ConfigError, DataError
+
+# Farthest distance a ray is followed (returns beyond the sensor's max range are dropped).
+_T_MAX_M = 100.0
+# Rays start within this horizontal distance of the velodyne's z axis (camera 2 included).
+_ORIGIN_PAD_M = 0.5
+
+
+@dataclass(frozen=True)
+class PoseJitter:
+    """Per-scan spread of the sensor mounting (standard deviations).
+
+    Attributes:
+        height_std_m: sensor height above the ground, m (about 1.73 m in KITTI).
+        pitch_std_rad, roll_std_rad: tilt of the sensor against the ground, rad.
+    """
+
+    height_m: float = 1.73
+    height_std_m: float = 0.0
+    pitch_std_rad: float = 0.0
+    roll_std_rad: float = 0.0
+
+    def draw(self, rng: np.random.Generator) -> SensorPose:
+        """One scan's pose."""
+        return SensorPose(
+            height_m=self.height_m + rng.normal(0.0, self.height_std_m),
+            pitch_rad=rng.normal(0.0, self.pitch_std_rad),
+            roll_rad=rng.normal(0.0, self.roll_std_rad),
+        )
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Everything that shapes a simulated frame."""
+
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    sensor: Hdl64 = field(default_factory=Hdl64)
+    returns: mt.ReturnModel = field(default_factory=mt.ReturnModel)
+    pose: PoseJitter = field(default_factory=PoseJitter)
+    labels: LabelRules = field(default_factory=LabelRules)
+
+
+@dataclass(frozen=True)
+class SimFrame:
+    """One simulated frame.
+
+    Attributes:
+        points: (N, 4) float32 [x y z reflectance], sensor (velodyne) frame, KITTI's order
+            and rounding (1 mm, 0.01).
+        point_object: (N,) int32 scene object index each point hit, -1 for background.
+        point_code: (N,) int32 ray-cast hit code (primitive index, or raycast.HIT_* codes).
+        beam: (N,) int32 beam of each point (0 = top).
+        n_rays: firings of the revolution (blocked by the ego car included).
+        labels: the label_2 objects and their origins.
+        calib: the frame's calibration.
+        scene: the scene, world frame.
+        pose: the sensor's mounting for this scan.
+        timings_ms: wall time of each stage (scene, rays, cast, returns, labels), ms.
+    """
+
+    points: np.ndarray
+    point_object: np.ndarray
+    point_code: np.ndarray
+    beam: np.ndarray
+    n_rays: int
+    labels: FrameLabels
+    calib: kitti.Calibration
+    scene: Scene
+    pose: SensorPose
+    timings_ms: dict[str, float] = field(default_factory=dict)
+
+
+def frame_seed_sequence(seed: int, index: int) -> np.random.SeedSequence:
+    """The seed sequence of frame ``index`` of a data set with ``seed``."""
+    if seed < 0 or index < 0:
+        raise ConfigError(f'seed and frame index must be >= 0, got {seed}, {index}')
+    return np.random.SeedSequence([int(seed), int(index)])
+
+
+def hit_materials(
+    scene: Scene, code: np.ndarray, points_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Material id and albedo of each hit (primitives, ground bands, lane marks, kerbs).
+
+    Args:
+        scene: the scene.
+        code: (N,) int32 hit codes of returns (no HIT_NONE).
+        points_world: (N, 3) hit points, world frame.
+
+    Returns:
+        material (N,) int64, albedo (N,) float64.
+    """
+    a = scene.arrays
+    mat = np.empty(len(code), np.int64)
+    alb = np.empty(len(code), np.float64)
+    prim = code >= 0
+    mat[prim] = a.prim_mat[code[prim]]
+    alb[prim] = a.prim_albedo[code[prim]]
+    kerb = code <= rc.HIT_KERB_BASE
+    mat[kerb] = mt.CONCRETE
+    alb[kerb] = scene.kerb_albedo
+    ground = ~prim & ~kerb
+    band = rc.HIT_GROUND_BASE - code[ground]
+    mat[ground] = scene.band_material[band]
+    alb[ground] = scene.band_albedo[band]
+    if len(scene.markings) and ground.any():
+        u, lat = scene.road.to_road(points_world[ground, 0], points_world[ground, 1])
+        d = np.abs(lat[:, None] - scene.markings[None, :, 0])
+        on = d <= scene.markings[None, :, 1]
+        dashed = scene.markings[None, :, 2] > 0
+        # Dashes 3 m long every 9 m (German urban lane lines).
+        on &= ~dashed | (np.mod(u, 9.0)[:, None] < 3.0)
+        mark = on.any(axis=1) & (band == 2)
+        idx = np.flatnonzero(ground)[mark]
+        mat[idx] = mt.MARKING
+        alb[idx] = 0.6
+    return mat, alb
+
+
+def simulate_frame(seed: int, index: int, config: SimConfig | None = None) -> SimFrame:
+    """Simulate frame ``index`` of the data set with ``seed`` (deterministic).
+
+    Returns:
+        The frame: scan, labels, calibration and the scene behind them.
+    """
+    config = SimConfig() if config is None else config
+    ss = frame_seed_sequence(seed, index)
+    rng_pose, rng_scene, rng_sensor, rng_returns = (np.random.default_rng(s)
+                                                    for s in ss.spawn(4))  # fmt: skip
+    hash_seed = int(ss.generate_state(1)[0] & 0x7FFFFFFF)
+    calib = kitti.default_calibration()
+    pose = config.pose.draw(rng_pose)
+    rot = pose.rotation()
+
+    def quantise(world_box: np.ndarray) -> np.ndarray:
+        sensor_box = quantise_box(world_to_sensor_box(world_box, rot), calib)
+        return sensor_to_world_box(sensor_box, rot)
+
+    clock = [time.perf_counter()]
+    timings: dict[str, float] = {}
+
+    def lap(name: str) -> None:
+        now = time.perf_counter()
+        timings[name] = (now - clock[0]) * 1e3
+        clock[0] = now
+
+    scene = generate_scene(rng_scene, config.scene, pose.height_m, quantise)
+    a = scene.arrays
+    bins = rc.build_azimuth_bins(a.prim_par, _ORIGIN_PAD_M, rc.N_AZIMUTH_BINS)
+    lap('scene')
+    rays = config.sensor.rays(rng_sensor, pose)
+    lap('rays')
+    t, code, cos_inc = rc.cast_rays(
+        rays.origins_world, rays.dirs_world, _T_MAX_M, rays.ray_ids, a.prim_type, a.prim_par,
+        a.prim_obj, a.plane_start, a.plane_count, a.planes, bins[0], bins[1], scene.ground,
+        scene.band_edges, scene.band_offsets, hash_seed,
+    )  # fmt: skip
+    lap('cast')
+    hit = np.isfinite(t)
+    sensor = config.sensor
+    t_noisy = t[hit] + rng_returns.normal(0.0, sensor.range_noise_m, int(hit.sum()))
+    pts = rays.origins_sensor[hit] + t_noisy[:, None] * rays.dirs_sensor[hit]
+    rng_m = np.linalg.norm(pts, axis=1)
+    code_h = code[hit]
+    pts_world = rays.origins_world[hit] + t[hit][:, None] * rays.dirs_world[hit]
+    mat, alb = hit_materials(scene, code_h, pts_world)
+    refl, keep = config.returns.apply(rng_returns, mat, alb, cos_inc[hit], rng_m)
+    keep &= (rng_m >= sensor.min_range_m) & (rng_m <= sensor.max_range_m)
+    points = np.empty((int(keep.sum()), 4), np.float32)
+    points[:, :3] = np.round(pts[keep], 3)
+    points[:, 3] = refl[keep]
+    code_k = code_h[keep]
+    point_object = np.where(code_k >= 0, a.prim_obj[np.maximum(code_k, 0)], -1).astype(np.int32)
+    lap('returns')
+    labels = label_scene(scene, rot, calib, bins, hash_seed, config.labels)
+    lap('labels')
+    return SimFrame(
+        points=points,
+        point_object=point_object,
+        point_code=code_k,
+        beam=rays.beam[hit][keep],
+        n_rays=rays.n_slots,
+        labels=labels,
+        calib=calib,
+        scene=scene,
+        pose=pose,
+        timings_ms=timings,
+    )
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing data sets
+
+
+def frame_id(index: int) -> str:
+    """KITTI's six-digit frame name."""
+    return f'{index:06d}'
+
+
+def _replace_atomically(write: Callable[[Path], None], path: Path) -> None:
+    """Write via ``write(tmp_path)`` then rename over ``path`` (same folder, so atomic)."""
+    tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def write_frame(split_dir: Path, index: int, frame: SimFrame) -> None:
+    """Write one frame's calib, label and scan; the scan last, so it marks a whole frame."""
+    name = frame_id(index)
+    for sub in ('calib', 'label_2', 'velodyne'):
+        (split_dir / sub).mkdir(parents=True, exist_ok=True)
+    _replace_atomically(lambda p: kitti.write_calib(p, frame.calib),
+                        split_dir / 'calib' / f'{name}.txt')  # fmt: skip
+    _replace_atomically(lambda p: kitti.write_label(p, frame.labels.objects),
+                        split_dir / 'label_2' / f'{name}.txt')  # fmt: skip
+    _replace_atomically(lambda p: kitti.write_velodyne(p, frame.points),
+                        split_dir / 'velodyne' / f'{name}.bin')  # fmt: skip
+
+
+def _frame_done(split_dir: Path, index: int) -> bool:
+    name = frame_id(index)
+    return all(
+        (split_dir / sub / f'{name}{ext}').is_file()
+        for sub, ext in (('velodyne', '.bin'), ('label_2', '.txt'), ('calib', '.txt'))
+    )
+
+
+def _work(job: tuple[str, int, int, SimConfig]) -> int:
+    """Simulate and write one frame (a worker process's unit of work)."""
+    split_dir, seed, index, config = job
+    write_frame(Path(split_dir), index, simulate_frame(seed, index, config))
+    return index
+
+
+def split_frames(n_frames: int, seed: int, val_fraction: float,
+                 start: int = 0) -> tuple[list[str], list[str]]:  # fmt: skip
+    """Deterministic train / val split of frame ids ``start .. start + n_frames - 1``."""
+    if not 0.0 <= val_fraction <= 1.0:
+        raise ConfigError(f'val_fraction must be in [0, 1], got {val_fraction}')
+    ids = np.arange(start, start + n_frames)
+    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5E1]))
+    is_val = np.zeros(n_frames, bool)
+    is_val[rng.permutation(n_frames)[: int(round(val_fraction * n_frames))]] = True
+    return [frame_id(i) for i in ids[~is_val]], [frame_id(i) for i in ids[is_val]]
+
+
+def simulate_dataset(
+    out: str | Path,
+    n_frames: int,
+    seed: int = 0,
+    *,
+    jobs: int = 1,
+    start: int = 0,
+    val_fraction: float = 0.2,
+    resume: bool = False,
+    config: SimConfig | None = None,
+    progress: bool = True,
+) -> Path:
+    """Write a synthetic KITTI object data set.
+
+    Args:
+        out: root folder; gets training/{velodyne,label_2,calib} and ImageSets/{train,val}.txt.
+        n_frames: number of frames.
+        seed: data set seed; frame i depends only on (seed, i).
+        jobs: worker processes (1: in this process).
+        start: index of the first frame (to grow a data set).
+        val_fraction: share of frames listed in val.txt.
+        resume: skip frames whose files are all there.
+        config: simulator settings.
+        progress: draw a progress bar on stderr.
+
+    Returns:
+        The split folder (OUT/training).
+    """
+    if n_frames < 1:
+        raise ConfigError(f'--frames must be >= 1, got {n_frames}')
+    if jobs < 1:
+        raise ConfigError(f'--jobs must be >= 1, got {jobs}')
+    config = SimConfig() if config is None else config
+    root = Path(out)
+    split_dir = root / 'training'
+    try:
+        split_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise DataError(f'{split_dir}: cannot create the output folder: {err}') from None
+    todo = [
+        i for i in range(start, start + n_frames) if not (resume and _frame_done(split_dir, i))
+    ]
+    from topnet_ros.progress import Progress
+
+    with Progress(n_frames, 'frames', desc='simulate', enabled=progress) as bar:
+        bar.update(n_frames - len(todo))
+        for _ in _run_jobs([(str(split_dir), seed, i, config) for i in todo], jobs):
+            bar.update(1)
+    train, val = split_frames(n_frames, seed, val_fraction, start)
+    sets = root / 'ImageSets'
+    sets.mkdir(parents=True, exist_ok=True)
+    for name, ids in (('train', train), ('val', val)):
+        text = ''.join(f'{i}\n' for i in ids)
+        _replace_atomically(lambda p, text=text: p.write_text(text), sets / f'{name}.txt')
+    return split_dir
+
+
+def _run_jobs(work: list[tuple[str, int, int, SimConfig]], jobs: int) -> Iterator[int]:
+    if jobs == 1 or len(work) <= 1:
+        for job in work:
+            yield _work(job)
+        return
+    import multiprocessing
+
+    # Spawned workers: no forked numba or thread state; each loads the cached kernels.
+    ctx = multiprocessing.get_context('spawn')
+    with ctx.Pool(min(jobs, len(work))) as pool:
+        yield from pool.imap_unordered(_work, work, chunksize=1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Command line
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``topnet simulate``."""
+    parser.add_argument('out', type=Path, help='output folder (KITTI object layout)')
+    parser.add_argument('--frames', type=int, default=100, help='number of frames (100)')
+    parser.add_argument('--seed', type=int, default=0, help='data set seed (0)')
+    parser.add_argument('--jobs', type=int, default=1, help='worker processes (1)')
+    parser.add_argument('--start', type=int, default=0, help='index of the first frame (0)')
+    parser.add_argument('--val-fraction', type=float, default=0.2,
+                        help='share of frames in ImageSets/val.txt (0.2)')  # fmt: skip
+    parser.add_argument('--resume', action='store_true', help='skip frames already written')
+    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+def run(args: argparse.Namespace) -> int:
+    """Run ``topnet simulate``."""
+    split_dir = simulate_dataset(
+        args.out, args.frames, args.seed, jobs=args.jobs, start=args.start,
+        val_fraction=args.val_fraction, resume=args.resume, progress=not args.no_progress,
+    )  # fmt: skip
+    print(f'wrote {args.frames} frames to {split_dir}')
+    return 0
+
+
+__all__ = [
+    'PoseJitter', 'SimConfig', 'SimFrame', 'add_arguments', 'frame_id', 'hit_materials',
+    'run', 'simulate_dataset', 'simulate_frame', 'split_frames', 'write_frame',
+]  # fmt: skip
