@@ -6,6 +6,8 @@
     model_path: ''
     # where the network runs: auto (cuda if present), cpu or cuda
     device: 'auto'
+    # CPU threads of the network (torch); 0: torch's default (all cores)
+    num_threads: 1
     # PointCloud2 field read as intensity; empty: the first of intensity, i, reflectance
     intensity_field: ''
     # factor taking the intensity to [0, 1] (1/255 for a 0-255 driver)

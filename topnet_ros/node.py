@@ -73,6 +73,7 @@ class DetectorNode(Node):
         super().__init__(NODE_NAME, parameter_overrides=parameter_overrides, context=context)
         self.config = self._read_parameters()
         self.pipeline = pipeline if pipeline is not None else load_pipeline(self.config)
+        self.pipeline.warm_up()  # compile kernels now, not on the first cloud
         self.family = RclpyFamily()
         self.core = NodeCore(self.pipeline, self.config, self.family)
         self._report_model()

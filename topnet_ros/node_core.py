@@ -57,6 +57,9 @@ class NodeConfig:
 
     model_path: str = _param('', 'model file (.pt, weights and config); empty: the built-in model')
     device: str = _param('auto', 'where the network runs: auto (cuda if present), cpu or cuda')
+    num_threads: int = _param(
+        1, "CPU threads of the network (torch); 0: torch's default (all cores)"
+    )
     intensity_field: str = _param(
         '', 'PointCloud2 field read as intensity; empty: the first of intensity, i, reflectance'
     )
@@ -109,6 +112,8 @@ class NodeConfig:
             ('qos_reliability', self.qos_reliability in ('best_effort', 'reliable'),
              'best_effort or reliable'),
             ('qos_depth', isinstance(self.qos_depth, int) and self.qos_depth >= 1, 'an int >= 1'),
+            ('num_threads', isinstance(self.num_threads, int) and self.num_threads >= 0,
+             'an int >= 0'),
             ('tf_timeout_s', self.tf_timeout_s >= 0, '>= 0'),
             ('diagnostics_period_s', self.diagnostics_period_s > 0, '> 0'),
         ]  # fmt: skip
@@ -183,8 +188,12 @@ def load_pipeline(config: NodeConfig) -> Any:
 
     The node and bag replay both build their pipeline here, so they cannot differ.
     """
+    import torch
+
     from topnet_ros.pipeline import Pipeline, default_model_path
 
+    if config.num_threads > 0:
+        torch.set_num_threads(config.num_threads)
     path = config.model_path or str(default_model_path())
     return Pipeline.from_checkpoint(
         path,
