@@ -622,3 +622,14 @@ def test_replay_with_the_real_pipeline(tmp_path: Path, capsys: pytest.CaptureFix
         sensor_height=config.sensor_height,
     )  # fmt: skip
     assert_replayed(in_bag, out_bag, 3, pipeline)
+
+
+def test_target_frame_is_refused(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    params = tmp_path / 'params.yaml'
+    params.write_text("/**:\n  ros__parameters:\n    target_frame: 'base_link'\n")
+    in_bag = tmp_path / 'in.bag'
+    write_bag(in_bag, kitti_like_messages(1), 'mcap')
+    argv = ['replay', str(in_bag), str(tmp_path / 'out.bag'), '--params', str(params)]
+    assert topnet_main(argv) == 1
+    assert 'target_frame: replay works in the cloud frame' in capsys.readouterr().err
+    assert not (tmp_path / 'out.bag').exists()

@@ -690,6 +690,9 @@ def add_output_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """``topnet replay``: 0 when the whole bag was replayed, 130 on Ctrl-C, 1 on corrupt input."""
     config = load_node_config(args.params, args.model)
+    if config.target_frame:
+        raise ConfigError(f'parameter target_frame: replay works in the cloud frame (a bag has '
+                          f'no live tf); leave it empty, got {config.target_frame!r}')  # fmt: skip
     # Check the bags before paying for the model.
     if args.out_bag.exists() and not args.force:
         raise DataError(f'{args.out_bag} exists; pass --force to overwrite it')
