@@ -5,8 +5,10 @@ real frames in ../shared/kitti-samples (113k-120k points). Field of view: 'camer
 frames: projection into image_2 with the frame's calibration, about 19k points kept),
 'angle' (the default horizontal crop, -40..41 degrees, for live clouds) and 'off' (every
 point casts a ray; the grid is still the paper's 60 m x 60 m in front of the sensor).
-build_grid includes the FoV crop, ground fit (F1*), ray casting and all seven layers;
-to_tensor is timed on its own. Times are the best and the median of --repeats runs.
+build_grid includes the FoV crop, ground fit (F1*), ray casting and all seven layers into
+fresh arrays; 'F1 out=' reuses the previous grid's arrays (a stream of scans); to_tensor is
+timed on its own. Times are the best and the median of --repeats runs: on a shared machine
+the best is the cost of the code, the median also shows the neighbours.
 
     python bench/bench_grid.py [--repeats 15] [--quick]
 
@@ -24,6 +26,7 @@ import argparse
 import statistics
 import time
 from collections.abc import Callable
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -118,15 +121,16 @@ def main() -> int:
                 spec = GridSpec.preset(cell)
                 row = []
                 for fs in FEATURE_SETS:
-                    best, median = timed(lambda fs=fs: build_grid(points, spec, fs, fov=fov),
-                                         repeats)  # fmt: skip
+                    best, median = timed(partial(build_grid, points, spec, fs, fov=fov), repeats)
                     row.append(f'{fs:3s} {best:6.2f} / {median:6.2f}')
                     if fov_name == 'camera' and fs == 'F1' and best > TARGETS_MS[cell]:
                         failures.append(f'{name} {cell} m: {best:.2f} ms')
                 grid = build_grid(points, spec, 'F1', fov=fov)
+                reuse = partial(build_grid, points, spec, 'F1', fov=fov, out=grid)
+                reused = timed(reuse, repeats)[0]
                 tensor = timed(grid.to_tensor, repeats)[0]
                 print(f'  {fov_name:6s} {kept:6d} rays  {cell:.2f} m  ' + '   '.join(row)
-                      + f'   to_tensor(F1) {tensor:5.2f}')  # fmt: skip
+                      + f'   F1 out= {reused:6.2f}   to_tensor(F1) {tensor:5.2f}')  # fmt: skip
                 print(f'  {"":6s} {"":6s}       {"":4s}    F1 stages: '
                           + stage_times(points, fov, spec, repeats))  # fmt: skip
         print()

@@ -265,3 +265,19 @@ def test_bad_feature_sets_are_refused(kwargs: dict, message: str) -> None:
         FeatureSet('X', **kwargs)
     with pytest.raises(ConfigError, match='bad fields'):
         FeatureSet.from_dict({'name': 'X', 'layers': ['intensity'], 'colour': 1})
+
+
+def test_out_reuses_the_layer_memory() -> None:
+    first, second = random_scan(600, seed=8), random_scan(900, seed=9)
+    grid = build_grid(first, ODD, 'F2', fov=None)
+    arrays = [grid.layers[name] for name in GRID_LAYERS] + [grid.observed]
+    again = build_grid(second, ODD, 'F1*', fov=None, out=grid)
+    assert again is grid and grid.features.name == 'F1*' and grid.ground_fit is not None
+    assert all(a is b for a, b in zip(arrays, [grid.layers[n] for n in GRID_LAYERS]))
+    assert grid.observed is arrays[-1]
+    fresh = build_grid(second, ODD, 'F1*', fov=None)
+    for name in GRID_LAYERS:
+        np.testing.assert_array_equal(grid.layers[name], fresh.layers[name])
+    np.testing.assert_array_equal(grid.observed, fresh.observed)
+    with pytest.raises(ConfigError, match='out must be a GridMap'):
+        build_grid(second, GridSpec(), out=grid)

@@ -163,6 +163,7 @@ def build_grid(
     fov: FovCrop | None = DEFAULT_FOV,
     sensor_height: float = KITTI_SENSOR_HEIGHT_M,
     origin_xy: tuple[float, float] = (0.0, 0.0),
+    out: GridMap | None = None,
 ) -> GridMap:
     """Points -> GridMap: FoV crop, ground removal (F1*), ray casting, cell features.
 
@@ -176,9 +177,12 @@ def build_grid(
         sensor_height: sensor height above the ground (m): seeds the ground fit and is the
             zero of the tensor's heights.
         origin_xy: where rays start (m, sensor frame).
+        out: a GridMap of the same spec to overwrite and return, so that a stream of scans
+            reuses its layer memory (fresh pages cost about 2 ms a scan at 0.10 m). Its old
+            contents are gone afterwards.
 
     Returns:
-        The GridMap.
+        The GridMap (``out`` itself when given).
 
     Raises:
         DataError: (a ValueError) bad points: not an array, wrong shape or dtype, NaN/inf.
@@ -208,8 +212,7 @@ def build_grid(
         if not features.ground_rays:
             ray_mask = point_mask
 
-    layers = {name: np.empty(spec.shape, dtype=np.float32) for name in GRID_LAYERS}
-    observed = np.empty(spec.shape, dtype=np.bool_)
+    layers, observed = _output_arrays(spec, out)
     with _scratch(spec.shape) as work:
         reduce_points(points, point_mask, spec, work.detections, work.intensity_sum,
                       work.z_min, work.z_max)  # fmt: skip
@@ -220,7 +223,7 @@ def build_grid(
             layers['detections'], layers['observations'], layers['path_length'],
             layers['decay_rate'], observed,
         )  # fmt: skip
-    return GridMap(
+    result = GridMap(
         spec=spec,
         features=features,
         layers=layers,
@@ -232,6 +235,33 @@ def build_grid(
         points_in_fov=points_in_fov,
         ground_points=ground_points,
     )
+    if out is None:
+        return result
+    out.__dict__.update(result.__dict__)
+    return out
+
+
+def _output_arrays(
+    spec: GridSpec, out: GridMap | None
+) -> tuple[dict[str, np.ndarray], np.ndarray]:
+    """The layer arrays to write: fresh, or those of ``out`` where they fit."""
+    if out is not None and not (isinstance(out, GridMap) and out.spec.shape == spec.shape):
+        raise ConfigError(f'build_grid: out must be a GridMap of shape {spec.shape}')
+    old = {} if out is None else out.layers
+    layers = {name: _reusable(old.get(name), spec.shape, np.float32) for name in GRID_LAYERS}
+    return layers, _reusable(None if out is None else out.observed, spec.shape, np.bool_)
+
+
+def _reusable(array: np.ndarray | None, shape: tuple[int, int], dtype: type) -> np.ndarray:
+    if (
+        isinstance(array, np.ndarray)
+        and array.shape == shape
+        and array.dtype == dtype
+        and array.flags.c_contiguous
+        and array.flags.writeable
+    ):
+        return array
+    return np.empty(shape, dtype=dtype)
 
 
 def reduce_points(
