@@ -101,7 +101,7 @@ class FeatureSet:
       reflectance is already in [0, 1]; a 0-255 driver needs its cloud scaled first.
     - ``z_min``, ``z_max``: height above the nominal ground, ``h = z + sensor_height`` (m),
       mapped linearly from ``height_range_m`` to [0, 1] and clipped; empty cells 0 (so an
-      empty cell reads like "at or below the lowest height", as in the paper's 8-bit maps).
+      empty cell reads "at or below the lowest height", as in the authors' 8-bit layers).
     - ``detections``, ``observations``: ``clip(log1p(n) / log1p(n_max), 0, 1)`` with
       ``detections_max`` / ``observations_max``: counts span four decades near the sensor.
     - ``path_length`` (no paper net uses it): ``clip(log1p(L / cell_size) /

@@ -38,8 +38,9 @@ rays end just inside a cell, the estimate is large (a hit after a short path); w
 length was travelled at all (a ray ending exactly on the cell's border) it is
 ``detections / MIN_PIECE_M``. The tensor's ``1 - exp(-lambda * cell_size)`` saturates both.
 
-Working memory (accumulators, per grid shape) is kept between calls and reset by the same
-pass that reads it, so a scan allocates only its output layers.
+Memory: the accumulators (per grid shape) are kept between calls and reset by the same pass
+that reads them; the output layers are fresh arrays unless ``out=`` hands back an earlier
+GridMap to overwrite (fresh pages cost about 2 ms a scan at 0.10 m).
 """
 
 from __future__ import annotations

@@ -5,8 +5,8 @@ Every point that survives the field-of-view crop casts one ray from the sensor o
 (Kay and Kajiya) and walked cell by cell with the Amanatides-Woo traversal. Per cell:
 
 - ``observations``: the number of rays that pass through the cell with a positive length
-  inside it, or end in it. A ray that only touches a corner or runs along an outer edge
-  (zero length) does not observe the cell; the cell a ray ends in is always observed, so
+  inside it, or end in it. A ray that only touches a cell at a corner (zero length inside)
+  does not observe it; the cell a ray ends in is always observed, so
   ``observations >= detections`` everywhere.
 - ``path_length``: the summed length of the ray pieces inside the cell (m); the ray that
   ends in a cell adds only the part up to its end point.
