@@ -281,3 +281,31 @@ def test_out_reuses_the_layer_memory() -> None:
     np.testing.assert_array_equal(grid.observed, fresh.observed)
     with pytest.raises(ConfigError, match='out must be a GridMap'):
         build_grid(second, GridSpec(), out=grid)
+
+
+def test_threads_building_grids_at_once_do_not_share_accumulators() -> None:
+    from concurrent.futures import ThreadPoolExecutor
+
+    scans = [random_scan(2000, seed=20 + k) for k in range(6)]
+    expected = [build_grid(s, ODD, fov=None).layers['observations'] for s in scans]
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        got = list(pool.map(lambda s: build_grid(s, ODD, fov=None).layers['observations'],
+                            scans * 3))  # fmt: skip
+    for k, layer in enumerate(got):
+        np.testing.assert_array_equal(layer, expected[k % len(scans)])
+
+
+def test_a_centred_grid_for_a_360_degree_scan() -> None:
+    spec = GridSpec(x_range=(-20.0, 20.0), y_range=(-20.0, 20.0), cell_size=0.5)
+    angle = np.linspace(-np.pi, np.pi, 720, endpoint=False)
+    ring = np.zeros((720, 4), dtype=np.float32)
+    ring[:, 0], ring[:, 1] = 15 * np.cos(angle), 15 * np.sin(angle)
+    grid = build_grid(ring, spec, fov=None)
+    assert grid.layers['detections'].sum() == 720
+    # Everything inside the ring is observed, nothing outside it.
+    i, j = np.meshgrid(np.arange(80), np.arange(80), indexing='ij')
+    radius = np.hypot((i + 0.5) * 0.5 - 20, (j + 0.5) * 0.5 - 20)
+    assert grid.observed[radius < 14].all() and not grid.observed[radius > 16].any()
+    # The default (camera) crop keeps only the 81-degree wedge ahead.
+    cropped = build_grid(ring, spec)
+    assert cropped.points_in_fov == np.count_nonzero(np.abs(np.degrees(angle) - 0.5) <= 40.5)
