@@ -193,9 +193,14 @@ def build_grid(
     if not isinstance(spec, GridSpec):
         raise ConfigError(f'build_grid: spec must be a GridSpec, got {type(spec).__name__}')
     points = _checked_points(points)
-    sensor_height = float(sensor_height)
-    if not math.isfinite(sensor_height):
-        raise ConfigError(f'build_grid: sensor_height must be finite, got {sensor_height}')
+    try:
+        height = float(sensor_height)
+    except (TypeError, ValueError):
+        height = math.nan
+    if not math.isfinite(height):
+        raise ConfigError(f'build_grid: sensor_height must be a finite number of m, got '
+                          f'{sensor_height!r}')  # fmt: skip
+    sensor_height = height
     origin = _checked_origin(origin_xy)
 
     in_fov = fov_mask(points, fov)
