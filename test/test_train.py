@@ -1,0 +1,230 @@
+"""topnet train: the schedule, the frame order, checkpoints and exact resume."""
+
+from __future__ import annotations
+
+import csv
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from kitti_toy import toy_model_config, write_toy_split
+
+from topnet_ros import cli
+from topnet_ros.config import model_preset
+from topnet_ros.data.dataset import DetectionDataset, collate
+from topnet_ros.detector.checkpoint import MODEL_KEYS, load_model, read_checkpoint
+from topnet_ros.detector.model import TopNetDetector
+from topnet_ros.errors import ConfigError, DataError
+from topnet_ros.train import (
+    LOSS_TERMS,
+    StepSampler,
+    StepSchedule,
+    TrainConfig,
+    epoch_order,
+    milestones,
+    split_frames,
+    train,
+)
+
+
+@pytest.fixture(scope='module')
+def toy_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    root = tmp_path_factory.mktemp('kitti')
+    write_toy_split(root, 3, seed=1, n_val=1)
+    return root
+
+
+def _quiet() -> io.StringIO:
+    return io.StringIO()
+
+
+def test_schedule_is_the_papers_scaled_to_the_run() -> None:
+    assert milestones(350_000) == (200_000, 300_000)
+    assert milestones(700) == (400, 600)
+    sched = StepSchedule(1e-3, 700, warmup_iters=4)
+    # Warm-up: (i + 1) / 4 of the base rate, then the base rate until 400, x0.1, x0.01.
+    assert [sched.lr(i) for i in range(5)] == pytest.approx([2.5e-4, 5e-4, 7.5e-4, 1e-3, 1e-3])
+    assert sched.lr(399) == pytest.approx(1e-3)
+    assert sched.lr(400) == pytest.approx(1e-4)
+    assert sched.lr(599) == pytest.approx(1e-4)
+    assert sched.lr(600) == pytest.approx(1e-5)
+    assert StepSchedule(0.01, 7).milestones == (4, 6)
+
+
+def test_step_sampler_walks_permuted_epochs_and_resumes_mid_epoch() -> None:
+    n, batch, seed = 5, 2, 7
+    keys = list(StepSampler(n, batch, seed, start=0, iters=6))
+    assert len(keys) == 12
+    # Positions 0..11 run through epochs 0, 1, 2 of 5 frames each, in their permutations.
+    expected = [(p // n, int(epoch_order(n, seed, p // n)[p % n])) for p in range(12)]
+    assert keys == expected
+    assert sorted(i for e, i in keys if e == 0) == list(range(n))
+    # Starting at step 3 gives exactly the tail.
+    assert list(StepSampler(n, batch, seed, start=3, iters=6)) == keys[6:]
+    assert len(StepSampler(n, batch, seed, start=3, iters=6)) == 6
+
+
+def test_step_sampler_gives_each_process_its_own_slice_of_a_step() -> None:
+    n, batch, seed, world = 7, 2, 0, 2
+    single = list(StepSampler(n, batch * world, seed, 0, 3))
+    ranks = [list(StepSampler(n, batch, seed, 0, 3, rank=r, world_size=world)) for r in (0, 1)]
+    for step in range(3):
+        step_keys = single[step * 4 : (step + 1) * 4]
+        assert ranks[0][step * 2 : step * 2 + 2] == step_keys[:2]
+        assert ranks[1][step * 2 : step * 2 + 2] == step_keys[2:]
+
+
+def test_train_config_validates_and_round_trips() -> None:
+    config = TrainConfig(iters=10, lr=0.02, warmup_iters=3, workers=0)
+    assert TrainConfig.from_dict(config.to_dict()) == config
+    for bad in ({'iters': 0}, {'lr': -1.0}, {'precision': 'fp16'}, {'batch_size': 1.5},
+                {'momentum': float('nan')}):  # fmt: skip
+        with pytest.raises(ConfigError):
+            TrainConfig(**bad)
+    with pytest.raises(ConfigError, match='unknown'):
+        TrainConfig.from_dict({'iters': 3, 'epochs': 2})
+
+
+def test_split_frames_defaults_to_image_sets(toy_root: Path) -> None:
+    split = toy_root / 'training'
+    assert split_frames(split, None, 'train') == ['000000', '000001', '000002']
+    assert split_frames(split, None, 'val') == ['000003']
+    assert split_frames(split, 'none', 'val') == []
+    assert split_frames(split, 'train', 'val') == ['000000', '000001', '000002']
+    with pytest.raises(DataError, match='image set'):
+        split_frames(split, 'test', 'train')
+
+
+def test_workers_give_the_same_batches_as_the_main_process(toy_root: Path) -> None:
+    ds = DetectionDataset(toy_root / 'training', ['000000', '000001', '000002'],
+                          spec=toy_model_config().grid, features='F1',
+                          class_names=('Car', 'Pedestrian'), augment=True, seed=2)  # fmt: skip
+    batches = []
+    for workers in (0, 2):
+        loader = torch.utils.data.DataLoader(
+            ds, batch_size=2, sampler=StepSampler(3, 2, 2, 0, 2), num_workers=workers,
+            collate_fn=collate,
+        )  # fmt: skip
+        batches.append(list(loader))
+    for (a_img, a_box, a_ids), (b_img, b_box, b_ids) in zip(*batches, strict=True):
+        assert a_ids == b_ids
+        assert torch.equal(a_img, b_img)
+        for a, b in zip(a_box, b_box, strict=True):
+            np.testing.assert_array_equal(a.data, b.data)
+
+
+def _config(**changes: object) -> TrainConfig:
+    base = dict(iters=4, lr=0.01, warmup_iters=2, checkpoint_every=2, log_every=1, workers=0,
+                precision='fp32', val_every=0, seed=3)  # fmt: skip
+    base.update(changes)
+    return TrainConfig(**base)  # type: ignore[arg-type]
+
+
+def _state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
+
+
+def test_resume_gives_the_weights_of_an_uninterrupted_run(toy_root: Path, tmp_path: Path) -> None:
+    model_config = toy_model_config()
+    common = dict(val_split='none', device='cpu', progress=False)
+    straight = train(toy_root, tmp_path / 'a', model_config, _config(), log=_quiet(), **common)
+    # Stopped half way (gridding in a worker process this time), then resumed.
+    first = train(toy_root, tmp_path / 'b', model_config, _config(workers=1), stop_at=2,
+                  log=_quiet(), **common)  # fmt: skip
+    assert first.iteration == 2 and first.exported is None
+    resumed = train(toy_root, tmp_path / 'b', None, None, resume=True, log=_quiet(), **common)
+    assert resumed.iteration == 4
+    a, b = _state(straight.model), _state(resumed.model)
+    assert a.keys() == b.keys()
+    for name in a:
+        assert torch.equal(a[name], b[name]), name
+    torch.manual_seed(3)  # the run's seed: its initial weights
+    initial = _state(TopNetDetector(model_config))
+    changed = sum(not torch.equal(a[k], initial[k]) for k in a if a[k].is_floating_point())
+    assert changed > len(a) // 2  # the run did train
+    # Optimiser momentum matches too.
+    ca = read_checkpoint(tmp_path / 'a' / 'checkpoints' / 'last.pt')
+    cb = read_checkpoint(tmp_path / 'b' / 'checkpoints' / 'last.pt')
+    for key, state in ca['optimizer']['state'].items():
+        assert torch.equal(
+            state['momentum_buffer'], cb['optimizer']['state'][key]['momentum_buffer']
+        )
+    # The log has one row per iteration, none repeated by the resume.
+    with (tmp_path / 'b' / 'train_log.csv').open() as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r['iteration']) for r in rows] == [1, 2, 3, 4]
+    assert set(LOSS_TERMS) <= set(rows[0])
+    with (tmp_path / 'a' / 'train_log.csv').open() as f:
+        straight_rows = list(csv.DictReader(f))
+    assert [r['total'] for r in rows] == [r['total'] for r in straight_rows]
+
+
+def test_checkpoint_holds_what_resume_and_shipping_need(toy_root: Path, tmp_path: Path) -> None:
+    run = tmp_path / 'run'
+    result = train(toy_root, run, toy_model_config(), _config(iters=2), val_split='none',
+                   device='cpu', progress=False, log=_quiet())  # fmt: skip
+    ckpt = run / 'checkpoints'
+    assert sorted(p.name for p in ckpt.iterdir()) == ['iter_0000002.pt', 'last.pt']
+    content = torch.load(ckpt / 'last.pt', weights_only=True)  # data only
+    for key in (*MODEL_KEYS, 'optimizer', 'scheduler', 'rng', 'train_config', 'iteration'):
+        assert key in content, key
+    assert content['iteration'] == 2
+    assert content['model_config']['grid'] == toy_model_config().grid.to_dict()
+    assert content['model_config']['class_names'] == ['Car', 'Pedestrian']
+    assert content['feature_set']['name'] == 'F1'
+    assert content['scheduler']['base_lr'] == 0.01 and content['scheduler']['iters'] == 2
+    assert len(content['rng']) == 1 and 'torch' in content['rng'][0]
+    # The export at the end is a plain model file with the trained weights.
+    shipped = torch.load(run / 'model.pt', weights_only=True)
+    assert set(shipped) == set(MODEL_KEYS)
+    loaded = load_model(run / 'model.pt')
+    for name, value in result.model.state_dict().items():
+        assert torch.equal(loaded.model.state_dict()[name], value)
+
+
+def test_init_from_starts_a_new_run_from_exported_weights(toy_root: Path, tmp_path: Path) -> None:
+    common = dict(val_split='none', device='cpu', progress=False, log=_quiet())
+    train(toy_root, tmp_path / 'one', toy_model_config(), _config(iters=2), **common)
+    exported = tmp_path / 'one' / 'model.pt'
+    start = load_model(exported).model.state_dict()
+    # One step with a negligible rate: the weights are those of the file.
+    second = train(toy_root, tmp_path / 'two', None, _config(iters=1, lr=None, checkpoint_every=1),
+                   init_from=exported, **common)  # fmt: skip
+    for name, value in second.model.named_parameters():
+        assert torch.allclose(value, start[name], atol=1e-2), name
+    content = read_checkpoint(tmp_path / 'two' / 'checkpoints' / 'last.pt')
+    assert content['iteration'] == 1
+    assert content['train_config']['lr'] == 5e-4  # the paper's halved rate for fine-tuning
+    with pytest.raises(ConfigError, match='init-from'):
+        train(toy_root, tmp_path / 'three', model_preset('default'), _config(iters=1),
+              init_from=exported, **common)  # fmt: skip
+
+
+def test_resume_without_a_checkpoint_is_an_error(toy_root: Path, tmp_path: Path) -> None:
+    with pytest.raises(DataError, match='last.pt'):
+        train(toy_root, tmp_path / 'none', None, None, resume=True, progress=False, log=_quiet())
+
+
+def test_topnet_train_command_runs_the_default_preset(
+    toy_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / 'cli'
+    code = cli.main(['train', '--data', str(toy_root), '--out', str(run), '--iters', '2',
+                     '--val-split', 'none', '--workers', '0', '--device', 'cpu',
+                     '--checkpoint-every', '1', '--no-progress',
+                     '--precision', 'fp32'])  # fmt: skip
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "train 'default' (fresh weights) on 3 frames" in out
+    assert (run / 'model.pt').is_file() and (run / 'checkpoints' / 'iter_0000001.pt').is_file()
+    assert load_model(run / 'model.pt').config == model_preset('default')
+    # --resume of a finished run has nothing left to do and keeps the weights.
+    before = read_checkpoint(run / 'checkpoints' / 'last.pt')['state_dict']
+    assert cli.main(['train', '--data', str(toy_root), '--out', str(run), '--resume',
+                     '--no-progress', '--workers', '0', '--device', 'cpu']) == 0  # fmt: skip
+    after = read_checkpoint(run / 'checkpoints' / 'last.pt')['state_dict']
+    assert all(torch.equal(before[k], after[k]) for k in before)
+    assert cli.main(['train', '--data', str(toy_root), '--out', str(tmp_path / 'x'),
+                     '--threads', '0']) == 1  # fmt: skip
