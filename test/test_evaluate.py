@@ -520,8 +520,8 @@ def test_cli_errors_name_the_problem(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert '000000.txt:1: a result line needs a 16th field' in capsys.readouterr().err
     assert cli.main(['eval', '--gt', str(labels), '--results', str(tmp_path / 'nope')]) == 1
     assert 'nope: result folder not found' in capsys.readouterr().err
-    assert cli.main(['eval', '--data', str(tmp_path)]) == 1
-    assert 'not available yet' in capsys.readouterr().err
+    assert cli.main(['eval', '--data', str(tmp_path), '--model', str(tmp_path / 'no.pt')]) == 1
+    assert 'no.pt does not exist' in capsys.readouterr().err
     assert cli.main(['eval', '--bag', str(tmp_path / 'x.mcap')]) == 1
     assert 'not available yet' in capsys.readouterr().err
     assert cli.main(['eval', '--gt', str(labels)]) == 1

@@ -639,6 +639,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help='difficulty of the curve (default easy, as in the paper)')  # fmt: skip
     out.add_argument('--curve-metric', choices=('ap11', 'ap40'), default='ap11',
                      help='AP of the curve (default ap11, as in the paper)')  # fmt: skip
+    from topnet_ros.predict import add_data_arguments  # the --data flags live beside their code
+
+    add_data_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -648,18 +651,27 @@ def run(args: argparse.Namespace) -> int:
             'topnet eval --bag is not available yet (bag replay comes '
             'later); score result files with --gt LABEL_DIR --results RESULT_DIR'
         )
-    if args.data is not None or args.model is not None:
-        raise TopnetError('topnet eval --data/--model is not available yet (it needs the '
-                          'trained detector); score result files with --gt LABEL_DIR '
-                          '--results RESULT_DIR')  # fmt: skip
-    if args.gt is None or args.results is None:
-        raise TopnetError('topnet eval needs --gt LABEL_DIR and --results RESULT_DIR')
-    frames, gt, det = read_frames(args.gt, args.results, args.split)
-    result = evaluate(gt, det)
-    print(f'{len(frames)} frames from {args.gt}, detections from {args.results}')
-    unscored = {p.stem for p in args.results.glob('*.txt')} - set(frames)
-    if unscored:
-        print(f'note: {len(unscored)} result files have no frame among these labels; not scored')
+    if args.data is not None:
+        from topnet_ros.predict import predict_for_eval  # lazily: the model and its workers
+
+        what, frames, gt, det = predict_for_eval(args)
+        if gt is None:
+            return 0  # a split without labels (KITTI testing): result files only
+        result = evaluate(gt, det)
+        print(what)
+    elif args.model is not None:
+        raise TopnetError('topnet eval --model needs --data KITTI_DIR (the frames to run on)')
+    else:
+        if args.gt is None or args.results is None:
+            raise TopnetError('topnet eval needs --gt LABEL_DIR and --results RESULT_DIR, or '
+                              '--data KITTI_DIR [--model CKPT]')  # fmt: skip
+        frames, gt, det = read_frames(args.gt, args.results, args.split)
+        result = evaluate(gt, det)
+        print(f'{len(frames)} frames from {args.gt}, detections from {args.results}')
+        unscored = {p.stem for p in args.results.glob('*.txt')} - set(frames)
+        if unscored:
+            print(f'note: {len(unscored)} result files have no frame among these labels; '
+                  'not scored')  # fmt: skip
     print(result.table())
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
