@@ -110,7 +110,9 @@ class ImageFov(FovCrop):
         object.__setattr__(self, 'image_size', size)
 
     @classmethod
-    def from_calibration(cls, calib: object, image_size: tuple[int, int] = KITTI_IMAGE_SIZE):
+    def from_calibration(
+        cls, calib: object, image_size: tuple[int, int] = KITTI_IMAGE_SIZE
+    ) -> ImageFov:
         """The crop of a KITTI frame, from anything with ``velo_to_image_matrix()``."""
         return cls(calib.velo_to_image_matrix(), image_size)  # type: ignore[attr-defined]
 
