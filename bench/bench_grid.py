@@ -7,8 +7,8 @@ frames: projection into image_2 with the frame's calibration, about 19k points k
 point casts a ray; the grid is still the paper's 60 m x 60 m in front of the sensor).
 build_grid includes the FoV crop, ground fit (F1*), ray casting and all seven layers into
 fresh arrays; 'F1 out=' reuses the previous grid's arrays (a stream of scans); to_tensor is
-timed on its own. Times are the best and the median of --repeats runs: on a shared machine
-the best is the cost of the code, the median also shows the neighbours.
+timed on its own. Each case prints the best thread CPU time (the cost of the code, also on
+a machine shared with other jobs) and the best and median wall times of --repeats runs.
 
     python bench/bench_grid.py [--repeats 15] [--quick]
 
@@ -26,6 +26,7 @@ import argparse
 import statistics
 import time
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import partial
 from pathlib import Path
 
@@ -63,15 +64,32 @@ def load_scans(quick: bool) -> list[tuple[str, np.ndarray, np.ndarray | None]]:
     return scans
 
 
-def timed(fn: Callable[[], object], repeats: int) -> tuple[float, float]:
-    """(best, median) wall time of ``fn`` in ms, after one warm-up call."""
+@dataclass
+class Timing:
+    """Per-call times in ms: thread CPU time (best) and wall time (best, median)."""
+
+    cpu: float
+    wall: float
+    wall_median: float
+
+    def __str__(self) -> str:
+        return f'{self.cpu:6.2f} {self.wall:6.2f} {self.wall_median:6.2f}'
+
+
+def timed(fn: Callable[[], object], repeats: int) -> Timing:
+    """Times of ``fn`` over ``repeats`` calls, after one warm-up call.
+
+    Thread CPU time does not count the time the thread waits for a core, so it stays the
+    cost of the code on a machine shared with other jobs; wall time shows the neighbours.
+    """
     fn()
-    times = []
+    cpu, wall = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        c0, w0 = time.thread_time(), time.perf_counter()
         fn()
-        times.append((time.perf_counter() - start) * 1e3)
-    return min(times), statistics.median(times)
+        wall.append((time.perf_counter() - w0) * 1e3)
+        cpu.append((time.thread_time() - c0) * 1e3)
+    return Timing(min(cpu), min(wall), statistics.median(wall))
 
 
 def stage_times(points: np.ndarray, fov: FovCrop | None, spec: GridSpec, repeats: int) -> str:
@@ -86,14 +104,14 @@ def stage_times(points: np.ndarray, fov: FovCrop | None, spec: GridSpec, repeats
                                 work.rays, *layers, observed)  # fmt: skip
 
     # The accumulators just grow across the timed runs (same cost); finalise resets them.
-    crop = timed(lambda: None if fov is None else fov.mask(points), repeats)[0]
-    rays = timed(lambda: cast_rays(points, mask, spec, work.rays), repeats)[0]
+    crop = timed(lambda: None if fov is None else fov.mask(points), repeats).cpu
+    rays = timed(lambda: cast_rays(points, mask, spec, work.rays), repeats).cpu
     reduce = timed(
         lambda: grid_features.reduce_points(points, mask, spec, work.detections,
                                             work.intensity_sum, work.z_min, work.z_max),
         repeats,
-    )[0]  # fmt: skip
-    final = timed(finalise, repeats)[0]
+    ).cpu  # fmt: skip
+    final = timed(finalise, repeats).cpu
     return f'crop {crop:5.2f}  rays {rays:6.2f}  points {reduce:5.2f}  finalise {final:5.2f}'
 
 
@@ -107,39 +125,41 @@ def main() -> int:
     if not scans:
         print('no scans to time')
         return 1
-    print(f'numba threads {os.environ.get("NUMBA_NUM_THREADS")}, {repeats} repeats, '
-          'times in ms (best / median)\n')  # fmt: skip
+    print(f'numba threads {os.environ.get("NUMBA_NUM_THREADS")}, {repeats} repeats; ms per '
+          'scan as "cpu wall wall-median": best thread CPU time, best and median wall '
+          'time')  # fmt: skip
     failures = []
     for name, points, velo_to_image in scans:
         fovs: dict[str, FovCrop | None] = {'angle': AngleFov(), 'off': None}
         if velo_to_image is not None:
             fovs = {'camera': ImageFov(velo_to_image), **fovs}
-        print(f'== {name}: {len(points)} points')
+        print(f'\n== {name}: {len(points)} points')
+        print(f'  {"crop":6s} {"rays":>6s} {"cell":>6s}  ' + ''.join(
+            f'{fs:>21s}' for fs in (*FEATURE_SETS, 'F1 out=', 'to_tensor F1')))  # fmt: skip
         for fov_name, fov in fovs.items():
             kept = len(points) if fov is None else int(fov.mask(points).sum())
             for cell in (0.10, 0.15):
                 spec = GridSpec.preset(cell)
                 row = []
                 for fs in FEATURE_SETS:
-                    best, median = timed(partial(build_grid, points, spec, fs, fov=fov), repeats)
-                    row.append(f'{fs:3s} {best:6.2f} / {median:6.2f}')
-                    if fov_name == 'camera' and fs == 'F1' and best > TARGETS_MS[cell]:
-                        failures.append(f'{name} {cell} m: {best:.2f} ms')
+                    timing = timed(partial(build_grid, points, spec, fs, fov=fov), repeats)
+                    row.append(timing)
+                    if fov_name == 'camera' and fs == 'F1' and timing.cpu > TARGETS_MS[cell]:
+                        failures.append(f'{name} {cell} m: {timing.cpu:.2f} ms')
                 grid = build_grid(points, spec, 'F1', fov=fov)
-                reuse = partial(build_grid, points, spec, 'F1', fov=fov, out=grid)
-                reused = timed(reuse, repeats)[0]
-                tensor = timed(grid.to_tensor, repeats)[0]
-                print(f'  {fov_name:6s} {kept:6d} rays  {cell:.2f} m  ' + '   '.join(row)
-                      + f'   F1 out= {reused:6.2f}   to_tensor(F1) {tensor:5.2f}')  # fmt: skip
-                print(f'  {"":6s} {"":6s}       {"":4s}    F1 stages: '
-                          + stage_times(points, fov, spec, repeats))  # fmt: skip
-        print()
+                row.append(timed(partial(build_grid, points, spec, 'F1', fov=fov, out=grid),
+                                 repeats))  # fmt: skip
+                row.append(timed(grid.to_tensor, repeats))
+                print(f'  {fov_name:6s} {kept:6d} {cell:4.2f} m  '
+                      + ''.join(f'{str(t):>21s}' for t in row))  # fmt: skip
+                print(f'  {"":22s}F1 stages (cpu): ' + stage_times(points, fov, spec, repeats))
+    print()
     for cell, target in TARGETS_MS.items():
-        print(f'target: F1, camera crop, {cell:.2f} m < {target:.0f} ms')
+        print(f'target: F1, camera crop, {cell:.2f} m < {target:.0f} ms (thread CPU time)')
     if failures:
-        print('over target (best of runs):', '; '.join(failures))
+        print('over target:', '; '.join(failures))
     else:
-        print('all camera-crop F1 cases within target (best of runs)')
+        print('all camera-crop F1 cases within target')
     return 0
 
 
