@@ -523,7 +523,7 @@ def test_cli_errors_name_the_problem(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert cli.main(['eval', '--data', str(tmp_path), '--model', str(tmp_path / 'no.pt')]) == 1
     assert 'no.pt does not exist' in capsys.readouterr().err
     assert cli.main(['eval', '--bag', str(tmp_path / 'x.mcap')]) == 1
-    assert 'not available yet' in capsys.readouterr().err
+    assert 'x.mcap: bag not found' in capsys.readouterr().err
     assert cli.main(['eval', '--gt', str(labels)]) == 1
     assert 'needs --gt LABEL_DIR and --results RESULT_DIR' in capsys.readouterr().err
 

@@ -647,11 +647,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     """``topnet eval``: score, print the table, write the JSON and the curve."""
     if args.bag is not None:
-        raise TopnetError(
-            'topnet eval --bag is not available yet (bag replay comes '
-            'later); score result files with --gt LABEL_DIR --results RESULT_DIR'
-        )
-    if args.data is not None:
+        from topnet_ros.bag_eval import read_bag_frames  # lazily: it reads bags with rosbags
+
+        what, frames, gt, det = read_bag_frames(args.bag, args.split)
+        result = evaluate(gt, det)
+        print(what)
+    elif args.data is not None:
         from topnet_ros.predict import predict_for_eval  # lazily: the model and its workers
 
         what, frames, gt, det = predict_for_eval(args)
