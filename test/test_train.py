@@ -133,7 +133,8 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(toy_root: Path, tmp_pa
     # Stopped half way (gridding in a worker process this time), then resumed.
     first = train(toy_root, tmp_path / 'b', model_config, _config(workers=1), stop_at=2,
                   log=_quiet(), **common)  # fmt: skip
-    assert first.iteration == 2 and first.exported is None
+    assert first.iteration == 2
+    assert load_model(first.exported).metadata['finished'] is False
     resumed = train(toy_root, tmp_path / 'b', None, None, resume=True, log=_quiet(), **common)
     assert resumed.iteration == 4
     a, b = _state(straight.model), _state(resumed.model)
@@ -205,6 +206,21 @@ def test_init_from_starts_a_new_run_from_exported_weights(toy_root: Path, tmp_pa
 def test_resume_without_a_checkpoint_is_an_error(toy_root: Path, tmp_path: Path) -> None:
     with pytest.raises(DataError, match='last.pt'):
         train(toy_root, tmp_path / 'none', None, None, resume=True, progress=False, log=_quiet())
+
+
+def test_a_time_budget_stops_with_a_checkpoint_and_an_export(
+    toy_root: Path, tmp_path: Path
+) -> None:
+    run = tmp_path / 'run'
+    common = dict(val_split='none', device='cpu', progress=False, log=_quiet())
+    result = train(toy_root, run, toy_model_config(), _config(iters=50, checkpoint_every=50),
+                   max_minutes=1e-9, **common)  # fmt: skip
+    assert result.iteration == 1
+    assert read_checkpoint(run / 'checkpoints' / 'last.pt')['iteration'] == 1
+    assert load_model(run / 'model.pt').metadata['iterations'] == 1
+    # A fresh run into a folder that holds one is refused rather than overwriting it.
+    with pytest.raises(DataError, match='--resume'):
+        train(toy_root, run, toy_model_config(), _config(), **common)
 
 
 def test_topnet_train_command_runs_the_default_preset(

@@ -423,6 +423,7 @@ def train(
     device: str = 'auto',
     grid_cache: str | Path | None = None,
     stop_at: int | None = None,
+    max_minutes: float | None = None,
     progress: bool = True,
     log: Any = None,
 ) -> TrainResult:
@@ -444,6 +445,7 @@ def train(
         grid_cache: folder for the validation frames' grids (gridded once per setting).
         stop_at: stop (with a checkpoint) once this iteration is reached; the run can be
             resumed later.
+        max_minutes: stop likewise once this much wall time has passed.
         progress: draw a progress bar (rank 0).
         log: where messages go (default stdout).
 
@@ -456,6 +458,11 @@ def train(
     ckpt_dir = run_dir / 'checkpoints'
     last_path = ckpt_dir / 'last.pt'
     resume_content = None
+    if not resume and last_path.is_file():
+        raise DataError(f'{last_path} exists: continue that run with --resume, or train into '
+                        f'another --out')  # fmt: skip
+    if max_minutes is not None and not max_minutes > 0:
+        raise ConfigError(f'--max-minutes must be > 0, got {max_minutes}')
     if resume:
         if not last_path.is_file():
             raise DataError(f'--resume: {last_path} does not exist')
@@ -556,7 +563,7 @@ def train(
         torch.manual_seed(config.seed * 1000 + ctx.rank + iteration)
 
     content_extra = {'train_frames': _digest(train_ids)}
-    trainer = _Trainer(ctx, model, net, optimizer, schedule, config, autocast, mconf, out)
+    trainer = Trainer(ctx, model, net, optimizer, schedule, config, autocast, mconf, out)
     final = config.iters if stop_at is None else min(stop_at, config.iters)
     validation: list[dict[str, Any]] = []
     last_saved: Path | None = None
@@ -566,6 +573,7 @@ def train(
     window: list[torch.Tensor] = []
     window_start = time.monotonic()
     start_time = time.monotonic()
+    deadline = None if max_minutes is None else start_time + 60.0 * max_minutes
     try:
         batches = iter(loader)
         while iteration < final:
@@ -573,6 +581,8 @@ def train(
             terms = trainer.step(iteration, images, boxes)
             iteration += 1
             window.append(terms)
+            if deadline is not None and _time_up(deadline, ctx, iteration, config.log_every):
+                final = iteration  # out of time: stop here, with a checkpoint and an export
             if iteration % config.log_every == 0 or iteration == final:
                 means = torch.stack(window).mean(0).tolist()
                 now = time.monotonic()
@@ -609,19 +619,37 @@ def train(
     finally:
         bar.close()
     exported = None
-    if ctx.main and iteration >= config.iters:
+    if ctx.main and iteration > 0:
+        # The export always holds the latest weights: a run cut into chunks (--stop-at,
+        # --max-minutes) ships, or starts the next run (--init-from), from any chunk.
+        finished = iteration >= config.iters
         exported = save_model(run_dir / 'model.pt', model, {
-            'iterations': iteration, 'data': str(split_dir), 'train_frames': len(train_ids),
-            'source': source,
+            'iterations': iteration, 'finished': finished, 'data': str(split_dir),
+            'train_frames': len(train_ids), 'source': source,
         })  # fmt: skip
-        print(f'done: {iteration} iterations; wrote {last_path} and {exported}', file=out)
-    elif ctx.main:
-        print(f'stopped at iteration {iteration} of {config.iters}: wrote {last_path} '
-              f'(continue with --resume)', file=out)  # fmt: skip
+        if finished:
+            print(f'done: {iteration} iterations; wrote {last_path} and {exported}', file=out)
+        else:
+            print(f'stopped at iteration {iteration} of {config.iters}: wrote {last_path} '
+                  f'(continue with --resume) and {exported}', file=out)  # fmt: skip
     return TrainResult(model, iteration, run_dir, last_saved, exported, validation)
 
 
-class _Trainer:
+def _time_up(deadline: float, ctx: DistContext, iteration: int, every: int) -> bool:
+    """Whether the wall-time budget is spent; under torchrun every process agrees (rank 0's
+    clock decides, checked every ``every`` iterations)."""
+    if not ctx.distributed:
+        return time.monotonic() > deadline
+    if iteration % every:
+        return False
+    import torch.distributed as dist
+
+    flag = torch.tensor([float(time.monotonic() > deadline and ctx.main)], device=ctx.device)
+    dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+    return bool(flag.item())
+
+
+class Trainer:
     """One step, one validation, one checkpoint of a run (the loop lives in train())."""
 
     def __init__(
@@ -649,10 +677,12 @@ class _Trainer:
         lr = self.schedule.lr(iteration)
         for group in self.optimizer.param_groups:
             group['lr'] = lr
+        # The loss inside autocast too: autocast computes the loss functions in float32
+        # whatever the dtype of the predictions.
         with torch.autocast(device.type, dtype=self.autocast or torch.bfloat16,
                             enabled=self.autocast is not None):  # fmt: skip
             output = self.net(images, targets)
-        losses: DetectorLosses = self.model.loss(output, targets)
+            losses: DetectorLosses = self.model.loss(output, targets)
         self.optimizer.zero_grad(set_to_none=True)
         losses.total.backward()
         if self.config.clip_grad_norm > 0:
@@ -830,6 +860,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar='ITER',
         help='stop with a checkpoint at this iteration (resume later)',
     )
+    parser.add_argument('--max-minutes', type=float, metavar='MIN',
+                        help='stop with a checkpoint after this much wall time')  # fmt: skip
     parser.add_argument('--device', default='auto', help='cpu, cuda or auto (default)')
     parser.add_argument(
         '--threads', type=int, default=1, help='torch threads per training process (1)'
@@ -869,6 +901,7 @@ def run(args: argparse.Namespace) -> int:
         args.data, args.out, model_config, config, train_split=args.split,
         val_split=args.val_split, resume=args.resume, init_from=args.init_from,
         device=args.device, grid_cache=args.grid_cache, stop_at=args.stop_at,
+        max_minutes=args.max_minutes,
         progress=not args.no_progress,
     )  # fmt: skip
     if torch.distributed.is_available() and torch.distributed.is_initialized():
