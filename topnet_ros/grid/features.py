@@ -40,7 +40,7 @@ length was travelled at all (a ray ending exactly on the cell's border) it is
 
 Memory: the accumulators (per grid shape) are kept between calls and reset by the same pass
 that reads them; the output layers are fresh arrays unless ``out=`` hands back an earlier
-GridMap to overwrite (fresh pages cost about 2 ms a scan at 0.10 m).
+GridMap to overwrite (fresh pages cost 2-4 ms a scan at 0.10 m on this machine).
 """
 
 from __future__ import annotations
@@ -179,7 +179,7 @@ def build_grid(
             zero of the tensor's heights.
         origin_xy: where rays start (m, sensor frame).
         out: a GridMap of the same spec to overwrite and return, so that a stream of scans
-            reuses its layer memory (fresh pages cost about 2 ms a scan at 0.10 m). Its old
+            reuses its layer memory (fresh pages cost 2-4 ms a scan at 0.10 m). Its old
             contents are gone afterwards.
 
     Returns:
