@@ -47,3 +47,13 @@ def test_readme_table_matches() -> None:
 def test_every_parameter_is_described() -> None:
     for name, text in parameter_descriptions().items():
         assert len(text) > 10, name
+
+
+def test_rviz_config_shows_the_node_topics() -> None:
+    view = yaml.safe_load((ROOT / 'config' / 'detector.rviz').read_text())
+    displays = {d['Class']: d for d in view['Visualization Manager']['Displays']}
+    assert displays['rviz_default_plugins/PointCloud2']['Topic']['Value'] == '/points'
+    assert displays['rviz_default_plugins/MarkerArray']['Topic']['Value'] == '/detections/markers'
+    layer = displays['rviz_default_plugins/Map']['Topic']['Value']
+    assert layer.removeprefix('/grid/') in NodeConfig().publish_layers
+    assert view['Visualization Manager']['Global Options']['Fixed Frame'] == 'velo_link'

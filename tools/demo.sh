@@ -1,5 +1,30 @@
 #!/usr/bin/env bash
-# The main job on the built-in default; grows with the project.
+# The main job on the built-in default model: simulate a small fresh KITTI-format set from a
+# seed the model never saw, convert it to a rosbag2 bag, replay the bag through the detector
+# exactly as the node runs it, score the replayed bag with the KITTI BEV metric, and draw
+# the grid map with its detections (and a real KITTI frame where ../shared/kitti-samples is).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-.venv/bin/topnet --help
+OUT=${DEMO_OUT:-demo_out}
+FRAMES=${DEMO_FRAMES:-24}
+SEED=${DEMO_SEED:-424242}
+T=.venv/bin/topnet
+rm -rf "$OUT" && mkdir -p "$OUT"
+
+echo "== simulate $FRAMES frames (seed $SEED) -> $OUT/sim"
+$T simulate "$OUT/sim" --frames "$FRAMES" --seed "$SEED" --no-progress
+echo "== kitti2bag -> $OUT/sim_bag"
+$T kitti2bag "$OUT/sim" "$OUT/sim_bag" --no-progress
+echo "== replay through the built-in model -> $OUT/detections_bag"
+$T replay "$OUT/sim_bag" "$OUT/detections_bag" --copy-input --no-progress
+echo "== KITTI BEV evaluation of the replayed bag"
+$T eval --bag "$OUT/detections_bag" --json "$OUT/eval.json"
+echo "== pictures"
+$T render "$OUT/sim" --frame 000000 --model default -o "$OUT/sim_000000.png"
+SAMPLES=../shared/kitti-samples
+if [ -d "$SAMPLES/training/velodyne" ]; then
+  for id in 000001 000003 000004; do
+    $T render "$SAMPLES" --frame "$id" --model default --image -o "$OUT/kitti_$id.png"
+  done
+fi
+echo "demo outputs in $OUT/: eval.json, detections_bag/, *.png"
