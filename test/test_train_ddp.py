@@ -35,12 +35,15 @@ def test_two_gloo_processes_average_their_gradients(tmp_path: Path) -> None:
     command = [sys.executable, '-m', 'torch.distributed.run', '--standalone',
                '--nproc_per_node', '2', '-m', 'topnet_ros.cli', 'train', '--data', str(data),
                '--out', str(run), '--iters', '2', '--checkpoint-every', '1', '--workers', '0',
-               '--val-split', 'none', '--device', 'cpu', '--precision', 'fp32',
+               '--val-split', 'train', '--device', 'cpu', '--precision', 'fp32',
                '--no-progress']  # fmt: skip
     done = subprocess.run(command, env=env, cwd=ROOT, capture_output=True, text=True,
                           timeout=300)  # fmt: skip
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert '2 process(es) x batch 1 on cpu' in done.stdout
+    # Validation at the end: each process ran its share of the frames, rank 0 scored them all.
+    assert 'validation at 2 (3 frames)' in done.stdout
+    assert (run / 'val_log.csv').read_text().splitlines()[1].startswith('2,')
     # Step 2 ran too (an unused parameter would have stopped DDP there).
     assert read_checkpoint(run / 'checkpoints' / 'last.pt')['iteration'] == 2
     after_one = read_checkpoint(run / 'checkpoints' / 'iter_0000001.pt')
