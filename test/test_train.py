@@ -229,11 +229,15 @@ def test_topnet_train_command_runs_the_default_preset(
     run = tmp_path / 'cli'
     code = cli.main(['train', '--data', str(toy_root), '--out', str(run), '--iters', '2',
                      '--val-split', 'none', '--workers', '0', '--device', 'cpu',
-                     '--checkpoint-every', '1', '--no-progress',
-                     '--precision', 'fp32'])  # fmt: skip
+                     '--checkpoint-every', '1', '--precision', 'fp32'])  # fmt: skip
     assert code == 0
-    out = capsys.readouterr().out
-    assert "train 'default' (fresh weights) on 3 frames" in out
+    captured = capsys.readouterr()
+    assert "train 'default' (fresh weights) on 3 frames" in captured.out
+    # The progress bar (plain lines off a terminal): count, rate and the loss terms.
+    bar = captured.err.strip().splitlines()[-1]
+    assert bar.startswith('train: 2/2 it 100.0%') and ' it/s ' in bar
+    for term in ('rpn_obj=', 'cls=', 'loss=', 'lr='):
+        assert term in bar, bar
     assert (run / 'model.pt').is_file() and (run / 'checkpoints' / 'iter_0000001.pt').is_file()
     assert load_model(run / 'model.pt').config == model_preset('default')
     # --resume of a finished run has nothing left to do and keeps the weights.
@@ -244,3 +248,28 @@ def test_topnet_train_command_runs_the_default_preset(
     assert all(torch.equal(before[k], after[k]) for k in before)
     assert cli.main(['train', '--data', str(toy_root), '--out', str(tmp_path / 'x'),
                      '--threads', '0']) == 1  # fmt: skip
+
+
+def test_eval_data_writes_result_files_for_a_split_without_labels(
+    toy_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / 'run'
+    train(toy_root, run, toy_model_config(), _config(iters=1), val_split='none', device='cpu',
+          progress=False, log=_quiet())  # fmt: skip
+    # A testing-style split: scans and calibration, no label_2/.
+    testing = tmp_path / 'testing'
+    for sub in ('velodyne', 'calib'):
+        (testing / sub).mkdir(parents=True)
+        for path in sorted((toy_root / 'training' / sub).iterdir())[:2]:
+            (testing / sub / path.name).write_bytes(path.read_bytes())
+    args = ['eval', '--data', str(testing), '--model', str(run / 'model.pt'), '--workers', '0',
+            '--device', 'cpu']  # fmt: skip
+    assert cli.main(args) == 1
+    assert 'no label_2/' in capsys.readouterr().err
+    results = tmp_path / 'results'
+    cache = tmp_path / 'grids'
+    for _ in range(2):  # the second run reads its grids from the cache
+        assert cli.main([*args, '--results-out', str(results), '--grid-cache', str(cache)]) == 0
+    assert 'nothing to score' in capsys.readouterr().out
+    assert sorted(p.name for p in results.iterdir()) == ['000000.txt', '000001.txt']
+    assert len(list(cache.glob('*.npz'))) == 2

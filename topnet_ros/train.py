@@ -373,14 +373,18 @@ def _to_targets(boxes: Sequence[Any], num_classes: int, device: torch.device) ->
 
 
 def _loader(
-    dataset: torch.utils.data.Dataset, sampler: StepSampler, config: TrainConfig, seed: int
+    dataset: torch.utils.data.Dataset,
+    sampler: StepSampler,
+    config: TrainConfig,
+    seed: int,
+    pin_memory: bool,
 ) -> torch.utils.data.DataLoader:
     # A private generator: creating the loader's iterator must not draw from torch's global
     # RNG, which the detector's samplers use (exact resume).
     generator = torch.Generator().manual_seed(seed)
     return torch.utils.data.DataLoader(
         dataset, batch_size=config.batch_size, sampler=sampler, num_workers=config.workers,
-        collate_fn=collate, generator=generator, pin_memory=False,
+        collate_fn=collate, generator=generator, pin_memory=pin_memory,
         persistent_workers=False, prefetch_factor=2 if config.workers else None,
     )  # fmt: skip
 
@@ -523,7 +527,7 @@ def train(
     )  # fmt: skip
     sampler = StepSampler(len(train_ids), config.batch_size, config.seed, iteration,
                           config.iters, ctx.rank, ctx.world_size)  # fmt: skip
-    loader = _loader(dataset, sampler, config, config.seed + ctx.rank)
+    loader = _loader(dataset, sampler, config, config.seed + ctx.rank, ctx.device.type == 'cuda')
     val_set = None
     if val_ids:
         val_set = GridFrameDataset(
