@@ -15,6 +15,14 @@ Sources:
 - a rosbag2 bag (a folder with metadata.yaml, or an .mcap / .db3 file): the ``--index``-th
   PointCloud2 message of ``--topic`` (or of the bag's only cloud topic), angle crop.
 
+With ``--model`` the detector runs on the same scan with the same crop, and its boxes are
+drawn on every layer in the paper's colours (cars green, cyclists aquamarine, pedestrians
+cyan; the heading is a line from the centre to the front edge, the score small text beside
+the box), with the label boxes dashed grey; for a labelled frame a report says which label
+boxes were found (same class, BEV IoU >= 0.5), which were missed and which detections are
+false positives. With ``--image`` a KITTI frame's image_2 photo gets a panel of its own with
+the 3D boxes projected into it, like the paper's Figure 1.
+
 matplotlib is imported only when a picture is drawn.
 """
 
@@ -40,16 +48,53 @@ CLASS_COLOURS = {
 }  # fmt: skip
 HEIGHT_DIFF_MAX_M = 2.5  # colour scale of the height-difference panel (m)
 
+# Detections in the paper's colours (Figure 1: cars green, cyclists aquamarine, pedestrians
+# cyan): the RGB of msg_adapters.detections.CLASS_COLOURS, copied so that the core does not
+# import the message layer (a test keeps the two equal).
+DETECTION_COLOURS: dict[str, tuple[float, float, float]] = {
+    'Car': (0.0, 1.0, 0.0),
+    'Pedestrian': (0.0, 1.0, 1.0),
+    'Cyclist': (127 / 255, 1.0, 212 / 255),
+}
+OTHER_DETECTION_COLOUR = (1.0, 0.5, 0.0)  # msg_adapters.detections.OTHER_COLOUR
+# Label boxes beside detections: neutral and dashed, so the two cannot be confused.
+LABEL_COLOUR_BEV = '0.3'
+LABEL_COLOUR_IMAGE = '0.85'
+# Label types that count as a model class when matching (KITTI's neighbouring classes).
+LABEL_ALIASES = {'Van': 'Car', 'Person_sitting': 'Pedestrian'}
+MATCH_IOU = 0.5  # BEV IoU at which a detection finds a label box of its class
+NEAR_PLANE_M = 0.1  # camera depth below which projected box edges are cut
+# Edges of the 8 corners of kitti.box_corners_cam (bottom 0-3, top 4-7; corners 0, 1, 4, 5
+# are at the front): bottom ring, top ring, verticals.
+BOX_EDGES = (
+    (0, 1), (1, 2), (2, 3), (3, 0),
+    (4, 5), (5, 6), (6, 7), (7, 4),
+    (0, 4), (1, 5), (2, 6), (3, 7),
+)  # fmt: skip
+FRONT_EDGES = (0, 4, 8, 9)  # indices into BOX_EDGES of the front face, drawn thicker
+
 
 @dataclass
 class Scan:
-    """A scan to draw: points, how to crop them, and optional label boxes."""
+    """A scan to draw: points, how to crop them, and optional label boxes.
+
+    Attributes:
+        name: what the picture and report call it.
+        points: (N, 4) float32 [x y z intensity], sensor frame.
+        fov: the crop, for the grid and the detector alike.
+        boxes: label boxes (Boxes, sensor frame, label indexing ``class_names``) or None.
+        class_names: names of the label boxes' labels.
+        calib: the KITTI Calibration of the frame, or None.
+        image_path: the frame's image_2 photo where it exists, else None.
+    """
 
     name: str
-    points: np.ndarray  # (N, 4) float32 [x y z intensity], sensor frame
+    points: np.ndarray
     fov: FovCrop | None
-    boxes: Any = None  # topnet_ros.boxes.Boxes in the sensor frame, or None
+    boxes: Any = None
     class_names: tuple[str, ...] = CLASS_NAMES
+    calib: Any = None
+    image_path: Path | None = None
 
 
 def box_corners_xy(data: np.ndarray) -> np.ndarray:
@@ -69,6 +114,285 @@ def box_corners_xy(data: np.ndarray) -> np.ndarray:
     x = data[:, None, 0] + c * local[..., 0] - s * local[..., 1]
     y = data[:, None, 1] + s * local[..., 0] + c * local[..., 1]
     return np.stack([x, y], axis=-1)
+
+
+# ---------------------------------------------------------------------------------------------
+# Which label boxes the detections find
+
+
+@dataclass(frozen=True)
+class LabelMatch:
+    """One label box counted for a model class, found or missed.
+
+    Attributes:
+        label_index: index into the label boxes.
+        label_type: its own class name ('Van', 'Person_sitting', ...).
+        class_name: the model class it counts as ('Car', 'Pedestrian', ...).
+        distance_m: BEV distance of its centre from the sensor, m.
+        detection_index: the detection that found it, -1 when missed.
+        iou: BEV IoU with that detection; when missed, the best IoU with any detection of
+            its class (0 when none overlaps).
+        score: the finding detection's score, NaN when missed.
+    """
+
+    label_index: int
+    label_type: str
+    class_name: str
+    distance_m: float
+    detection_index: int
+    iou: float
+    score: float
+
+    @property
+    def found(self) -> bool:
+        """Whether a detection of its class found it."""
+        return self.detection_index >= 0
+
+
+@dataclass(frozen=True)
+class FalsePositive:
+    """A detection that found no label box of its class.
+
+    Attributes:
+        detection_index: index into the detections.
+        class_name: its class.
+        distance_m: BEV distance of its centre from the sensor, m.
+        score: its score.
+        overlap_type: the class name of the label box it overlaps most (any class, counted
+            or not: a car detection on a Truck label says so), None when it overlaps none.
+        overlap_iou: BEV IoU with that label box (0 when none).
+    """
+
+    detection_index: int
+    class_name: str
+    distance_m: float
+    score: float
+    overlap_type: str | None
+    overlap_iou: float
+
+
+@dataclass(frozen=True)
+class MatchReport:
+    """Detections of one frame against its label boxes (see :func:`match_report`).
+
+    Attributes:
+        class_names: the model's classes, in order.
+        labels: every label box that counts for one of them, by index.
+        false_positives: detections that found nothing, best score first.
+        iou_threshold: the BEV IoU a match needs.
+    """
+
+    class_names: tuple[str, ...]
+    labels: tuple[LabelMatch, ...]
+    false_positives: tuple[FalsePositive, ...]
+    iou_threshold: float
+
+    @property
+    def found(self) -> tuple[LabelMatch, ...]:
+        """The label boxes a detection found."""
+        return tuple(m for m in self.labels if m.found)
+
+    @property
+    def missed(self) -> tuple[LabelMatch, ...]:
+        """The label boxes no detection found."""
+        return tuple(m for m in self.labels if not m.found)
+
+    def counts(self) -> dict[str, tuple[int, int, int]]:
+        """Class name -> (found, labelled, false positives), every model class."""
+        return {
+            name: (
+                sum(1 for m in self.found if m.class_name == name),
+                sum(1 for m in self.labels if m.class_name == name),
+                sum(1 for f in self.false_positives if f.class_name == name),
+            )
+            for name in self.class_names
+        }
+
+    def lines(self, name: str = 'frame') -> list[str]:
+        """The report as text lines: a summary, then label boxes by distance, then the
+        false positives by score."""
+        per_class = ', '.join(f'{c} {found}/{labelled} found, {fp} false positive'
+                              f'{"" if fp == 1 else "s"}'
+                              for c, (found, labelled, fp) in self.counts().items())  # fmt: skip
+        out = [f'{name}: {len(self.found)} of {len(self.labels)} label boxes found, '
+               f'{len(self.false_positives)} false positives at BEV IoU >= '
+               f'{self.iou_threshold:g} ({per_class})']  # fmt: skip
+        width = max([len(_label_name(m)) for m in self.labels] + [10])
+        for m in sorted(self.labels, key=lambda m: m.distance_m):
+            if m.found:
+                what = f'IoU {m.iou:.2f}, score {m.score:.2f}'
+            else:
+                what = f'best IoU {m.iou:.2f}'
+            out.append(f'  {"found" if m.found else "missed":14s} {_label_name(m):{width}s} '
+                       f'{m.distance_m:5.1f} m  {what}')  # fmt: skip
+        for f in self.false_positives:
+            on = '' if f.overlap_type is None else (
+                f', overlaps a {f.overlap_type} label box at IoU {f.overlap_iou:.2f}'
+            )  # fmt: skip
+            out.append(f'  {"false positive":14s} {f.class_name:{width}s} {f.distance_m:5.1f} m'
+                       f'  score {f.score:.2f}{on}')  # fmt: skip
+        return out
+
+
+def _label_name(m: LabelMatch) -> str:
+    return m.class_name if m.label_type == m.class_name else f'{m.class_name} ({m.label_type})'
+
+
+def match_report(
+    detections: Any,
+    labels: Any,
+    class_names: tuple[str, ...] | list[str],
+    *,
+    label_names: tuple[str, ...] | list[str] | None = None,
+    iou_threshold: float = MATCH_IOU,
+) -> MatchReport:
+    """Which label boxes the detections find at BEV rotated IoU >= ``iou_threshold``.
+
+    A label box counts for a model class when its name is the class or an alias of it (Van
+    is a Car, Person_sitting a Pedestrian); other label boxes (Truck, Tram, Misc, unnamed)
+    are neither to be found nor a match, but a false positive on one says so. Detections are
+    taken best score first, each finding the not yet found label box of its class that it
+    overlaps most, as the KITTI evaluation assigns them.
+
+    Args:
+        detections: Boxes in the sensor frame, ``label`` indexing ``class_names``.
+        labels: Boxes in the same frame, ``label`` indexing ``label_names`` (-1: unnamed).
+        class_names: the model's classes.
+        label_names: names of the label boxes' labels; ``class_names`` by default.
+        iou_threshold: the BEV IoU a match needs.
+
+    Returns:
+        MatchReport.
+
+    Raises:
+        DataError: a detection label that is not an index into ``class_names``.
+    """
+    import torch
+
+    from topnet_ros.boxes import rotated_iou
+
+    class_names = tuple(class_names)
+    label_names = class_names if label_names is None else tuple(label_names)
+    det_label = np.asarray(detections.label)
+    if len(det_label) and (det_label.min() < 0 or det_label.max() >= len(class_names)):
+        raise DataError(f'match_report: detection labels {sorted(set(det_label.tolist()))} are '
+                        f'not all indices into the classes {list(class_names)}')  # fmt: skip
+    det_class = [class_names[k] for k in det_label]
+    label_type = [label_names[k] if 0 <= k < len(label_names) else 'other'
+                  for k in np.asarray(labels.label)]  # fmt: skip
+    label_class = [LABEL_ALIASES.get(t, t) for t in label_type]
+    iou = rotated_iou(torch.from_numpy(detections.bev()), torch.from_numpy(labels.bev())).numpy()
+    same = (np.array(det_class, dtype=object)[:, None]
+            == np.array(label_class, dtype=object)[None, :]).astype(bool)  # fmt: skip
+    det_dist = np.hypot(detections.data[:, 0], detections.data[:, 1])
+    label_dist = np.hypot(labels.data[:, 0], labels.data[:, 1])
+
+    found_by = np.full(len(label_class), -1)
+    unmatched = []
+    # Greedy over at most a few hundred detections, best score first (ties: the earlier one).
+    for d in np.argsort(-np.asarray(detections.score), kind='stable'):
+        candidates = np.where(same[d] & (found_by < 0) & (iou[d] >= iou_threshold), iou[d], -1.0)
+        best = int(np.argmax(candidates)) if len(candidates) else -1
+        if best >= 0 and candidates[best] >= 0:
+            found_by[best] = d
+        else:
+            unmatched.append(int(d))
+    matches = []
+    for k, cls in enumerate(label_class):
+        if cls not in class_names:
+            continue
+        d = int(found_by[k])
+        if d >= 0:
+            matches.append(LabelMatch(k, label_type[k], cls, float(label_dist[k]), d,
+                                      float(iou[d, k]), float(detections.score[d])))  # fmt: skip
+        else:
+            best = float(iou[same[:, k], k].max()) if same[:, k].any() else 0.0
+            matches.append(LabelMatch(k, label_type[k], cls, float(label_dist[k]), -1, best,
+                                      math.nan))  # fmt: skip
+    false_positives = []
+    for d in unmatched:
+        k = int(np.argmax(iou[d])) if iou.shape[1] else -1
+        overlaps = k >= 0 and iou[d, k] > 0
+        false_positives.append(FalsePositive(
+            d, det_class[d], float(det_dist[d]), float(detections.score[d]),
+            label_type[k] if overlaps else None, float(iou[d, k]) if overlaps else 0.0,
+        ))  # fmt: skip
+    return MatchReport(class_names, tuple(matches), tuple(false_positives), float(iou_threshold))
+
+
+# ---------------------------------------------------------------------------------------------
+# Boxes in the camera image
+
+
+def project_box_edges(
+    boxes: Any, calib: Any, image_size: tuple[int, int], near_m: float = NEAR_PLANE_M
+) -> tuple[np.ndarray, np.ndarray]:
+    """The 12 edges of each 3D box projected into image_2, cut to what can be drawn.
+
+    An edge is cut where it passes behind the camera (depth ``near_m``) and then clipped to
+    the image ``[0, width - 1] x [0, height - 1]``, the range kitti.project_boxes_to_image
+    clips its 2D boxes to; a box wholly behind the camera or outside the image has no
+    visible edge.
+
+    Args:
+        boxes: Boxes in the velodyne frame.
+        calib: the frame's KITTI Calibration.
+        image_size: (width, height) px.
+        near_m: depth below which an edge is cut, m.
+
+    Returns:
+        (segments (N, 12, 2, 2) float64 [end][u, v] px, visible (N, 12) bool); the edges are
+        those of BOX_EDGES, segments of invisible edges are NaN.
+    """
+    from topnet_ros.data.kitti import box_corners_cam
+
+    n = len(boxes)
+    if n == 0:
+        return np.zeros((0, 12, 2, 2)), np.zeros((0, 12), dtype=bool)
+    corners = box_corners_cam(boxes, calib)  # (N, 8, 3) rectified camera, z forward
+    edges = np.array(BOX_EDGES)
+    p0, p1 = corners[:, edges[:, 0]], corners[:, edges[:, 1]]  # (N, 12, 3) each
+    z0, z1 = p0[..., 2:3], p1[..., 2:3]
+    visible = ((z0 >= near_m) | (z1 >= near_m))[..., 0]
+    with np.errstate(divide='ignore', invalid='ignore'):
+        t = (near_m - z0) / (z1 - z0)  # where the edge crosses the near plane
+    cut = p0 + t * (p1 - p0)
+    p0 = np.where(z0 < near_m, cut, p0)
+    p1 = np.where(z1 < near_m, cut, p1)
+    ends = np.stack([p0, p1], axis=2).reshape(-1, 3)  # (N * 12 * 2, 3)
+    hom = ends @ calib.P2[:, :3].T + calib.P2[:, 3]
+    with np.errstate(divide='ignore', invalid='ignore'):
+        uv = (hom[:, :2] / hom[:, 2:3]).reshape(n, 12, 2, 2)
+    width, height = image_size
+    segments, inside = _clip_segments(uv, (0.0, float(width - 1)), (0.0, float(height - 1)))
+    visible &= inside
+    segments[~visible] = np.nan
+    return segments, visible
+
+
+def _clip_segments(
+    uv: np.ndarray, u_range: tuple[float, float], v_range: tuple[float, float]
+) -> tuple[np.ndarray, np.ndarray]:
+    """Liang-Barsky clipping of segments (..., 2, 2) to a rectangle: (clipped, any left)."""
+    start, delta = uv[..., 0, :], uv[..., 1, :] - uv[..., 0, :]
+    t_in = np.zeros(uv.shape[:-2])
+    t_out = np.ones(uv.shape[:-2])
+    keep = np.all(np.isfinite(uv), axis=(-1, -2))
+    for axis, (lo, hi) in enumerate((u_range, v_range)):
+        d, s = delta[..., axis], start[..., axis]
+        for p, q in ((-d, s - lo), (d, hi - s)):
+            with np.errstate(divide='ignore', invalid='ignore'):
+                r = q / p
+            keep &= ~((p == 0) & (q < 0))  # parallel to this side and outside it
+            t_in = np.where(p < 0, np.maximum(t_in, r), t_in)
+            t_out = np.where(p > 0, np.minimum(t_out, r), t_out)
+    keep &= t_in <= t_out
+    clipped = np.stack([start + t_in[..., None] * delta, start + t_out[..., None] * delta], -2)
+    return clipped, keep
+
+
+# ---------------------------------------------------------------------------------------------
+# Pictures
 
 
 def render_grid(
@@ -94,18 +418,36 @@ def render_grid(
     Returns:
         The path written.
     """
+    fig = grid_figure(grid, boxes=boxes, class_names=class_names, title=title)
+    return save_figure(fig, path, dpi)
+
+
+def save_figure(fig: Any, path: str | Path, dpi: int = 150) -> Path:
+    """Write a figure as a PNG (its folder created) and close it."""
     import matplotlib.pyplot as plt
 
-    fig = grid_figure(grid, boxes=boxes, class_names=class_names, title=title)
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
         fig.savefig(path, dpi=dpi)
     except OSError as err:
         raise DataError(f'{path}: cannot write the picture: {err}') from None
     finally:
         plt.close(fig)
     return path
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    if matplotlib.get_backend().lower() not in (
+        'agg',
+        'module://matplotlib_inline.backend_inline',
+    ):
+        matplotlib.use('Agg')
+    import matplotlib.pyplot as plt
+
+    return plt
 
 
 def grid_figure(
@@ -120,13 +462,24 @@ def grid_figure(
     Each panel's horizontal axis is y (m, +y on the left) and its vertical axis x (m, forward
     up), so a cell's image pixel and a box's line share data coordinates (y, x).
     """
-    import matplotlib
+    plt = _pyplot()
+    fig, axes = plt.subplots(2, 3, figsize=(16.5, 11.5), constrained_layout=True)
+    _draw_layers(fig, list(axes.flat), grid)
+    drawn = _draw_boxes(axes.flat[5], boxes, class_names)
+    axes.flat[5].set_title(f'label boxes ({drawn}) over occupied cells')
+    fig.suptitle(title or _default_title(grid))
+    return fig
 
-    if matplotlib.get_backend().lower() not in (
-        'agg',
-        'module://matplotlib_inline.backend_inline',
-    ):
-        matplotlib.use('Agg')
+
+def _default_title(grid: GridMap) -> str:
+    plane = '' if grid.ground_plane is None else ', ground removed'
+    return (f'{grid.features.name} grid, {grid.spec.cell_size:g} m cells, '
+            f'{grid.points_in_fov} points in view{plane}')  # fmt: skip
+
+
+def _draw_layers(fig: Any, axes: list[Any], grid: GridMap) -> None:
+    """The five layers on ``axes[:5]`` and the occupied cells on ``axes[5]``, all six in
+    (y, x) data coordinates with +y on the left."""
     import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm, Normalize
 
@@ -148,29 +501,21 @@ def grid_figure(
     ]  # fmt: skip
     extent = (spec.y_range[1], spec.y_range[0], spec.x_range[0], spec.x_range[1])
     cmap = plt.get_cmap('coolwarm').with_extremes(bad='white')
-    fig, axes = plt.subplots(2, 3, figsize=(16.5, 11.5), constrained_layout=True)
-    for ax, (name, values, valid, norm) in zip(axes.flat, panels):
+    for ax, (name, values, valid, norm) in zip(axes, panels):
         shown = np.ma.masked_array(values, mask=~valid)[:, ::-1]  # column 0 = +y (left)
         image = ax.imshow(shown, origin='lower', extent=extent, cmap=cmap, norm=norm,
                           interpolation='nearest')  # fmt: skip
         fig.colorbar(image, ax=ax, shrink=0.8)
         ax.set_title(name)
-    ax = axes.flat[5]
     grey = np.ma.masked_array(np.ones(spec.shape), mask=~occupied)[:, ::-1]
-    ax.imshow(grey, origin='lower', extent=extent, cmap='Greys', vmin=0.0, vmax=2.0,
-              interpolation='nearest')  # fmt: skip
-    drawn = _draw_boxes(ax, boxes, class_names)
-    ax.set_title(f'label boxes ({drawn}) over occupied cells')
-    for ax in axes.flat:
+    axes[5].imshow(grey, origin='lower', extent=extent, cmap='Greys', vmin=0.0, vmax=2.0,
+                   interpolation='nearest')  # fmt: skip
+    for ax in axes:
         ax.set_xlim(extent[0], extent[1])
         ax.set_ylim(extent[2], extent[3])
         ax.set_aspect('equal')
         ax.set_xlabel('y (m, left +)')
         ax.set_ylabel('x (m, forward)')
-    plane = '' if grid.ground_plane is None else ', ground removed'
-    fig.suptitle(title or f'{grid.features.name} grid, {spec.cell_size:g} m cells, '
-                 f'{grid.points_in_fov} points in view{plane}')  # fmt: skip
-    return fig
 
 
 def _draw_boxes(ax: Any, boxes: Any, class_names: tuple[str, ...]) -> int:
@@ -193,6 +538,234 @@ def _draw_boxes(ax: Any, boxes: Any, class_names: tuple[str, ...]) -> int:
     if seen:
         ax.legend(loc='upper right', fontsize='small')
     return len(corners)
+
+
+def detection_colour(name: str) -> tuple[float, float, float]:
+    """The RGB (each in [0, 1]) detections of class ``name`` are drawn in."""
+    return DETECTION_COLOURS.get(name, OTHER_DETECTION_COLOUR)
+
+
+@dataclass(frozen=True)
+class DrawnBox:
+    """A box as a figure drew it (once per box, however many panels show it).
+
+    Attributes:
+        kind: 'detection' or 'label'.
+        index: index into the detections or the label boxes.
+        class_name: its class ('other' for an unnamed label).
+        score: the detection's score (1 for labels).
+        points: BEV: (4, 2) float64 corners [x, y] in the sensor frame, m; image: (S, 2, 2)
+            float64 visible edge segments [end][u, v] in image_2, px.
+    """
+
+    kind: str
+    index: int
+    class_name: str
+    score: float
+    points: np.ndarray
+
+
+@dataclass
+class DetectionFigure:
+    """The figure of :func:`detection_figure` and what it drew (the caller closes it).
+
+    Attributes:
+        figure: the matplotlib Figure.
+        layer_axes: the six top-view panels (``figure.axes[:6]``).
+        image_axes: the camera panel, or None.
+        bev: the boxes drawn on the top views.
+        image: the boxes drawn into the photo (only those with a visible edge).
+    """
+
+    figure: Any
+    layer_axes: list[Any]
+    image_axes: Any
+    bev: list[DrawnBox]
+    image: list[DrawnBox]
+
+
+def detection_figure(
+    grid: GridMap,
+    *,
+    detections: Any = None,
+    class_names: tuple[str, ...] | list[str] = ('Car', 'Pedestrian', 'Cyclist'),
+    labels: Any = None,
+    label_names: tuple[str, ...] = CLASS_NAMES,
+    image: np.ndarray | None = None,
+    calib: Any = None,
+    title: str | None = None,
+) -> DetectionFigure:
+    """The grid layers with detections (and label boxes) on each, and optionally the photo
+    with both projected into it.
+
+    Detections are drawn in the paper's colours with a line from the centre to the front
+    edge for the heading and the score beside the box; label boxes dashed grey.
+
+    Args:
+        grid: the grid map.
+        detections: Boxes in the sensor frame, ``label`` indexing ``class_names``, or None.
+        class_names: the detector's classes.
+        labels: label Boxes in the sensor frame, ``label`` indexing ``label_names``, or None.
+        label_names: names of the label boxes' labels.
+        image: image_2 photo, (H, W, 3 or 4) floats in [0, 1] or uint8, or None for no
+            camera panel.
+        calib: the KITTI Calibration of the frame; needed with ``image``.
+        title: figure title.
+
+    Returns:
+        DetectionFigure.
+
+    Raises:
+        DataError: an image without calib, or not an (H, W, 3|4) array.
+    """
+    plt = _pyplot()
+    if image is not None:
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] not in (3, 4):
+            raise DataError(f'detection_figure: image must be (H, W, 3 or 4), got {image.shape}')
+        if calib is None:
+            raise DataError('detection_figure: an image needs the calibration of its frame')
+    class_names = tuple(class_names)
+    height_in = 11.5
+    rows, ratios = 2, [1.0, 1.0]
+    if image is not None:
+        # The photo spans the width; its row is as tall as the picture's aspect needs.
+        photo_in = 15.6 * image.shape[0] / image.shape[1] + 0.3
+        rows, ratios = 3, [photo_in / (height_in / 2), 1.0, 1.0]
+        height_in += photo_in
+    fig = plt.figure(figsize=(16.5, height_in), constrained_layout=True)
+    gs = fig.add_gridspec(rows, 3, height_ratios=ratios)
+    first = rows - 2
+    axes = [fig.add_subplot(gs[first + r, c]) for r in range(2) for c in range(3)]
+    _draw_layers(fig, axes, grid)
+    image_ax = fig.add_subplot(gs[0, :]) if image is not None else None
+    dets = detections if detections is not None and len(detections) else None
+    labs = labels if labels is not None and len(labels) else None
+    drawn_bev: list[DrawnBox] = []
+    if labs is not None:
+        names = [label_names[k] if 0 <= k < len(label_names) else 'other' for k in labs.label]
+        corners = box_corners_xy(labs.data)
+        for k, name in enumerate(names):
+            drawn_bev.append(DrawnBox('label', k, name, 1.0, corners[k]))
+        for ax in axes:
+            _draw_label_outlines(ax, corners)
+    if dets is not None:
+        corners = box_corners_xy(dets.data)
+        for k, label in enumerate(dets.label):
+            name = class_names[label] if 0 <= label < len(class_names) else 'other'
+            drawn_bev.append(DrawnBox('detection', k, name, float(dets.score[k]), corners[k]))
+        for ax in axes:
+            _draw_detections_bev(ax, dets, corners, class_names)
+    n_det = 0 if dets is None else len(dets)
+    n_lab = 0 if labs is None else len(labs)
+    axes[5].set_title(f'detections ({n_det}), label boxes ({n_lab}, dashed)')
+    _legend(axes[5], dets, class_names, labs is not None)
+    drawn_image: list[DrawnBox] = []
+    if image_ax is not None:
+        drawn_image = _draw_photo(image_ax, image, calib, dets, class_names, labs, label_names)
+        _legend(image_ax, dets, class_names, labs is not None)
+    fig.suptitle(title or _default_title(grid))
+    return DetectionFigure(fig, axes, image_ax, drawn_bev, drawn_image)
+
+
+def _stroke(width: float) -> list[Any]:
+    # A dark rim keeps the paper's light colours readable on white and on the colour maps.
+    from matplotlib import patheffects
+
+    return [patheffects.withStroke(linewidth=width + 1.6, foreground='black')]
+
+
+def _draw_label_outlines(ax: Any, corners: np.ndarray) -> None:
+    for box in corners:
+        ring = np.vstack([box, box[:1]])
+        ax.plot(ring[:, 1], ring[:, 0], color=LABEL_COLOUR_BEV, linewidth=1.1, linestyle='--',
+                gid='label')  # fmt: skip
+
+
+def _draw_detections_bev(
+    ax: Any, dets: Any, corners: np.ndarray, class_names: tuple[str, ...]
+) -> None:
+    for k, box in enumerate(corners):
+        label = int(dets.label[k])
+        colour = detection_colour(class_names[label] if 0 <= label < len(class_names) else '')
+        ring = np.vstack([box, box[:1]])
+        ax.plot(ring[:, 1], ring[:, 0], color=colour, linewidth=1.2, path_effects=_stroke(1.2),
+                gid='detection')  # fmt: skip
+        x, y, length, yaw = dets.data[k, 0], dets.data[k, 1], dets.data[k, 3], dets.data[k, 6]
+        front = (x + length / 2 * math.cos(yaw), y + length / 2 * math.sin(yaw))
+        ax.plot([y, front[1]], [x, front[0]], color=colour, linewidth=1.2,
+                path_effects=_stroke(1.2), gid='heading')  # fmt: skip
+        # The score at the box's left-most corner (the panel's left is +y), clear of the box.
+        top = box[np.argmax(box[:, 1])]
+        ax.text(top[1] + 0.3, top[0], f'{dets.score[k]:.2f}', fontsize=5, color='black',
+                ha='right', va='center', clip_on=True, gid='score')  # fmt: skip
+
+
+def _legend(ax: Any, dets: Any, class_names: tuple[str, ...], with_labels: bool) -> None:
+    from matplotlib.lines import Line2D
+
+    handles = [Line2D([], [], color=detection_colour(name), linewidth=1.6,
+                      path_effects=_stroke(1.6), label=f'{name} detection')
+               for name in class_names]  # fmt: skip
+    if with_labels:
+        handles.append(Line2D([], [], color=LABEL_COLOUR_BEV, linewidth=1.1, linestyle='--',
+                              label='label box'))  # fmt: skip
+    if dets is not None or with_labels:
+        ax.legend(handles=handles, loc='upper right', fontsize='small', framealpha=0.85)
+
+
+def _draw_photo(
+    ax: Any,
+    image: np.ndarray,
+    calib: Any,
+    dets: Any,
+    class_names: tuple[str, ...],
+    labs: Any,
+    label_names: tuple[str, ...],
+) -> list[DrawnBox]:
+    from matplotlib.collections import LineCollection
+
+    height, width = image.shape[:2]
+    ax.imshow(image)
+    ax.set_xlim(-0.5, width - 0.5)
+    ax.set_ylim(height - 0.5, -0.5)
+    ax.set_axis_off()
+    drawn: list[DrawnBox] = []
+    if labs is not None:
+        segments, visible = project_box_edges(labs, calib, (width, height))
+        for k in range(len(labs)):
+            if not visible[k].any():
+                continue
+            lab = int(labs.label[k])
+            name = label_names[lab] if 0 <= lab < len(label_names) else 'other'
+            drawn.append(DrawnBox('label', k, name, 1.0, segments[k][visible[k]]))
+            lines = LineCollection(segments[k][visible[k]], colors=LABEL_COLOUR_IMAGE,
+                                   linewidths=0.8, linestyles='--', gid='label')  # fmt: skip
+            ax.add_collection(lines)
+    if dets is not None:
+        segments, visible = project_box_edges(dets, calib, (width, height))
+        front = np.zeros(12, dtype=bool)
+        front[list(FRONT_EDGES)] = True
+        # Far boxes first, so that near ones are drawn over them.
+        depth = np.hypot(dets.data[:, 0], dets.data[:, 1])
+        for k in np.argsort(-depth, kind='stable'):
+            if not visible[k].any():
+                continue
+            label = int(dets.label[k])
+            name = class_names[label] if 0 <= label < len(class_names) else 'other'
+            colour = detection_colour(name)
+            drawn.append(DrawnBox('detection', int(k), name, float(dets.score[k]),
+                                  segments[k][visible[k]]))  # fmt: skip
+            widths = np.where(front, 2.2, 1.2)[visible[k]]
+            ax.add_collection(LineCollection(segments[k][visible[k]], colors=[colour],
+                                             linewidths=widths, gid='detection'))  # fmt: skip
+            corner = np.nanmin(segments[k][visible[k]].reshape(-1, 2), axis=0)
+            ax.text(corner[0], max(corner[1] - 2.0, 0.0), f'{name[:3]} {dets.score[k]:.2f}',
+                    fontsize=6, color=colour, ha='left', va='bottom', clip_on=True,
+                    path_effects=_stroke(0.2), gid='score')  # fmt: skip
+    ax.set_title('image_2 with the boxes projected (detections solid, front face thick; '
+                 'label boxes dashed)')  # fmt: skip
+    return drawn
 
 
 # ---------------------------------------------------------------------------------------------
@@ -219,6 +792,7 @@ def _kitti_scan(points: np.ndarray, split_dir: Path, frame: str, fov: str, name:
 
     calib_path = split_dir / 'calib' / f'{frame}.txt'
     label_path = split_dir / 'label_2' / f'{frame}.txt'
+    image_path = split_dir / 'image_2' / f'{frame}.png'
     calib = read_calib(calib_path) if calib_path.is_file() else None
     if fov == 'camera' and calib is None:
         raise DataError(f'{calib_path}: no calibration for the camera crop (use --fov angle)')
@@ -227,7 +801,8 @@ def _kitti_scan(points: np.ndarray, split_dir: Path, frame: str, fov: str, name:
         objects = [o for o in read_label(label_path) if o.type != 'DontCare']
         boxes = objects_to_boxes(objects, calib, CLASS_NAMES)
     crop = _fov(fov, calib)
-    return Scan(name, points, crop, boxes)
+    return Scan(name, points, crop, boxes, calib=calib,
+                image_path=image_path if image_path.is_file() else None)  # fmt: skip
 
 
 def load_velodyne_file(path: Path, fov: str) -> Scan:
@@ -300,31 +875,105 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--split', default='training', help='KITTI split under the root')
     parser.add_argument('--topic', help='bag: the PointCloud2 topic (default: the only one)')
     parser.add_argument('--index', type=int, default=0, help='bag: which message (from 0)')
-    parser.add_argument('--features', default='F1', help=f'feature set: {sorted(FEATURE_SETS)}'
-                        ' or F1star (F1* draws the grid with the ground removed)')  # fmt: skip
-    parser.add_argument('--cell-size', type=float, default=0.15, help='cell size in m')
+    parser.add_argument('--features', help=f'feature set: {sorted(FEATURE_SETS)} or F1star '
+                        '(F1* draws the grid with the ground removed); default F1, or the '
+                        "model's with --model")  # fmt: skip
+    parser.add_argument('--cell-size', type=float, help="cell size in m (default 0.15, or the "
+                        "model's with --model)")  # fmt: skip
     parser.add_argument('--fov', choices=('auto', 'camera', 'angle', 'off'), default='auto',
                         help='crop: camera (KITTI calib; the default for KITTI), angle '
                         '(-40..41 degrees; the default for bags), off')  # fmt: skip
     parser.add_argument('--sensor-height', type=float, default=1.73, help='m above ground')
     parser.add_argument('--no-boxes', action='store_true', help='do not draw label boxes')
+    parser.add_argument('--model', metavar='PATH|default',
+                        help="run this detector on the scan (with the picture's crop) and draw "
+                        "its boxes; 'default' is the model shipped with the package")  # fmt: skip
+    parser.add_argument('--score-threshold', type=float, metavar='T',
+                        help="with --model: keep detections scoring >= T (default: the model's "
+                        'thresholds)')  # fmt: skip
+    parser.add_argument('--image', action='store_true',
+                        help='KITTI frame: add a panel with its image_2 photo and the boxes '
+                        'projected into it')  # fmt: skip
     parser.add_argument('-o', '--output', help='PNG to write (default: render_<scan>.png)')
 
 
+def load_pipeline(model: str, score_threshold: float | None, sensor_height: float) -> Any:
+    """The detector ``--model`` names: a model file, or 'default' for the shipped one."""
+    from topnet_ros.pipeline import Pipeline, default_model_path
+
+    path = default_model_path() if model == 'default' else Path(model)
+    if not path.is_file():
+        hint = ('the package has no trained model yet' if model == 'default'
+                else 'give a model file, or --model default')  # fmt: skip
+        raise DataError(f'--model: {path} does not exist ({hint})')
+    return Pipeline.from_checkpoint(path, score_thresholds=score_threshold,
+                                    sensor_height=sensor_height)  # fmt: skip
+
+
+def read_image(path: Path) -> np.ndarray:
+    """An image_2 PNG as an (H, W, 3 or 4) array (matplotlib reads PNGs without Pillow)."""
+    import matplotlib.image
+
+    try:
+        image = matplotlib.image.imread(path)
+    except (OSError, ValueError, SyntaxError) as err:
+        raise DataError(f'{path}: cannot read the image: {err}') from None
+    if image.ndim == 2:  # grey
+        image = np.repeat(image[..., None], 3, axis=2)
+    return image
+
+
 def run(args: argparse.Namespace) -> int:
-    """``topnet render``: build the grid of one scan and draw it."""
-    features = feature_set(args.features)
-    if not (math.isfinite(args.cell_size) and args.cell_size > 0):
+    """``topnet render``: build the grid of one scan and draw it (with detections)."""
+    if args.cell_size is not None and not (math.isfinite(args.cell_size) and args.cell_size > 0):
         raise ConfigError(f'--cell-size must be > 0 m, got {args.cell_size}')
-    spec = GridSpec(cell_size=args.cell_size)
+    if args.score_threshold is not None and args.model is None:
+        raise ConfigError('--score-threshold needs --model')
+    pipeline = None
+    if args.model is not None:
+        pipeline = load_pipeline(args.model, args.score_threshold, args.sensor_height)
     scan = load_scan(args)
-    grid = build_grid(scan.points, spec, features, fov=scan.fov,
-                      sensor_height=args.sensor_height)  # fmt: skip
+    image = None
+    if args.image:
+        if scan.image_path is None:
+            raise DataError(f'--image: {scan.name} has no image_2 photo (a KITTI frame with '
+                            'image_2/<id>.png is needed)')  # fmt: skip
+        image = read_image(scan.image_path)
+    result = None
+    if pipeline is not None:
+        result = pipeline(scan.points, fov=scan.fov)
+    features = feature_set(args.features or (pipeline.feature_set if pipeline else 'F1'))
+    cell_size = args.cell_size or (pipeline.grid_spec.cell_size if pipeline else 0.15)
+    spec = pipeline.grid_spec if pipeline else GridSpec(cell_size=cell_size)
+    if pipeline is not None and cell_size != spec.cell_size:
+        spec = GridSpec(spec.x_range, spec.y_range, cell_size)
+    if result is not None and spec == result.grid.spec and features == result.grid.features:
+        grid = result.grid  # the picture shows what the detector saw
+    else:
+        grid = build_grid(scan.points, spec, features, fov=scan.fov,
+                          sensor_height=args.sensor_height)  # fmt: skip
     stem = ''.join(ch if ch.isalnum() else '_' for ch in scan.name).strip('_')
     output = Path(args.output) if args.output else Path(f'render_{stem}.png')
-    render_grid(grid, output, boxes=None if args.no_boxes else scan.boxes,
-                class_names=scan.class_names,
-                title=f'{scan.name}: {features.name}, {spec.cell_size:g} m cells, '
-                      f'{grid.points_in_fov} of {len(scan.points)} points in view')  # fmt: skip
+    title = (f'{scan.name}: {features.name}, {spec.cell_size:g} m cells, '
+             f'{grid.points_in_fov} of {len(scan.points)} points in view')  # fmt: skip
+    labels = None if args.no_boxes else scan.boxes
+    if pipeline is None and image is None:
+        render_grid(grid, output, boxes=labels, class_names=scan.class_names, title=title)
+    else:
+        dets = None if result is None else result.detections
+        if pipeline is not None:
+            pairs = zip(pipeline.class_names, pipeline.score_thresholds)
+            thresholds = ', '.join(f'{c} {t:g}' for c, t in pairs)
+            title += f'; model {pipeline.source} (scores >= {thresholds})'
+        drawn = detection_figure(
+            grid, detections=dets, class_names=pipeline.class_names if pipeline else (),
+            labels=labels, label_names=scan.class_names, image=image, calib=scan.calib,
+            title=title,
+        )  # fmt: skip
+        save_figure(drawn.figure, output)
+    if result is not None and scan.boxes is not None:
+        report = match_report(result.detections, scan.boxes, pipeline.class_names,
+                              label_names=scan.class_names)  # fmt: skip
+        print('\n'.join(report.lines(scan.name)))
     print(f'wrote {output}')
     return 0

@@ -1,0 +1,357 @@
+"""topnet render --model / --image: detections on the layers and in the photo, match reports."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from topnet_ros.boxes import Boxes
+from topnet_ros.cli import main
+from topnet_ros.config import GridSpec
+from topnet_ros.data.kitti import KITTI_IMAGE_SIZE, default_calibration, project_boxes_to_image
+from topnet_ros.errors import DataError
+from topnet_ros.grid import build_grid
+from topnet_ros.render import (
+    BOX_EDGES,
+    CLASS_NAMES,
+    DETECTION_COLOURS,
+    LABEL_COLOUR_BEV,
+    NEAR_PLANE_M,
+    OTHER_DETECTION_COLOUR,
+    box_corners_xy,
+    detection_figure,
+    match_report,
+    project_box_edges,
+)
+
+MODEL_CLASSES = ('Car', 'Pedestrian', 'Cyclist')
+
+
+def box(x: float, y: float, length: float, width: float, yaw: float = 0.0) -> list[float]:
+    return [x, y, -0.9, length, width, 1.5, yaw]
+
+
+def labels_of(rows: list[tuple[str, list[float]]]) -> Boxes:
+    """Label boxes whose ``label`` indexes render.CLASS_NAMES (KITTI's types)."""
+    return Boxes(np.array([r for _, r in rows]), np.array([CLASS_NAMES.index(t) for t, _ in rows]))
+
+
+def detections_of(rows: list[tuple[str, list[float], float]]) -> Boxes:
+    return Boxes(np.array([r for _, r, _ in rows]).reshape(-1, 7),
+                 np.array([MODEL_CLASSES.index(c) for c, _, _ in rows], dtype=np.int64),
+                 np.array([s for _, _, s in rows]))  # fmt: skip
+
+
+def test_detection_colours_are_the_markers_colours() -> None:
+    from msg_adapters.detections import CLASS_COLOURS, OTHER_COLOUR
+
+    assert {k.lower(): v for k, v in DETECTION_COLOURS.items()} == CLASS_COLOURS
+    assert OTHER_DETECTION_COLOUR == OTHER_COLOUR
+
+
+# ---------------------------------------------------------------------------------------------
+# match_report
+
+
+def test_match_report_on_hand_made_boxes() -> None:
+    labels = labels_of([
+        ('Car', box(10.0, 0.0, 4.0, 2.0)),             # L0: found by D0
+        ('Person_sitting', box(5.0, 3.0, 0.8, 0.6)),   # L1: D2 is off by half its width
+        ('Cyclist', box(20.0, -5.0, 1.8, 0.6)),        # L2: only a Car detection on it
+        ('Van', box(30.0, 5.0, 5.0, 2.0)),             # L3: a Van counts as a Car
+        ('Truck', box(40.0, 0.0, 8.0, 2.5)),           # L4: not a model class
+        ('Pedestrian', box(15.0, 10.0, 0.8, 0.6)),     # L5: nothing near it
+    ])  # fmt: skip
+    dets = detections_of([
+        ('Car', box(10.5, 0.0, 4.0, 2.0), 0.9),        # D0: IoU 7 / 9 with L0
+        ('Car', box(10.0, 0.0, 4.0, 2.0), 0.5),        # D1: on L0 too, but L0 is D0's
+        ('Pedestrian', box(5.0, 3.3, 0.8, 0.6), 0.6),  # D2: IoU 0.24 / 0.72 with L1
+        ('Car', box(20.0, -5.0, 1.8, 0.6), 0.7),       # D3: wrong class on L2
+        ('Car', box(30.5, 5.0, 5.0, 2.0), 0.8),        # D4: IoU 9 / 11 with L3
+        ('Car', box(40.0, 0.0, 4.0, 2.0), 0.4),        # D5: IoU 8 / 20 with the Truck
+        ('Cyclist', box(50.0, 20.0, 1.8, 0.6), 0.3),   # D6: on nothing
+    ])  # fmt: skip
+    report = match_report(dets, labels, MODEL_CLASSES, label_names=CLASS_NAMES)
+
+    by_label = {m.label_index: m for m in report.labels}
+    assert sorted(by_label) == [0, 1, 2, 3, 5]  # the Truck is not a model class
+    assert by_label[0].detection_index == 0 and by_label[0].iou == pytest.approx(7 / 9)
+    assert by_label[0].score == pytest.approx(0.9) and by_label[0].distance_m == 10.0
+    assert (by_label[3].class_name, by_label[3].label_type) == ('Car', 'Van')
+    assert by_label[3].detection_index == 4 and by_label[3].iou == pytest.approx(9 / 11)
+    assert by_label[3].distance_m == pytest.approx(math.hypot(30, 5))
+    assert by_label[1].class_name == 'Pedestrian' and not by_label[1].found
+    assert by_label[1].iou == pytest.approx(1 / 3) and math.isnan(by_label[1].score)
+    assert not by_label[2].found and by_label[2].iou == 0.0  # no Cyclist detection on it
+    assert not by_label[5].found and by_label[5].iou == 0.0
+    assert [m.label_index for m in report.found] == [0, 3]
+
+    fps = [(f.detection_index, f.class_name, f.overlap_type) for f in report.false_positives]
+    assert fps == [(3, 'Car', 'Cyclist'), (2, 'Pedestrian', 'Person_sitting'),
+                   (1, 'Car', 'Car'), (5, 'Car', 'Truck'), (6, 'Cyclist', None)]  # fmt: skip
+    overlap = {f.detection_index: f.overlap_iou for f in report.false_positives}
+    assert overlap[1] == pytest.approx(1.0) and overlap[5] == pytest.approx(0.4)
+    assert overlap[2] == pytest.approx(1 / 3) and overlap[6] == 0.0
+    assert report.false_positives[3].distance_m == 40.0
+    assert report.counts() == {'Car': (2, 2, 3), 'Pedestrian': (0, 2, 1), 'Cyclist': (0, 1, 1)}
+
+    text = '\n'.join(report.lines('frame 7'))
+    assert text.startswith('frame 7: 2 of 5 label boxes found, 5 false positives')
+    assert 'Car (Van)' in text and 'Pedestrian (Person_sitting)' in text
+    assert 'overlaps a Truck label box at IoU 0.40' in text
+
+    # A looser threshold lets D2 find L1.
+    loose = match_report(dets, labels, MODEL_CLASSES, label_names=CLASS_NAMES, iou_threshold=0.3)
+    assert {m.label_index: m.detection_index for m in loose.found} == {0: 0, 1: 2, 3: 4}
+
+
+def test_match_report_empty_sides() -> None:
+    labels = labels_of([('Car', box(10.0, 0.0, 4.0, 2.0)), ('Misc', box(5.0, 5.0, 1.0, 1.0))])
+    none = match_report(Boxes.empty(), labels, MODEL_CLASSES, label_names=CLASS_NAMES)
+    assert [(m.label_index, m.found, m.iou) for m in none.labels] == [(0, False, 0.0)]
+    assert none.false_positives == ()
+    dets = detections_of([('Car', box(10.0, 0.0, 4.0, 2.0), 0.5)])
+    alone = match_report(dets, Boxes.empty(), MODEL_CLASSES)
+    assert alone.labels == () and [f.overlap_type for f in alone.false_positives] == [None]
+    # Labels indexing the model's classes need no label_names.
+    same = match_report(dets, Boxes(dets.data, np.array([0])), MODEL_CLASSES)
+    assert [m.found for m in same.labels] == [True]
+    with pytest.raises(DataError, match='not all indices'):
+        match_report(Boxes(dets.data, np.array([3])), labels, MODEL_CLASSES)
+
+
+# ---------------------------------------------------------------------------------------------
+# Box edges in the image
+
+
+def reference_edges(data: np.ndarray, calib, size: tuple[int, int]) -> list:
+    """Per edge: the first and last of many points along it that are in front of the camera
+    and in the image, projected, with the pixel step there (None: no such point)."""
+    from topnet_ros.data.kitti import box_corners_cam
+
+    corners = box_corners_cam(Boxes(data[None]), calib)[0]
+    out = []
+    t = np.linspace(0.0, 1.0, 4001)
+    for a, b in BOX_EDGES:
+        pts = corners[a] + t[:, None] * (corners[b] - corners[a])
+        hom = pts @ calib.P2[:, :3].T + calib.P2[:, 3]
+        with np.errstate(divide='ignore', invalid='ignore'):
+            uv = hom[:, :2] / hom[:, 2:3]
+        ok = (pts[:, 2] >= NEAR_PLANE_M) & (uv[:, 0] >= 0) & (uv[:, 0] <= size[0] - 1)
+        ok &= (uv[:, 1] >= 0) & (uv[:, 1] <= size[1] - 1)
+        idx = np.nonzero(ok)[0]
+        if len(idx) == 0:
+            out.append(None)
+            continue
+        lo, hi = idx[0], idx[-1]
+        step = max(np.linalg.norm(uv[min(lo + 1, 4000)] - uv[lo]),
+                   np.linalg.norm(uv[hi] - uv[max(hi - 1, 0)]))  # fmt: skip
+        out.append((uv[lo], uv[hi], step))
+    return out
+
+
+@pytest.mark.parametrize('data', [
+    box(15.0, 1.0, 4.0, 1.8, 0.3),    # wholly in view
+    box(7.0, 6.0, 4.5, 1.9, -0.4),    # leaves the image on the left
+    box(1.0, -2.0, 6.0, 2.0, 0.0),    # reaches behind the camera plane
+    box(-10.0, 0.0, 4.0, 1.8, 0.0),   # behind the camera
+    box(10.0, 40.0, 4.0, 1.8, 0.0),   # in front but out of the image
+])  # fmt: skip
+def test_projected_edges_match_a_sampled_reference(data: list[float]) -> None:
+    calib = default_calibration()
+    segments, visible = project_box_edges(Boxes(np.array([data])), calib, KITTI_IMAGE_SIZE)
+    assert segments.shape == (1, 12, 2, 2) and visible.shape == (1, 12)
+    for edge, ref in enumerate(reference_edges(np.array(data), calib, KITTI_IMAGE_SIZE)):
+        if ref is None:
+            assert not visible[0, edge], edge
+            continue
+        assert visible[0, edge], edge
+        start, end, step = ref
+        seg = segments[0, edge]
+        # The clipped segment runs between the first and last visible sample (either way).
+        d_same = max(np.linalg.norm(seg[0] - start), np.linalg.norm(seg[1] - end))
+        d_flip = max(np.linalg.norm(seg[0] - end), np.linalg.norm(seg[1] - start))
+        assert min(d_same, d_flip) <= step + 1e-6, (edge, seg, start, end)
+    assert np.all(segments[visible] >= 0)
+    assert np.all(segments[visible][..., 0] <= KITTI_IMAGE_SIZE[0] - 1)
+    assert np.all(segments[visible][..., 1] <= KITTI_IMAGE_SIZE[1] - 1)
+
+
+def test_edges_of_a_box_in_view_span_its_2d_box() -> None:
+    calib = default_calibration()
+    boxes = Boxes(np.array([box(15.0, 1.0, 4.0, 1.8, 0.3), box(25.0, -4.0, 0.8, 0.6, 2.0)]))
+    segments, visible = project_box_edges(boxes, calib, KITTI_IMAGE_SIZE)
+    assert visible.all()
+    expected = project_boxes_to_image(boxes, calib)
+    for k in range(len(boxes)):
+        uv = segments[k].reshape(-1, 2)
+        np.testing.assert_allclose([*uv.min(axis=0), *uv.max(axis=0)], expected[k], atol=1e-9)
+
+
+# ---------------------------------------------------------------------------------------------
+# The figure
+
+
+def test_detection_figure_draws_every_box(tmp_path: Path) -> None:
+    import matplotlib.pyplot as plt
+    from matplotlib.colors import to_rgb
+
+    spec = GridSpec(cell_size=0.5)
+    rng = np.random.default_rng(0)
+    points = np.zeros((300, 4), dtype=np.float32)
+    points[:, 0] = rng.uniform(5, 40, 300)
+    points[:, 1] = rng.uniform(-10, 10, 300)
+    grid = build_grid(points, spec, fov=None)
+    dets = detections_of(
+        [
+            ('Car', box(15.0, 1.0, 4.0, 1.8, 0.3), 0.91),
+            ('Pedestrian', box(12.0, -3.0, 0.8, 0.6, 1.0), 0.42),
+            ('Cyclist', box(-5.0, 0.0, 1.8, 0.6, 0.0), 0.33),
+        ]
+    )  # behind: BEV only
+    labels = labels_of([('Car', box(15.2, 1.1, 4.1, 1.8, 0.3)), ('Van', box(30.0, 8.0, 5, 2))])
+    image = np.zeros((KITTI_IMAGE_SIZE[1], KITTI_IMAGE_SIZE[0], 3), dtype=np.float32)
+    drawn = detection_figure(grid, detections=dets, class_names=MODEL_CLASSES, labels=labels,
+                             image=image, calib=default_calibration())  # fmt: skip
+    try:
+        fig = drawn.figure
+        assert fig.axes[:6] == drawn.layer_axes and drawn.image_axes in fig.axes
+        bev_dets = [b for b in drawn.bev if b.kind == 'detection']
+        assert [(b.index, b.class_name) for b in bev_dets] == [(0, 'Car'), (1, 'Pedestrian'),
+                                                               (2, 'Cyclist')]  # fmt: skip
+        np.testing.assert_allclose(np.stack([b.points for b in bev_dets]),
+                                   box_corners_xy(dets.data))  # fmt: skip
+        assert [b.class_name for b in drawn.bev if b.kind == 'label'] == ['Car', 'Van']
+        for ax in drawn.layer_axes:
+            outlines = [ln for ln in ax.lines if ln.get_gid() == 'detection']
+            assert [to_rgb(ln.get_color()) for ln in outlines] == [
+                DETECTION_COLOURS[c] for c in MODEL_CLASSES
+            ]
+            # Outlines in (y, x) data coordinates, closed.
+            np.testing.assert_allclose(outlines[0].get_xydata()[:4],
+                                       box_corners_xy(dets.data)[0][:, ::-1])  # fmt: skip
+            heading = [ln for ln in ax.lines if ln.get_gid() == 'heading'][0].get_xydata()
+            front = [15.0 + 2.0 * math.cos(0.3), 1.0 + 2.0 * math.sin(0.3)]
+            np.testing.assert_allclose(heading, [[1.0, 15.0], front[::-1]])
+            dashed = [ln for ln in ax.lines if ln.get_gid() == 'label']
+            assert len(dashed) == 2
+            assert all(ln.get_linestyle() == '--' and ln.get_color() == LABEL_COLOUR_BEV
+                       for ln in dashed)  # fmt: skip
+            scores = [t.get_text() for t in ax.texts if t.get_gid() == 'score']
+            assert scores == ['0.91', '0.42', '0.33']
+        legend = [t.get_text() for t in drawn.layer_axes[5].get_legend().get_texts()]
+        assert legend == ['Car detection', 'Pedestrian detection', 'Cyclist detection',
+                          'label box']  # fmt: skip
+        # The photo: the two boxes in front of the camera, at their projected edges.
+        in_photo = {(b.kind, b.index): b.points for b in drawn.image}
+        assert sorted(in_photo) == [('detection', 0), ('detection', 1), ('label', 0),
+                                    ('label', 1)]  # fmt: skip
+        expected = project_boxes_to_image(dets[:2], default_calibration())
+        for k in range(2):
+            uv = in_photo[('detection', k)].reshape(-1, 2)
+            np.testing.assert_allclose([*uv.min(axis=0), *uv.max(axis=0)], expected[k])
+        collections = [c for c in drawn.image_axes.collections if c.get_gid() == 'detection']
+        np.testing.assert_allclose(
+            [c.get_colors()[0][:3] for c in collections],
+            [DETECTION_COLOURS['Car'], DETECTION_COLOURS['Pedestrian']],
+        )
+        # (far first, so that near boxes are drawn over them)
+    finally:
+        plt.close(drawn.figure)
+    with pytest.raises(DataError, match='calibration'):
+        detection_figure(grid, image=image)
+
+
+# ---------------------------------------------------------------------------------------------
+# The command on a real frame
+
+
+@pytest.fixture(scope='module')
+def random_model(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A randomly initialised default-preset model file (with threshold 0 it emits boxes)."""
+    import torch
+
+    from topnet_ros.config import model_preset
+    from topnet_ros.detector.checkpoint import save_model
+    from topnet_ros.detector.model import TopNetDetector
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp('model') / 'random.pt'
+    return save_model(path, TopNetDetector(model_preset('default')))
+
+
+def test_render_a_kitti_frame_with_detections_and_photo(
+    tmp_path: Path,
+    kitti_samples: Path,
+    random_model: Path,
+    capsys: pytest.CaptureFixture,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    import matplotlib.image
+
+    from topnet_ros.data.kitti import read_calib
+    from topnet_ros.grid import ImageFov
+    from topnet_ros.pipeline import Pipeline
+
+    seen = []
+    call = Pipeline.__call__
+
+    def spy(self: Pipeline, points: np.ndarray, fov: object = None, **kwargs: object) -> object:
+        result = call(self, points, fov, **kwargs)
+        seen.append((fov, result))
+        return result
+
+    monkeypatch.setattr(Pipeline, '__call__', spy)
+    out = tmp_path / 'det.png'
+    assert main(['render', str(kitti_samples), '--frame', '000003', '--model', str(random_model),
+                 '--score-threshold', '0', '--image', '-o', str(out)]) == 0  # fmt: skip
+    printed = capsys.readouterr().out
+    # The detector saw the picture's crop: the camera view from the frame's calibration.
+    ((fov, result),) = seen
+    calib = read_calib(kitti_samples / 'training' / 'calib' / '000003.txt')
+    assert isinstance(fov, ImageFov)
+    np.testing.assert_allclose(fov.velo_to_image, calib.velo_to_image_matrix())
+    assert len(result.detections) > 0
+    # The report: every labelled car (000003 has one Car), and a line per false positive.
+    assert 'training 000003: ' in printed
+    report_lines = [ln for ln in printed.splitlines() if ln.startswith('  ')]
+    found = sum(ln.split()[0] == 'found' for ln in report_lines)
+    missed = sum(ln.split()[0] == 'missed' for ln in report_lines)
+    fps = sum(ln.startswith('  false positive') for ln in report_lines)
+    assert found + missed == 1
+    assert found + fps == len(result.detections)
+    # Photo row on top of the 2 x 3 layer panels, 16.5 in wide at 150 dpi.
+    picture = matplotlib.image.imread(out)
+    assert picture.shape[1] == round(16.5 * 150)
+    assert picture.shape[0] > round(11.5 * 150) + 375
+    # The photo is there: the top band is not blank white.
+    band = picture[int(0.05 * picture.shape[0]) : int(0.2 * picture.shape[0]), :, :3]
+    assert band.std() > 0.1
+
+
+def test_render_detection_errors(
+    tmp_path: Path,
+    kitti_samples: Path,
+    random_model: Path,
+    capsys: pytest.CaptureFixture,
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    missing = tmp_path / 'models' / 'default.pt'
+    monkeypatch.setattr('topnet_ros.pipeline.default_model_path', lambda: missing)
+    frame = ['render', str(kitti_samples), '--frame', '000004']
+    assert main([*frame, '--model', 'default']) == 1
+    err = capsys.readouterr().err
+    assert str(missing) in err and 'no trained model' in err
+    assert main([*frame, '--score-threshold', '0.5']) == 1
+    assert '--score-threshold needs --model' in capsys.readouterr().err
+    assert main([*frame, '--model', str(random_model), '--score-threshold', '2']) == 1
+    assert 'score thresholds must be in [0, 1]' in capsys.readouterr().err
+    # A lone scan without an image_2 folder beside it has no photo to draw into.
+    scan = tmp_path / 'velodyne' / 'x.bin'
+    scan.parent.mkdir()
+    scan.write_bytes(np.zeros((10, 4), dtype=np.float32).tobytes())
+    assert main(['render', str(scan), '--image', '-o', str(tmp_path / 'x.png')]) == 1
+    assert 'has no image_2 photo' in capsys.readouterr().err
