@@ -326,7 +326,7 @@ def test_render_a_kitti_frame_with_detections_and_photo(
     # Photo row on top of the 2 x 3 layer panels, 16.5 in wide at 150 dpi.
     picture = matplotlib.image.imread(out)
     assert picture.shape[1] == round(16.5 * 150)
-    assert picture.shape[0] > round(11.5 * 150) + 375
+    assert picture.shape[0] > round(11 * 150) + 375
     # The photo is there: the top band is not blank white.
     band = picture[int(0.05 * picture.shape[0]) : int(0.2 * picture.shape[0]), :, :3]
     assert band.std() > 0.1

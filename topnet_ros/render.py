@@ -630,7 +630,9 @@ def detection_figure(
     rows, ratios = 2, [1.0, 1.0]
     if image is not None:
         # The photo spans the width; its row is as tall as the picture's aspect needs.
-        photo_in = 15.6 * image.shape[0] / image.shape[1] + 0.3
+        # (The layer rows need less height beside it: their square panels leave slack.)
+        photo_in = 15.8 * image.shape[0] / image.shape[1] + 0.3
+        height_in = 11.0
         rows, ratios = 3, [photo_in / (height_in / 2), 1.0, 1.0]
         height_in += photo_in
     fig = plt.figure(figsize=(16.5, height_in), constrained_layout=True)
