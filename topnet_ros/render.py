@@ -660,7 +660,10 @@ def detection_figure(
             _draw_detections_bev(ax, dets, corners, class_names)
     n_det = 0 if dets is None else len(dets)
     n_lab = 0 if labs is None else len(labs)
-    axes[5].set_title(f'detections ({n_det}), label boxes ({n_lab}, dashed)')
+    if detections is None:
+        axes[5].set_title(f'label boxes ({n_lab}, dashed) over occupied cells')
+    else:
+        axes[5].set_title(f'detections ({n_det}), label boxes ({n_lab}, dashed)')
     _legend(axes[5], dets, class_names, labs is not None)
     drawn_image: list[DrawnBox] = []
     if image_ax is not None:
