@@ -14,7 +14,12 @@ from topnet_ros.boxes import Boxes
 from topnet_ros.data import kitti
 from topnet_ros.data import simulate as sim
 from topnet_ros.data.sim import raycast as rc
-from topnet_ros.data.sim.labels import SIM_CLASSES, image_box
+from topnet_ros.data.sim.labels import (
+    SIM_CLASSES,
+    image_box,
+    sensor_to_world_box,
+    world_to_sensor_box,
+)
 from topnet_ros.data.sim.scene import SceneConfig
 from topnet_ros.errors import ConfigError
 
@@ -82,12 +87,16 @@ def test_label_boxes_hold_their_objects_points_and_little_else(frames) -> None:
             foreign_objects += (strict & ~own & ~ground).sum()
             # Ground points in a box are the surface under the object: no higher above the
             # box bottom than the ground rises within the footprint (slopes), plus noise.
-            gz = f.points[strict & ground, 2] - (box[2] - box[5] / 2)
+            # In the world frame, where the ground is defined (the sensor may be tilted).
+            rot = f.pose.rotation()
+            box_w = sensor_to_world_box(box, rot)
+            gz = (f.points[strict & ground, :3] @ rot.T)[:, 2] - (box_w[2] - box_w[5] / 2)
             g = np.linspace(-0.5, 0.5, 5)
-            gx, gy = np.meshgrid(g * box[3], g * box[4])
-            c, s = math.cos(box[6]), math.sin(box[6])
-            relief = f.scene.ground_height(box[0] + c * gx - s * gy, box[1] + s * gx + c * gy)
-            assert np.all(gz <= relief.max() - (box[2] - box[5] / 2) + 0.05)
+            gx, gy = np.meshgrid(g * box_w[3], g * box_w[4])
+            c, s = math.cos(box_w[6]), math.sin(box_w[6])
+            relief = f.scene.ground_height(box_w[0] + c * gx - s * gy,
+                                           box_w[1] + s * gx + c * gy)  # fmt: skip
+            assert np.all(gz <= relief.max() - (box_w[2] - box_w[5] / 2) + 0.05)
     assert n_checked > 50
     assert own_inside / own_total > 0.999
     assert foreign_objects / own_total < 0.005
@@ -157,7 +166,7 @@ def test_objects_out_of_view_are_not_labelled_and_clear_ones_in_view_are(frames)
     for f in frames:
         labelled = set(f.labels.scene_index.tolist())
         for k, obj in enumerate(f.scene.objects):
-            box = obj.box  # the pose is untilted: world = sensor frame
+            box = world_to_sensor_box(obj.box, f.pose.rotation())
             bbox = image_box(box, f.calib)
             n_pts = int((f.point_object == k).sum())
             if bbox is None:
@@ -279,12 +288,13 @@ def test_command_line_writes_a_data_set(tmp_path: Path, capsys) -> None:
 
 
 def test_boxes_convert_back_to_the_scene_geometry(frames) -> None:
-    # The label, read back, is the box the geometry was built in (to float precision).
+    # The label, read back, is the box the geometry was built in (to float precision; a
+    # tilted sensor leaves a residue of the tilt squared, < 1e-4).
     for f in frames[:5]:
         objs, idx = _labelled(f)
         boxes = kitti.objects_to_boxes(objs, f.calib, SIM_CLASSES)
         for box, k in zip(boxes.data, idx, strict=True):
-            ref = f.scene.objects[k].box
-            np.testing.assert_allclose(box[:6], ref[:6], atol=1e-6)
-            assert abs((box[6] - ref[6] + math.pi) % (2 * math.pi) - math.pi) < 1e-6
+            ref = world_to_sensor_box(f.scene.objects[k].box, f.pose.rotation())
+            np.testing.assert_allclose(box[:6], ref[:6], atol=1e-4)
+            assert abs((box[6] - ref[6] + math.pi) % (2 * math.pi) - math.pi) < 1e-4
     assert isinstance(boxes, Boxes)

@@ -109,12 +109,14 @@ def _scene_ground(psi: float = 0.1, curv: float = 1 / 800.0, bumps: bool = True)
     g[rc.G_CPSI], g[rc.G_SPSI] = math.cos(psi), math.sin(psi)
     if bumps:
         g[rc.G_BUMP : rc.G_BUMP + 8] = [0.015, 0.5, 0.2, 0.3, 0.01, -0.1, 0.6, 1.0]
-    edges = np.array([-9.0, -6.0, 4.0, 7.0])
-    offsets = np.array([0.2, 0.14, 0.0, 0.1, 0.3])
-    return g, edges, offsets
+    edges = np.array([-9.0, -6.0, -1.0, 4.0, 7.0])
+    # A crowned road between the kerbs (bands 2 and 3), flat sidewalks and verges.
+    slopes = np.array([0.0, 0.0, 0.02, -0.02, 0.0, 0.0])
+    offsets = np.array([0.2, 0.14, 0.02, -0.02, 0.1, 0.3])
+    return g, edges, offsets, slopes
 
 
-def _ground_ref(g, edges, offsets, p: np.ndarray) -> np.ndarray:
+def _ground_ref(g, edges, offsets, slopes, p: np.ndarray) -> np.ndarray:
     """Ground height at points p (M, 3) (base + band offset), written from the definition."""
     x, y = p[:, 0], p[:, 1]
     u = g[rc.G_CPSI] * (x - g[rc.G_OX]) + g[rc.G_SPSI] * (y - g[rc.G_OY])
@@ -122,12 +124,13 @@ def _ground_ref(g, edges, offsets, p: np.ndarray) -> np.ndarray:
     z = g[rc.G_Z0] + g[rc.G_GX] * x + g[rc.G_GY] * y + 0.5 * g[rc.G_CURV] * u * u
     z = z + g[8] * np.sin(g[9] * x + g[10] * y + g[11])
     z = z + g[12] * np.sin(g[13] * x + g[14] * y + g[15])
-    return z + offsets[np.searchsorted(edges, lat, side='right')]
+    band = np.searchsorted(edges, lat, side='right')
+    return z + offsets[band] + slopes[band] * lat
 
 
 @pytest.mark.parametrize('bumps', [False, True])
 def test_ground_hit_matches_marching_reference(bumps: bool) -> None:
-    g, edges, offsets = _scene_ground(bumps=bumps)
+    g, edges, offsets, slopes = _scene_ground(bumps=bumps)
     rng = np.random.default_rng(4)
     n_kerb = 0
     for _ in range(300):
@@ -135,9 +138,9 @@ def test_ground_hit_matches_marching_reference(bumps: bool) -> None:
         az = rng.uniform(-math.pi, math.pi)
         d = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
         o = np.array([0.0, 0.0, 0.2])
-        t, code, nx, ny, nz = rc._ground_hit(*o, *d, 100.0, g, edges, offsets)
-        ref = _reference_entry(lambda p: p[:, 2] < _ground_ref(g, edges, offsets, p), o, d, 100.0,
-                               step=0.002)  # fmt: skip
+        t, code, nx, ny, nz = rc._ground_hit(*o, *d, 100.0, g, edges, offsets, slopes)
+        ref = _reference_entry(lambda p: p[:, 2] < _ground_ref(g, edges, offsets, slopes, p), o,
+                               d, 100.0, step=0.002)  # fmt: skip
         if math.isinf(ref):
             assert t < 0
             continue
@@ -153,14 +156,22 @@ def test_ground_hit_matches_marching_reference(bumps: bool) -> None:
             band = rc.HIT_GROUND_BASE - code
             assert band == np.searchsorted(edges, lat, side='right')
             assert nz > 0.99
+            # The normal is the gradient of the height (camber included), checked numerically.
+            eps = 1e-4
+            zx = (
+                _ground_ref(g, edges, offsets, slopes, (p + [eps, 0, 0])[None])
+                - _ground_ref(g, edges, offsets, slopes, (p - [eps, 0, 0])[None])
+            )[0] / (2 * eps)
+            if not bumps:
+                assert -nx / nz == pytest.approx(zx, abs=1e-6)
     assert n_kerb > 0  # the rays do meet kerb faces
 
 
-def _cast(arr, origins, dirs, bins, ground, edges, offsets, seed=1):
+def _cast(arr, origins, dirs, bins, ground, edges, offsets, slopes, seed=1):
     return rc.cast_rays(
         origins, dirs, 100.0, np.arange(len(dirs), dtype=np.int64), arr.prim_type,
         arr.prim_par, arr.prim_obj, arr.plane_start, arr.plane_count, arr.planes, bins[0],
-        bins[1], ground, edges, offsets, seed,
+        bins[1], ground, edges, offsets, slopes, seed,
     )  # fmt: skip
 
 
@@ -183,10 +194,10 @@ def test_cast_rays_is_the_nearest_of_all_primitives_and_ground() -> None:
         centre = np.array([r * math.cos(az), r * math.sin(az), rng.uniform(-1.5, 0.5)])
         buf.add_convex(centre, rng.uniform(-3, 3), box_planes((1.0, 0.5, 0.7)), 1.2, k, 0, 0.4)
     arr = buf.arrays()
-    g, edges, offsets = _scene_ground()
+    g, edges, offsets, slopes = _scene_ground()
     origins, dirs = _fan(3000, rng, origin_jitter=0.3)
     bins = rc.build_azimuth_bins(arr.prim_par, 0.45, rc.N_AZIMUTH_BINS)
-    t, code, _ = _cast(arr, origins, dirs, bins, g, edges, offsets)
+    t, code, _ = _cast(arr, origins, dirs, bins, g, edges, offsets, slopes)
     # Reference: every primitive for every ray, and the ground alone.
     for i in range(0, len(dirs), 7):
         best, best_code = math.inf, rc.HIT_NONE
@@ -196,7 +207,7 @@ def test_cast_rays_is_the_nearest_of_all_primitives_and_ground() -> None:
                                             arr.planes)  # fmt: skip
             if t_in <= t_out and t_in > 0 and t_in < best:
                 best, best_code = t_in, k
-        tg, gcode, *_ = rc._ground_hit(*origins[i], *dirs[i], 100.0, g, edges, offsets)
+        tg, gcode, *_ = rc._ground_hit(*origins[i], *dirs[i], 100.0, g, edges, offsets, slopes)
         if 0 <= tg < best:
             best, best_code = tg, gcode
         assert code[i] == best_code
@@ -213,13 +224,13 @@ def test_azimuth_bins_change_nothing() -> None:
     buf.add_convex(np.array([0.0, 0.0, -1.0]), 0.0, box_planes((20.0, 0.2, 0.5)), 20.1, 40, 0,
                    0.4)  # a long wall through the sensor's axis: in every bin  # fmt: skip
     arr = buf.arrays()
-    g, edges, offsets = _scene_ground()
+    g, edges, offsets, slopes = _scene_ground()
     origins, dirs = _fan(5000, rng, origin_jitter=0.4)
     bins = rc.build_azimuth_bins(arr.prim_par, 0.45, rc.N_AZIMUTH_BINS)
     everything = (np.array([0, len(arr.prim_type)], np.int64),
                   np.arange(len(arr.prim_type), dtype=np.int32))  # fmt: skip
-    binned = _cast(arr, origins, dirs, bins, g, edges, offsets)
-    brute = _cast(arr, origins, dirs, everything, g, edges, offsets)
+    binned = _cast(arr, origins, dirs, bins, g, edges, offsets, slopes)
+    brute = _cast(arr, origins, dirs, everything, g, edges, offsets, slopes)
     for a, b in zip(binned, brute, strict=True):
         np.testing.assert_array_equal(a, b)
     assert (binned[1] >= 0).sum() > 200
@@ -230,7 +241,7 @@ def test_transparency_passes_its_share_of_rays_deterministically() -> None:
     buf.add_convex(np.array([5.0, 0.0, 0.0]), 0.0, box_planes((0.05, 3.0, 3.0)), 3.1, 0, 0, 0.5,
                    transp=0.3)  # fmt: skip
     arr = buf.arrays()
-    g, edges, offsets = _scene_ground(bumps=False)
+    g, edges, offsets, slopes = _scene_ground(bumps=False)
     g[rc.G_Z0] = -50.0  # no ground in reach
     n = 4000
     rng = np.random.default_rng(0)
@@ -238,12 +249,12 @@ def test_transparency_passes_its_share_of_rays_deterministically() -> None:
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
     origins = np.zeros((n, 3))
     bins = rc.build_azimuth_bins(arr.prim_par, 0.0, rc.N_AZIMUTH_BINS)
-    t1, code1, _ = _cast(arr, origins, dirs, bins, g, edges, offsets, seed=5)
-    t2, code2, _ = _cast(arr, origins, dirs, bins, g, edges, offsets, seed=5)
+    t1, code1, _ = _cast(arr, origins, dirs, bins, g, edges, offsets, slopes, seed=5)
+    t2, code2, _ = _cast(arr, origins, dirs, bins, g, edges, offsets, slopes, seed=5)
     np.testing.assert_array_equal(code1, code2)
     passed = np.mean(code1 == rc.HIT_NONE)
     assert passed == pytest.approx(0.3, abs=0.03)
-    _, code3, _ = _cast(arr, origins, dirs, bins, g, edges, offsets, seed=6)
+    _, code3, _ = _cast(arr, origins, dirs, bins, g, edges, offsets, slopes, seed=6)
     assert np.any(code3 != code1)
 
 
@@ -253,7 +264,7 @@ def test_visibility_counts_the_occluded_share() -> None:
     buf.add_convex(np.array([10.0, 0.0, 0.0]), 0.0, box_planes((0.05, 1.0, 1.0)), 1.1, 0, 0, 0.5)
     buf.add_convex(np.array([5.0, 0.5, 0.0]), 0.0, box_planes((0.05, 0.5, 2.0)), 0.8, 1, 0, 0.5)
     arr = buf.arrays()
-    g, edges, offsets = _scene_ground(bumps=False)
+    g, edges, offsets, slopes = _scene_ground(bumps=False)
     g[rc.G_Z0] = -50.0
     ys, zs = np.meshgrid(np.linspace(-0.99, 0.99, 40), np.linspace(-0.99, 0.99, 40))
     targets_pts = np.column_stack([np.full(ys.size, 10.0), ys.ravel(), zs.ravel()])
@@ -263,7 +274,7 @@ def test_visibility_counts_the_occluded_share() -> None:
     meets, sees = rc.cast_rays_visibility(
         origins, dirs, np.zeros(len(dirs), np.int32), 100.0, np.arange(len(dirs)),
         arr.prim_type, arr.prim_par, arr.prim_obj, arr.plane_start, arr.plane_count,
-        arr.planes, bins[0], bins[1], g, edges, offsets, 0,
+        arr.planes, bins[0], bins[1], g, edges, offsets, slopes, 0,
     )  # fmt: skip
     assert meets.all()
     # The occluder spans y in [0, 1] at x = 5, i.e. y in [0, 2] at x = 10: the left half.

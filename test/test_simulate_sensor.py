@@ -87,7 +87,7 @@ def test_bad_beam_tables_are_refused() -> None:
 
 
 def test_scan_points_lie_on_the_beam_cones_and_are_rounded() -> None:
-    cfg = SimConfig(sensor=sn.Hdl64(range_noise_m=0.0))
+    cfg = SimConfig(sensor=sn.Hdl64(range_noise_m=0.0), randomise=None)
     frame = simulate_frame(11, 0, cfg)
     p = frame.points.astype(np.float64)
     r_xy = np.hypot(p[:, 0], p[:, 1])

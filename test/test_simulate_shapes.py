@@ -33,7 +33,7 @@ def _shoot(arr, rng: np.random.Generator, box: np.ndarray, n: int = 6000):
     t, code, _ = rc.cast_rays(
         origins, dirs, 100.0, np.arange(n, dtype=np.int64), arr.prim_type, arr.prim_par,
         arr.prim_obj, arr.plane_start, arr.plane_count, arr.planes, everything[0],
-        everything[1], ground, np.zeros(0), np.zeros(1), 3,
+        everything[1], ground, np.zeros(0), np.zeros(1), np.zeros(1), 3,
     )  # fmt: skip
     hit = code >= 0
     return origins[hit] + t[hit, None] * dirs[hit], code[hit]
@@ -41,7 +41,7 @@ def _shoot(arr, rng: np.random.Generator, box: np.ndarray, n: int = 6000):
 
 @pytest.mark.parametrize('cls', sorted(BUILDERS))
 def test_every_part_of_an_object_lies_inside_its_label_box(cls: str) -> None:
-    rng = np.random.default_rng(abs(hash(cls)) % 1000)
+    rng = np.random.default_rng(sum(map(ord, cls)))
     for _ in range(3):
         h, w, l = CLASS_SIZES[cls].draw(rng, spread=1.5)
         yaw = rng.uniform(-math.pi, math.pi)

@@ -20,7 +20,7 @@ import argparse
 import os
 import time
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -48,17 +48,18 @@ _ORIGIN_PAD_M = 0.5
 
 @dataclass(frozen=True)
 class PoseJitter:
-    """Per-scan spread of the sensor mounting (standard deviations).
+    """Per-scan spread of the sensor mounting (the car pitches and rolls on its springs).
 
     Attributes:
-        height_std_m: sensor height above the ground, m (about 1.73 m in KITTI).
-        pitch_std_rad, roll_std_rad: tilt of the sensor against the ground, rad.
+        height_m: mean sensor height above the ground, m (1.73 m in KITTI).
+        height_std_m: its standard deviation, m.
+        pitch_std_rad, roll_std_rad: tilt of the sensor against the world, rad (0.15 deg).
     """
 
     height_m: float = 1.73
-    height_std_m: float = 0.0
-    pitch_std_rad: float = 0.0
-    roll_std_rad: float = 0.0
+    height_std_m: float = 0.02
+    pitch_std_rad: float = 0.0026
+    roll_std_rad: float = 0.0026
 
     def draw(self, rng: np.random.Generator) -> SensorPose:
         """One scan's pose."""
@@ -70,14 +71,66 @@ class PoseJitter:
 
 
 @dataclass(frozen=True)
+class Randomisation:
+    """Per-frame draws of the sensor response within the real ranges (domain randomisation),
+    so that a model learns what real scans share rather than one simulated sensor.
+
+    Each (low, high) pair multiplies or replaces the base figure of every frame, drawn
+    uniformly; jitters are standard deviations. The scene's own spreads (sizes, materials,
+    slopes, clutter, layout) live in SceneConfig, the mounting's in PoseJitter.
+
+    Attributes:
+        reflectance_gain: factor on every reflectance.
+        dropout_scale: factor on every material's no-return chances.
+        zero_scale: factor on every material's chance of a return reading 0.
+        fade_start_m: range where reflectance starts to fade, m.
+        fade_length_m: length of that fade, m.
+        far_dropout_m: length scale of the far, grazing dropout, m.
+        elevation_jitter_deg: per-beam elevation error of a frame's sensor, degrees.
+        azimuth_jitter_deg: per-firing azimuth error, degrees.
+    """
+
+    reflectance_gain: tuple[float, float] = (0.92, 1.08)
+    dropout_scale: tuple[float, float] = (0.8, 1.2)
+    zero_scale: tuple[float, float] = (0.8, 1.25)
+    fade_start_m: tuple[float, float] = (17.0, 23.0)
+    fade_length_m: tuple[float, float] = (18.0, 26.0)
+    far_dropout_m: tuple[float, float] = (50.0, 70.0)
+    elevation_jitter_deg: float = 0.02
+    azimuth_jitter_deg: float = 0.005
+
+    def returns(self, rng: np.random.Generator, base: mt.ReturnModel) -> mt.ReturnModel:
+        """The frame's return model."""
+        return replace(
+            base,
+            reflectance_gain=base.reflectance_gain * rng.uniform(*self.reflectance_gain),
+            dropout_scale=base.dropout_scale * rng.uniform(*self.dropout_scale),
+            zero_scale=base.zero_scale * rng.uniform(*self.zero_scale),
+            fade_start_m=rng.uniform(*self.fade_start_m),
+            fade_length_m=rng.uniform(*self.fade_length_m),
+            far_dropout_m=rng.uniform(*self.far_dropout_m),
+        )
+
+    def sensor(self, base: Hdl64) -> Hdl64:
+        """The frame's sensor (its jitters drawn when its rays are made)."""
+        return replace(base, elevation_jitter_deg=self.elevation_jitter_deg,
+                       azimuth_jitter_deg=self.azimuth_jitter_deg)  # fmt: skip
+
+
+@dataclass(frozen=True)
 class SimConfig:
-    """Everything that shapes a simulated frame."""
+    """Everything that shapes a simulated frame.
+
+    ``randomise`` None simulates every frame with the base sensor and return model exactly
+    (tests of geometry use that); the default draws them per frame.
+    """
 
     scene: SceneConfig = field(default_factory=SceneConfig)
     sensor: Hdl64 = field(default_factory=Hdl64)
     returns: mt.ReturnModel = field(default_factory=mt.ReturnModel)
     pose: PoseJitter = field(default_factory=PoseJitter)
     labels: LabelRules = field(default_factory=LabelRules)
+    randomise: Randomisation | None = field(default_factory=Randomisation)
 
 
 @dataclass(frozen=True)
@@ -150,7 +203,7 @@ def hit_materials(
         dashed = scene.markings[None, :, 2] > 0
         # Dashes 3 m long every 9 m (German urban lane lines).
         on &= ~dashed | (np.mod(u, 9.0)[:, None] < 3.0)
-        mark = on.any(axis=1) & (band == 2)
+        mark = on.any(axis=1) & np.isin(band, (2, 3))  # the two road halves
         idx = np.flatnonzero(ground)[mark]
         mat[idx] = mt.MARKING
         alb[idx] = 0.6
@@ -165,8 +218,13 @@ def simulate_frame(seed: int, index: int, config: SimConfig | None = None) -> Si
     """
     config = SimConfig() if config is None else config
     ss = frame_seed_sequence(seed, index)
-    rng_pose, rng_scene, rng_sensor, rng_returns = (np.random.default_rng(s)
-                                                    for s in ss.spawn(4))  # fmt: skip
+    rng_pose, rng_scene, rng_sensor, rng_returns, rng_random = (np.random.default_rng(s)
+                                                                for s in ss.spawn(5))  # fmt: skip
+    sensor = config.sensor
+    returns = config.returns
+    if config.randomise is not None:
+        sensor = config.randomise.sensor(sensor)
+        returns = config.randomise.returns(rng_random, returns)
     hash_seed = int(ss.generate_state(1)[0] & 0x7FFFFFFF)
     calib = kitti.default_calibration()
     pose = config.pose.draw(rng_pose)
@@ -188,23 +246,24 @@ def simulate_frame(seed: int, index: int, config: SimConfig | None = None) -> Si
     a = scene.arrays
     bins = rc.build_azimuth_bins(a.prim_par, _ORIGIN_PAD_M, rc.N_AZIMUTH_BINS)
     lap('scene')
-    rays = config.sensor.rays(rng_sensor, pose)
+    rays = sensor.rays(rng_sensor, pose)
     lap('rays')
     t, code, cos_inc = rc.cast_rays(
         rays.origins_world, rays.dirs_world, _T_MAX_M, rays.ray_ids, a.prim_type, a.prim_par,
         a.prim_obj, a.plane_start, a.plane_count, a.planes, bins[0], bins[1], scene.ground,
-        scene.band_edges, scene.band_offsets, hash_seed,
+        scene.band_edges, scene.band_offsets, scene.band_slopes, hash_seed,
     )  # fmt: skip
     lap('cast')
     hit = np.isfinite(t)
-    sensor = config.sensor
     t_noisy = t[hit] + rng_returns.normal(0.0, sensor.range_noise_m, int(hit.sum()))
     pts = rays.origins_sensor[hit] + t_noisy[:, None] * rays.dirs_sensor[hit]
     rng_m = np.linalg.norm(pts, axis=1)
     code_h = code[hit]
     pts_world = rays.origins_world[hit] + t[hit][:, None] * rays.dirs_world[hit]
     mat, alb = hit_materials(scene, code_h, pts_world)
-    refl, keep = config.returns.apply(rng_returns, mat, alb, cos_inc[hit], rng_m)
+    patchy = np.isin(mat, mt.TEXTURED)
+    alb[patchy] *= mt.texture(pts_world[patchy, :2], hash_seed)
+    refl, keep = returns.apply(rng_returns, mat, alb, cos_inc[hit], rng_m)
     keep &= (rng_m >= sensor.min_range_m) & (rng_m <= sensor.max_range_m)
     points = np.empty((int(keep.sum()), 4), np.float32)
     points[:, :3] = np.round(pts[keep], 3)
@@ -386,6 +445,6 @@ def run(args: argparse.Namespace) -> int:
 
 
 __all__ = [
-    'PoseJitter', 'SimConfig', 'SimFrame', 'add_arguments', 'frame_id', 'hit_materials',
-    'run', 'simulate_dataset', 'simulate_frame', 'split_frames', 'write_frame',
+    'PoseJitter', 'Randomisation', 'SimConfig', 'SimFrame', 'add_arguments', 'frame_id',
+    'hit_materials', 'run', 'simulate_dataset', 'simulate_frame', 'split_frames', 'write_frame',
 ]  # fmt: skip

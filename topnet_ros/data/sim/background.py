@@ -69,13 +69,15 @@ def add_building_row(
     rng: np.random.Generator,
     u_range: tuple[float, float],
     setback: float,
+    gaps: float = 0.25,
 ) -> None:
-    """Blocks of buildings along the side, with gaps, set back from the sidewalk."""
+    """Blocks of buildings along the side, set back from the sidewalk; ``gaps``: chance of a
+    gap (side street, driveway, garden) before each block."""
     u = u_range[0] + rng.uniform(-10.0, 0.0)
     while u < u_range[1]:
-        length = rng.uniform(8.0, 40.0)
-        if rng.random() < 0.3:
-            u += rng.uniform(3.0, 15.0)  # a gap, a side street or a driveway
+        length = rng.uniform(8.0, 40.0) if gaps < 0.4 else rng.uniform(8.0, 16.0)
+        if rng.random() < gaps:
+            u += rng.uniform(3.0, 15.0)
         depth = rng.uniform(8.0, 20.0)
         height = rng.uniform(4.0, 22.0)
         back = setback + rng.uniform(0.0, 2.5)
@@ -104,9 +106,18 @@ def add_tree(buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: flo
     rx = rng.uniform(1.5, 3.5) * scale
     ry = rx * rng.uniform(0.8, 1.2)
     rz = rng.uniform(1.5, 4.0) * scale
-    p.ellipsoid((0.0, 0.0, trunk_h + rz * 0.85), (rx, ry, rz), mt.FOLIAGE,
-                mt.draw_albedo(rng, mt.FOLIAGE), transp=rng.uniform(0.15, 0.45),
-                depth=0.35)  # fmt: skip
+    foliage = mt.draw_albedo(rng, mt.FOLIAGE)
+    transp = rng.uniform(0.1, 0.35)
+    # The main crown (last, so callers can read its extent), after a few irregular lobes.
+    for _ in range(int(rng.integers(0, 4))):
+        off = rng.uniform(-0.5, 0.5, 3) * (rx, ry, rz)
+        semi = (rx * rng.uniform(0.4, 0.7), ry * rng.uniform(0.4, 0.7), rz * rng.uniform(0.4, 0.7))
+        # No lobe hangs below the main crown (1.2 rx is the farthest reach sideways).
+        off[2] = max(off[2], semi[2] - rz)
+        p.ellipsoid((off[0], off[1], trunk_h + rz * 0.85 + off[2]), semi, mt.FOLIAGE, foliage,
+                    transp=transp, depth=0.35)  # fmt: skip
+    p.ellipsoid((0.0, 0.0, trunk_h + rz * 0.85), (rx, ry, rz), mt.FOLIAGE, foliage,
+                transp=transp, depth=0.35)  # fmt: skip
 
 
 def add_bush(buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: float,
@@ -194,3 +205,54 @@ def add_clutter(buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: 
     else:  # bike stand with a parked bike frame
         p.box((0.0, 0.0, 0.4), (0.9, 0.03, 0.4), mt.METAL, mt.draw_albedo(rng, mt.METAL),
               transp=0.5)  # fmt: skip
+
+
+def add_backdrop(
+    buf: PrimitiveBuffer,
+    road: RoadFrame,
+    side: Side,
+    z_of: Callable[[float, float], float],
+    rng: np.random.Generator,
+    u_range: tuple[float, float],
+) -> None:
+    """A second row behind the frontage (buildings or a dense tree line) starting at
+    ``side.outer_lat``: what a street's gaps open onto."""
+    if rng.random() < 0.6:
+        add_building_row(buf, road, side, z_of, rng, u_range, 0.0, gaps=0.1)
+        return
+    for u in np.arange(u_range[0], u_range[1], rng.uniform(3.0, 6.0)):
+        lat = side.outer_lat + side.sign * rng.uniform(0.0, 6.0)
+        add_tree(buf, road, u + rng.uniform(-1.5, 1.5), lat, z_of(u, lat), rng, scale=1.2)
+
+
+def add_cross_row(
+    buf: PrimitiveBuffer,
+    road: RoadFrame,
+    z_of: Callable[[float, float], float],
+    rng: np.random.Generator,
+    u_end: float,
+    lat_range: tuple[float, float],
+    gap: tuple[float, float],
+    sign: float,
+) -> None:
+    """Buildings or trees across the road's line of sight at ``u_end`` (a junction or bend),
+    leaving the carriageway ``gap`` open (the road goes on)."""
+    trees = rng.random() < 0.35
+    lat = lat_range[0]
+    while lat < lat_range[1]:
+        width = rng.uniform(8.0, 25.0)
+        lo, hi = lat, lat + width
+        lat = hi + (rng.uniform(2.0, 10.0) if rng.random() < 0.3 else 0.0)
+        if hi > gap[0] and lo < gap[1]:
+            continue
+        mid = 0.5 * (lo + hi)
+        depth = rng.uniform(8.0, 15.0)
+        uc = u_end + sign * depth / 2
+        if trees:
+            for k in np.arange(lo, hi, rng.uniform(4.0, 8.0)):
+                add_tree(buf, road, uc + rng.uniform(-3, 3), k, z_of(uc, k), rng)
+            continue
+        height = rng.uniform(5.0, 20.0)
+        p = _place(buf, road, uc, mid, z_of(uc, mid))
+        p.box((0.0, 0.0, height / 2 - 0.3), (depth / 2, width / 2, height / 2 + 0.3),
+              mt.FACADE, mt.draw_albedo(rng, mt.FACADE))  # fmt: skip

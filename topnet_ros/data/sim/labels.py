@@ -214,7 +214,9 @@ def label_scene(
     labelled, cares, idx_l, idx_d, vis_l, vis_d = [], [], [], [], [], []
     g = rules.grid
     for i, obj in enumerate(scene.objects):
-        box = world_to_sensor_box(obj.box, rot)
+        # The scene box came from a quantised sensor-frame box; quantising again snaps the
+        # tilt's float residue back onto that grid, so the label states that box exactly.
+        box = quantise_box(world_to_sensor_box(obj.box, rot), calib)
         bbox = image_box(box, calib)
         if bbox is None:
             continue
@@ -231,7 +233,7 @@ def label_scene(
         meets, sees = rc.cast_rays_visibility(
             origins_w, dirs_w, targets, 200.0, ray_ids, a.prim_type, a.prim_par, a.prim_obj,
             a.plane_start, a.plane_count, a.planes, bins[0], bins[1], scene.ground,
-            scene.band_edges, scene.band_offsets, seed,
+            scene.band_edges, scene.band_offsets, scene.band_slopes, seed,
         )  # fmt: skip
         visible = float(sees.sum() / meets.sum()) if meets.any() else 0.0
         trunc = truncation(box, calib)

@@ -20,9 +20,10 @@ depth of that fraction of its chord. Both draw from a hash of (ray id, primitive
 scan is deterministic for a seed whatever the order the rays are cast in.
 
 A ray's ground hit is exact: the ground height is ``z0 + gx x + gy y + curv / 2 * u^2`` (u
-along the road) plus a constant offset per lateral band across the road (road, kerbs,
-sidewalks), with vertical kerb faces between bands; a small smooth bump term is added by
-a bracketed search between the two quadrics that bound it.
+along the road) plus an offset per lateral band across the road (road halves, kerbs,
+sidewalks), linear in the lateral coordinate (camber), with vertical kerb faces between
+bands; a small smooth bump term is handled by a bracketed search between the two quadrics
+that bound it.
 """
 
 from __future__ import annotations
@@ -239,8 +240,8 @@ def _ground_height(x, y, ground):
 
 
 @numba.njit(cache=True)
-def _quadric_first(ox, oy, oz, dx, dy, dz, ta, off, ground):
-    """First t >= ta where the ray is at or below the base ground + off; -1 if never."""
+def _quadric_first(ox, oy, oz, dx, dy, dz, ta, off, off_t, ground):
+    """First t >= ta where the ray is at or below base ground + off + off_t * t; -1 if never."""
     cpsi = ground[G_CPSI]
     spsi = ground[G_SPSI]
     u0 = cpsi * (ox - ground[G_OX]) + spsi * (oy - ground[G_OY])
@@ -248,7 +249,7 @@ def _quadric_first(ox, oy, oz, dx, dy, dz, ta, off, ground):
     k = ground[G_CURV]
     # f(t) = ray z - ground z = qa t^2 + qb t + qc, positive above the ground.
     qa = -0.5 * k * u1 * u1
-    qb = dz - ground[G_GX] * dx - ground[G_GY] * dy - k * u0 * u1
+    qb = dz - ground[G_GX] * dx - ground[G_GY] * dy - k * u0 * u1 - off_t
     qc = oz - ground[G_Z0] - ground[G_GX] * ox - ground[G_GY] * oy - 0.5 * k * u0 * u0 - off
     if qa * ta * ta + qb * ta + qc <= 0.0:
         return ta
@@ -274,8 +275,8 @@ def _quadric_first(ox, oy, oz, dx, dy, dz, ta, off, ground):
 
 
 @numba.njit(cache=True)
-def _ground_segment(ox, oy, oz, dx, dy, dz, ta, tb, off, ground):
-    """First crossing of the ray below ground + off within [ta, tb]; -1 if none.
+def _ground_segment(ox, oy, oz, dx, dy, dz, ta, tb, off, off_t, ground):
+    """First crossing of the ray below ground + off + off_t * t within [ta, tb]; -1 if none.
 
     Without bumps the quadric is solved exactly. With bumps of total amplitude A the
     crossing lies between the ray's first contacts with base + off + A and base + off - A;
@@ -284,12 +285,12 @@ def _ground_segment(ox, oy, oz, dx, dy, dz, ta, tb, off, ground):
     """
     amp = abs(ground[G_BUMP]) + abs(ground[G_BUMP + 4])
     if amp == 0.0:
-        t = _quadric_first(ox, oy, oz, dx, dy, dz, ta, off, ground)
+        t = _quadric_first(ox, oy, oz, dx, dy, dz, ta, off, off_t, ground)
         return t if 0.0 <= t <= tb else -1.0
-    t_lo = _quadric_first(ox, oy, oz, dx, dy, dz, ta, off + amp, ground)
+    t_lo = _quadric_first(ox, oy, oz, dx, dy, dz, ta, off + amp, off_t, ground)
     if t_lo < 0.0 or t_lo > tb:
         return -1.0
-    t_hi = _quadric_first(ox, oy, oz, dx, dy, dz, t_lo, off - amp, ground)
+    t_hi = _quadric_first(ox, oy, oz, dx, dy, dz, t_lo, off - amp, off_t, ground)
     if t_hi < 0.0 or t_hi > tb:
         t_hi = tb
     kmax = 1e-9
@@ -300,7 +301,7 @@ def _ground_segment(ox, oy, oz, dx, dy, dz, ta, tb, off, ground):
     prev = t_lo
     t = t_lo
     while True:
-        h = oz + t * dz - _ground_height(ox + t * dx, oy + t * dy, ground) - off
+        h = oz + t * dz - _ground_height(ox + t * dx, oy + t * dy, ground) - off - off_t * t
         if h <= 0.0:
             break
         if t >= t_hi:
@@ -311,14 +312,14 @@ def _ground_segment(ox, oy, oz, dx, dy, dz, ta, tb, off, ground):
         return t
     # Illinois false position on [prev, t]: h(prev) > 0 >= h(t).
     a = prev
-    fa = oz + a * dz - _ground_height(ox + a * dx, oy + a * dy, ground) - off
+    fa = oz + a * dz - _ground_height(ox + a * dx, oy + a * dy, ground) - off - off_t * a
     b = t
     fb = h
     side = 0
     c = b
     for _ in range(60):
         c = (a * fb - b * fa) / (fb - fa)
-        fc = oz + c * dz - _ground_height(ox + c * dx, oy + c * dy, ground) - off
+        fc = oz + c * dz - _ground_height(ox + c * dx, oy + c * dy, ground) - off - off_t * c
         if abs(fc) < 1e-9 or b - a < 1e-7:
             break
         if fc > 0.0:
@@ -337,8 +338,12 @@ def _ground_segment(ox, oy, oz, dx, dy, dz, ta, tb, off, ground):
 
 
 @numba.njit(cache=True)
-def _ground_hit(ox, oy, oz, dx, dy, dz, t_max, ground, band_edges, band_offsets):
-    """First hit of a ray with the banded ground; (t, code, nx, ny, nz), t < 0 if none."""
+def _ground_hit(ox, oy, oz, dx, dy, dz, t_max, ground, band_edges, band_offsets, band_slopes):
+    """First hit of a ray with the banded ground; (t, code, nx, ny, nz), t < 0 if none.
+
+    Band b raises the ground by ``band_offsets[b] + band_slopes[b] * lat`` (lat: lateral
+    road coordinate), so a band can lean across the road (camber).
+    """
     cpsi = ground[G_CPSI]
     spsi = ground[G_SPSI]
     lat0 = -spsi * (ox - ground[G_OX]) + cpsi * (oy - ground[G_OY])
@@ -365,15 +370,17 @@ def _ground_hit(ox, oy, oz, dx, dy, dz, t_max, ground, band_edges, band_offsets)
         if tb > t_max:
             tb = t_max
             nxt = -1
-        off = band_offsets[band]
-        t = _ground_segment(ox, oy, oz, dx, dy, dz, ta, tb, off, ground)
+        # The band's offset along the ray: linear in t because lat is.
+        slope = band_slopes[band]
+        off = band_offsets[band] + slope * lat0
+        t = _ground_segment(ox, oy, oz, dx, dy, dz, ta, tb, off, slope * lat1, ground)
         if t >= 0.0:
             # Surface normal of the base quadric (bumps are too small to matter for it).
             x = ox + t * dx
             y = oy + t * dy
             u = cpsi * (x - ground[G_OX]) + spsi * (y - ground[G_OY])
-            gxx = ground[G_GX] + ground[G_CURV] * u * cpsi
-            gyy = ground[G_GY] + ground[G_CURV] * u * spsi
+            gxx = ground[G_GX] + ground[G_CURV] * u * cpsi - slope * spsi
+            gyy = ground[G_GY] + ground[G_CURV] * u * spsi + slope * cpsi
             norm = math.sqrt(gxx * gxx + gyy * gyy + 1.0)
             return t, HIT_GROUND_BASE - band, -gxx / norm, -gyy / norm, 1.0 / norm
         if nxt < 0:
@@ -382,7 +389,9 @@ def _ground_hit(ox, oy, oz, dx, dy, dz, t_max, ground, band_edges, band_offsets)
         x = ox + tb * dx
         y = oy + tb * dy
         z_ray = oz + tb * dz
-        if z_ray < _ground_height(x, y, ground) + band_offsets[new_band]:
+        lat_e = lat0 + lat1 * tb
+        new_off = band_offsets[new_band] + band_slopes[new_band] * lat_e
+        if z_ray < _ground_height(x, y, ground) + new_off:
             sign = -1.0 if lat1 > 0.0 else 1.0
             return tb, HIT_KERB_BASE - nxt, -spsi * sign, cpsi * sign, 0.0
         band = new_band
@@ -438,7 +447,7 @@ def build_azimuth_bins(prim_par, pad, n_bins):
 def _cast_one(
     i, ox, oy, oz, dx, dy, dz, t_max, ray_id, target, prim_type, prim_par, prim_obj,
     plane_start, plane_count, planes, bin_start, bin_items, ground, band_edges, band_offsets,
-    use_ground, seed,
+    band_slopes, use_ground, seed,
 ):  # fmt: skip
     """Nearest hit of one ray; also the nearest hit on object ``target`` (if >= 0)."""
     n_bins = bin_start.shape[0] - 1
@@ -480,7 +489,7 @@ def _cast_one(
             bnz = nz
     if use_ground:
         tg, code, gx, gy, gz = _ground_hit(
-            ox, oy, oz, dx, dy, dz, best_t, ground, band_edges, band_offsets
+            ox, oy, oz, dx, dy, dz, best_t, ground, band_edges, band_offsets, band_slopes
         )
         if tg >= 0.0 and tg < best_t:
             best_t = tg
@@ -497,7 +506,7 @@ def _cast_one(
 @numba.njit(cache=True)
 def cast_rays(
     origins, dirs, t_max, ray_ids, prim_type, prim_par, prim_obj, plane_start, plane_count,
-    planes, bin_start, bin_items, ground, band_edges, band_offsets, seed,
+    planes, bin_start, bin_items, ground, band_edges, band_offsets, band_slopes, seed,
 ):  # fmt: skip
     """First hit of each ray with the scene.
 
@@ -520,7 +529,7 @@ def cast_rays(
             i, origins[i, 0], origins[i, 1], origins[i, 2], dirs[i, 0], dirs[i, 1],
             dirs[i, 2], t_max, ray_ids[i], -1, prim_type, prim_par, prim_obj, plane_start,
             plane_count, planes, bin_start, bin_items, ground, band_edges, band_offsets,
-            True, seed,
+            band_slopes, True, seed,
         )  # fmt: skip
         out_t[i] = t
         out_code[i] = code
@@ -531,7 +540,8 @@ def cast_rays(
 @numba.njit(cache=True)
 def cast_rays_visibility(
     origins, dirs, targets, t_max, ray_ids, prim_type, prim_par, prim_obj, plane_start,
-    plane_count, planes, bin_start, bin_items, ground, band_edges, band_offsets, seed,
+    plane_count, planes, bin_start, bin_items, ground, band_edges, band_offsets, band_slopes,
+    seed,
 ):  # fmt: skip
     """For each ray, whether it meets object ``targets[i]`` and whether it sees it first.
 
@@ -547,7 +557,7 @@ def cast_rays_visibility(
             i, origins[i, 0], origins[i, 1], origins[i, 2], dirs[i, 0], dirs[i, 1],
             dirs[i, 2], t_max, ray_ids[i], targets[i], prim_type, prim_par, prim_obj,
             plane_start, plane_count, planes, bin_start, bin_items, ground, band_edges,
-            band_offsets, True, seed,
+            band_offsets, band_slopes, True, seed,
         )  # fmt: skip
         if t_target < np.inf:
             meets[i] = True

@@ -74,6 +74,10 @@ CLASS_SIZES: dict[str, SizeDistribution] = {
                              (3.00, 2.68, 12.6)),
 }  # fmt: skip
 
+# What lines a side of the street beyond the sidewalk, and how often.
+FRONTAGES = ('building', 'garden', 'vegetation', 'lot', 'open')
+FRONTAGE_SHARE = (0.47, 0.27, 0.16, 0.06, 0.04)
+
 # The ego car's footprint in the world frame: nothing is placed there.
 _EGO_X = (-2.6, 2.3)
 _EGO_Y = (-1.0, 1.0)
@@ -97,9 +101,14 @@ class SceneConfig:
         falloff_m: length of that fall-off, m.
         background: whether to add buildings, vegetation, poles and clutter.
         size_spread: scale on the class size standard deviations.
-        slope_std: standard deviation of the ground slope relative to the sensor (m / m).
+        slope_mean: mean ground slope (dz/dx, dz/dy) in the sensor frame: KITTI's velodyne is
+            tilted against the car (ground planes fitted to the real samples rise about
+            0.009 m/m ahead and fall 0.015 m/m to the left).
+        slope_std: standard deviation of those slopes (m / m).
         curvature_std: standard deviation of the road's vertical curvature (1 / m).
         bump_max_m: largest amplitude of the smooth ground unevenness, m.
+        clutter_density: scale on the number of trees, bushes, poles and small things.
+        camber_range: cross-fall of the road from its crown to the kerbs (m / m).
     """
 
     class_frequency: dict[str, float] = field(default_factory=lambda: dict(TABLE_I_FREQUENCY))
@@ -112,9 +121,12 @@ class SceneConfig:
     falloff_m: float = 30.0
     background: bool = True
     size_spread: float = 1.0
-    slope_std: float = 0.005
+    slope_mean: tuple[float, float] = (0.008, -0.015)
+    slope_std: tuple[float, float] = (0.004, 0.008)
     curvature_std: float = 1.0 / 3000.0
     bump_max_m: float = 0.015
+    clutter_density: float = 1.0
+    camber_range: tuple[float, float] = (0.0, 0.025)
 
     def __post_init__(self) -> None:
         unknown = set(self.class_frequency) - set(BUILDERS)
@@ -149,7 +161,8 @@ class Scene:
         arrays: the primitives.
         ground: (N_GROUND,) float64 ground parameters (see raycast.py).
         band_edges: (E,) float64 lateral band edges across the road, m, ascending.
-        band_offsets: (E + 1,) float64 ground offset of each band, m.
+        band_offsets: (E + 1,) float64 ground offset of each band at lat = 0, m.
+        band_slopes: (E + 1,) float64 rise of each band's offset per metre of lat (camber).
         band_material: (E + 1,) int material of each band.
         band_albedo: (E + 1,) float64 albedo of each band.
         kerb_albedo: albedo of the kerb faces.
@@ -162,6 +175,7 @@ class Scene:
     ground: np.ndarray
     band_edges: np.ndarray
     band_offsets: np.ndarray
+    band_slopes: np.ndarray
     band_material: np.ndarray
     band_albedo: np.ndarray
     kerb_albedo: float
@@ -176,8 +190,15 @@ class Scene:
     def band_offset(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Ground offset of the band at world (x, y), m."""
         _, lat = self.road.to_road(x, y)
-        band = np.searchsorted(self.band_edges, lat, side='right')
-        return self.band_offsets[band]
+        return band_offset(self.band_edges, self.band_offsets, self.band_slopes, lat)
+
+
+def band_offset(edges: np.ndarray, offsets: np.ndarray, slopes: np.ndarray,
+                lat: np.ndarray | float) -> np.ndarray:  # fmt: skip
+    """Ground offset at lateral road positions ``lat`` (m) of banded ground."""
+    lat = np.asarray(lat, np.float64)
+    band = np.searchsorted(edges, lat, side='right')
+    return offsets[band] + slopes[band] * lat
 
 
 def _ground_base(g: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
@@ -258,11 +279,11 @@ def _draw_layout(rng: np.random.Generator) -> tuple[_Layout, float]:
     right_edge = -n_right * lane_w
     left_edge = n_left * lane_w
     parking = []
-    if rng.random() < 0.6:
+    if rng.random() < 0.65:
         pw = rng.uniform(2.0, 2.5)
         parking.append((right_edge - pw / 2, pw, 1.0))
         right_edge -= pw
-    if rng.random() < 0.5:
+    if rng.random() < 0.55:
         pw = rng.uniform(2.0, 2.5)
         parking.append((left_edge + pw / 2, pw, -1.0 if n_left else 1.0))
         left_edge += pw
@@ -271,9 +292,8 @@ def _draw_layout(rng: np.random.Generator) -> tuple[_Layout, float]:
     kerbs = (rng.uniform(0.06, 0.16), rng.uniform(0.06, 0.16))
     sides = []
     for sign, edge, kerb in ((-1.0, right_edge, kerbs[0]), (1.0, left_edge, kerbs[1])):
-        frontage = str(rng.choice(['building', 'vegetation', 'lot', 'open'],
-                                  p=[0.45, 0.25, 0.15, 0.15]))  # fmt: skip
-        walk = rng.uniform(1.5, 4.5) if frontage != 'open' else rng.uniform(0.5, 2.0)
+        frontage = str(rng.choice(FRONTAGES, p=FRONTAGE_SHARE))
+        walk = rng.uniform(1.5, 4.0) if frontage != 'open' else rng.uniform(0.5, 2.0)
         sides.append(bg.Side(sign, edge, edge + sign * walk, frontage, kerb))
     ego_lane = rng.integers(n_right)
     ego_lat = -(ego_lane + 0.5) * lane_w + rng.uniform(-0.3, 0.3)
@@ -284,8 +304,8 @@ def _draw_ground(rng: np.random.Generator, cfg: SceneConfig, height_m: float,
                  road: bg.RoadFrame) -> np.ndarray:  # fmt: skip
     g = np.zeros(rc.N_GROUND)
     g[rc.G_Z0] = -height_m
-    g[rc.G_GX] = rng.normal(0.0, cfg.slope_std)
-    g[rc.G_GY] = rng.normal(0.0, cfg.slope_std)
+    g[rc.G_GX] = rng.normal(cfg.slope_mean[0], cfg.slope_std[0])
+    g[rc.G_GY] = rng.normal(cfg.slope_mean[1], cfg.slope_std[1])
     g[rc.G_CURV] = float(np.clip(rng.normal(0.0, cfg.curvature_std), -1 / 1500, 1 / 1500))
     g[rc.G_OX], g[rc.G_OY] = road.ox, road.oy
     g[rc.G_CPSI], g[rc.G_SPSI] = math.cos(road.psi), math.sin(road.psi)
@@ -301,23 +321,40 @@ def _draw_ground(rng: np.random.Generator, cfg: SceneConfig, height_m: float,
     return g
 
 
-def _bands(layout: _Layout, rng: np.random.Generator) -> tuple[np.ndarray, ...]:
-    """Lateral ground bands: frontage | sidewalk | road | sidewalk | frontage."""
+def _bands(
+    layout: _Layout, rng: np.random.Generator, ego_lat: float, camber: float
+) -> tuple[np.ndarray, ...]:
+    """Lateral ground bands: frontage | sidewalk | road | road | sidewalk | frontage.
+
+    The road is crowned: each half falls by ``camber`` (m / m) from the crown to its kerb.
+    Offsets are relative to the road surface under the ego car.
+    """
     right, left = layout.sides
-    edges = np.array([right.outer_lat, right.kerb_lat, left.kerb_lat, left.outer_lat])
-    offsets = np.array([right.level, right.level, 0.0, left.level, left.level])
+    crown = 0.5 * (right.kerb_lat + left.kerb_lat)
+
+    def road(lat: float) -> float:
+        return -camber * abs(lat - crown)
+
+    ref = road(ego_lat)
+    kerb_r = road(right.kerb_lat) - ref + right.level
+    kerb_l = road(left.kerb_lat) - ref + left.level
+    edges = np.array([right.outer_lat, right.kerb_lat, crown, left.kerb_lat, left.outer_lat])
+    offsets = np.array([kerb_r, kerb_r, -camber * crown - ref, camber * crown - ref,
+                        kerb_l, kerb_l])  # fmt: skip
+    slopes = np.array([0.0, 0.0, camber, -camber, 0.0, 0.0])
     mats, albedo = [], []
-    for band, side in ((0, right), (1, right), (2, None), (3, left), (4, left)):
+    for band, side in ((0, right), (1, right), (2, None), (3, None), (4, left), (5, left)):
         if side is None:
             mat = mt.ASPHALT
-        elif band in (1, 3):
+        elif band in (1, 4):
             mat = mt.CONCRETE if side.frontage != 'open' else mt.GRASS
         else:
-            mat = {'building': mt.CONCRETE, 'vegetation': mt.GRASS, 'lot': mt.ASPHALT,
-                   'open': mt.GRASS}[side.frontage]  # fmt: skip
+            mat = {'building': mt.CONCRETE, 'garden': mt.GRASS, 'vegetation': mt.GRASS,
+                   'lot': mt.ASPHALT, 'open': mt.GRASS}[side.frontage]  # fmt: skip
         mats.append(mat)
         albedo.append(mt.draw_albedo(rng, mat))
-    return edges, offsets, np.array(mats), np.array(albedo)
+    albedo[3] = albedo[2]  # one road surface
+    return edges, offsets, slopes, np.array(mats), np.array(albedo)
 
 
 def _markings(layout: _Layout) -> np.ndarray:
@@ -357,7 +394,8 @@ def generate_scene(
     # Road origin: the centre-line point beside the ego car.
     road = bg.RoadFrame(ego_lat * math.sin(psi), -ego_lat * math.cos(psi), psi)
     ground = _draw_ground(rng, cfg, height_m, road)
-    edges, offsets, band_mat, band_alb = _bands(layout, rng)
+    camber = rng.uniform(*cfg.camber_range)
+    edges, offsets, slopes, band_mat, band_alb = _bands(layout, rng, ego_lat, camber)
     buf = PrimitiveBuffer()
     occ = _Occupancy()
     occ.add(footprint(np.array([sum(_EGO_X) / 2, sum(_EGO_Y) / 2, 0, _EGO_X[1] - _EGO_X[0],
@@ -365,18 +403,19 @@ def generate_scene(
 
     def z_of(u: float, lat: float) -> float:
         x, y = road.to_world(u, lat)
-        return float(_ground_base(ground, x, y)) + float(
-            offsets[np.searchsorted(edges, lat, side='right')]
-        )
+        return float(_ground_base(ground, x, y) + band_offset(edges, offsets, slopes, lat))
 
     if cfg.background:
         _add_background(buf, occ, road, layout, z_of, rng, cfg)
-    objects = _place_objects(buf, occ, road, layout, ground, edges, offsets, rng, cfg, quantise)
+    objects = _place_objects(
+        buf, occ, road, layout, ground, (edges, offsets, slopes), rng, cfg, quantise
+    )
     return Scene(
         arrays=buf.arrays(),
         ground=ground,
         band_edges=edges,
         band_offsets=offsets,
+        band_slopes=slopes,
         band_material=band_mat,
         band_albedo=band_alb,
         kerb_albedo=mt.draw_albedo(rng, mt.CONCRETE),
@@ -397,17 +436,36 @@ def _add_background(
 ) -> None:
     """Street furniture along both sides, registered so objects keep clear of it."""
     u0, u1 = cfg.u_range_m[0] - 20.0, cfg.u_range_m[1] + 10.0
+    dens = cfg.clutter_density * rng.uniform(0.6, 1.4)
     for side in layout.sides:
         s = side.sign
+        out = side.outer_lat
         if side.frontage == 'building':
-            bg.add_building_row(buf, road, side, z_of, rng, (u0, u1), rng.uniform(0.0, 3.0))
+            bg.add_building_row(buf, road, side, z_of, rng, (u0, u1), rng.uniform(0.0, 1.5))
+        elif side.frontage == 'garden':
+            # Front gardens: a fence, wall or hedge at the sidewalk, houses behind, bushes.
+            bg.add_fence(buf, road, side, z_of, rng, (u0, u1), out + s * 0.3)
+            bg.add_building_row(buf, road, side, z_of, rng, (u0, u1), rng.uniform(3.0, 8.0),
+                                gaps=0.35)  # fmt: skip
+            for u in np.arange(u0, u1, rng.uniform(4.0, 10.0) / dens):
+                lat = out + s * rng.uniform(1.0, 3.0)
+                uu = u + rng.uniform(-1, 1)
+                if rng.random() < 0.4:
+                    bg.add_tree(buf, road, uu, lat, z_of(uu, lat), rng, scale=0.7)
+                else:
+                    bg.add_bush(buf, road, uu, lat, z_of(uu, lat), rng)
         elif side.frontage == 'vegetation':
-            bg.add_fence(buf, road, side, z_of, rng, (u0, u1), side.outer_lat + s * 0.5)
-            for u in np.arange(u0, u1, rng.uniform(6.0, 14.0)):
-                lat = side.outer_lat + s * rng.uniform(2.0, 8.0)
-                bg.add_tree(buf, road, u + rng.uniform(-2, 2), lat, z_of(u, lat), rng)
+            if rng.random() < 0.6:
+                bg.add_fence(buf, road, side, z_of, rng, (u0, u1), out + s * 0.5)
+            for u in np.arange(u0, u1, rng.uniform(4.0, 9.0) / dens):
+                lat = out + s * rng.uniform(1.0, 8.0)
+                uu = u + rng.uniform(-2, 2)
+                bg.add_tree(buf, road, uu, lat, z_of(uu, lat), rng)
+                if rng.random() < 0.6:
+                    lat = out + s * rng.uniform(0.8, 4.0)
+                    bg.add_bush(buf, road, uu + 2.0, lat, z_of(uu, lat), rng)
         elif side.frontage == 'lot':
-            back = side.outer_lat + s * rng.uniform(18.0, 30.0)
+            back = out + s * rng.uniform(18.0, 30.0)
             bg.add_building_row(
                 buf,
                 road,
@@ -417,14 +475,22 @@ def _add_background(
                 (u0, u1),
                 0.0,
             )
-        else:
-            for u in np.arange(u0, u1, rng.uniform(8.0, 20.0)):
-                lat = side.outer_lat + s * rng.uniform(5.0, 40.0)
-                bg.add_tree(buf, road, u + rng.uniform(-3, 3), lat, z_of(u, lat), rng)
+        else:  # open land: scattered trees and bushes, a tree line farther back
+            for u in np.arange(u0, u1, rng.uniform(5.0, 12.0) / dens):
+                lat = out + s * rng.uniform(3.0, 40.0)
+                uu = u + rng.uniform(-3, 3)
+                if rng.random() < 0.5:
+                    bg.add_tree(buf, road, uu, lat, z_of(uu, lat), rng)
+                else:
+                    bg.add_bush(buf, road, uu, lat, z_of(uu, lat), rng)
+        # What shows through the gaps: the next row of buildings or a tree line behind.
+        back = out + s * rng.uniform(14.0, 30.0)
+        bg.add_backdrop(buf, road, bg.Side(s, side.kerb_lat, back, 'building', side.level),
+                        z_of, rng, (u0, u1))  # fmt: skip
         # Sidewalk furniture: trees, poles and clutter near the kerb.
-        walk = abs(side.outer_lat - side.kerb_lat)
+        walk = abs(out - side.kerb_lat)
         if walk > 2.0 and rng.random() < 0.6:
-            for u in np.arange(u0, u1, rng.uniform(8.0, 18.0)):
+            for u in np.arange(u0, u1, rng.uniform(8.0, 18.0) / dens):
                 lat = side.kerb_lat + s * rng.uniform(0.6, min(1.5, walk - 0.5))
                 uu = u + rng.uniform(-1, 1)
                 x, y = road.to_world(uu, lat)
@@ -433,22 +499,35 @@ def _add_background(
                 occ.add(footprint(np.array([x, y, 0, 0.6, 0.6, 0, 0.0])))
                 crown = buf.pars[-1]
                 crown_bottom = crown[rc.P_CZ] - crown[rc.P_C] - z
-                occ.add(footprint(np.array([x, y, 0, 2 * crown[rc.P_A], 2 * crown[rc.P_A], 0,
-                                            road.psi])), crown_bottom)  # fmt: skip
-        for u in np.arange(u0, u1, rng.uniform(12.0, 35.0)):
+                reach = 2.4 * max(crown[rc.P_A], crown[rc.P_B])  # lobes included
+                occ.add(footprint(np.array([x, y, 0, reach, reach, 0, road.psi])), crown_bottom)
+        for u in np.arange(u0, u1, rng.uniform(12.0, 35.0) / dens):
             lat = side.kerb_lat + s * rng.uniform(0.3, 0.6)
             uu = u + rng.uniform(-2, 2)
             x, y = road.to_world(uu, lat)
             bg.add_pole(buf, road, uu, lat, z_of(uu, lat), rng, s)
             occ.add(footprint(np.array([x, y, 0, 0.5, 0.5, 0, 0.0])))
             occ.add(footprint(np.array([x, y, 0, 4.5, 4.5, 0, 0.0])), 4.8)
-        for _ in range(rng.poisson(4)):
+        for _ in range(rng.poisson(6 * dens)):
             uu = rng.uniform(u0, u1)
-            lat = side.outer_lat - s * rng.uniform(0.2, 0.6)
+            lat = out - s * rng.uniform(0.2, 0.6)
             x, y = road.to_world(uu, lat)
             if occ.free(footprint(np.array([x, y, 0, 1.2, 1.2, 0, road.psi])), 5.0):
                 bg.add_clutter(buf, road, uu, lat, z_of(uu, lat), rng)
                 occ.add(footprint(np.array([x, y, 0, 2.0, 2.0, 0, road.psi])))
+    # Where the street ends or bends: buildings or trees across the view ahead and behind.
+    right, left = layout.sides
+    for sign in (1.0, -1.0):
+        if rng.random() < 0.85:
+            u_end = sign * rng.uniform(30.0, 90.0)
+            gap = (right.outer_lat - rng.uniform(0, 4), left.outer_lat + rng.uniform(0, 4))
+            bg.add_cross_row(buf, road, z_of, rng, u_end, (gap[0] - 60.0, gap[1] + 60.0), gap,
+                             sign)  # fmt: skip
+            # The road goes on through the gap and bends: more of the town beyond.
+            if rng.random() < 0.7:
+                u_far = u_end + sign * rng.uniform(15.0, 50.0)
+                bg.add_cross_row(buf, road, z_of, rng, u_far, (gap[0] - 20.0, gap[1] + 20.0),
+                                 (0.0, 0.0), sign)  # fmt: skip
 
 
 def _draw_position(
@@ -480,12 +559,18 @@ def _draw_position(
     if cls == 'Tram':
         lat, direction = layout.lanes[-1]
         return lat, (0.0 if direction > 0 else math.pi) + rng.normal(0, 0.01)
-    if cls == 'Cyclist' and r < 0.75:
+    # Cyclists at every heading: crossing at junctions, turning, on paths (a detector must
+    # know them from the side as well as from behind).
+    if cls == 'Cyclist' and r < 0.3:  # crossing the road at a junction
+        lat = rng.uniform(layout.sides[0].kerb_lat + 1.0, layout.sides[1].kerb_lat - 1.0)
+        return lat, float(rng.choice([math.pi / 2, -math.pi / 2]) + rng.normal(0, 0.3))
+    if cls == 'Cyclist' and r < 0.7:
         lat, direction = layout.lanes[rng.integers(len(layout.lanes))]
         edge = -direction * (layout.lane_width / 2 - 0.6)
-        return lat + edge + rng.normal(0, 0.2), (0.0 if direction > 0 else math.pi) + rng.normal(
-            0, 0.06
-        )
+        # Mostly along the lane; some turning, crossing or weaving.
+        spread = 0.06 if rng.random() < 0.5 else 0.8
+        return (lat + edge + rng.normal(0, 0.2),
+                (0.0 if direction > 0 else math.pi) + rng.normal(0, spread))  # fmt: skip
     side = layout.sides[rng.integers(2)]
     if cls == 'Pedestrian' and r < 0.08:  # crossing the road
         lat = rng.uniform(layout.sides[0].kerb_lat, layout.sides[1].kerb_lat)
@@ -494,7 +579,7 @@ def _draw_position(
     if hi <= lo:
         return None
     lat = rng.uniform(lo, hi)
-    if cls == 'Person_sitting' or rng.random() < 0.3:
+    if cls == 'Person_sitting' or rng.random() < (0.5 if cls == 'Cyclist' else 0.3):
         return lat, float(rng.uniform(-math.pi, math.pi))
     return lat, float(rng.choice([0.0, math.pi]) + rng.normal(0, 0.25))
 
@@ -505,8 +590,7 @@ def _place_objects(
     road: bg.RoadFrame,
     layout: _Layout,
     ground: np.ndarray,
-    edges: np.ndarray,
-    offsets: np.ndarray,
+    bands: tuple[np.ndarray, np.ndarray, np.ndarray],
     rng: np.random.Generator,
     cfg: SceneConfig,
     quantise: Callable[[np.ndarray], np.ndarray] | None,
@@ -527,12 +611,14 @@ def _place_objects(
         if not occ.free(footprint(box, margin), h):
             return False
         corners = footprint(box)
-        band = np.searchsorted(edges, road.to_road(corners[:, 0], corners[:, 1])[1],
-                               side='right')  # fmt: skip
-        if len(set(band.tolist())) > 1 and cls != 'Pedestrian':
-            return False  # straddling a kerb
+        lat = road.to_road(corners[:, 0], corners[:, 1])[1]
+        band = np.searchsorted(bands[0], lat, side='right')
+        # Straddling a kerb (the crown between the road halves is no step).
+        kerbside = np.isin(band, (2, 3))
+        if len(set(np.where(kerbside, 2, band).tolist())) > 1 and cls != 'Pedestrian':
+            return False
         z_bottom = float(np.min(_ground_base(ground, corners[:, 0], corners[:, 1])
-                                + offsets[band]))  # fmt: skip
+                                + band_offset(*bands, lat)))  # fmt: skip
         box[2] = z_bottom + h / 2
         if quantise is not None:
             box = np.asarray(quantise(box), np.float64)
@@ -566,6 +652,22 @@ def _place_objects(
     free = freq * np.array([cfg.row_vehicle_weight if c in ('Car', 'Van') else 1.0
                             for c in names])  # fmt: skip
     free /= free.sum()
+    # Parking lots: rows of cars side by side, nose to the road or away from it.
+    if 'Car' in cfg.class_frequency and cfg.class_frequency['Car'] > 0:
+        for side in layout.sides:
+            if side.frontage != 'lot':
+                continue
+            for k in range(int(rng.integers(1, 3))):
+                lat = side.outer_lat + side.sign * (3.5 + 6.0 * k + rng.uniform(-0.3, 0.3))
+                u = rng.uniform(cfg.u_range_m[0], 0.0)
+                end = rng.uniform(20.0, cfg.dense_within_m + cfg.falloff_m)
+                while u < end:
+                    dims = CLASS_SIZES['Car'].draw(rng, cfg.size_spread)
+                    yaw = float(rng.choice([math.pi / 2, -math.pi / 2]) + rng.normal(0, 0.05))
+                    if rng.random() < 0.75:
+                        place('Car', u + dims[1] / 2, lat, yaw, dims)
+                    u += dims[1] + rng.uniform(0.8, 1.6)
+
     n = rng.poisson(cfg.objects_mean * density)
     classes = rng.choice(names, size=n, p=free) if n else []
     for cls in classes:

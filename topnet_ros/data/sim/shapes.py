@@ -182,7 +182,8 @@ def build_misc(p: Placement, l: float, w: float, h: float, rng: np.random.Genera
         bar = min(1.0, 0.3 * l)
         p.box((-bar / 2, 0.0, 0.5 * (0.4 + top)), (hl - bar / 2, hw, 0.5 * (top - 0.4)),
               mt.TARP, a)  # fmt: skip
-        p.rod((hl - bar, 0.0, 0.45), (hl - 0.02, 0.0, 0.4), (0.08, 0.08), mt.METAL, metal)
+        p.rod((hl - bar, 0.0, 0.45), (hl - 0.12, 0.0, 0.4), (0.08, 0.08), mt.METAL, metal)
+        p.box((hl - 0.08, 0.0, 0.4), (0.07, 0.06, 0.06), mt.METAL, metal)  # the coupling
         r = min(0.3, 0.2)
         p.wheel((-bar / 2, hw - 0.08, r), r, 0.07, mt.TYRE, tyre)
         p.wheel((-bar / 2, -hw + 0.08, r), r, 0.07, mt.TYRE, tyre)
@@ -212,9 +213,10 @@ def _person(
         hip = np.array([0.0, side * 0.09, hip_z])
         foot = hip + leg_len * np.array([sgn * math.sin(stride), 0.0, -math.cos(stride)])
         foot[2] = max(foot[2], 0.06)
-        p.rod(tuple(hip), tuple(foot), (0.14, 0.13), mt.CLOTH, cloth2)
+        p.rod(tuple(hip), tuple(foot), (0.16, 0.15), mt.CLOTH, cloth2)
         p.box((foot[0] + 0.04, foot[1], 0.04), (0.12, 0.05, 0.04 - 0.005), mt.CLOTH, cloth2)
-    p.vcyl((0.0, 0.0, 0.5 * (hip_z + shoulder_z)), (0.12, 0.18),
+    # Torso with clothes: about 0.42 m across the shoulders, 0.28 m deep.
+    p.vcyl((0.0, 0.0, 0.5 * (hip_z + shoulder_z)), (0.14, min(0.21, w / 2 - 0.05)),
            0.5 * (shoulder_z - hip_z) + 0.02, mt.CLOTH, cloth)  # fmt: skip
     arm_len = 0.36 * h
     arm_y = min(w / 2 - 0.07, 0.23)
@@ -222,10 +224,10 @@ def _person(
         sh = np.array([0.0, side * arm_y, shoulder_z - 0.03])
         swing = sgn * stride * 0.8
         hand = sh + arm_len * np.array([math.sin(swing), 0.0, -math.cos(swing)])
-        p.rod(tuple(sh), tuple(hand), (0.09, 0.09), mt.CLOTH, cloth)
+        p.rod(tuple(sh), tuple(hand), (0.1, 0.1), mt.CLOTH, cloth)
     p.ellipsoid((0.0, 0.0, shoulder_z + 0.04), (0.07, 0.07, 0.06), mt.SKIN, skin)
     p.ellipsoid((0.0, 0.0, top - head_r), (head_r * 0.9, head_r * 0.8, head_r), mt.SKIN, skin)
-    if rng.random() < 0.3:  # a backpack or bag
+    if rng.random() < 0.35:  # a backpack or bag
         back = min(0.2, l / 2 - _INSET - 0.09)
         p.box((-back, 0.0, 0.5 * (hip_z + shoulder_z)), (0.08, 0.15, 0.2), mt.CLOTH, cloth2)
 
@@ -280,8 +282,10 @@ def build_cyclist(p: Placement, l: float, w: float, h: float, rng: np.random.Gen
     r = min(0.35, 0.2 * l)
     ax_f, ax_r = hl - r, -hl + r
     for ax in (ax_f, ax_r):
-        # Mostly spokes and air: most rays pass through the wheel disc.
-        p.wheel((ax, 0.0, r), r, 0.02, mt.TYRE, tyre, transp=0.75)
+        # Tyre, rim, spokes and air: half the rays pass through the wheel disc.
+        p.wheel((ax, 0.0, r), r, 0.025, mt.TYRE, tyre, transp=0.5)
+    if rng.random() < 0.35:  # a bag on the rear rack
+        p.box((ax_r, 0.0, r + 0.33), (0.18, min(0.15, hw - 0.01), 0.12), mt.CLOTH, cloth2)
     bb = (ax_r + 0.42 * (ax_f - ax_r), 0.0, 0.3)
     head = (ax_f - 0.12, 0.0, r + 0.42)
     seat = (bb[0] - 0.12, 0.0, r + 0.5)
@@ -298,12 +302,16 @@ def build_cyclist(p: Placement, l: float, w: float, h: float, rng: np.random.Gen
     # Rider.
     hip = np.array([seat[0], 0.0, seat[2] + 0.08])
     head_r = 0.11
-    lean = math.radians(rng.uniform(20.0, 45.0))
+    lean = math.radians(rng.uniform(5.0, 35.0))  # city bikes: fairly upright
     # The head at the top of the box, the torso leaning forward from the saddle up to it.
     shoulder_z = top - 2 * head_r - 0.07
     rise = max(0.2, shoulder_z - hip[2])
     shoulder = hip + np.array([rise * math.tan(lean), 0.0, rise])
-    p.rod(tuple(hip), tuple(shoulder), (0.22, 0.34), mt.CLOTH, cloth)
+    p.rod(tuple(hip), tuple(shoulder), (0.26, min(0.4, 2 * hw - 0.02)), mt.CLOTH, cloth)
+    if rng.random() < 0.4:  # a backpack
+        mid = 0.5 * (hip + shoulder)
+        back = mid + 0.18 * np.array([-math.cos(lean), 0.0, math.sin(lean)])
+        p.box(tuple(back), (0.07, min(0.15, hw - 0.01), 0.17), mt.CLOTH, cloth2)
     head_c = np.array([shoulder[0] + 0.07, 0.0, top - head_r])
     p.ellipsoid(tuple(head_c), (head_r * 0.9, head_r * 0.8, head_r), mt.SKIN, skin)
     crank = rng.uniform(0.0, 2.0 * math.pi)
@@ -312,13 +320,13 @@ def build_cyclist(p: Placement, l: float, w: float, h: float, rng: np.random.Gen
                           bb[2] + 0.17 * math.sin(crank + ph)])  # fmt: skip
         h_ = np.array([hip[0], side * 0.1, hip[2]])
         knee = _knee(h_, pedal, 0.44, 0.44)
-        p.rod(tuple(h_), tuple(knee), (0.13, 0.13), mt.CLOTH, cloth2)
-        p.rod(tuple(knee), tuple(pedal), (0.1, 0.1), mt.CLOTH, cloth2)
+        p.rod(tuple(h_), tuple(knee), (0.15, 0.15), mt.CLOTH, cloth2)
+        p.rod(tuple(knee), tuple(pedal), (0.12, 0.12), mt.CLOTH, cloth2)
         sh_y = min(0.2, hw - 0.06)
         p.rod(
             (shoulder[0], side * sh_y, shoulder[2] - 0.03),
             (head[0], side * min(bar_y - 0.04, sh_y), bar_z),
-            (0.08, 0.08),
+            (0.1, 0.1),
             mt.CLOTH,
             cloth,
         )
