@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from topnet_ros import boxes as box_ops
-from topnet_ros.config import GridSpec
+from topnet_ros.config import DetectorConfig, GridSpec, ModelConfig, model_preset
 from topnet_ros.detector.anchors import AnchorGenerator
 from topnet_ros.detector.box_coder import AxisAlignedCoder
 from topnet_ros.detector.matcher import BELOW_NEGATIVE, BETWEEN_THRESHOLDS, Matcher
@@ -131,3 +131,152 @@ def test_sampler_is_random_and_reproducible() -> None:
     c = sampler(positive, negative, torch.Generator().manual_seed(2))
     assert torch.equal(a[0], b[0]) and torch.equal(a[1], b[1])
     assert not torch.equal(a[0].sort().values, c[0].sort().values)
+
+
+# The `default` preset's anchors: stride 8 at 0.15 m, so feature cell centres lie 1.2 m apart
+# at x = (r + 0.5) 1.2 and y = -30 + (c + 0.5) 1.2.
+DEFAULT_ANCHORS = AnchorGenerator((1.0, 1.75, 2.5, 4.5), (1.0, 2.0, 0.5), 8, GridSpec())
+PEDESTRIAN = 1
+
+
+def default_matcher(top_k: int = 4) -> Matcher:
+    return Matcher(0.7, 0.3, force_match=True, top_k=top_k, top_k_min_iou=0.1)
+
+
+def pedestrian(x: float, y: float) -> FrameTargets:
+    return FrameTargets(torch.tensor([[x, y, 0.8, 0.6, 0.0]]), torch.tensor([PEDESTRIAN]))
+
+
+def counts(matches: torch.Tensor) -> tuple[int, int]:
+    """(positives, ignored) of a single-box match vector."""
+    return int((matches == 0).sum()), int((matches == BETWEEN_THRESHOLDS).sum())
+
+
+def test_pedestrian_between_two_anchor_centres_gets_its_four_best_anchors() -> None:
+    # Hull x [5.6, 6.4], y [0.3, 0.9], halfway between the centres (5.4, 0.6) and (6.6, 0.6).
+    # By hand, the same for both centres: size 1 ratio 2 (1.4142 x 0.7071 m) overlaps it by
+    # 0.5071 x 0.6 = 0.3043 m^2, IoU 0.3043 / (1 + 0.48 - 0.3043) = 0.2588; size 1.75 ratio 2
+    # (2.4749 x 1.2374) holds it whole, IoU 0.48 / 3.0625 = 0.1567; next, size 1 ratio 1:
+    # 0.3 x 0.6 = 0.18 m^2, IoU 0.18 / 1.30 = 0.1385.
+    target = pedestrian(6.0, 0.6)
+    iou = box_ops.box_iou(target.hulls, DEFAULT_ANCHORS.anchors())
+    top = iou[0].topk(6).values
+    torch.testing.assert_close(top, torch.tensor([0.2588, 0.2588, 0.1567, 0.1567, 0.1385,
+                                                  0.1385]), atol=2e-4, rtol=0)  # fmt: skip
+    # The paper's rule: one of the two equally good anchors is positive, the other negative.
+    old = Matcher(0.7, 0.3, force_match=True)(iou)
+    assert counts(old) == (1, 0)
+    twin = iou[0].topk(2).indices
+    assert sorted(old[twin].tolist()) == [BELOW_NEGATIVE, 0]
+    # Top 4: both 0.2588 anchors and both 0.1567 anchors; the 0.1385 ones stay negatives.
+    new = default_matcher()(iou)
+    assert counts(new) == (4, 0)
+    assert set((new == 0).nonzero().squeeze(1).tolist()) == set(iou[0].topk(4).indices.tolist())
+    # Per class, the pedestrian's negative threshold 0.15 spares nothing more here: the next
+    # anchors (0.1385) lie below it.
+    assert counts(default_matcher()(iou, torch.tensor([0.15]))) == (4, 0)
+
+
+def test_pedestrian_at_an_anchor_centre_gains_an_ignore_band() -> None:
+    # Hull x [5.0, 5.8], y [0.3, 0.9] centred on (5.4, 0.6). Size 1, ratios 1 and 2 hold it
+    # whole: IoU 0.48; ratio 1/2 (0.7071 x 1.4142): 0.4243 / 1.0557 = 0.4019; the three
+    # 1.75 m anchors hold it whole: 0.48 / 3.0625 = 0.1567 each.
+    target = pedestrian(5.4, 0.6)
+    iou = box_ops.box_iou(target.hulls, DEFAULT_ANCHORS.anchors())
+    top = iou[0].topk(6).values
+    torch.testing.assert_close(top, torch.tensor([0.48, 0.48, 0.4019, 0.1567, 0.1567, 0.1567]),
+                               atol=2e-4, rtol=0)  # fmt: skip
+    # Paper rule: 1 forced positive, the other 0.48 and the 0.40 ignored, 1.75 m ones negative.
+    assert counts(Matcher(0.7, 0.3, force_match=True)(iou)) == (1, 2)
+    # Top 4 (0.48, 0.48, 0.40 and one 0.1567) positive; the other two 1.75 m anchors fall in
+    # the pedestrian's ignore band [0.15, 0.7) and are no longer negatives.
+    new = default_matcher()(iou, torch.tensor([0.15]))
+    assert counts(new) == (4, 2)
+    assert counts(default_matcher()(iou)) == (4, 0)
+    # Every other anchor is a negative: those overlapping the box have IoU < 0.15.
+    assert bool((iou[0][new == BELOW_NEGATIVE] < 0.15).all())
+
+
+def test_top_k_respects_the_floor_and_never_steals() -> None:
+    iou = torch.tensor(
+        [[0.90, 0.40, 0.05, 0.00, 0.30],
+         [0.00, 0.35, 0.20, 0.12, 0.00]]
+    )  # fmt: skip
+    matches = Matcher(0.7, 0.3, force_match=True, top_k=3, top_k_min_iou=0.1)(iou)
+    # Box 0 claims 0.40 and 0.30 besides its 0.90; box 1 claims 0.35 (its best, forced), 0.20
+    # and 0.12. Candidate 1 is claimed by both: it is box 1's best, so box 1 keeps it.
+    assert matches.tolist() == [0, 1, 1, 1, 0]
+    # Box 1's runners-up are below a floor of 0.25: only its forced best is claimed.
+    matches = Matcher(0.7, 0.3, force_match=True, top_k=3, top_k_min_iou=0.25)(iou)
+    assert matches.tolist() == [0, 1, BELOW_NEGATIVE, BELOW_NEGATIVE, 0]
+
+
+def test_top_k_gives_a_shared_runner_up_to_the_box_it_overlaps_most() -> None:
+    iou = torch.tensor([[0.50, 0.30, 0.00], [0.00, 0.25, 0.60]])
+    matches = Matcher(0.7, 0.3, force_match=True, top_k=2, top_k_min_iou=0.1)(iou)
+    assert matches.tolist() == [0, 0, 1]
+
+
+def test_top_k_does_not_take_a_threshold_positive() -> None:
+    iou = torch.tensor([[0.80, 0.75, 0.00], [0.00, 0.72, 0.74]])
+    matches = Matcher(0.7, 0.3, force_match=True, top_k=3, top_k_min_iou=0.05)(iou)
+    # Candidate 1 is box 0's by threshold (0.75 > 0.72) and box 1's runner-up: it stays box 0's.
+    assert matches.tolist() == [0, 0, 1]
+
+
+def test_per_box_negative_thresholds() -> None:
+    iou = torch.tensor([[0.20, 0.00, 0.10], [0.00, 0.20, 0.12]])
+    matcher = Matcher(0.7, 0.3, force_match=False)
+    assert matcher(iou).tolist() == [BELOW_NEGATIVE] * 3
+    # Box 1 (small) ignores from 0.1: candidates 1 and 2 overlap it that much; candidate 2
+    # overlaps box 0 by 0.10 only, which is below box 0's 0.3, but box 1 spares it.
+    got = matcher(iou, torch.tensor([0.3, 0.1]))
+    assert got.tolist() == [BELOW_NEGATIVE, BETWEEN_THRESHOLDS, BETWEEN_THRESHOLDS]
+    with pytest.raises(ValueError):
+        matcher(iou, torch.tensor([0.3]))
+
+
+def test_rpn_match_widens_the_band_around_small_boxes_only() -> None:
+    rpn = RegionProposalNetwork(
+        RPNHead(8, 8, 12), DEFAULT_ANCHORS, GridSpec(), default_matcher(),
+        BalancedSampler(256, 0.5), AxisAlignedCoder(), (100, 100), (10, 10), 0.7, 0.0,
+        small_box=(2.0, 0.15),
+    )  # fmt: skip
+    target = pedestrian(5.4, 0.6)  # 0.8 x 0.6 = 0.48 m^2 < 2 m^2
+    iou = box_ops.box_iou(target.hulls, DEFAULT_ANCHORS.anchors())
+    assert counts(rpn.match(iou, target.boxes)) == (4, 2)
+    # The same hull with a footprint of 2 m^2 or more counts as large: no band (0.3 applies).
+    large = target.boxes.clone()
+    large[:, 2:4] = torch.tensor([2.0, 1.0])
+    assert counts(rpn.match(iou, large)) == (4, 0)
+
+
+def test_bad_top_k_is_refused() -> None:
+    with pytest.raises(ConfigError):
+        Matcher(0.7, 0.3, force_match=True, top_k=0)
+    with pytest.raises(ConfigError):
+        Matcher(0.7, 0.3, force_match=True, top_k=2, top_k_min_iou=1.5)
+
+
+def test_paper_presets_keep_the_single_forced_match() -> None:
+    for name in ('net1', 'net2', 'net3', 'net4', 'net5', 'net6', 'net7', 'net8'):
+        det = model_preset(name).detector
+        assert (det.rpn_force_match_top_k, det.rpn_small_box_m2) == (1, 0.0)
+    # A model file written before these fields existed reads back with the paper's rule.
+    data = model_preset('default').to_dict()
+    new = ('rpn_force_match_top_k', 'rpn_force_match_min_iou', 'rpn_small_box_m2',
+           'rpn_small_box_negative_iou')  # fmt: skip
+    for key in new:
+        del data['detector'][key]
+    old = ModelConfig.from_dict(data)
+    assert (old.detector.rpn_force_match_top_k, old.detector.rpn_small_box_m2) == (1, 0.0)
+    assert old.detector.anchor_sizes_m == model_preset('default').detector.anchor_sizes_m
+
+
+def test_bad_small_box_settings_are_refused() -> None:
+    with pytest.raises(ConfigError, match='rpn_small_box_negative_iou'):
+        DetectorConfig(rpn_small_box_negative_iou=0.8)
+    with pytest.raises(ConfigError, match='rpn_small_box_m2'):
+        DetectorConfig(rpn_small_box_m2=-1.0)
+    with pytest.raises(ConfigError, match='rpn_force_match_top_k'):
+        DetectorConfig(rpn_force_match_top_k=0)

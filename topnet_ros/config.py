@@ -268,6 +268,14 @@ class DetectorConfig:
     rpn_channels: int = 512
     rpn_positive_iou: float = 0.7
     rpn_negative_iou: float = 0.3
+    # Each box's best anchor is positive whatever its IoU (TF's force_match_for_each_row); with
+    # top_k > 1 also its next top_k - 1 best anchors of IoU >= rpn_force_match_min_iou.
+    rpn_force_match_top_k: int = 1
+    rpn_force_match_min_iou: float = 0.0
+    # Boxes of a footprint (length x width) under rpn_small_box_m2 (0: none) make anchors
+    # negatives only below rpn_small_box_negative_iou, a wider ignore band around them.
+    rpn_small_box_m2: float = 0.0
+    rpn_small_box_negative_iou: float = 0.3
     rpn_batch_size: int = 256
     rpn_positive_fraction: float = 0.5
     rpn_nms_iou: float = 0.7
@@ -346,14 +354,16 @@ class DetectorConfig:
         counts = ('light_channels', 'rpn_channels', 'rpn_batch_size', 'rpn_pre_nms_train',
                   'rpn_pre_nms_test', 'rpn_post_nms_train', 'rpn_post_nms_test', 'crop_size',
                   'light_head_channels', 'light_head_hidden', 'roi_batch_size',
-                  'max_detections')  # fmt: skip
+                  'max_detections', 'rpn_force_match_top_k')  # fmt: skip
         for name in counts:
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f'{owner}: {name} must be >= 1, got {getattr(self, name)}')
         if self.crop_size % 2:
             raise ConfigError(f'{owner}: crop_size must be even (2 x 2 max-pool), got '
                               f'{self.crop_size}')  # fmt: skip
-        unit = ('rpn_positive_iou', 'rpn_negative_iou', 'rpn_positive_fraction', 'rpn_nms_iou',
+        unit = ('rpn_positive_iou', 'rpn_negative_iou', 'rpn_force_match_min_iou',
+                'rpn_small_box_negative_iou',
+                'rpn_positive_fraction', 'rpn_nms_iou',
                 'roi_positive_fraction', 'roi_positive_iou', 'score_threshold',
                 'nms_iou')  # fmt: skip
         for name in unit:
@@ -362,12 +372,17 @@ class DetectorConfig:
                 raise ConfigError(f'{owner}: {name} must be in [0, 1], got {value}')
         if self.rpn_negative_iou > self.rpn_positive_iou:
             raise ConfigError(f'{owner}: rpn_negative_iou must be <= rpn_positive_iou')
+        if self.rpn_small_box_negative_iou > self.rpn_positive_iou:
+            raise ConfigError(f'{owner}: rpn_small_box_negative_iou must be <= '
+                              f'rpn_positive_iou')  # fmt: skip
         weights = ('rpn_objectness_weight', 'rpn_box_weight', 'classification_weight',
                    'axis_box_weight', 'rotated_box_weight', 'heading_weight')  # fmt: skip
         for name in weights:
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f'{owner}: {name} must be >= 0, got {value}')
+        if not (math.isfinite(self.rpn_small_box_m2) and self.rpn_small_box_m2 >= 0):
+            raise ConfigError(f'{owner}: rpn_small_box_m2 must be >= 0 m^2')
         if not (math.isfinite(self.rpn_min_size_m) and self.rpn_min_size_m >= 0):
             raise ConfigError(f'{owner}: rpn_min_size_m must be >= 0 m')
 
@@ -477,6 +492,14 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
             feature_stride=8,
             anchor_sizes_m=(1.0, 1.75, 2.5, 4.5),
             rpn_channels=64,
+            # At 1.2 m anchor spacing a pedestrian's best anchor IoU is 0.2-0.5 and a car's
+            # rarely reaches 0.7: each box trains its 4 best anchors (IoU >= 0.1), and around
+            # pedestrians and cyclists (footprints under 2 m^2; a car's is 6.5) only anchors
+            # below IoU 0.15 count as negatives.
+            rpn_force_match_top_k=4,
+            rpn_force_match_min_iou=0.1,
+            rpn_small_box_m2=2.0,
+            rpn_small_box_negative_iou=0.15,
             rpn_pre_nms_test=600,
             rpn_post_nms_test=100,
             box_head='light',

@@ -142,13 +142,20 @@ class TopNetDetector(nn.Module):
             RPNHead(int(self.backbone.out_channels), det.rpn_channels, anchors.per_location),
             anchors,
             config.grid,
-            Matcher(det.rpn_positive_iou, det.rpn_negative_iou, force_match=True),
+            Matcher(
+                det.rpn_positive_iou,
+                det.rpn_negative_iou,
+                force_match=True,
+                top_k=det.rpn_force_match_top_k,
+                top_k_min_iou=det.rpn_force_match_min_iou,
+            ),
             BalancedSampler(det.rpn_batch_size, det.rpn_positive_fraction),
             axis_coder,
             (det.rpn_pre_nms_train, det.rpn_pre_nms_test),
             (det.rpn_post_nms_train, det.rpn_post_nms_test),
             det.rpn_nms_iou,
             det.rpn_min_size_m,
+            (det.rpn_small_box_m2, det.rpn_small_box_negative_iou),
         )
         self.roi_heads = RoIHeads(
             RoICrop(config.grid, det.feature_stride, det.crop_size),

@@ -113,6 +113,8 @@ class RegionProposalNetwork(nn.Module):
         post_nms: (train, test) proposals kept after NMS.
         nms_iou: NMS threshold on proposals.
         min_size_m: proposals narrower than this after clipping are dropped.
+        small_box: (footprint m^2, negative IoU): boxes of length x width under the
+            footprint take this negative threshold instead of the matcher's (0: none).
     """
 
     def __init__(
@@ -127,6 +129,7 @@ class RegionProposalNetwork(nn.Module):
         post_nms: tuple[int, int],
         nms_iou: float,
         min_size_m: float,
+        small_box: tuple[float, float] = (0.0, 0.0),
     ) -> None:
         super().__init__()
         self.head = head
@@ -139,6 +142,7 @@ class RegionProposalNetwork(nn.Module):
         self.post_nms = post_nms
         self.nms_iou = nms_iou
         self.min_size_m = min_size_m
+        self.small_box = (float(small_box[0]), float(small_box[1]))
 
     def forward(self, features: Tensor) -> RPNOutput:
         """(B, C, H, W) stride-s features -> RPNOutput."""
@@ -171,6 +175,23 @@ class RegionProposalNetwork(nn.Module):
             result.append(boxes[keep])
         return result
 
+    def match(self, iou: Tensor, boxes: Tensor) -> Tensor:
+        """Anchor assignment.
+
+        Args:
+            iou: (M, N) IoU of the boxes' hulls against the anchors.
+            boxes: (M, 5) [x, y, length, width, yaw] boxes (FrameTargets.boxes).
+
+        Returns:
+            (N,) int64 matches (see Matcher).
+        """
+        area, negative = self.small_box
+        if area <= 0:
+            return self.matcher(iou)
+        small = (boxes[:, 2] * boxes[:, 3]).to(iou.device) < area
+        thresholds = torch.where(small, negative, self.matcher.negative_iou).to(iou.dtype)
+        return self.matcher(iou, thresholds)
+
     def loss(self, output: RPNOutput, targets: list[FrameTargets]) -> RPNLosses:
         """Objectness (binary cross entropy) and box (smooth L1) losses on sampled anchors.
 
@@ -183,7 +204,7 @@ class RegionProposalNetwork(nn.Module):
         for logits, deltas, target in zip(output.objectness.float(), output.deltas.float(),
                                           targets):  # fmt: skip
             hulls = target.hulls.to(anchors.device)
-            matches = self.matcher(box_ops.box_iou(hulls, anchors))  # (N,)
+            matches = self.match(box_ops.box_iou(hulls, anchors), target.boxes)  # (N,)
             pos, neg = self.sampler(matches >= 0, matches == BELOW_NEGATIVE)
             sampled = torch.cat([pos, neg])
             labels = torch.cat([torch.ones_like(pos), torch.zeros_like(neg)]).float()
