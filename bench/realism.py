@@ -1,7 +1,8 @@
 """Realism report: simulated scans beside the real HDL-64E figures, figure by figure.
 
-    .venv/bin/python bench/realism.py [--frames 24] [--seed 0] [--png realism.png]
-        [--json realism.json] [--reference ../shared/reference/kitti-real-stats.json]
+    .venv/bin/python bench/realism.py [--frames 30] [--object-frames 120] [--seed 0]
+        [--png realism.png] [--json realism.json] [--real-samples ../shared/kitti-samples]
+        [--reference ../shared/reference/kitti-real-stats.json]
 
 Computes on simulated frames the statistics measured on real KITTI scans
 (kitti-real-stats.md / .json, 12 real frames): points per scan, share in the camera view,
@@ -321,7 +322,7 @@ def plot(sim: dict, real: dict, path: Path) -> None:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument('--frames', type=int, default=24, help='scans for the scan figures')
+    parser.add_argument('--frames', type=int, default=30, help='scans for the scan figures')
     parser.add_argument(
         '--object-frames', type=int, default=120, help='frames for the points-in-box figures'
     )
