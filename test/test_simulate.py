@@ -227,13 +227,20 @@ def test_scene_config_is_validated() -> None:
 
 
 def test_data_set_has_kittis_layout_and_readable_files(tmp_path: Path) -> None:
-    split = sim.simulate_dataset(tmp_path, 3, seed=4, val_fraction=1 / 3, progress=False)
+    split = sim.simulate_dataset(tmp_path, 3, seed=4, val_fraction=0.5, progress=False)
     assert split == tmp_path / 'training'
     assert kitti.resolve_split_dir(tmp_path) == split
     assert kitti.list_frames(split) == ['000000', '000001', '000002']
     train = kitti.list_frames(split, 'train')
-    val = kitti.list_frames(split, 'val')
-    assert sorted(train + val) == ['000000', '000001', '000002'] and len(val) == 1
+    val = (tmp_path / 'ImageSets' / 'val.txt').read_text().split()
+    assert sorted(train + val) == ['000000', '000001', '000002'] and not set(train) & set(val)
+    assert (train, val) == sim.split_frames([0, 1, 2], 4, 0.5)
+    # Growing the set keeps the frames already there and lists them all.
+    sim.simulate_dataset(tmp_path, 1, seed=4, start=3, val_fraction=0.5, progress=False)
+    train2 = (tmp_path / 'ImageSets' / 'train.txt').read_text().split()
+    val2 = (tmp_path / 'ImageSets' / 'val.txt').read_text().split()
+    assert sorted(train2 + val2) == ['000000', '000001', '000002', '000003']
+    assert set(train) <= set(train2) and set(val) <= set(val2)
     ref = kitti.default_calibration()
     for name in kitti.list_frames(split):
         calib = kitti.read_calib(split / 'calib' / f'{name}.txt')
@@ -268,6 +275,19 @@ def test_interrupted_run_leaves_only_whole_frames(tmp_path: Path, monkeypatch) -
     sim.simulate_dataset(tmp_path, 3, seed=1, resume=True, progress=False)
     assert kitti.list_frames(split) == ['000000', '000001', '000002']
     assert (split / 'velodyne' / '000000.bin').stat().st_mtime_ns == before  # skipped
+
+
+def test_split_is_stable_and_near_the_asked_share() -> None:
+    train, val = sim.split_frames(range(2000), 1, 0.2)
+    assert len(train) + len(val) == 2000 and not set(train) & set(val)
+    assert len(val) / 2000 == pytest.approx(0.2, abs=0.03)
+    # A frame's side depends on (seed, index) only.
+    sub_train, sub_val = sim.split_frames(range(500, 700), 1, 0.2)
+    assert set(sub_val) == {v for v in val if 500 <= int(v) < 700}
+    assert sim.split_frames(range(2000), 2, 0.2)[1] != val
+    assert sim.split_frames(range(10), 1, 0.0)[1] == []
+    with pytest.raises(ConfigError, match='val_fraction'):
+        sim.split_frames(range(3), 1, 1.5)
 
 
 def test_several_jobs_write_the_same_bytes(tmp_path: Path) -> None:

@@ -335,16 +335,34 @@ def _work(job: tuple[str, int, int, SimConfig]) -> int:
     return index
 
 
-def split_frames(n_frames: int, seed: int, val_fraction: float,
-                 start: int = 0) -> tuple[list[str], list[str]]:  # fmt: skip
-    """Deterministic train / val split of frame ids ``start .. start + n_frames - 1``."""
+def split_frames(indices: list[int] | np.ndarray, seed: int,
+                 val_fraction: float) -> tuple[list[str], list[str]]:  # fmt: skip
+    """Train / val frame ids of frame ``indices``: each frame's side is fixed by (seed, index),
+    so a data set grown with ``--start`` keeps every earlier frame where it was.
+
+    Returns:
+        (train ids, val ids), each sorted.
+    """
     if not 0.0 <= val_fraction <= 1.0:
         raise ConfigError(f'val_fraction must be in [0, 1], got {val_fraction}')
-    ids = np.arange(start, start + n_frames)
-    rng = np.random.default_rng(np.random.SeedSequence([int(seed), 0x5E1]))
-    is_val = np.zeros(n_frames, bool)
-    is_val[rng.permutation(n_frames)[: int(round(val_fraction * n_frames))]] = True
-    return [frame_id(i) for i in ids[~is_val]], [frame_id(i) for i in ids[is_val]]
+    idx = np.sort(np.asarray(indices, np.int64).reshape(-1))
+    h = (idx * 0x9E3779B1 + (int(seed) & 0xFFFFFFFF) * 0x632BE5AB + 0x5E1) & 0xFFFFFFFF
+    h = (((h >> 16) ^ h) * 0x45D9F3B) & 0xFFFFFFFF
+    h = (((h >> 16) ^ h) * 0x45D9F3B) & 0xFFFFFFFF
+    is_val = (((h >> 16) ^ h) / 4294967296.0) < val_fraction
+    return [frame_id(i) for i in idx[~is_val]], [frame_id(i) for i in idx[is_val]]
+
+
+def _whole_frames(split_dir: Path) -> list[int]:
+    """Indices of the frames in a split folder whose scan, label and calib are all there."""
+    scans = split_dir / 'velodyne'
+    if not scans.is_dir():
+        return []
+    out = []
+    for path in scans.glob('*.bin'):
+        if path.stem.isdigit() and _frame_done(split_dir, int(path.stem)):
+            out.append(int(path.stem))
+    return sorted(out)
 
 
 def simulate_dataset(
@@ -367,7 +385,8 @@ def simulate_dataset(
         seed: data set seed; frame i depends only on (seed, i).
         jobs: worker processes (1: in this process).
         start: index of the first frame (to grow a data set).
-        val_fraction: share of frames listed in val.txt.
+        val_fraction: share of frames listed in val.txt (each frame's side is fixed by the
+            seed and its index; ImageSets list every whole frame in the folder).
         resume: skip frames whose files are all there.
         config: simulator settings.
         progress: draw a progress bar on stderr.
@@ -395,7 +414,8 @@ def simulate_dataset(
         bar.update(n_frames - len(todo))
         for _ in _run_jobs([(str(split_dir), seed, i, config) for i in todo], jobs):
             bar.update(1)
-    train, val = split_frames(n_frames, seed, val_fraction, start)
+    # Every whole frame in the folder, so a data set grown with --start lists all of them.
+    train, val = split_frames(_whole_frames(split_dir), seed, val_fraction)
     sets = root / 'ImageSets'
     sets.mkdir(parents=True, exist_ok=True)
     for name, ids in (('train', train), ('val', val)):
