@@ -302,6 +302,7 @@ def assert_valid_partial(out_bag: Path, n: int) -> None:
 
 def test_ctrl_c_leaves_a_valid_bag_of_what_was_done(tmp_path: Path) -> None:
     in_bag = five_frame_bag(tmp_path)
+    handler_before = signal.getsignal(signal.SIGINT)  # SIG_IGN when run in the background
 
     def ctrl_c(call: int) -> None:
         if call == 3:  # a real SIGINT to this process, mid-way through the third scan
@@ -314,8 +315,8 @@ def test_ctrl_c_leaves_a_valid_bag_of_what_was_done(tmp_path: Path) -> None:
     assert (summary.processed, summary.clouds_read, summary.clouds_total) == (3, 3, 5)
     assert 'stopped early after 3 of 5 clouds: interrupted' in summary.report()
     assert_valid_partial(out_bag, 3)
-    # The handler is gone again: Python's own Ctrl-C handling is back.
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    # The handler is gone again: the process's own Ctrl-C handling is back.
+    assert signal.getsignal(signal.SIGINT) is handler_before
 
 
 def test_keyboard_interrupt_inside_the_pipeline(tmp_path: Path) -> None:
