@@ -36,7 +36,7 @@ from topnet_ros.data.sim.labels import (
     sensor_to_world_box,
     world_to_sensor_box,
 )
-from topnet_ros.data.sim.scene import Scene, SceneConfig, generate_scene
+from topnet_ros.data.sim.scene import TABLE_I_FREQUENCY, Scene, SceneConfig, generate_scene
 from topnet_ros.data.sim.sensor import Hdl64, SensorPose
 from topnet_ros.errors import ConfigError, DataError
 
@@ -451,7 +451,40 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--val-fraction', type=float, default=0.2,
                         help='share of frames in ImageSets/val.txt (0.2)')  # fmt: skip
     parser.add_argument('--resume', action='store_true', help='skip frames already written')
+    parser.add_argument('--class-frequency', type=parse_class_frequency, default=None,
+                        metavar='CLASS=W,...',
+                        help='relative class frequencies to change, e.g. Pedestrian=25,Cyclist=15 '
+                             '(default: the paper\'s Table I; a training set may boost rare '
+                             'classes, a validation set should not)')  # fmt: skip
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+def parse_class_frequency(text: str) -> dict[str, float]:
+    """'Pedestrian=25,Cyclist=15' -> {'Pedestrian': 25.0, 'Cyclist': 15.0} (checked)."""
+    out: dict[str, float] = {}
+    for item in filter(None, (part.strip() for part in text.split(','))):
+        name, sep, value = item.partition('=')
+        if not sep or name not in TABLE_I_FREQUENCY:
+            raise argparse.ArgumentTypeError(
+                f'{item!r}: expected CLASS=WEIGHT with CLASS one of {list(TABLE_I_FREQUENCY)}'
+            )
+        try:
+            weight = float(value)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f'{item!r}: {value!r} is not a number') from None
+        if not weight >= 0:
+            raise argparse.ArgumentTypeError(f'{item!r}: a weight must be >= 0')
+        out[name] = weight
+    return out
+
+
+def config_with_class_frequency(changes: dict[str, float] | None) -> SimConfig | None:
+    """The default SimConfig with some class frequencies changed (None: no change)."""
+    if not changes:
+        return None
+    base = SimConfig()
+    frequency = {**base.scene.class_frequency, **changes}
+    return replace(base, scene=replace(base.scene, class_frequency=frequency))
 
 
 def run(args: argparse.Namespace) -> int:
@@ -459,6 +492,7 @@ def run(args: argparse.Namespace) -> int:
     split_dir = simulate_dataset(
         args.out, args.frames, args.seed, jobs=args.jobs, start=args.start,
         val_fraction=args.val_fraction, resume=args.resume, progress=not args.no_progress,
+        config=config_with_class_frequency(args.class_frequency),
     )  # fmt: skip
     print(f'wrote {args.frames} frames to {split_dir}')
     return 0
