@@ -55,7 +55,7 @@ class LabelRules:
     max_truncation: float = 0.9
     min_visible: float = 0.05
     dontcare_min_height_px: float = 6.0
-    occlusion_visible: tuple[float, float, float] = (0.97, 0.45, 0.12)
+    occlusion_visible: tuple[float, float, float] = (0.95, 0.4, 0.1)
     grid: int = 12
 
 

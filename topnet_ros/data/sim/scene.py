@@ -116,7 +116,7 @@ class SceneConfig:
     density_range: tuple[float, float] = (0.4, 1.8)
     u_range_m: tuple[float, float] = (-40.0, 95.0)
     parked_rows: float = 0.8
-    row_vehicle_weight: float = 0.5
+    row_vehicle_weight: float = 0.3
     dense_within_m: float = 35.0
     falloff_m: float = 30.0
     background: bool = True
@@ -659,8 +659,8 @@ def _place_objects(
                 continue
             for k in range(int(rng.integers(1, 3))):
                 lat = side.outer_lat + side.sign * (3.5 + 6.0 * k + rng.uniform(-0.3, 0.3))
-                u = rng.uniform(cfg.u_range_m[0], 0.0)
-                end = rng.uniform(20.0, cfg.dense_within_m + cfg.falloff_m)
+                u = rng.uniform(cfg.u_range_m[0], cfg.dense_within_m)
+                end = u + rng.uniform(10.0, 35.0)
                 while u < end:
                     dims = CLASS_SIZES['Car'].draw(rng, cfg.size_spread)
                     yaw = float(rng.choice([math.pi / 2, -math.pi / 2]) + rng.normal(0, 0.05))
