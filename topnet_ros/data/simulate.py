@@ -11,7 +11,9 @@ calib are whole, so an interrupted run leaves only whole frames. ``--resume`` sk
 already there.
 
 The scene, sensor and labelling live in :mod:`topnet_ros.data.sim`; this module puts a frame
-together (:func:`simulate_frame`) and writes data sets (:func:`simulate_dataset`).
+together (:func:`simulate_frame`) and writes data sets (:func:`simulate_dataset`). Each frame
+also draws its sensor response and mounting within real ranges (:class:`Randomisation`,
+:class:`PoseJitter`); bench/realism.py measures the scans against real HDL-64E figures.
 """
 
 from __future__ import annotations
