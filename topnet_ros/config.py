@@ -293,6 +293,9 @@ class DetectorConfig:
     roi_positive_fraction: float = 0.25
     roi_positive_iou: float = 0.5
     add_gt_proposals: bool = False
+    # Draw second-stage positives round-robin over the objects (one per object first), so
+    # that the few pedestrians of a frame are not crowded out by the proposals on its cars.
+    roi_balance_objects: bool = False
     box_encoding: str = 'B1'
     heading_classifier: bool = False
     axis_code_weights: tuple[float, ...] = (10.0, 10.0, 5.0, 5.0)
@@ -504,6 +507,7 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
             rpn_post_nms_test=100,
             box_head='light',
             add_gt_proposals=True,
+            roi_balance_objects=True,
             heading_classifier=True,
             nms='rotated',
             nms_iou=0.3,

@@ -167,7 +167,9 @@ class TopNetDetector(nn.Module):
                 det.heading_classifier,
             ),  # fmt: skip
             Matcher(det.roi_positive_iou, det.roi_positive_iou, force_match=False),
-            BalancedSampler(det.roi_batch_size, det.roi_positive_fraction),
+            BalancedSampler(
+                det.roi_batch_size, det.roi_positive_fraction, det.roi_balance_objects
+            ),
             axis_coder,
             rotated_coder,
             det.add_gt_proposals,

@@ -211,7 +211,7 @@ class RoIHeads(nn.Module):
             hulls = target.hulls
             candidates = torch.cat([props, hulls]) if self.add_gt_proposals else props
             matches = self.matcher(box_ops.box_iou(hulls, candidates))
-            pos, neg = self.sampler(matches >= 0, matches == BELOW_NEGATIVE)
+            pos, neg = self.sampler(matches >= 0, matches == BELOW_NEGATIVE, objects=matches)
             picked = torch.cat([pos, neg])
             gt = matches[pos]
             rois.append(candidates[picked])
