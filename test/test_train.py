@@ -12,7 +12,7 @@ import torch
 from kitti_toy import toy_model_config, write_toy_split
 
 from topnet_ros import cli
-from topnet_ros.config import model_preset
+from topnet_ros.config import DetectorConfig, ModelConfig, model_preset
 from topnet_ros.data.dataset import DetectionDataset, collate
 from topnet_ros.detector.checkpoint import MODEL_KEYS, load_model, read_checkpoint
 from topnet_ros.detector.model import TopNetDetector
@@ -198,9 +198,35 @@ def test_init_from_starts_a_new_run_from_exported_weights(toy_root: Path, tmp_pa
     content = read_checkpoint(tmp_path / 'two' / 'checkpoints' / 'last.pt')
     assert content['iteration'] == 1
     assert content['train_config']['lr'] == 5e-4  # the paper's halved rate for fine-tuning
-    with pytest.raises(ConfigError, match='init-from'):
+    with pytest.raises(ConfigError, match='init-from.*grid'):
         train(toy_root, tmp_path / 'three', model_preset('default'), _config(iters=1),
               init_from=exported, **common)  # fmt: skip
+
+
+def test_init_from_into_a_preset_with_new_training_options(toy_root: Path, tmp_path: Path):
+    # The next chunk of a run whose preset gained a training-only option keeps the weights.
+    common = dict(val_split='none', device='cpu', progress=False, log=_quiet())
+    old = toy_model_config()
+    old = ModelConfig(old.name, old.grid, old.features,
+                      DetectorConfig.from_dict({**old.detector.to_dict(),
+                                                'roi_balance_objects': False}),
+                      old.class_names)  # fmt: skip
+    train(toy_root, tmp_path / 'one', old, _config(iters=1), **common)
+    exported = tmp_path / 'one' / 'model.pt'
+    new = toy_model_config()
+    assert new != old and new.detector.roi_balance_objects
+    run = train(toy_root, tmp_path / 'two', new, _config(iters=1, lr=1e-9),
+                init_from=exported, **common)  # fmt: skip
+    assert run.model.config == new
+    start = load_model(exported).model.state_dict()
+    for name, value in run.model.named_parameters():
+        assert torch.allclose(value, start[name], atol=1e-5), name
+    other = ModelConfig(new.name, new.grid, new.features,
+                        DetectorConfig.from_dict({**new.detector.to_dict(), 'rpn_channels': 32}),
+                        new.class_names)  # fmt: skip
+    with pytest.raises(ConfigError, match='do not fit'):
+        train(toy_root, tmp_path / 'three', other, _config(iters=1), init_from=exported,
+              **common)  # fmt: skip
 
 
 def test_resume_without_a_checkpoint_is_an_error(toy_root: Path, tmp_path: Path) -> None:

@@ -405,13 +405,40 @@ def _resolve_model(
     if init_from is not None:
         content = read_checkpoint(init_from)
         loaded = model_from_checkpoint(content, device, str(init_from))
-        if model_config is not None and model_config != loaded.config:
-            raise ConfigError(f'--init-from {init_from}: its model is {loaded.config.name!r}, '
-                              f'not the preset {model_config.name!r} (leave --preset out to '
-                              f'train the file\'s model)')  # fmt: skip
-        return loaded.model, f'weights of {init_from}'
+        if model_config is None or model_config == loaded.config:
+            return loaded.model, f'weights of {init_from}'
+        return _weights_into(model_config, loaded, init_from, device), (
+            f'weights of {init_from} in the preset {model_config.name!r}'
+        )
     config = model_config if model_config is not None else model_preset('default')
     return TopNetDetector(config).to(device), 'fresh weights'
+
+
+def _weights_into(
+    config: ModelConfig, loaded: Any, source: Path, device: torch.device
+) -> TopNetDetector:
+    """A model of ``config`` holding the weights of ``loaded`` (the next chunk of a run whose
+    preset gained training-only options, such as a new matching rule).
+
+    The grid, features, normalisation and classes must be the file's and every weight must
+    fit exactly; otherwise the preset is a different model and training it from these
+    weights would silently lose them.
+    """
+    old = loaded.config
+    same = {'grid': config.grid == old.grid, 'features': config.features == old.features,
+            'class_names': config.class_names == old.class_names}  # fmt: skip
+    differ = [name for name, ok in same.items() if not ok]
+    if differ:
+        raise ConfigError(f'--init-from {source}: the preset {config.name!r} has another '
+                          f'{", ".join(differ)} than the file\'s model (leave --preset out to '
+                          f'train the file\'s model)')  # fmt: skip
+    model = TopNetDetector(config, loaded.feature_set).to(device)
+    try:
+        model.load_state_dict(loaded.model.state_dict(), strict=True)
+    except RuntimeError as err:
+        raise ConfigError(f'--init-from {source}: its weights do not fit the preset '
+                          f'{config.name!r}: {str(err).splitlines()[0]}') from None  # fmt: skip
+    return model
 
 
 def train(
