@@ -72,6 +72,7 @@ BOX_EDGES = (
     (0, 4), (1, 5), (2, 6), (3, 7),
 )  # fmt: skip
 FRONT_EDGES = (0, 4, 8, 9)  # indices into BOX_EDGES of the front face, drawn thicker
+TEXT_PX = (48.0, 9.0)  # about the size of a 'Car 0.93' score in the photo, image px
 
 
 @dataclass
@@ -681,10 +682,11 @@ def _stroke(width: float) -> list[Any]:
 
 
 def _draw_label_outlines(ax: Any, corners: np.ndarray) -> None:
+    # Above the detections (zorder 3): dashed, a label box leaves the detection on it visible.
     for box in corners:
         ring = np.vstack([box, box[:1]])
         ax.plot(ring[:, 1], ring[:, 0], color=LABEL_COLOUR_BEV, linewidth=1.1, linestyle='--',
-                gid='label')  # fmt: skip
+                gid='label', zorder=3)  # fmt: skip
 
 
 def _draw_detections_bev(
@@ -744,13 +746,20 @@ def _draw_photo(
             lab = int(labs.label[k])
             name = label_names[lab] if 0 <= lab < len(label_names) else 'other'
             drawn.append(DrawnBox('label', k, name, 1.0, segments[k][visible[k]]))
-            lines = LineCollection(segments[k][visible[k]], colors=LABEL_COLOUR_IMAGE,
-                                   linewidths=0.8, linestyles='--', gid='label')  # fmt: skip
+            lines = LineCollection(
+                segments[k][visible[k]],
+                colors=LABEL_COLOUR_IMAGE,
+                linewidths=0.8,
+                linestyles='--',
+                zorder=3,
+            )
+            lines.set_gid('label')
             ax.add_collection(lines)
     if dets is not None:
         segments, visible = project_box_edges(dets, calib, (width, height))
         front = np.zeros(12, dtype=bool)
         front[list(FRONT_EDGES)] = True
+        placed: list[tuple[float, float]] = []
         # Far boxes first, so that near ones are drawn over them.
         depth = np.hypot(dets.data[:, 0], dets.data[:, 1])
         for k in np.argsort(-depth, kind='stable'):
@@ -765,9 +774,15 @@ def _draw_photo(
             ax.add_collection(LineCollection(segments[k][visible[k]], colors=[colour],
                                              linewidths=widths, gid='detection'))  # fmt: skip
             corner = np.nanmin(segments[k][visible[k]].reshape(-1, 2), axis=0)
-            ax.text(corner[0], max(corner[1] - 2.0, 0.0), f'{name[:3]} {dets.score[k]:.2f}',
-                    fontsize=6, color=colour, ha='left', va='bottom', clip_on=True,
-                    path_effects=_stroke(0.2), gid='score')  # fmt: skip
+            u, v = float(corner[0]), max(float(corner[1]) - 2.0, 0.0)
+            # Boxes side by side far away would print their scores over each other: lift a
+            # score above any placed within a text's size of it.
+            while any(abs(u - pu) < TEXT_PX[0] and abs(v - pv) < TEXT_PX[1] for pu, pv in placed):
+                v -= TEXT_PX[1]
+            placed.append((u, v))
+            ax.text(u, v, f'{name[:3]} {dets.score[k]:.2f}', fontsize=6, color=colour,
+                    ha='left', va='bottom', clip_on=True, path_effects=_stroke(0.2),
+                    gid='score')  # fmt: skip
     ax.set_title('image_2 with the boxes projected (detections solid, front face thick; '
                  'label boxes dashed)')  # fmt: skip
     return drawn
