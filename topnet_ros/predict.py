@@ -120,6 +120,9 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument('--grid-cache', metavar='DIR', type=Path,
                        help='keep the frames\' grids here for the next run')  # fmt: skip
     group.add_argument('--threads', type=int, default=1, help='torch threads (1)')
+    group.add_argument('--score-threshold', type=float, default=None, metavar='T',
+                       help='keep detections scoring at least T (default: the model\'s); AP '
+                            'wants a low one (e.g. 0.05) to see all recall levels')  # fmt: skip
 
 
 def predict_for_eval(
@@ -145,7 +148,9 @@ def predict_for_eval(
     if not labels and args.results_out is None:
         raise DataError(f'{split_dir} has no label_2/ to score against; give --results-out '
                         f'DIR to write the result files')  # fmt: skip
-    pipeline = Pipeline.from_checkpoint(model, args.device, precision=args.precision)
+    pipeline = Pipeline.from_checkpoint(
+        model, args.device, precision=args.precision, score_thresholds=args.score_threshold
+    )
     ids, gt, det = predict_split(
         pipeline, split_dir, frame_ids, labels=labels, workers=args.workers,
         cache_dir=args.grid_cache, results_out=args.results_out,
