@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from topnet_ros.boxes import Boxes
-from topnet_ros.data.augment import Augmentation, wrap_angle
+from topnet_ros.boxes import Boxes, wrap_angle
+from topnet_ros.data.augment import Augmentation
 
 
 def test_flip_mirrors_y_and_yaw() -> None:

@@ -19,6 +19,11 @@ from topnet_ros.errors import DataError
 BOX_FIELDS = ('x', 'y', 'z', 'length', 'width', 'height', 'yaw')
 
 
+def wrap_angle(angle_rad: np.ndarray | float) -> np.ndarray:
+    """Angles (rad) wrapped to [-pi, pi), as float64."""
+    return np.mod(np.asarray(angle_rad, dtype=np.float64) + np.pi, 2 * np.pi) - np.pi
+
+
 @dataclass(frozen=True)
 class Boxes:
     """N rotated boxes as parallel arrays; ``label`` and ``score`` are set for detections.

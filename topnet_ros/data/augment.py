@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from topnet_ros.boxes import Boxes
+from topnet_ros.boxes import Boxes, wrap_angle
 
 
 @dataclass(frozen=True)
@@ -51,8 +51,3 @@ class Augmentation:
         data[:, :2] = data[:, :2] @ self._rotation().T
         data[:, 6] = wrap_angle(data[:, 6] + self.angle_rad)
         return Boxes(data, boxes.label.copy(), boxes.score.copy())
-
-
-def wrap_angle(angle_rad: np.ndarray) -> np.ndarray:
-    """Angles wrapped into [-pi, pi)."""
-    return (np.asarray(angle_rad) + math.pi) % (2 * math.pi) - math.pi

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topnet_ros.boxes import Boxes
+from topnet_ros.boxes import Boxes, wrap_angle
 from topnet_ros.errors import DataError
 
 KITTI_IMAGE_SIZE = (1242, 375)  # image_2 width, height in px
@@ -346,11 +346,6 @@ def write_velodyne(path: str | Path, points: np.ndarray) -> None:
 
 # ---------------------------------------------------------------------------------------------
 # Camera <-> velodyne boxes
-
-
-def wrap_angle(angle: np.ndarray | float) -> np.ndarray:
-    """Angles (rad) wrapped to [-pi, pi)."""
-    return np.mod(np.asarray(angle, dtype=np.float64) + np.pi, 2 * np.pi) - np.pi
 
 
 def objects_to_boxes(
