@@ -12,7 +12,6 @@ ROS-free: the bag is read through topnet_ros.replay, imported when a bag is read
 
 from __future__ import annotations
 
-import tempfile
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -21,8 +20,8 @@ from topnet_ros.data.kitti import (
     Calibration,
     KittiObject,
     boxes_to_objects,
+    parse_calib,
     parse_label_line,
-    read_calib,
 )
 from topnet_ros.errors import DataError
 
@@ -36,13 +35,7 @@ VELO_FRAME = 'velo_link'
 
 def parse_calib_text(text: str, where: str) -> Calibration:
     """A KITTI object calib file's text -> Calibration (``where`` names it in errors)."""
-    with tempfile.TemporaryDirectory() as tmp:
-        path = Path(tmp) / 'calib.txt'
-        path.write_text(text)
-        try:
-            return read_calib(path)
-        except DataError as err:
-            raise DataError(f'{where}: {str(err).replace(str(path), "calib")}') from None
+    return parse_calib(text, f'{where}: calib')
 
 
 def class_names_of(label_info: Any, detections: Iterable[Any]) -> tuple[str, ...]:

@@ -173,7 +173,15 @@ def read_calib(path: str | Path) -> Calibration:
         DataError: the file is missing, a line is malformed or a matrix is missing.
     """
     path = Path(path)
-    text = _read_text(path, 'calib')
+    return parse_calib(_read_text(path, 'calib'), str(path))
+
+
+def parse_calib(text: str, where: str = '<calib>') -> Calibration:
+    """A calib file's text -> Calibration; ``where`` names the source in errors.
+
+    Raises:
+        DataError: a line is malformed or a matrix is missing (``where:line: ...``).
+    """
     values: dict[str, np.ndarray] = {}
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -181,20 +189,20 @@ def read_calib(path: str | Path) -> Calibration:
         key, sep, rest = line.partition(':')
         key = _CALIB_ALIASES.get(key.strip(), key.strip())
         if not sep:
-            raise DataError(f'{path}:{lineno}: expected "KEY: values", got {line[:40]!r}')
+            raise DataError(f'{where}:{lineno}: expected "KEY: values", got {line[:40]!r}')
         try:
             numbers = np.array([float(v) for v in rest.split()], dtype=np.float64)
         except ValueError:
-            raise DataError(f'{path}:{lineno}: {key} has a value that is not a number') from None
+            raise DataError(f'{where}:{lineno}: {key} has a value that is not a number') from None
         if key in CALIB_KEYS:
             rows, cols = CALIB_KEYS[key]
             if numbers.size != rows * cols:
-                raise DataError(f'{path}:{lineno}: {key} needs {rows * cols} values, '
+                raise DataError(f'{where}:{lineno}: {key} needs {rows * cols} values, '
                                 f'got {numbers.size}')  # fmt: skip
             values[key] = numbers.reshape(rows, cols)
     missing = [key for key in CALIB_KEYS if key not in values]
     if missing:
-        raise DataError(f'{path}: calib lacks {", ".join(missing)}')
+        raise DataError(f'{where}: calib lacks {", ".join(missing)}')
     return Calibration(**values)
 
 
