@@ -57,3 +57,25 @@ def test_rviz_config_shows_the_node_topics() -> None:
     layer = displays['rviz_default_plugins/Map']['Topic']['Value']
     assert layer.removeprefix('/grid/') in NodeConfig().publish_layers
     assert view['Visualization Manager']['Global Options']['Fixed Frame'] == 'velo_link'
+
+
+def test_launch_file_declares_its_arguments_and_runs_the_detector() -> None:
+    # No launch package in the venv: read the file instead of running it.
+    import ast
+
+    source = (ROOT / 'launch' / 'detector.launch.py').read_text()
+    tree = ast.parse(source)
+    calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call)]
+    declared = {
+        c.args[0].value
+        for c in calls
+        if getattr(c.func, 'id', None) == 'DeclareLaunchArgument' and c.args
+    }
+    assert declared == {'params_file', 'points', 'namespace', 'use_sim_time'}
+    node = next(c for c in calls if getattr(c.func, 'id', None) == 'Node')
+    keywords = {k.arg: k.value for k in node.keywords}
+    assert ast.literal_eval(keywords['package']) == 'topnet_ros'
+    assert ast.literal_eval(keywords['executable']) == 'detector'
+    assert ast.literal_eval(keywords['name']) == 'topnet_detector'
+    assert "('points', LaunchConfiguration('points'))" in ast.unparse(keywords['remappings'])
+    assert "'config'" in source and "'detector.yaml'" in source
