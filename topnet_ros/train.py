@@ -350,7 +350,7 @@ class TrainResult:
     run_dir: Path
     last_checkpoint: Path | None
     exported: Path | None
-    validation: list[dict[str, Any]]  # val_log rows of this session
+    validation: list[dict[str, Any]]  # val_log rows of this run
 
 
 def split_frames(split_dir: Path, imageset: str | None, default: str) -> list[str]:
