@@ -15,7 +15,7 @@ with ``--set field=value`` overrides of DetectorConfig fields that do not change
 shape. Matching options act in training only: their effect shows in the assignment counts,
 not in the recall of weights trained without them.
 
-    python bench/proposal_recall.py --data /work/data/sim_v1 --model last.pt [--frames 50]
+    python bench/proposal_recall.py --data data/sim --model runs/a/model.pt [--frames 50]
         [--config file|preset] [--set rpn_post_nms_test=300] [--grid-cache DIR]
 """
 
