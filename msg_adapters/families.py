@@ -162,6 +162,7 @@ class RclpyFamily:
         self._classes: dict[str, type] = {}
         self._names: dict[str, tuple[str, ...]] = {}
         self._float_fields: dict[str, frozenset[str]] = {}
+        self._byte_fields: dict[str, frozenset[str]] = {}
 
     def message_class(self, typename: str) -> type:
         """The rclpy class of ``typename``, importing ``pkg.msg`` on first use."""
@@ -179,6 +180,7 @@ class RclpyFamily:
             self._float_fields[typename] = frozenset(
                 k for k, v in types.items() if v in _FLOAT_TYPES
             )
+            self._byte_fields[typename] = frozenset(k for k, v in types.items() if v == 'octet')
             self._classes[typename] = cls
         return cls
 
@@ -192,12 +194,17 @@ class RclpyFamily:
         cls = self.message_class(typename)
         _check_fields(typename, self._names[typename], fields)
         floats = self._float_fields[typename]
+        octets = self._byte_fields[typename]
         kwargs = {}
         for key, value in fields.items():
             value = _plain_scalar(value)
-            # rclpy's float fields refuse ints (isinstance(value, float)).
-            if key in floats and isinstance(value, int) and not isinstance(value, bool):
+            is_int = isinstance(value, int) and not isinstance(value, bool)
+            # rclpy's float fields refuse ints (isinstance(value, float)), and its `byte`
+            # fields want bytes of length 1 where rosbags takes an int 0-255.
+            if key in floats and is_int:
                 value = float(value)
+            elif key in octets and is_int:
+                value = bytes([value])
             kwargs[key] = value
         return cls(check_fields=self.check_fields, **kwargs)
 

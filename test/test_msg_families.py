@@ -38,6 +38,11 @@ def test_new_builds_a_message_with_every_field(family) -> None:
     )  # fmt: skip
     # rclpy's float fields refuse ints; the family converts them.
     assert family.new('geometry_msgs/msg/Vector3', x=1, y=0, z=0).x == 1.0
+    # A `byte` field takes an int 0-255 in both families (rclpy stores bytes of length 1).
+    status = family.new('diagnostic_msgs/msg/DiagnosticStatus', level=2, name='n',
+                        message='', hardware_id='', values=[])  # fmt: skip
+    assert status.level in (2, b'\x02')
+    assert (status.level if isinstance(status.level, int) else status.level[0]) == 2
 
 
 def test_new_refuses_missing_unknown_fields_and_types(family) -> None:

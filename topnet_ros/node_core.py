@@ -451,7 +451,7 @@ class NodeCore:
             )
         status = self.family.new(
             'diagnostic_msgs/msg/DiagnosticStatus',
-            level=bytes([level]) if _level_is_bytes(self.family) else level,
+            level=level,
             name=name,
             message=message,
             hardware_id='',
@@ -465,8 +465,3 @@ class NodeCore:
             header=make_header(self.family, stamp_ns, ''),
             status=[status],
         )
-
-
-def _level_is_bytes(family: MessageFamily) -> bool:
-    """rclpy's DiagnosticStatus.level is a ``byte`` (bytes of length 1); rosbags' an int."""
-    return type(family).__name__ == 'RclpyFamily'
