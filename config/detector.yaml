@@ -39,6 +39,8 @@
       tram: 0.4
     # NMS IoU above which the lower-scored box is dropped; negative: the model's own
     nms_iou: -1.0
+    # drop detections taller than their class allows (pedestrians, cyclists: 2.2 m)
+    height_gate: true
     # grid layers published as nav_msgs/OccupancyGrid on grid/<layer>
     publish_layers: ['intensity', 'z_min', 'z_max', 'detections', 'observations', 'decay_rate']
     # publish RViz markers on detections/markers

@@ -77,6 +77,22 @@ def test_unknown_preset_and_bad_fields_are_refused() -> None:
         ModelConfig.from_dict({**model_preset('default').to_dict(), 'colour': 'red'})
 
 
+def test_height_limits_default_per_class_and_old_files_get_them() -> None:
+    config = model_preset('default')
+    assert config.class_names == ('Car', 'Pedestrian', 'Cyclist')
+    assert config.class_max_heights_m == (0.0, 2.2, 2.2)
+    old = config.to_dict()
+    del old['class_max_heights_m']  # a model file from before the field
+    assert ModelConfig.from_dict(old) == config
+    paper = model_preset('net1')
+    assert dict(zip(paper.class_names, paper.class_max_heights_m, strict=True)) == {
+        'Car': 0.0, 'Pedestrian': 2.2, 'Cyclist': 2.2, 'Truck': 0.0, 'Misc': 0.0, 'Tram': 0.0
+    }  # fmt: skip
+    for bad in ((2.0,), (0.0, -1.0, 2.0), (0.0, float('nan'), 2.0)):
+        with pytest.raises(ConfigError, match='class_max_heights_m'):
+            ModelConfig.from_dict({**config.to_dict(), 'class_max_heights_m': list(bad)})
+
+
 def test_feature_alias_is_stored_canonically() -> None:
     config = ModelConfig(features='F1star')
     assert config.features == 'F1*'

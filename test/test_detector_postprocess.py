@@ -12,7 +12,12 @@ from topnet_ros import boxes as box_ops
 from topnet_ros.boxes import Boxes
 from topnet_ros.config import GridSpec
 from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
-from topnet_ros.detector.postprocess import Postprocessor, heights_from_grid, rotated_nms
+from topnet_ros.detector.postprocess import (
+    Postprocessor,
+    drop_too_tall,
+    heights_from_grid,
+    rotated_nms,
+)
 from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput
 
 SPEC = GridSpec((0.0, 24.0), (-12.0, 12.0), 0.15)
@@ -174,3 +179,34 @@ def test_a_beam_or_two_is_not_an_extent() -> None:
     z_min[150, 40] = -1.2
     out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76), None, -1.73)
     assert out.height[0] == pytest.approx(0.9) and out.z[0] == pytest.approx(-0.75)
+
+
+def test_too_tall_pedestrians_are_dropped_cars_have_no_limit() -> None:
+    # Classes Car, Pedestrian, Cyclist; limits none, 2.2 m, 2.2 m.
+    limits = (0.0, 2.2, 2.2)
+    z_min = np.full(SPEC.shape, np.nan, np.float32)
+    z_max = np.full(SPEC.shape, np.nan, np.float32)
+    occupied = np.zeros(SPEC.shape, bool)
+    # A person (x 10.05, y 0.075: the cell at row 67, col 80), ground at -1.73, top -0.03: 1.7 m.
+    z_min[67, 80], z_max[67, 80], occupied[67, 80] = -1.73, -0.03, True
+    # A sign post (row 100, col 40: x 15.075, y -5.925) from the ground to 2.9 m.
+    z_min[100, 40], z_max[100, 40], occupied[100, 40] = -1.73, 1.17, True
+    # A 2.3 m cyclist box, just above the limit (row 40, col 120: x 6.075, y 6.075).
+    z_min[40, 120], z_max[40, 120], occupied[40, 120] = -1.73, 0.57, True
+    bev = [[10.05, 0.075], [15.075, -5.925], [15.075, -5.925], [6.075, 6.075], [20.0, 8.0]]
+    data = np.array([[x, y, 0.0, 0.8, 0.6, 1.0, 0.0] for x, y in bev])
+    # Pedestrian on the person, pedestrian and car on the post, cyclist, pedestrian on nothing.
+    dets = Boxes(data, np.array([1, 1, 0, 2, 1]), np.array([0.9, 0.8, 0.7, 0.6, 0.5]))
+    heights = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76, 1.74))
+    np.testing.assert_allclose(heights.height, [1.7, 2.9, 2.9, 2.3, 1.76], atol=1e-5)
+    kept = drop_too_tall(heights, limits)
+    # The post stays a car (no car limit); the empty box keeps its 1.76 m prior and stays.
+    np.testing.assert_array_equal(kept.label, [1, 0, 1])
+    np.testing.assert_allclose(kept.score, [0.9, 0.7, 0.5])
+    np.testing.assert_array_equal(kept.data, heights.data[[0, 2, 4]])
+    # No limits, or no boxes: unchanged.
+    assert drop_too_tall(heights, (0.0, 0.0, 0.0)) is heights
+    assert len(drop_too_tall(Boxes.empty(), limits)) == 0
+    # An unknown label (-1) has no limit.
+    unknown = Boxes(heights.data[[1]], np.array([-1]), np.array([0.9]))
+    assert len(drop_too_tall(unknown, limits)) == 1

@@ -85,6 +85,9 @@ class NodeConfig:
     nms_iou: float = _param(
         -1.0, "NMS IoU above which the lower-scored box is dropped; negative: the model's own"
     )
+    height_gate: bool = _param(
+        True, 'drop detections taller than their class allows (pedestrians, cyclists: 2.2 m)'
+    )
     publish_layers: tuple[str, ...] = _param(
         DEFAULT_LAYERS, 'grid layers published as nav_msgs/OccupancyGrid on grid/<layer>'
     )
@@ -201,6 +204,7 @@ def load_pipeline(config: NodeConfig) -> Any:
         score_thresholds=config.score_thresholds(),
         nms_iou=None if config.nms_iou < 0 else config.nms_iou,
         sensor_height=config.sensor_height,
+        height_gate=config.height_gate,
     )
 
 

@@ -23,7 +23,7 @@ from topnet_ros.boxes import Boxes
 from topnet_ros.config import CLASS_HEIGHTS_M, FeatureSet, GridSpec, ModelConfig, feature_set
 from topnet_ros.detector.checkpoint import load_model
 from topnet_ros.detector.model import TopNetDetector
-from topnet_ros.detector.postprocess import heights_from_grid
+from topnet_ros.detector.postprocess import drop_too_tall, heights_from_grid
 from topnet_ros.errors import ConfigError, DataError, ModelError
 from topnet_ros.grid import GridMap, build_grid
 
@@ -134,6 +134,8 @@ class Pipeline:
         nms_iou: NMS threshold; the config's by default.
         precision: 'auto' (bf16 on a CPU with native bf16, else fp32), 'fp32' or 'bf16'.
         sensor_height: sensor height above the ground, m (gridding and box heights).
+        height_gate: drop detections taller than their class allows (the model config's
+            ``class_max_heights_m``); False keeps them.
         source: where the model came from, for logs.
     """
 
@@ -148,6 +150,7 @@ class Pipeline:
         nms_iou: float | None = None,
         precision: str = 'auto',
         sensor_height: float = KITTI_SENSOR_HEIGHT_M,
+        height_gate: bool = True,
         source: str = '<model>',
     ) -> None:
         if model.config != model_config:
@@ -171,6 +174,7 @@ class Pipeline:
         self.sensor_height = float(sensor_height)
         if not np.isfinite(self.sensor_height):
             raise ConfigError(f'sensor_height must be finite, got {sensor_height}')
+        self.height_gate = bool(height_gate)
         self.source = source
 
     @classmethod
@@ -190,7 +194,8 @@ class Pipeline:
             device: 'cpu', 'cuda' or 'auto'.
             grid_spec: the grid the caller expects; refused unless the model's.
             features: the feature set the caller expects; refused unless the model's.
-            **options: score_thresholds, nms_iou, precision, sensor_height (see Pipeline).
+            **options: score_thresholds, nms_iou, precision, sensor_height, height_gate (see
+                Pipeline).
 
         Raises:
             ModelError: an unreadable or foreign file, or a grid / feature request that the
@@ -313,5 +318,7 @@ class Pipeline:
             grid.layers['detections'] > 0, self.model_config.class_heights_m,
             grid.ground_plane, -self.sensor_height,
         )  # fmt: skip
+        if self.height_gate:
+            boxes = drop_too_tall(boxes, self.model_config.class_max_heights_m)
         timings['heights'] = (time.perf_counter() - t3) * 1e3
         return boxes

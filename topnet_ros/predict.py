@@ -123,6 +123,9 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument('--score-threshold', type=float, default=None, metavar='T',
                        help='keep detections scoring at least T (default: the model\'s); AP '
                             'wants a low one (e.g. 0.05) to see all recall levels')  # fmt: skip
+    group.add_argument('--no-height-gate', action='store_true',
+                       help='keep detections taller than their class allows (see the model '
+                            "config's class_max_heights_m)")  # fmt: skip
 
 
 def predict_for_eval(
@@ -149,7 +152,11 @@ def predict_for_eval(
         raise DataError(f'{split_dir} has no label_2/ to score against; give --results-out '
                         f'DIR to write the result files')  # fmt: skip
     pipeline = Pipeline.from_checkpoint(
-        model, args.device, precision=args.precision, score_thresholds=args.score_threshold
+        model,
+        args.device,
+        precision=args.precision,
+        score_thresholds=args.score_threshold,
+        height_gate=not args.no_height_gate,
     )
     ids, gt, det = predict_split(
         pipeline, split_dir, frame_ids, labels=labels, workers=args.workers,
