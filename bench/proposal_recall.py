@@ -27,15 +27,13 @@ os.environ.setdefault('NUMBA_NUM_THREADS', '1')
 os.environ.setdefault('OMP_NUM_THREADS', '1')
 
 import argparse
-import ast
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from topnet_ros import boxes as box_ops
-from topnet_ros.config import ModelConfig, model_preset
+from topnet_ros.config import ModelConfig, model_preset, with_detector_settings
 from topnet_ros.data.dataset import GridFrameDataset, inside_grid, merge_classes
 from topnet_ros.data.kitti import objects_to_boxes
 from topnet_ros.detector.checkpoint import model_from_checkpoint, read_checkpoint
@@ -50,25 +48,13 @@ def _moderate(obj) -> bool:
     return height >= 25.0 and obj.occluded <= 1 and obj.truncated <= 0.30
 
 
-def _parse_set(items: list[str]) -> dict:
-    changes = {}
-    for item in items:
-        key, _, value = item.partition('=')
-        try:
-            changes[key] = ast.literal_eval(value)
-        except (ValueError, SyntaxError):
-            changes[key] = value
-    return changes
-
-
 def build_model(args: argparse.Namespace) -> TopNetDetector:
     content = read_checkpoint(args.model)
     loaded = model_from_checkpoint(content, 'cpu', str(args.model))
     config: ModelConfig = loaded.config
     if args.config == 'preset':
         config = model_preset(config.name)
-    if args.set:
-        config = replace(config, detector=replace(config.detector, **_parse_set(args.set)))
+    config = with_detector_settings(config, args.set)
     model = TopNetDetector(config, feature_set=loaded.feature_set)
     model.load_state_dict(loaded.model.state_dict())  # strict: shapes must not change
     return model.eval()

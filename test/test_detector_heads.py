@@ -202,6 +202,21 @@ def test_crop_samples_bilinearly_at_bin_centres_then_max_pools() -> None:
         assert out[0, 1, 0, a].item() == pytest.approx(v, abs=1e-5)
 
 
+def test_small_rois_are_cropped_over_the_minimum_extent() -> None:
+    rows, cols = 20, 20
+    feats = torch.zeros(1, 2, rows, cols)
+    feats[0, 0] = torch.arange(rows, dtype=torch.float32)[:, None]
+    feats[0, 1] = torch.arange(cols, dtype=torch.float32)[None, :]
+    wide = RoICrop(SPEC, 8, 14, min_extent_m=2.4)
+    # 0.8 m x 6 m about (7.0, -3.0): x widens to [5.8, 8.2], y (6 m) stays [-6, 0].
+    small = torch.tensor([[6.6, -6.0, 7.4, 0.0]])
+    want = RoICrop(SPEC, 8, 14)(feats, torch.tensor([[5.8, -6.0, 8.2, 0.0]]), (1,))
+    torch.testing.assert_close(wide(feats, small, (1,)), want)
+    # An RoI wider than the minimum on both axes is cropped as it is.
+    big = torch.tensor([[4.0, -6.0, 10.0, 1.0]])
+    torch.testing.assert_close(wide(feats, big, (1,)), RoICrop(SPEC, 8, 14)(feats, big, (1,)))
+
+
 def test_crop_keeps_rois_with_their_images() -> None:
     feats = torch.stack([torch.full((1, 20, 20), 1.0), torch.full((1, 20, 20), 2.0)])
     rois = torch.tensor([[4.0, -6.0, 10.0, 1.0]] * 3)

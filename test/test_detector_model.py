@@ -14,6 +14,7 @@ from topnet_ros.config import (
     GridSpec,
     ModelConfig,
     model_preset,
+    with_detector_settings,
 )
 from topnet_ros.detector.model import DetectorOutput, TopNetDetector
 from topnet_ros.detector.targets import FrameTargets
@@ -91,6 +92,22 @@ def test_height_limits_default_per_class_and_old_files_get_them() -> None:
     for bad in ((2.0,), (0.0, -1.0, 2.0), (0.0, float('nan'), 2.0)):
         with pytest.raises(ConfigError, match='class_max_heights_m'):
             ModelConfig.from_dict({**config.to_dict(), 'class_max_heights_m': list(bad)})
+
+
+def test_detector_settings_from_strings() -> None:
+    base = model_preset('default')
+    got = with_detector_settings(base, ['roi_min_crop_m=2.4', 'anchor_ratios=[1.0, 2.0]',
+                                        'box_head=light', 'heading_classifier=False'])  # fmt: skip
+    assert got.detector == dataclasses.replace(
+        base.detector, roi_min_crop_m=2.4, anchor_ratios=(1.0, 2.0), heading_classifier=False
+    )
+    assert got.grid == base.grid and with_detector_settings(base, []) is base
+    with pytest.raises(ConfigError, match='FIELD=VALUE'):
+        with_detector_settings(base, ['roi_min_crop_m'])
+    with pytest.raises(ConfigError, match='FIELD=VALUE'):
+        with_detector_settings(base, ['no_such_field=1'])
+    with pytest.raises(ConfigError, match='roi_min_crop_m must be >= 0'):
+        with_detector_settings(base, ['roi_min_crop_m=-0.5'])
 
 
 def test_feature_alias_is_stored_canonically() -> None:

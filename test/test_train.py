@@ -276,6 +276,25 @@ def test_topnet_train_command_runs_the_default_preset(
                      '--threads', '0']) == 1  # fmt: skip
 
 
+def test_topnet_train_set_changes_preset_fields(toy_root: Path, tmp_path: Path) -> None:
+    run = tmp_path / 'set'
+    args = ['train', '--data', str(toy_root), '--out', str(run), '--iters', '1',
+            '--val-split', 'none', '--workers', '0', '--device', 'cpu', '--no-progress',
+            '--precision', 'fp32', '--preset', 'default', '--set', 'roi_min_crop_m=2.4',
+            '--set', 'roi_batch_size=32']  # fmt: skip
+    assert cli.main(args) == 0
+    det = load_model(run / 'model.pt').config.detector
+    assert det.roi_min_crop_m == 2.4 and det.roi_batch_size == 32
+    assert det.anchor_sizes_m == model_preset('default').detector.anchor_sizes_m
+    # Without --preset, a wrong field or a bad value: exit 1 before anything is written.
+    for bad in (['--set', 'roi_batch_size=32'],
+                ['--preset', 'default', '--set', 'roi_batch=32'],
+                ['--preset', 'default', '--set', 'roi_min_crop_m=-1']):  # fmt: skip
+        out = tmp_path / f'bad{len(bad)}{bad[-1]}'
+        assert cli.main(['train', '--data', str(toy_root), '--out', str(out), *bad]) == 1
+        assert not out.exists()
+
+
 def test_eval_data_writes_result_files_for_a_split_without_labels(
     toy_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -6,8 +6,10 @@ features it was trained with. Nothing in this module imports torch, numba or ROS
 
 from __future__ import annotations
 
+import ast
 import math
-from dataclasses import asdict, dataclass
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from topnet_ros.errors import ConfigError
@@ -293,6 +295,11 @@ class DetectorConfig:
     rpn_min_size_m: float = 0.05
     # Second stage.
     crop_size: int = 14
+    # Crop each RoI over at least this extent per axis (m), centred on it; 0: the RoI itself
+    # (the paper). A pedestrian's 0.8 m RoI spans under one stride-8 feature cell (1.2 m), so
+    # its tight crop is one interpolated feature vector; a wider one shows the head what is
+    # around it. Box codes stay relative to the RoI.
+    roi_min_crop_m: float = 0.0
     box_head: str = 'resnet_conv5'
     light_head_channels: int = 48
     light_head_hidden: int = 256
@@ -393,6 +400,8 @@ class DetectorConfig:
                 raise ConfigError(f'{owner}: {name} must be >= 0, got {value}')
         if not (math.isfinite(self.rpn_small_box_m2) and self.rpn_small_box_m2 >= 0):
             raise ConfigError(f'{owner}: rpn_small_box_m2 must be >= 0 m^2')
+        if not (math.isfinite(self.roi_min_crop_m) and self.roi_min_crop_m >= 0):
+            raise ConfigError(f'{owner}: roi_min_crop_m must be >= 0 m, got {self.roi_min_crop_m}')
         if not (math.isfinite(self.rpn_min_size_m) and self.rpn_min_size_m >= 0):
             raise ConfigError(f'{owner}: rpn_min_size_m must be >= 0 m')
 
@@ -542,3 +551,30 @@ def model_preset(name: str) -> ModelConfig:
     if key not in MODEL_PRESETS:
         raise ConfigError(f'unknown model preset {name!r}; known: {list(MODEL_PRESETS)}')
     return MODEL_PRESETS[key]
+
+
+def with_detector_settings(config: ModelConfig, items: Sequence[str]) -> ModelConfig:
+    """``config`` with DetectorConfig fields set from ``FIELD=VALUE`` strings.
+
+    Values are Python literals (``0.5``, ``True``, ``(1.0, 2.0)``; lists become tuples), else
+    taken as strings. Unknown fields and invalid values fail naming the field.
+    """
+    known = {f.name for f in fields(DetectorConfig)}
+    changes: dict[str, Any] = {}
+    for item in items:
+        key, eq, text = item.partition('=')
+        key = key.strip()
+        if not eq or key not in known:
+            raise ConfigError(f'detector setting {item!r}: expected FIELD=VALUE with FIELD one of '
+                              f'the DetectorConfig fields, e.g. roi_batch_size=128')  # fmt: skip
+        try:
+            value: Any = ast.literal_eval(text.strip())
+        except (ValueError, SyntaxError):
+            value = text.strip()
+        changes[key] = tuple(value) if isinstance(value, list) else value
+    if not changes:
+        return config
+    try:
+        return replace(config, detector=replace(config.detector, **changes))
+    except (TypeError, ValueError) as err:
+        raise ConfigError(f'detector settings {list(items)}: {err}') from None

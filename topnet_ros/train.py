@@ -47,7 +47,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from topnet_ros.config import ModelConfig, model_preset
+from topnet_ros.config import ModelConfig, model_preset, with_detector_settings
 from topnet_ros.data.dataset import DetectionDataset, GridFrameDataset, collate
 from topnet_ros.data.kitti import list_frames, resolve_split_dir
 from topnet_ros.detector.checkpoint import (
@@ -826,6 +826,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="model preset: net1..net8 or 'default' (default: "
         "'default', or the model of --init-from / --resume)",
     )
+    parser.add_argument(
+        '--set',
+        action='append',
+        default=[],
+        metavar='FIELD=VALUE',
+        help='a DetectorConfig field of the preset, e.g. roi_batch_size=128 (repeatable; '
+        'needs --preset)',
+    )
     parser.add_argument('--iters', type=int, help=f'iterations ({d.iters})')
     parser.add_argument('--batch', type=int, help=f'frames per step and process ({d.batch_size})')
     parser.add_argument(
@@ -928,6 +936,10 @@ def run(args: argparse.Namespace) -> int:
         base = TrainConfig.from_dict(read_checkpoint(last)['train_config'])
     config = config_from_args(args, base)
     model_config = model_preset(args.preset) if args.preset else None
+    if args.set:
+        if model_config is None:
+            raise ConfigError('--set changes a preset: give --preset as well')
+        model_config = with_detector_settings(model_config, args.set)
     result = train(
         args.data, args.out, model_config, config, train_split=args.split,
         val_split=args.val_split, resume=args.resume, init_from=args.init_from,

@@ -158,7 +158,7 @@ class TopNetDetector(nn.Module):
             (det.rpn_small_box_m2, det.rpn_small_box_negative_iou),
         )
         self.roi_heads = RoIHeads(
-            RoICrop(config.grid, det.feature_stride, det.crop_size),
+            RoICrop(config.grid, det.feature_stride, det.crop_size, det.roi_min_crop_m),
             box_head,
             BoxPredictor(
                 int(box_head.out_channels),

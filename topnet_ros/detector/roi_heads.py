@@ -87,14 +87,18 @@ class RoICrop(nn.Module):
     Bilinear samples (``grid_sample``) at the centres of a ``crop_size`` x ``crop_size``
     lattice over each RoI, in the feature geometry of topnet_ros.detector.anchors: feature
     cell (r, c) spans the grid cells [r s, (r + 1) s) x [c s, (c + 1) s). Samples outside the
-    map read 0.
+    map read 0. An RoI narrower than ``min_extent_m`` along an axis is cropped over that
+    extent about its centre (context for small objects).
     """
 
-    def __init__(self, spec: GridSpec, stride: int, crop_size: int = 14) -> None:
+    def __init__(
+        self, spec: GridSpec, stride: int, crop_size: int = 14, min_extent_m: float = 0.0
+    ) -> None:
         super().__init__()
         self.spec = spec
         self.stride = stride
         self.crop_size = crop_size
+        self.min_extent_m = float(min_extent_m)
 
     def forward(self, features: Tensor, rois: Tensor, per_image: tuple[int, ...]) -> Tensor:
         """(B, C, H, W) features, (R, 4) RoIs -> (R, C, crop / 2, crop / 2) float32."""
@@ -102,6 +106,10 @@ class RoICrop(nn.Module):
         n = self.crop_size
         step = self.stride * self.spec.cell_size
         t = (torch.arange(n, device=rois.device, dtype=torch.float32) + 0.5) / n  # (n,)
+        if self.min_extent_m > 0:
+            centre = (rois[:, 0:2] + rois[:, 2:4]) / 2
+            half = torch.clamp((rois[:, 2:4] - rois[:, 0:2]) / 2, min=self.min_extent_m / 2)
+            rois = torch.cat([centre - half, centre + half], dim=1)
         # Sample positions in feature cells, then in grid_sample's [-1, 1] (map corners).
         u = (rois[:, 0:1] + t * (rois[:, 2:3] - rois[:, 0:1]) - self.spec.x_range[0]) / step
         v = (rois[:, 1:2] + t * (rois[:, 3:4] - rois[:, 1:2]) - self.spec.y_range[0]) / step
