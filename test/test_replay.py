@@ -394,6 +394,31 @@ def test_bad_cloud_is_rejected_and_the_replay_goes_on(tmp_path: Path) -> None:
     assert core.bad == 2  # counted as the node counts them, for /diagnostics
     dets = outputs(out_bag)[replay.DETECTIONS_TOPIC]
     assert [t for t, _ in dets] == [msgs[k][2] for k in (0, 3)]
+    # The one /diagnostics (4 clouds within a second) comes after the last and warns.
+    ((log_ns, diag),) = outputs(out_bag)[replay.DIAGNOSTICS_TOPIC]
+    (status,) = diag.status
+    values = {kv.key: kv.value for kv in status.values}
+    assert log_ns == msgs[3][2] and status.level == 1 and '2 bad clouds' in status.message
+    assert (values['clouds_processed'], values['bad_clouds']) == ('2', '2')
+
+
+def test_diagnostics_every_period_of_bag_time(tmp_path: Path) -> None:
+    in_bag = five_frame_bag(tmp_path)  # clouds at 1.0, 1.1, ... 1.4 s
+    out_bag = tmp_path / 'out.bag'
+    core = rosbags_core(config=NodeConfig(diagnostics_period_s=0.15))
+    replay.replay_bag(in_bag, out_bag, core, copy_input=True, progress=False)
+    diags = outputs(out_bag)[replay.DIAGNOSTICS_TOPIC]
+    # Due 0.15 s after the first cloud: written after the one at 1.2 s, then after 1.4 s,
+    # which is also the last (no second copy at the end).
+    assert [t for t, _ in diags] == [1_200_000_000, 1_400_000_000]
+    assert [stamp_to_ns(m.header) for _, m in diags] == [t for t, _ in diags]
+    processed = [{kv.key: kv.value for kv in m.status[0].values}['clouds_processed']
+                 for _, m in diags]  # fmt: skip
+    assert processed == ['3', '5'] and all(m.status[0].level == 0 for _, m in diags)
+    # A replayed bag's /diagnostics are not copied into the next replay: it writes its own.
+    twice = tmp_path / 'twice.bag'
+    replay.replay_bag(out_bag, twice, rosbags_core(), copy_input=True, progress=False)
+    assert len(outputs(twice)[replay.DIAGNOSTICS_TOPIC]) == 1
 
 
 def test_refuses_to_overwrite_out_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,

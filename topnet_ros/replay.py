@@ -47,6 +47,7 @@ MARKERS_TOPIC = '/detections/markers'
 GRID_TOPIC_PREFIX = '/grid/'
 GRID_MAP_TOPIC = '/grid_map'
 LABEL_INFO_TOPIC = '/label_info'
+DIAGNOSTICS_TOPIC = '/diagnostics'
 STORAGES: dict[str, StoragePlugin] = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 # What a stored message's bytes may start with: the CDR encapsulation header (little or
 # big endian plain CDR).
@@ -315,6 +316,9 @@ class ReplaySummary:
         rejected: clouds NodeCore refused (bad field layout, ...): no outputs, like the node.
         copied: input messages copied (``copy_input``).
         first_stamp_ns, last_stamp_ns: header stamps of the first and last processed cloud.
+        last_log_ns: log time of the last cloud taken from the bag.
+        diagnostics_due_ns: log time at which the next /diagnostics is written.
+        diagnosed_clouds: ``clouds_read`` when the last /diagnostics was written.
         stopped: None when the whole bag was replayed, else why it stopped early.
         errors: the first few rejection messages.
         counts: messages written per output topic.
@@ -330,6 +334,9 @@ class ReplaySummary:
     copied: int = 0
     first_stamp_ns: int | None = None
     last_stamp_ns: int | None = None
+    last_log_ns: int | None = None
+    diagnostics_due_ns: int | None = None
+    diagnosed_clouds: int = 0
     stopped: str | None = None
     errors: list[str] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)
@@ -393,6 +400,7 @@ def output_topics(config: Any) -> list[str]:
     topics += [GRID_TOPIC_PREFIX + name for name in config.publish_layers]
     if config.publish_grid_map:
         topics.append(GRID_MAP_TOPIC)
+    topics.append(DIAGNOSTICS_TOPIC)
     return topics
 
 
@@ -483,6 +491,9 @@ def replay_bag(
             _replay_loop(
                 reader, writer, core, conns, name, summary, interrupt, bar, on_output, copy_input
             )
+        if summary.last_log_ns is not None and summary.diagnosed_clouds != summary.clouds_read:
+            # The final counts, however the replay ended.
+            _write_diagnostics(writer, core, summary.last_log_ns, summary)
     finally:
         if writer is not None:
             writer.close()
@@ -537,6 +548,7 @@ def _replay_loop(
             )
             summary.clouds_read -= 1
             return
+        summary.last_log_ns = log_ns
         if copy_input:
             _copy(writer, conn, log_ns, raw)
             summary.copied += 1
@@ -556,9 +568,26 @@ def _replay_loop(
             _reject(summary, out.error)
         else:
             _write_outputs(writer, core, out, log_ns, summary)
+        if summary.diagnostics_due_ns is None:  # the node's timer starts with it
+            summary.diagnostics_due_ns = log_ns + _period_ns(core)
+        elif log_ns >= summary.diagnostics_due_ns:
+            _write_diagnostics(writer, core, log_ns, summary)
         if on_output is not None:
             on_output(out)
         bar.update(1, det=out.n_detections)
+
+
+def _period_ns(core: Any) -> int:
+    return max(1, round(core.config.diagnostics_period_s * 1e9))
+
+
+def _write_diagnostics(writer: BagWriter, core: Any, log_ns: int, summary: ReplaySummary) -> None:
+    """NodeCore's /diagnostics as the node publishes them, in bag time: every
+    ``diagnostics_period_s`` of log time, and once after the last cloud."""
+    writer.write(DIAGNOSTICS_TOPIC, 'diagnostic_msgs/msg/DiagnosticArray', log_ns,
+                 core.diagnostics(log_ns), qos_profile(10))  # fmt: skip
+    summary.diagnostics_due_ns = log_ns + _period_ns(core)
+    summary.diagnosed_clouds = summary.clouds_read
 
 
 def _reject(summary: ReplaySummary, error: str) -> None:
