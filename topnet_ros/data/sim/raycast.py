@@ -67,6 +67,47 @@ def hash01(a: int, b: int, seed: int) -> float:
     return h / 4294967296.0
 
 
+@numba.njit(cache=True, inline='always')
+def _cylinder(su, sv, fu, fv, w, ew, half):
+    """Entry and exit distance of a ray with a capped cylinder, and whether it enters by the side.
+
+    The cross-section is scaled to the unit circle: (su, sv) is the ray's origin there and
+    (fu, fv) its direction; w and ew are the origin and direction along the axis, ``half``
+    the half-length. Returns (t_in, t_out, side); t_in > t_out means no intersection.
+    """
+    t_in = -1e30
+    t_out = 1e30
+    qa = fu * fu + fv * fv
+    qb = 2.0 * (su * fu + sv * fv)
+    qc = su * su + sv * sv - 1.0
+    if qa < _EPS:  # along the axis: inside the circle or never
+        if qc > 0.0:
+            return 1.0, 0.0, True
+    else:
+        disc = qb * qb - 4.0 * qa * qc
+        if disc < 0.0:
+            return 1.0, 0.0, True
+        root = math.sqrt(disc)
+        t_in = (-qb - root) / (2.0 * qa)
+        t_out = (-qb + root) / (2.0 * qa)
+    side = True
+    # The caps: the slab |w| <= half.
+    if abs(ew) < _EPS:
+        if abs(w) > half:
+            return 1.0, 0.0, True
+    else:
+        t1 = (-half - w) / ew
+        t2 = (half - w) / ew
+        if t1 > t2:
+            t1, t2 = t2, t1
+        if t1 > t_in:
+            t_in = t1
+            side = False
+        if t2 < t_out:
+            t_out = t2
+    return t_in, t_out, side
+
+
 @numba.njit(cache=True)
 def _intersect(k, ox, oy, oz, dx, dy, dz, prim_type, prim_par, plane_start, plane_count, planes):
     """Entry and exit distance of a ray with primitive k and the entry normal (world frame).
@@ -144,39 +185,9 @@ def _intersect(k, ox, oy, oz, dx, dy, dz, prim_type, prim_par, plane_start, plan
     elif typ == PRIM_VCYL:
         a = prim_par[k, P_A]
         b = prim_par[k, P_B]
-        hh = prim_par[k, P_C]
-        sx = lx / a
-        sy = ly / b
-        fx = ex / a
-        fy = ey / b
-        qa = fx * fx + fy * fy
-        qb = 2.0 * (sx * fx + sy * fy)
-        qc = sx * sx + sy * sy - 1.0
-        side = True
-        if qa < _EPS:
-            if qc > 0.0:
-                return 1.0, 0.0, 0.0, 0.0, 0.0
-        else:
-            disc = qb * qb - 4.0 * qa * qc
-            if disc < 0.0:
-                return 1.0, 0.0, 0.0, 0.0, 0.0
-            root = math.sqrt(disc)
-            t_in = (-qb - root) / (2.0 * qa)
-            t_out = (-qb + root) / (2.0 * qa)
-        # The caps: slab |z| <= hh.
-        if abs(ez) < _EPS:
-            if abs(lz) > hh:
-                return 1.0, 0.0, 0.0, 0.0, 0.0
-        else:
-            t1 = (-hh - lz) / ez
-            t2 = (hh - lz) / ez
-            if t1 > t2:
-                t1, t2 = t2, t1
-            if t1 > t_in:
-                t_in = t1
-                side = False
-            if t2 < t_out:
-                t_out = t2
+        t_in, t_out, side = _cylinder(lx / a, ly / b, ex / a, ey / b, lz, ez, prim_par[k, P_C])
+        if t_in > t_out:
+            return 1.0, 0.0, 0.0, 0.0, 0.0
         if side:
             nlx = (lx + t_in * ex) / (a * a)
             nly = (ly + t_in * ey) / (b * b)
@@ -184,34 +195,9 @@ def _intersect(k, ox, oy, oz, dx, dy, dz, prim_type, prim_par, plane_start, plan
             nlz = -1.0 if ez > 0.0 else 1.0
     else:  # PRIM_HCYL, axis along local y
         r = prim_par[k, P_A]
-        hl = prim_par[k, P_B]
-        qa = ex * ex + ez * ez
-        qb = 2.0 * (lx * ex + lz * ez)
-        qc = lx * lx + lz * lz - r * r
-        side = True
-        if qa < _EPS:
-            if qc > 0.0:
-                return 1.0, 0.0, 0.0, 0.0, 0.0
-        else:
-            disc = qb * qb - 4.0 * qa * qc
-            if disc < 0.0:
-                return 1.0, 0.0, 0.0, 0.0, 0.0
-            root = math.sqrt(disc)
-            t_in = (-qb - root) / (2.0 * qa)
-            t_out = (-qb + root) / (2.0 * qa)
-        if abs(ey) < _EPS:
-            if abs(ly) > hl:
-                return 1.0, 0.0, 0.0, 0.0, 0.0
-        else:
-            t1 = (-hl - ly) / ey
-            t2 = (hl - ly) / ey
-            if t1 > t2:
-                t1, t2 = t2, t1
-            if t1 > t_in:
-                t_in = t1
-                side = False
-            if t2 < t_out:
-                t_out = t2
+        t_in, t_out, side = _cylinder(lx / r, lz / r, ex / r, ez / r, ly, ey, prim_par[k, P_B])
+        if t_in > t_out:
+            return 1.0, 0.0, 0.0, 0.0, 0.0
         if side:
             nlx = lx + t_in * ex
             nlz = lz + t_in * ez
