@@ -25,18 +25,18 @@
     # sensor height above the ground, m (KITTI: 1.73)
     sensor_height: 1.73
     score_threshold:
-      # minimum score of a Car
-      car: 0.4
-      # minimum score of a Pedestrian
-      pedestrian: 0.4
-      # minimum score of a Cyclist
-      cyclist: 0.4
-      # minimum score of a Truck
-      truck: 0.4
-      # minimum score of a Misc
-      misc: 0.4
-      # minimum score of a Tram
-      tram: 0.4
+      # minimum score of a Car; negative: the model file's tuned one, else 0.3
+      car: -1.0
+      # minimum score of a Pedestrian; negative: the model file's tuned one, else 0.3
+      pedestrian: -1.0
+      # minimum score of a Cyclist; negative: the model file's tuned one, else 0.3
+      cyclist: -1.0
+      # minimum score of a Truck; negative: the model file's tuned one, else 0.3
+      truck: -1.0
+      # minimum score of a Misc; negative: the model file's tuned one, else 0.3
+      misc: -1.0
+      # minimum score of a Tram; negative: the model file's tuned one, else 0.3
+      tram: -1.0
     # NMS IoU above which the lower-scored box is dropped; negative: the model's own
     nms_iou: -1.0
     # drop detections taller than their class allows (pedestrians, cyclists: 2.2 m)

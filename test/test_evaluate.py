@@ -19,6 +19,7 @@ from topnet_ros.evaluate import (
     CURVE_IOUS,
     accuracy_vs_iou,
     average_precision,
+    best_f1_threshold,
     evaluate,
     get_thresholds,
     interpolated_precision,
@@ -536,3 +537,24 @@ def test_sample_labels_scored_against_themselves(kitti_samples: Path) -> None:
     # The three frames hold 1 easy car and 2 moderate/hard ones (the far cars are < 25 px).
     assert list(result.classes['Car'].n_gt) == [1, 2, 2]
     assert ap(result) == ([round(100 / 11, 4)] * 3, [0.0, 2.5, 2.5])
+
+
+def test_best_f1_threshold_from_the_counts() -> None:
+    # tp, fp, fn at thresholds 0.9, 0.6, 0.3: F1 = 2 tp / (2 tp + fp + fn) = 1/3, 2/3, 8/13.
+    counts = np.array([[1, 0, 4], [3, 1, 2], [4, 4, 1]])
+    threshold, f1 = best_f1_threshold(counts, np.array([0.9, 0.6, 0.3]))
+    assert threshold == 0.599 and f1 == pytest.approx(2 / 3)  # just below 0.6: it passes
+    # Equal F1: the higher threshold; no thresholds: NaN.
+    threshold, f1 = best_f1_threshold(np.array([[2, 0, 2], [3, 2, 1]]), np.array([0.8, 0.5]))
+    assert threshold == 0.799 and f1 == pytest.approx(2 / 3)
+    assert all(math.isnan(v) for v in best_f1_threshold(np.zeros((0, 3)), np.zeros(0)))
+
+
+def test_the_table_names_the_best_f1_threshold() -> None:
+    # One frame, two cars: a hit scoring 0.9, a miss; a false positive scoring 0.5.
+    gt = [[obj(0.0), obj(10.0)]]
+    det = [[det_of(obj(0.0), 0.9), det_of(obj(-10.0), 0.5)]]
+    result = evaluate(gt, det, ['Car'])
+    # At 0.9: tp 1, fp 0, fn 1 -> F1 2/3; no lower threshold exists (0.5 is no TP score).
+    assert result.classes['Car'].f1_threshold == 0.899
+    assert 'score threshold of the best F1 (moderate): Car 0.899 (F1 0.667)' in result.table()

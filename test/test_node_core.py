@@ -149,5 +149,9 @@ def test_parameter_types_are_checked() -> None:
     with pytest.raises(ConfigError, match='unknown parameters'):
         NodeConfig.from_parameters({'score_threshold.bus': 0.5})
     config = NodeConfig.from_parameters({'score_threshold.car': 0.7, 'qos_depth': 3})
-    assert config.score_thresholds()['Car'] == 0.7 and config.qos_depth == 3
+    assert config.score_thresholds() == {'Car': 0.7} and config.qos_depth == 3
+    # Negative (the default): the model file's tuned threshold; NaN is refused.
+    assert NodeConfig().score_thresholds() == {}
+    with pytest.raises(ConfigError, match=r'score_threshold\.cyclist'):
+        NodeConfig.from_parameters({'score_threshold.cyclist': float('nan')})
     assert NodeConfig.from_parameters(config.parameters()) == config

@@ -175,3 +175,26 @@ def test_real_kitti_scans(kitti_samples: Path, tmp_path: Path) -> None:
         assert result.grid.spec.shape == (400, 400)
         assert set(result.timings_ms) == STAGES
         assert np.all(np.isfinite(result.detections.data))
+
+
+def test_tuned_thresholds_of_the_file_fill_what_is_not_given(tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    model = TopNetDetector(tiny_config())
+    thresholds = {'Car': 0.8, 'Cyclist': 0.55, 'Tram': 0.1}
+    tuned = save_model(tmp_path / 'tuned.pt', model, {'score_thresholds': thresholds})
+    plain = save_model(tmp_path / 'plain.pt', model)
+    default = model.config.detector.score_threshold
+    # Not asked for: the config's threshold; asked: the file's, per class (Tram is not a
+    # class of this model and is left out; Pedestrian has none and keeps the config's).
+    assert Pipeline.from_checkpoint(tuned).score_thresholds == (default,) * 3
+    got = Pipeline.from_checkpoint(tuned, tuned_thresholds=True).score_thresholds
+    assert got == (0.8, default, 0.55)
+    # What the caller names wins; a plain number or sequence replaces them all.
+    got = Pipeline.from_checkpoint(tuned, tuned_thresholds=True, score_thresholds={'Car': 0.2})
+    assert got.score_thresholds == (0.2, default, 0.55)
+    got = Pipeline.from_checkpoint(tuned, tuned_thresholds=True, score_thresholds=0.05)
+    assert got.score_thresholds == (0.05,) * 3
+    # A file without tuned thresholds: the config's.
+    assert Pipeline.from_checkpoint(plain, tuned_thresholds=True).score_thresholds == (
+        (default,) * 3
+    )

@@ -42,6 +42,14 @@ def test_overfit_a_tiny_set_then_eval_the_checkpoint(
     assert row['iteration'] == ITERATIONS
     assert row['Car_ap11_moderate'] >= 90.0, row
     assert row['Car_ap40_moderate'] >= 90.0, row
+    # The export carries the final validation's best-F1 thresholds, which the node uses.
+    from topnet_ros.detector.checkpoint import load_model
+    from topnet_ros.pipeline import Pipeline
+
+    tuned = load_model(run / 'model.pt').metadata['score_thresholds']
+    assert 0.0 <= tuned['Car'] < 1.0
+    pipe = Pipeline.from_checkpoint(run / 'model.pt', tuned_thresholds=True)
+    assert pipe.score_thresholds[0] == tuned['Car']
 
     # topnet eval on the exported model gives the numbers the run's validation gave.
     results = tmp_path / 'results'

@@ -70,6 +70,9 @@ class ClassResult:
         ap40: (3,) AP over 40 recall points, percent.
         n_gt: (3,) ground-truth boxes that count, per difficulty.
         evaluated: False where the devkit would skip the class (no detection of it).
+        f1_threshold: the score threshold with the best F1 at moderate difficulty (keep
+            detections scoring above it), rounded down to 0.001; NaN without true positives.
+        best_f1: that F1 (tp / (tp + (fp + fn) / 2), the devkit's counts).
     """
 
     name: str
@@ -79,6 +82,8 @@ class ClassResult:
     ap40: np.ndarray
     n_gt: np.ndarray
     evaluated: bool
+    f1_threshold: float = math.nan
+    best_f1: float = math.nan
 
 
 @dataclass(frozen=True)
@@ -117,6 +122,10 @@ class EvalResult:
                 lines.append(
                     f'{r.name:<11} {r.min_overlap:>5.2f} {metric:<6} {e:>8} {m:>9} {h:>8}{note}'
                 )
+        tuned = [f'{r.name} {r.f1_threshold:.3f} (F1 {r.best_f1:.3f})'
+                 for r in self.classes.values() if math.isfinite(r.f1_threshold)]  # fmt: skip
+        if tuned:
+            lines.append('score threshold of the best F1 (moderate): ' + ', '.join(tuned))
         lines.append('devkit-style lines:')
         for r in self.classes.values():
             for label, values in (('AP', r.ap11), ('AP_R40', r.ap40)):
@@ -402,6 +411,27 @@ def get_thresholds(scores: np.ndarray, n_groundtruth: int) -> np.ndarray:
     return np.array(thresholds, dtype=np.float64)
 
 
+def best_f1_threshold(counts: np.ndarray, thresholds: np.ndarray) -> tuple[float, float]:
+    """The score threshold of the highest F1 among ``thresholds`` and that F1.
+
+    Args:
+        counts: (T, 3) [tp, fp, fn] at the thresholds (``_pr_counts``).
+        thresholds: (T,) descending scores; a detection counts at a threshold it reaches.
+
+    Returns:
+        (threshold, F1); the threshold is rounded down to 0.001, strictly below the score it
+        stands for, so that a detection scoring exactly that passes a ``score > threshold``
+        test. (NaN, NaN) without thresholds.
+    """
+    if len(thresholds) == 0:
+        return math.nan, math.nan
+    tp, fp, fn = (counts[:, k].astype(np.float64) for k in range(3))
+    with np.errstate(divide='ignore', invalid='ignore'):
+        f1 = np.where(tp > 0, 2 * tp / (2 * tp + fp + fn), 0.0)
+    best = int(np.argmax(f1))  # the first (highest) threshold of equal F1
+    return math.floor(float(thresholds[best]) * 1000 - 1e-6) / 1000, float(f1[best])
+
+
 def interpolated_precision(counts: np.ndarray) -> np.ndarray:
     """(T, 3) [tp, fp, fn] at the thresholds -> (41,) precision, max over higher recalls.
 
@@ -450,6 +480,7 @@ def _evaluate_prepared(
         min_overlap = float(min_overlaps[cls])
         precision = np.zeros((3, N_SAMPLE_PTS))
         ap11, ap40, n_gt = np.zeros(3), np.zeros(3), np.zeros(3, np.int64)
+        f1_threshold = best_f1 = math.nan
         for d in range(3):
             ignored_gt, ignored_det, is_dc = _clean(p, cls, d)
             n_gt[d] = int((ignored_gt == _VALID).sum())
@@ -459,8 +490,11 @@ def _evaluate_prepared(
             counts = _pr_counts(*args, thresholds)
             precision[d] = interpolated_precision(counts)
             ap11[d], ap40[d] = average_precision(precision[d])
+            if d == 1:
+                f1_threshold, best_f1 = best_f1_threshold(counts, thresholds)
         evaluated = bool(((p.det_type == cls.lower()) & p.det_has_ground).any())
-        results[cls] = ClassResult(cls, min_overlap, precision, ap11, ap40, n_gt, evaluated)
+        results[cls] = ClassResult(cls, min_overlap, precision, ap11, ap40, n_gt, evaluated,
+                                   f1_threshold, best_f1)  # fmt: skip
     return EvalResult(results, p.n_frames)
 
 

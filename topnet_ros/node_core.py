@@ -72,16 +72,36 @@ class NodeConfig:
     sensor_origin_x: float = _param(0.0, 'ray origin x in the cloud frame, m')
     sensor_origin_y: float = _param(0.0, 'ray origin y in the cloud frame, m')
     sensor_height: float = _param(1.73, 'sensor height above the ground, m (KITTI: 1.73)')
-    score_threshold_car: float = _param(0.4, 'minimum score of a Car', 'score_threshold.car')
+    score_threshold_car: float = _param(
+        -1.0,
+        "minimum score of a Car; negative: the model file's tuned one, else 0.3",
+        'score_threshold.car',
+    )
     score_threshold_pedestrian: float = _param(
-        0.4, 'minimum score of a Pedestrian', 'score_threshold.pedestrian'
+        -1.0,
+        "minimum score of a Pedestrian; negative: the model file's tuned one, else 0.3",
+        'score_threshold.pedestrian',
     )
     score_threshold_cyclist: float = _param(
-        0.4, 'minimum score of a Cyclist', 'score_threshold.cyclist'
+        -1.0,
+        "minimum score of a Cyclist; negative: the model file's tuned one, else 0.3",
+        'score_threshold.cyclist',
     )
-    score_threshold_truck: float = _param(0.4, 'minimum score of a Truck', 'score_threshold.truck')
-    score_threshold_misc: float = _param(0.4, 'minimum score of a Misc', 'score_threshold.misc')
-    score_threshold_tram: float = _param(0.4, 'minimum score of a Tram', 'score_threshold.tram')
+    score_threshold_truck: float = _param(
+        -1.0,
+        "minimum score of a Truck; negative: the model file's tuned one, else 0.3",
+        'score_threshold.truck',
+    )
+    score_threshold_misc: float = _param(
+        -1.0,
+        "minimum score of a Misc; negative: the model file's tuned one, else 0.3",
+        'score_threshold.misc',
+    )
+    score_threshold_tram: float = _param(
+        -1.0,
+        "minimum score of a Tram; negative: the model file's tuned one, else 0.3",
+        'score_threshold.tram',
+    )
     nms_iou: float = _param(
         -1.0, "NMS IoU above which the lower-scored box is dropped; negative: the model's own"
     )
@@ -124,7 +144,13 @@ class NodeConfig:
             checks.append((name, math.isfinite(getattr(self, name)), 'finite'))
         for cls in THRESHOLD_CLASSES:
             value = getattr(self, f'score_threshold_{cls.lower()}')
-            checks.append((f'score_threshold.{cls.lower()}', 0.0 <= value <= 1.0, 'in [0, 1]'))
+            checks.append(
+                (
+                    f'score_threshold.{cls.lower()}',
+                    value <= 1.0 and not math.isnan(value),
+                    "in [0, 1], or negative for the model's",
+                )
+            )
         unknown = [v for v in self.publish_layers if v not in GRID_LAYERS]
         checks.append(('publish_layers', not unknown, f'layers of {list(GRID_LAYERS)}'))
         for name, ok, want in checks:
@@ -182,8 +208,10 @@ class NodeConfig:
         return out
 
     def score_thresholds(self) -> dict[str, float]:
-        """Class name -> minimum score, for the classes that have a parameter."""
-        return {c: getattr(self, f'score_threshold_{c.lower()}') for c in THRESHOLD_CLASSES}
+        """Class name -> minimum score, for the classes whose parameter sets one (the
+        others take the model's)."""
+        values = {c: getattr(self, f'score_threshold_{c.lower()}') for c in THRESHOLD_CLASSES}
+        return {c: v for c, v in values.items() if v >= 0}
 
 
 def load_pipeline(config: NodeConfig) -> Any:
@@ -202,6 +230,7 @@ def load_pipeline(config: NodeConfig) -> Any:
         path,
         device=config.device,
         score_thresholds=config.score_thresholds(),
+        tuned_thresholds=True,
         nms_iou=None if config.nms_iou < 0 else config.nms_iou,
         sensor_height=config.sensor_height,
         height_gate=config.height_gate,
@@ -419,8 +448,11 @@ class NodeCore:
 
     def label_info(self, stamp_ns: int, frame_id: str = '') -> Any:
         """The class map (vision_msgs/LabelInfo) with the lowest score threshold in use."""
-        thresholds = self.config.score_thresholds()
-        used = [thresholds.get(c, 0.0) for c in self.class_names] or [0.0]
+        used = getattr(self.pipeline, 'score_thresholds', None)
+        if used is None:  # a stand-in pipeline
+            thresholds = self.config.score_thresholds()
+            used = [thresholds.get(c, 0.0) for c in self.class_names]
+        used = list(used) or [0.0]
         header = make_header(self.family, stamp_ns, frame_id)
         return to_label_info(self.class_names, header, self.family, min(used))
 

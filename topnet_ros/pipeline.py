@@ -104,6 +104,21 @@ def class_thresholds(
     return tuple(values)
 
 
+def _with_tuned(
+    thresholds: ScoreThresholds, metadata: Mapping[str, Any], config: ModelConfig
+) -> ScoreThresholds:
+    """``thresholds`` completed from a model file's tuned ones (see from_checkpoint)."""
+    tuned = metadata.get('score_thresholds')
+    if not isinstance(tuned, Mapping):
+        return thresholds
+    tuned = {str(k): float(v) for k, v in tuned.items() if str(k) in config.class_names}
+    if thresholds is None:
+        return tuned
+    if isinstance(thresholds, Mapping):
+        return {**tuned, **thresholds}
+    return thresholds
+
+
 @dataclass(frozen=True)
 class PipelineResult:
     """One scan through the pipeline.
@@ -185,6 +200,7 @@ class Pipeline:
         *,
         grid_spec: GridSpec | None = None,
         features: str | FeatureSet | None = None,
+        tuned_thresholds: bool = False,
         **options: Any,
     ) -> Pipeline:
         """The pipeline of a model file (or training checkpoint).
@@ -194,6 +210,10 @@ class Pipeline:
             device: 'cpu', 'cuda' or 'auto'.
             grid_spec: the grid the caller expects; refused unless the model's.
             features: the feature set the caller expects; refused unless the model's.
+            tuned_thresholds: classes that ``score_thresholds`` leaves out (a mapping) or all
+                (None) take the per-class thresholds the file's metadata holds
+                (``score_thresholds``: the best F1 on its final validation, written by
+                ``topnet train``), where it has them.
             **options: score_thresholds, nms_iou, precision, sensor_height, height_gate (see
                 Pipeline).
 
@@ -215,6 +235,10 @@ class Pipeline:
                 raise ModelError(f'model file {path} was trained with features '
                                  f'{loaded.feature_set.name} ({loaded.feature_set}), but '
                                  f'{wanted.name} ({wanted}) was requested')  # fmt: skip
+        if tuned_thresholds:
+            options['score_thresholds'] = _with_tuned(
+                options.get('score_thresholds'), loaded.metadata, config
+            )
         return cls(loaded.model, config, dev, feature_set=loaded.feature_set,
                    source=str(path), **options)  # fmt: skip
 

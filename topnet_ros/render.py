@@ -926,7 +926,9 @@ def load_pipeline(model: str, score_threshold: float | None, sensor_height: floa
         hint = ('the package has no trained model yet' if model == 'default'
                 else 'give a model file, or --model default')  # fmt: skip
         raise DataError(f'--model: {path} does not exist ({hint})')
+    # Without --score-threshold: what the node publishes (the model's tuned thresholds).
     return Pipeline.from_checkpoint(path, score_thresholds=score_threshold,
+                                    tuned_thresholds=score_threshold is None,
                                     sensor_height=sensor_height)  # fmt: skip
 
 

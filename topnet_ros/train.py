@@ -654,10 +654,17 @@ def train(
         # The export always holds the latest weights: a run cut into chunks (--stop-at,
         # --max-minutes) ships, or starts the next run (--init-from), from any chunk.
         finished = iteration >= config.iters
-        exported = save_model(run_dir / 'model.pt', model, {
+        metadata = {
             'iterations': iteration, 'finished': finished, 'data': str(split_dir),
             'train_frames': len(train_ids), 'source': source,
-        })  # fmt: skip
+        }  # fmt: skip
+        tuned = trainer.tuned_thresholds
+        if tuned is not None and tuned[0] == iteration and tuned[2]:
+            metadata['score_thresholds'] = tuned[2]
+            metadata['score_thresholds_from'] = (
+                f'best F1 (moderate) on {tuned[1]} validation frames at iteration {iteration}'
+            )
+        exported = save_model(run_dir / 'model.pt', model, metadata)
         if finished:
             print(f'done: {iteration} iterations; wrote {last_path} and {exported}', file=out)
         else:
@@ -699,6 +706,8 @@ class Trainer:
         self.schedule, self.config, self.autocast, self.mconf = schedule, config, autocast, mconf
         self.out = out
         self.skipped = 0
+        # (iteration, frames, class -> threshold) of the latest validation.
+        self.tuned_thresholds: tuple[int, int, dict[str, float]] | None = None
 
     def step(self, iteration: int, images: torch.Tensor, boxes: Sequence[Any]) -> torch.Tensor:
         """One optimiser step; returns the (7,) detached loss terms (LOSS_TERMS order)."""
@@ -766,6 +775,12 @@ class Trainer:
             for metric in ('ap11', 'ap40'):
                 for d, name in enumerate(DIFFICULTIES):
                     row[f'{cls}_{metric}_{name}'] = float(getattr(r, metric)[d])
+        # The node's default per-class thresholds (Pipeline tuned_thresholds) come from the
+        # final validation: the best F1 at moderate difficulty.
+        self.tuned_thresholds = (iteration, len(pairs), {
+            cls: r.f1_threshold for cls, r in result.classes.items()
+            if math.isfinite(r.f1_threshold)
+        })  # fmt: skip
         summary = ', '.join(f'{c} {row[f"{c}_ap11_moderate"]:.1f}' for c in scored)
         print(f'\nvalidation at {iteration} ({len(pairs)} frames): BEV AP11 moderate {summary}',
               file=self.out, flush=True)  # fmt: skip
