@@ -82,16 +82,18 @@ def test_height_limits_default_per_class_and_old_files_get_them() -> None:
     config = model_preset('default')
     assert config.class_names == ('Car', 'Pedestrian', 'Cyclist')
     assert config.class_max_heights_m == (0.0, 2.2, 2.2)
+    assert config.class_min_spans_m == (0.0, 0.9, 0.9)
     old = config.to_dict()
-    del old['class_max_heights_m']  # a model file from before the field
+    del old['class_max_heights_m'], old['class_min_spans_m']  # a file from before the fields
     assert ModelConfig.from_dict(old) == config
     paper = model_preset('net1')
     assert dict(zip(paper.class_names, paper.class_max_heights_m, strict=True)) == {
         'Car': 0.0, 'Pedestrian': 2.2, 'Cyclist': 2.2, 'Truck': 0.0, 'Misc': 0.0, 'Tram': 0.0
     }  # fmt: skip
-    for bad in ((2.0,), (0.0, -1.0, 2.0), (0.0, float('nan'), 2.0)):
-        with pytest.raises(ConfigError, match='class_max_heights_m'):
-            ModelConfig.from_dict({**config.to_dict(), 'class_max_heights_m': list(bad)})
+    for key in ('class_max_heights_m', 'class_min_spans_m'):
+        for bad in ((2.0,), (0.0, -1.0, 2.0), (0.0, float('nan'), 2.0)):
+            with pytest.raises(ConfigError, match=key):
+                ModelConfig.from_dict({**config.to_dict(), key: list(bad)})
 
 
 def test_detector_settings_from_strings() -> None:

@@ -14,8 +14,9 @@ from topnet_ros.config import GridSpec
 from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
 from topnet_ros.detector.postprocess import (
     Postprocessor,
-    drop_too_tall,
+    gate_heights,
     heights_from_grid,
+    measure_heights,
     rotated_nms,
 )
 from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput
@@ -181,32 +182,43 @@ def test_a_beam_or_two_is_not_an_extent() -> None:
     assert out.height[0] == pytest.approx(0.9) and out.z[0] == pytest.approx(-0.75)
 
 
-def test_too_tall_pedestrians_are_dropped_cars_have_no_limit() -> None:
-    # Classes Car, Pedestrian, Cyclist; limits none, 2.2 m, 2.2 m.
-    limits = (0.0, 2.2, 2.2)
+def test_implausible_heights_are_dropped_cars_have_no_limits() -> None:
+    # Classes Car, Pedestrian, Cyclist: no limits, then 0.9 m .. 2.2 m for the two others.
+    spans, limits = (0.0, 0.9, 0.9), (0.0, 2.2, 2.2)
     z_min = np.full(SPEC.shape, np.nan, np.float32)
     z_max = np.full(SPEC.shape, np.nan, np.float32)
     occupied = np.zeros(SPEC.shape, bool)
-    # A person (x 10.05, y 0.075: the cell at row 67, col 80), ground at -1.73, top -0.03: 1.7 m.
-    z_min[67, 80], z_max[67, 80], occupied[67, 80] = -1.73, -0.03, True
-    # A sign post (row 100, col 40: x 15.075, y -5.925) from the ground to 2.9 m.
-    z_min[100, 40], z_max[100, 40], occupied[100, 40] = -1.73, 1.17, True
-    # A 2.3 m cyclist box, just above the limit (row 40, col 120: x 6.075, y 6.075).
-    z_min[40, 120], z_max[40, 120], occupied[40, 120] = -1.73, 0.57, True
-    bev = [[10.05, 0.075], [15.075, -5.925], [15.075, -5.925], [6.075, 6.075], [20.0, 8.0]]
+    cells = {  # (row, col): (z_min, z_max), ground at -1.73
+        (67, 80): (-1.73, -0.03),  # a person: 1.7 m (x 10.05, y 0.075)
+        (100, 40): (-1.73, 1.17),  # a sign post: 2.9 m (x 15.075, y -5.925)
+        (40, 120): (-1.73, 0.57),  # 2.3 m, just above the limit (x 6.075, y 6.075)
+        (20, 20): (-1.75, -1.68),  # road: 7 cm (x 3.075, y -8.925)
+    }
+    for (r, c), (lo, hi) in cells.items():
+        z_min[r, c], z_max[r, c], occupied[r, c] = lo, hi, True
+    bev = [[10.05, 0.075], [15.075, -5.925], [15.075, -5.925], [6.075, 6.075], [20.0, 8.0],
+           [3.075, -8.925], [3.075, -8.925]]  # fmt: skip
     data = np.array([[x, y, 0.0, 0.8, 0.6, 1.0, 0.0] for x, y in bev])
-    # Pedestrian on the person, pedestrian and car on the post, cyclist, pedestrian on nothing.
-    dets = Boxes(data, np.array([1, 1, 0, 2, 1]), np.array([0.9, 0.8, 0.7, 0.6, 0.5]))
-    heights = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76, 1.74))
-    np.testing.assert_allclose(heights.height, [1.7, 2.9, 2.9, 2.3, 1.76], atol=1e-5)
-    kept = drop_too_tall(heights, limits)
-    # The post stays a car (no car limit); the empty box keeps its 1.76 m prior and stays.
-    np.testing.assert_array_equal(kept.label, [1, 0, 1])
-    np.testing.assert_allclose(kept.score, [0.9, 0.7, 0.5])
-    np.testing.assert_array_equal(kept.data, heights.data[[0, 2, 4]])
-    # No limits, or no boxes: unchanged.
-    assert drop_too_tall(heights, (0.0, 0.0, 0.0)) is heights
-    assert len(drop_too_tall(Boxes.empty(), limits)) == 0
-    # An unknown label (-1) has no limit.
-    unknown = Boxes(heights.data[[1]], np.array([-1]), np.array([0.9]))
-    assert len(drop_too_tall(unknown, limits)) == 1
+    # Pedestrian on the person, pedestrian and car on the post, cyclist, pedestrian on no
+    # point, pedestrian and car on the road.
+    labels = np.array([1, 1, 0, 2, 1, 1, 0])
+    dets = Boxes(data, labels, np.linspace(0.9, 0.3, 7))
+    heights, span = measure_heights(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76, 1.74))
+    np.testing.assert_allclose(heights.data, heights_from_grid(
+        dets, SPEC, z_min, z_max, occupied, (1.56, 1.76, 1.74)).data)  # fmt: skip
+    np.testing.assert_allclose(span, [1.7, 2.9, 2.9, 2.3, np.nan, 0.07, 0.07], atol=1e-5)
+    # The empty box and the 7 cm ones keep their class prior as height (too few points).
+    np.testing.assert_allclose(heights.height, [1.7, 2.9, 2.9, 2.3, 1.76, 1.76, 1.56], atol=1e-5)
+    kept = gate_heights(heights, span, spans, limits)
+    # Left: the person, the car on the post, the car on the road (cars have no limits).
+    np.testing.assert_array_equal(kept.label, [1, 0, 0])
+    np.testing.assert_array_equal(kept.data, heights.data[[0, 2, 6]])
+    np.testing.assert_allclose(kept.score, dets.score[[0, 2, 6]])
+    # Only the maximum, only the minimum, no limits, no boxes.
+    assert len(gate_heights(heights, span, (0.0,) * 3, limits)) == 5
+    assert len(gate_heights(heights, span, spans, (0.0,) * 3)) == 5
+    assert gate_heights(heights, span, (0.0,) * 3, (0.0,) * 3) is heights
+    assert len(gate_heights(Boxes.empty(), np.zeros(0), spans, limits)) == 0
+    # An unknown label (-1) has no limits.
+    unknown = Boxes(heights.data[[1, 4]], np.array([-1, -1]), np.array([0.9, 0.8]))
+    assert len(gate_heights(unknown, span[[1, 4]], spans, limits)) == 2

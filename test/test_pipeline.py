@@ -13,7 +13,7 @@ from topnet_ros.boxes import Boxes
 from topnet_ros.config import GridSpec, ModelConfig, feature_set, model_preset
 from topnet_ros.detector.checkpoint import model_file_dict, save_checkpoint, save_model
 from topnet_ros.detector.model import TopNetDetector
-from topnet_ros.detector.postprocess import drop_too_tall, heights_from_grid
+from topnet_ros.detector.postprocess import gate_heights, measure_heights
 from topnet_ros.errors import ConfigError, DataError, ModelError
 from topnet_ros.grid import build_grid
 from topnet_ros.pipeline import Pipeline, PipelineResult, class_thresholds, default_model_path
@@ -73,13 +73,15 @@ def test_pipeline_equals_the_stages_run_by_hand(model_file: Path) -> None:
         out = model(torch.from_numpy(grid.to_tensor())[None])
     dets = model.postprocess(out, (0.0, 0.1, 0.2), ground_z_m=-1.73)[0]
     layers = grid.layers
-    want = heights_from_grid(dets, SPEC, layers['z_min'], layers['z_max'],
-                             layers['detections'] > 0, model.config.class_heights_m)  # fmt: skip
+    occupied = layers['detections'] > 0
+    want, span = measure_heights(dets, SPEC, layers['z_min'], layers['z_max'], occupied,
+                                 model.config.class_heights_m)  # fmt: skip
     ungated = Pipeline.from_checkpoint(
         model_file, score_thresholds=(0.0, 0.1, 0.2), precision='fp32', height_gate=False
     )(points, fov=None).detections
     np.testing.assert_allclose(ungated.data, want.data, rtol=1e-5, atol=1e-5)
-    want = drop_too_tall(want, model.config.class_max_heights_m)
+    config = model.config
+    want = gate_heights(want, span, config.class_min_spans_m, config.class_max_heights_m)
     np.testing.assert_allclose(got.data, want.data, rtol=1e-5, atol=1e-5)
     np.testing.assert_array_equal(got.label, want.label)
     assert pipe.detect(grid).data.shape == got.data.shape

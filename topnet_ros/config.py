@@ -240,13 +240,20 @@ CLASS_HEIGHTS_M: dict[str, float] = {
     'Cyclist': 1.74, 'Tram': 3.53, 'Misc': 1.91,
 }  # fmt: skip
 _DEFAULT_HEIGHT_M = 1.7
-# Tallest plausible detection per class (m, measured by the grid from the lowest to the highest
-# point in the box); taller ones are dropped (Postprocess: ``drop_too_tall``). KITTI labels
-# put pedestrians and cyclists at 2.0 m at most; the 0.2 m margin covers a bottom read from
-# ground points a little below the feet. Poles, sign posts and tree trunks are the small
-# things that look like a person from above, and they are taller. Classes not listed have no
-# limit: a car under a tree would read as tall as the tree.
+# The height check after NMS (postprocess.gate_heights), on what the grid measures in a box:
+# its points' span from the lowest to the highest. A detection taller than CLASS_MAX_HEIGHTS_M
+# is dropped: KITTI labels put pedestrians and cyclists at 2.0 m at most (the 0.2 m margin
+# covers a bottom read from ground points a little below the feet), and poles, sign posts and
+# tree trunks, which look like a person from above, are taller. One whose points span less
+# than CLASS_MIN_SPANS_M (or that holds none) is dropped too: a person seen at all spans a
+# metre or more, even at 50 m (4 beams), while what a net mistakes for one on the road or a
+# low wall spans a few centimetres. On 250 unseen simulated frames the two checks remove 313
+# of the 516 false pedestrians scoring 0.3 or more against 14 of 185 true ones, and raise the
+# built-in model's AP11 moderate from 36.3 to 43.3 (cyclists 63.3 to 65.9). Classes not
+# listed have no limits: a car under a tree reads as tall as the tree, and a car behind
+# another shows only its roof.
 CLASS_MAX_HEIGHTS_M: dict[str, float] = {'Pedestrian': 2.2, 'Person_sitting': 2.2, 'Cyclist': 2.2}
+CLASS_MIN_SPANS_M: dict[str, float] = {'Pedestrian': 0.9, 'Cyclist': 0.9}
 
 
 def _choice(owner: str, field_name: str, value: str, allowed: tuple[str, ...]) -> None:
@@ -430,9 +437,10 @@ class ModelConfig:
     ``features`` is a FEATURE_SETS name (stored canonical: 'F1star' becomes 'F1*');
     ``class_names`` index the ``label`` of Boxes; ``class_heights_m`` (left empty: the
     CLASS_HEIGHTS_M priors) give a detection its height where its cells hold none;
-    ``class_max_heights_m`` (left empty: CLASS_MAX_HEIGHTS_M, 0 where a class has none) drop a
-    detection whose measured height is above its class's, 0 meaning no limit. Model files
-    written before the field existed get the defaults.
+    ``class_max_heights_m`` and ``class_min_spans_m`` (left empty: CLASS_MAX_HEIGHTS_M and
+    CLASS_MIN_SPANS_M, 0 where a class has none) drop a detection measured taller, or whose
+    points span less, than its class allows; 0 means no limit. Model files written before the
+    fields existed get the defaults.
     """
 
     name: str = 'default'
@@ -442,6 +450,7 @@ class ModelConfig:
     class_names: tuple[str, ...] = ('Car', 'Pedestrian', 'Cyclist')
     class_heights_m: tuple[float, ...] = ()
     class_max_heights_m: tuple[float, ...] = ()
+    class_min_spans_m: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
         if not isinstance(self.grid, GridSpec) or not isinstance(self.detector, DetectorConfig):
@@ -458,14 +467,16 @@ class ModelConfig:
             raise ConfigError(f'ModelConfig {self.name}: class_heights_m needs one height > 0 '
                               f'per class ({len(self.class_names)})')  # fmt: skip
         object.__setattr__(self, 'class_heights_m', heights)
-        limits = tuple(float(h) for h in self.class_max_heights_m) or tuple(
-            CLASS_MAX_HEIGHTS_M.get(c, 0.0) for c in self.class_names
-        )
-        if len(limits) != len(self.class_names) or any(not (h >= 0) for h in limits):
-            raise ConfigError(f'ModelConfig {self.name}: class_max_heights_m needs one '
-                              f'height >= 0 (0: no limit) per class '
-                              f'({len(self.class_names)})')  # fmt: skip
-        object.__setattr__(self, 'class_max_heights_m', limits)
+        for key, defaults in (('class_max_heights_m', CLASS_MAX_HEIGHTS_M),
+                              ('class_min_spans_m', CLASS_MIN_SPANS_M)):  # fmt: skip
+            limits = tuple(float(h) for h in getattr(self, key)) or tuple(
+                defaults.get(c, 0.0) for c in self.class_names
+            )
+            if len(limits) != len(self.class_names) or any(not (h >= 0) for h in limits):
+                raise ConfigError(f'ModelConfig {self.name}: {key} needs one height >= 0 '
+                                  f'(0: no limit) per class '
+                                  f'({len(self.class_names)})')  # fmt: skip
+            object.__setattr__(self, key, limits)
 
     @property
     def feature_set(self) -> FeatureSet:
@@ -488,7 +499,12 @@ class ModelConfig:
             fields = dict(data)
             fields['grid'] = GridSpec.from_dict(fields.pop('grid', {}))
             fields['detector'] = DetectorConfig.from_dict(fields.pop('detector', {}))
-            for key in ('class_names', 'class_heights_m', 'class_max_heights_m'):
+            for key in (
+                'class_names',
+                'class_heights_m',
+                'class_max_heights_m',
+                'class_min_spans_m',
+            ):
                 if key in fields:
                     fields[key] = tuple(fields[key])
             return cls(**fields)

@@ -106,7 +106,7 @@ class NodeConfig:
         -1.0, "NMS IoU above which the lower-scored box is dropped; negative: the model's own"
     )
     height_gate: bool = _param(
-        True, 'drop detections taller than their class allows (pedestrians, cyclists: 2.2 m)'
+        True, 'drop pedestrians, cyclists over 2.2 m tall or whose points span under 0.9 m'
     )
     publish_layers: tuple[str, ...] = _param(
         DEFAULT_LAYERS, 'grid layers published as nav_msgs/OccupancyGrid on grid/<layer>'

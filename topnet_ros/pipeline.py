@@ -23,7 +23,7 @@ from topnet_ros.boxes import Boxes
 from topnet_ros.config import CLASS_HEIGHTS_M, FeatureSet, GridSpec, ModelConfig, feature_set
 from topnet_ros.detector.checkpoint import load_model
 from topnet_ros.detector.model import TopNetDetector
-from topnet_ros.detector.postprocess import drop_too_tall, heights_from_grid
+from topnet_ros.detector.postprocess import gate_heights, measure_heights
 from topnet_ros.errors import ConfigError, DataError, ModelError
 from topnet_ros.grid import GridMap, build_grid
 
@@ -149,8 +149,9 @@ class Pipeline:
         nms_iou: NMS threshold; the config's by default.
         precision: 'auto' (bf16 on a CPU with native bf16, else fp32), 'fp32' or 'bf16'.
         sensor_height: sensor height above the ground, m (gridding and box heights).
-        height_gate: drop detections taller than their class allows (the model config's
-            ``class_max_heights_m``); False keeps them.
+        height_gate: drop detections taller than their class allows, or whose points span
+            too little (the model config's ``class_max_heights_m``, ``class_min_spans_m``);
+            False keeps them.
         source: where the model came from, for logs.
     """
 
@@ -337,12 +338,13 @@ class Pipeline:
             )[0]
         t3 = time.perf_counter()
         timings['postprocess'] = (t3 - t2) * 1e3
-        boxes = heights_from_grid(
+        boxes, span = measure_heights(
             boxes, self.grid_spec, grid.layers['z_min'], grid.layers['z_max'],
             grid.layers['detections'] > 0, self.model_config.class_heights_m,
             grid.ground_plane, -self.sensor_height,
         )  # fmt: skip
         if self.height_gate:
-            boxes = drop_too_tall(boxes, self.model_config.class_max_heights_m)
+            mc = self.model_config
+            boxes = gate_heights(boxes, span, mc.class_min_spans_m, mc.class_max_heights_m)
         timings['heights'] = (time.perf_counter() - t3) * 1e3
         return boxes

@@ -124,8 +124,8 @@ def add_data_arguments(parser: argparse.ArgumentParser) -> None:
                        help='keep detections scoring at least T (default: the model\'s); AP '
                             'wants a low one (e.g. 0.05) to see all recall levels')  # fmt: skip
     group.add_argument('--no-height-gate', action='store_true',
-                       help='keep detections taller than their class allows (see the model '
-                            "config's class_max_heights_m)")  # fmt: skip
+                       help='keep detections of implausible height for their class (the '
+                            "model config's class_max_heights_m, class_min_spans_m)")  # fmt: skip
 
 
 def predict_for_eval(

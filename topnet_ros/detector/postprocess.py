@@ -5,7 +5,8 @@ thresholds, the rotated code u decoded against its RoI (heading resolved by the 
 classifier where the model has one), then NMS per class, rotated (exact polygon IoU) or
 axis-aligned on the decoded v boxes as in the paper's lab code. z and height come from class
 priors on a flat ground; ``heights_from_grid`` replaces them with what the grid's z layers
-hold inside each box, and ``drop_too_tall`` then removes what is too tall for its class.
+hold inside each box, and ``gate_heights`` then removes what is too tall for its class or
+whose points span too little.
 """
 
 from __future__ import annotations
@@ -204,9 +205,25 @@ def heights_from_grid(
     Returns:
         Boxes with z (centre) and height replaced, everything else unchanged.
     """
+    return measure_heights(detections, spec, z_min, z_max, occupied, class_heights_m,
+                           ground_plane, ground_z_m)[0]  # fmt: skip
+
+
+def measure_heights(
+    detections: Boxes,
+    spec: GridSpec,
+    z_min: np.ndarray,
+    z_max: np.ndarray,
+    occupied: np.ndarray,
+    class_heights_m: Sequence[float],
+    ground_plane: tuple[float, float, float, float] | None = None,
+    ground_z_m: float = -1.73,
+) -> tuple[Boxes, np.ndarray]:
+    """``heights_from_grid`` and the (N,) span of the points in each box: its highest minus
+    its lowest point (m), NaN where it holds none (the evidence ``gate_heights`` checks)."""
     n = len(detections)
     if n == 0:
-        return detections
+        return detections, np.zeros(0)
     data = detections.data.copy()
     x, y = data[:, 0], data[:, 1]
     plane = ground_plane is not None and abs(ground_plane[2]) > 1e-6
@@ -242,6 +259,7 @@ def heights_from_grid(
             top[k] = float(z_max[rows, cols].max())
             bottom[k] = float(z_min[rows, cols].min())
     seen = np.isfinite(top)
+    span = np.where(seen, top - np.where(seen, bottom, 0.0), np.nan)
     bottom = np.where(seen, np.minimum(bottom, ground) if plane else bottom, ground)
     height = np.where(seen, top - bottom, prior)
     thin = ~seen | (height < MIN_HEIGHT_SHARE * prior)
@@ -249,24 +267,40 @@ def heights_from_grid(
     bottom = np.where(thin, ground, bottom)
     data[:, 2] = bottom + height / 2
     data[:, 5] = height
-    return Boxes(data, detections.label, detections.score)
+    return Boxes(data, detections.label, detections.score), span
 
 
-def drop_too_tall(detections: Boxes, class_max_heights_m: Sequence[float]) -> Boxes:
-    """The detections no taller than their class allows (a limit of 0: no limit).
+def gate_heights(
+    detections: Boxes,
+    span: np.ndarray,
+    class_min_spans_m: Sequence[float],
+    class_max_heights_m: Sequence[float],
+) -> Boxes:
+    """The detections whose height is plausible for their class (a limit of 0: none).
 
-    Meant for heights from ``heights_from_grid``: a box whose points were too few to measure
-    carries its class prior and stays. On the simulator's validation frames the default
-    limits (config.CLASS_MAX_HEIGHTS_M) remove the pedestrians found on poles, sign posts and
-    tree trunks (about 40 % of the false pedestrians scoring 0.3 or more) and no true one.
+    A detection is dropped when its height (from ``heights_from_grid``) is above its class's
+    maximum, or when its points span less than the class's minimum (or it holds no point);
+    labels outside the lists have no limits. config.CLASS_MAX_HEIGHTS_M and
+    CLASS_MIN_SPANS_M say why and what it does on the simulator's frames.
+
+    Args:
+        detections: boxes with heights from the grid.
+        span: (N,) the points' span in each box (``heights_from_grid(return_span=True)``).
+        class_min_spans_m, class_max_heights_m: (K,) limits per class.
     """
     if len(detections) == 0:
         return detections
-    limits = np.asarray(class_max_heights_m, dtype=np.float64)
-    if limits.size == 0 or not np.any(limits > 0):
-        return detections
     label = detections.label
-    known = (label >= 0) & (label < limits.size)
-    limit = np.where(known, limits[np.where(known, label, 0)], 0.0)
-    keep = (limit <= 0) | (detections.height <= limit)
+    keep = np.ones(len(detections), dtype=bool)
+    for values, check in ((class_max_heights_m, 'max'), (class_min_spans_m, 'min')):
+        limits = np.asarray(values, dtype=np.float64)
+        if limits.size == 0 or not np.any(limits > 0):
+            continue
+        known = (label >= 0) & (label < limits.size)
+        limit = np.where(known, limits[np.where(known, label, 0)], 0.0)
+        if check == 'max':
+            keep &= (limit <= 0) | (detections.height <= limit)
+        else:
+            with np.errstate(invalid='ignore'):
+                keep &= (limit <= 0) | (span >= limit)  # NaN (no points) fails a minimum
     return detections if keep.all() else detections[keep]
