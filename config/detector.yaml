@@ -39,7 +39,7 @@
       tram: -1.0
     # NMS IoU above which the lower-scored box is dropped; negative: the model's own
     nms_iou: -1.0
-    # drop pedestrians, cyclists over 2.2 m tall or whose points span under 0.9 m
+    # drop pedestrians and cyclists over 2.2 m tall or spanning under 0.9 m, cars spanning under 0.3 m
     height_gate: true
     # grid layers published as nav_msgs/OccupancyGrid on grid/<layer>
     publish_layers: ['intensity', 'z_min', 'z_max', 'detections', 'observations', 'decay_rate']

@@ -82,7 +82,7 @@ def test_height_limits_default_per_class_and_old_files_get_them() -> None:
     config = model_preset('default')
     assert config.class_names == ('Car', 'Pedestrian', 'Cyclist')
     assert config.class_max_heights_m == (0.0, 2.2, 2.2)
-    assert config.class_min_spans_m == (0.0, 0.9, 0.9)
+    assert config.class_min_spans_m == (0.3, 0.9, 0.9)
     old = config.to_dict()
     del old['class_max_heights_m'], old['class_min_spans_m']  # a file from before the fields
     assert ModelConfig.from_dict(old) == config

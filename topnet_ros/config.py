@@ -241,19 +241,19 @@ CLASS_HEIGHTS_M: dict[str, float] = {
 }  # fmt: skip
 _DEFAULT_HEIGHT_M = 1.7
 # The height check after NMS (postprocess.gate_heights), on what the grid measures in a box:
-# its points' span from the lowest to the highest. A detection taller than CLASS_MAX_HEIGHTS_M
-# is dropped: KITTI labels put pedestrians and cyclists at 2.0 m at most (the 0.2 m margin
-# covers a bottom read from ground points a little below the feet), and poles, sign posts and
-# tree trunks, which look like a person from above, are taller. One whose points span less
-# than CLASS_MIN_SPANS_M (or that holds none) is dropped too: a person seen at all spans a
-# metre or more, even at 50 m (4 beams), while what a net mistakes for one on the road or a
-# low wall spans a few centimetres. On 250 unseen simulated frames the two checks remove 313
-# of the 516 false pedestrians scoring 0.3 or more against 14 of 185 true ones, and raise the
-# built-in model's AP11 moderate from 36.3 to 43.3 (cyclists 63.3 to 65.9). Classes not
-# listed have no limits: a car under a tree reads as tall as the tree, and a car behind
-# another shows only its roof.
+# its points' span from the lowest to the highest. A pedestrian or cyclist taller than
+# CLASS_MAX_HEIGHTS_M is dropped: KITTI labels put them at 2.0 m at most (the 0.2 m margin
+# covers a bottom read from ground points a little below the feet), and poles, sign posts
+# and tree trunks, which look like a person from above, are taller. A detection whose points
+# span less than CLASS_MIN_SPANS_M (or that holds none) is dropped too: a person seen at all
+# spans a metre or more, even at 50 m (4 beams), and a car 30 cm (its roof behind another
+# car), while what a net takes for either on the road spans a few centimetres. On 250 unseen
+# simulated frames the checks remove 313 of the built-in model's 516 false pedestrians scoring
+# 0.3 or more against 14 of 185 true ones (AP11 moderate 36.3 -> 43.3; cyclists 63.3 ->
+# 65.9; cars unchanged), and on the three real KITTI frames 14 of its 19 false positives, no
+# true one. Cars have no maximum: a tree above one would raise it.
 CLASS_MAX_HEIGHTS_M: dict[str, float] = {'Pedestrian': 2.2, 'Person_sitting': 2.2, 'Cyclist': 2.2}
-CLASS_MIN_SPANS_M: dict[str, float] = {'Pedestrian': 0.9, 'Cyclist': 0.9}
+CLASS_MIN_SPANS_M: dict[str, float] = {'Car': 0.3, 'Van': 0.3, 'Pedestrian': 0.9, 'Cyclist': 0.9}
 
 
 def _choice(owner: str, field_name: str, value: str, allowed: tuple[str, ...]) -> None:

@@ -106,7 +106,9 @@ class NodeConfig:
         -1.0, "NMS IoU above which the lower-scored box is dropped; negative: the model's own"
     )
     height_gate: bool = _param(
-        True, 'drop pedestrians, cyclists over 2.2 m tall or whose points span under 0.9 m'
+        True,
+        'drop pedestrians and cyclists over 2.2 m tall or spanning under 0.9 m, cars '
+        'spanning under 0.3 m',
     )
     publish_layers: tuple[str, ...] = _param(
         DEFAULT_LAYERS, 'grid layers published as nav_msgs/OccupancyGrid on grid/<layer>'
