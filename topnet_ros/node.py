@@ -110,7 +110,14 @@ class DetectorNode(Node):
         self.get_logger().info(
             f'model: {getattr(self.pipeline, "source", "?")}; grid x {spec.x_range} '
             f'y {spec.y_range} m at {spec.cell_size} m ({spec.rows} x {spec.cols}); features '
-            f'{self.pipeline.feature_set.name}; classes {list(self.pipeline.class_names)}'
+            f'{self.pipeline.feature_set.name}; classes {list(self.pipeline.class_names)}; '
+            'score thresholds '
+            + ', '.join(
+                f'{c} {t:.3f}'
+                for c, t in zip(
+                    self.pipeline.class_names, getattr(self.pipeline, 'score_thresholds', ())
+                )
+            )
         )
 
     def _make_publishers(self) -> None:
