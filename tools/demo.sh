@@ -16,8 +16,19 @@ $T simulate "$OUT/sim" --frames "$FRAMES" --seed "$SEED" --no-progress
 echo "== kitti2bag -> $OUT/sim_bag"
 $T kitti2bag "$OUT/sim" "$OUT/sim_bag" --no-progress
 echo "== replay through the built-in model -> $OUT/detections_bag"
-$T replay "$OUT/sim_bag" "$OUT/detections_bag" --copy-input --no-progress
+# AP needs the low-scoring detections too: the replay keeps everything from 0.05 (the node
+# publishes from the model's tuned thresholds unless its parameters say otherwise).
+cat > "$OUT/replay_params.yaml" <<'YAML'
+/**:
+  ros__parameters:
+    score_threshold: {car: 0.05, pedestrian: 0.05, cyclist: 0.05}
+YAML
+$T replay "$OUT/sim_bag" "$OUT/detections_bag" --copy-input --no-progress \
+  --params "$OUT/replay_params.yaml"
 echo "== KITTI BEV evaluation of the replayed bag"
+echo "(the devkit steps its recall samples by one object where a class has fewer than 40, as the"
+echo " pedestrians and cyclists of a few frames do, which caps their AP; the README's table is"
+echo " from 250 frames)"
 $T eval --bag "$OUT/detections_bag" --json "$OUT/eval.json"
 echo "== pictures"
 $T render "$OUT/sim" --frame 000000 --model default -o "$OUT/sim_000000.png"
