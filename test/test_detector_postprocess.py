@@ -15,7 +15,6 @@ from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
 from topnet_ros.detector.postprocess import (
     Postprocessor,
     gate_heights,
-    heights_from_grid,
     measure_heights,
     rotated_nms,
 )
@@ -117,7 +116,7 @@ def car_grid() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def test_heights_from_the_z_layers_inside_the_box() -> None:
     z_min, z_max, occupied = car_grid()
     dets = Boxes(np.array([[9.6, 0.0, 0.0, 3.2, 2.0, 1.0, 0.0]]), np.array([0]), np.array([0.9]))
-    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56,), None, -1.73)
+    out = measure_heights(dets, SPEC, z_min, z_max, occupied, (1.56,), None, -1.73)[0]
     # Without a ground plane the lowest point (-1.6) is the bottom; top: 0.1.
     assert out.height[0] == pytest.approx(0.1 + 1.6)
     assert out.z[0] == pytest.approx(-1.6 + (0.1 + 1.6) / 2)
@@ -130,16 +129,16 @@ def test_heights_stand_on_the_fitted_plane() -> None:
     # Ground removed: plane z = -1.9 + 0.01 x is at -1.804 at x = 9.6, below the lowest
     # point left (-1.6), so the box reaches down to it.
     plane = (0.01, 0.0, -1.0, -1.9)
-    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56,), plane, -1.73)
+    out = measure_heights(dets, SPEC, z_min, z_max, occupied, (1.56,), plane, -1.73)[0]
     assert out.height[0] == pytest.approx(0.1 + 1.804)
     assert out.z[0] == pytest.approx(-1.804 + (0.1 + 1.804) / 2)
     # A plane above the lowest point does not lift the bottom.
     plane = (0.01, 0.0, -1.0, -1.5)
-    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56,), plane, -1.73)
+    out = measure_heights(dets, SPEC, z_min, z_max, occupied, (1.56,), plane, -1.73)[0]
     assert out.height[0] == pytest.approx(0.1 + 1.6)
     # A box without points stands on the plane: at x = 20 it is at -1.3.
     empty = Boxes(np.array([[20.0, -8.0, 0.0, 0.8, 0.6, 1.0, 0.3]]), np.array([0]))
-    out = heights_from_grid(empty, SPEC, z_min, z_max, occupied, (1.56,), plane, -1.73)
+    out = measure_heights(empty, SPEC, z_min, z_max, occupied, (1.56,), plane, -1.73)[0]
     assert out.z[0] == pytest.approx(-1.3 + 0.78)
 
 
@@ -150,10 +149,10 @@ def test_rotated_box_takes_only_the_cells_inside_it() -> None:
     # y = 1.5 and the tree is out.
     yaw = math.pi / 2
     dets = Boxes(np.array([[9.6, 0.0, 0.0, 3.3, 2.0, 1.0, yaw]]), np.array([0]), np.array([0.9]))
-    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56,), None, -1.73)
+    out = measure_heights(dets, SPEC, z_min, z_max, occupied, (1.56,), None, -1.73)[0]
     assert out.height[0] == pytest.approx(3.0 + 1.7)
     narrow = Boxes(np.array([[9.6, 0.0, 0.0, 3.0, 2.0, 1.0, yaw]]), np.array([0]), np.array([0.9]))
-    out = heights_from_grid(narrow, SPEC, z_min, z_max, occupied, (1.56,), None, -1.73)
+    out = measure_heights(narrow, SPEC, z_min, z_max, occupied, (1.56,), None, -1.73)[0]
     assert out.height[0] == pytest.approx(0.1 + 1.6)
 
 
@@ -162,10 +161,10 @@ def test_box_without_points_keeps_its_prior() -> None:
     dets = Boxes(np.array([[20.0, -8.0, 0.0, 0.8, 0.6, 1.0, 0.3], [9.6, 0.0, 0.0, 3.2, 2.0, 1.0,
                                                                   0.0]]),
                  np.array([1, 0]), np.array([0.5, 0.9]))  # fmt: skip
-    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76), None, -1.73)
+    out = measure_heights(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76), None, -1.73)[0]
     assert out.height[0] == pytest.approx(1.76) and out.z[0] == pytest.approx(-1.73 + 0.88)
     assert out.height[1] == pytest.approx(1.7)
-    assert len(heights_from_grid(Boxes.empty(), SPEC, z_min, z_max, occupied, (1.56,))) == 0
+    assert len(measure_heights(Boxes.empty(), SPEC, z_min, z_max, occupied, (1.56,))[0]) == 0
 
 
 def test_a_beam_or_two_is_not_an_extent() -> None:
@@ -174,11 +173,11 @@ def test_a_beam_or_two_is_not_an_extent() -> None:
     z_min[150, 40], z_max[150, 40], occupied[150, 40] = -0.6, -0.3, True
     centre_x, centre_y = 150.5 * 0.15, -12 + 40.5 * 0.15
     dets = Boxes(np.array([[centre_x, centre_y, 0.0, 0.8, 0.6, 1.0, 0.0]]), np.array([1]))
-    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76), None, -1.73)
+    out = measure_heights(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76), None, -1.73)[0]
     assert out.height[0] == pytest.approx(1.76) and out.z[0] == pytest.approx(-1.73 + 0.88)
     # Hit from -1.2 to -0.3 m (more than half the prior): its own extent.
     z_min[150, 40] = -1.2
-    out = heights_from_grid(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76), None, -1.73)
+    out = measure_heights(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76), None, -1.73)[0]
     assert out.height[0] == pytest.approx(0.9) and out.z[0] == pytest.approx(-0.75)
 
 
@@ -204,8 +203,6 @@ def test_implausible_heights_are_dropped_cars_have_no_limits() -> None:
     labels = np.array([1, 1, 0, 2, 1, 1, 0])
     dets = Boxes(data, labels, np.linspace(0.9, 0.3, 7))
     heights, span = measure_heights(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76, 1.74))
-    np.testing.assert_allclose(heights.data, heights_from_grid(
-        dets, SPEC, z_min, z_max, occupied, (1.56, 1.76, 1.74)).data)  # fmt: skip
     np.testing.assert_allclose(span, [1.7, 2.9, 2.9, 2.3, np.nan, 0.07, 0.07], atol=1e-5)
     # The empty box and the 7 cm ones keep their class prior as height (too few points).
     np.testing.assert_allclose(heights.height, [1.7, 2.9, 2.9, 2.3, 1.76, 1.76, 1.56], atol=1e-5)

@@ -4,7 +4,7 @@
 thresholds, the rotated code u decoded against its RoI (heading resolved by the heading
 classifier where the model has one), then NMS per class, rotated (exact polygon IoU) or
 axis-aligned on the decoded v boxes as in the paper's lab code. z and height come from class
-priors on a flat ground; ``heights_from_grid`` replaces them with what the grid's z layers
+priors on a flat ground; ``measure_heights`` replaces them with what the grid's z layers
 hold inside each box, and ``gate_heights`` then removes what is too tall for its class or
 whose points span too little.
 """
@@ -172,7 +172,7 @@ def rotated_nms(
     return order[torch.from_numpy(np.flatnonzero(alive)).to(order.device)]
 
 
-def heights_from_grid(
+def measure_heights(
     detections: Boxes,
     spec: GridSpec,
     z_min: np.ndarray,
@@ -181,7 +181,7 @@ def heights_from_grid(
     class_heights_m: Sequence[float],
     ground_plane: tuple[float, float, float, float] | None = None,
     ground_z_m: float = -1.73,
-) -> Boxes:
+) -> tuple[Boxes, np.ndarray]:
     """z and height of each box from the z layers of the cells whose centre lies inside it.
 
     The top is the highest z_max, the bottom the lowest z_min of the occupied cells in the
@@ -203,24 +203,10 @@ def heights_from_grid(
         ground_z_m: ground height where no plane is known (minus the sensor height).
 
     Returns:
-        Boxes with z (centre) and height replaced, everything else unchanged.
+        (Boxes with z (centre) and height replaced, everything else unchanged; the (N,)
+        span of the points in each box, its highest minus its lowest point (m), NaN where it
+        holds none: the evidence ``gate_heights`` checks).
     """
-    return measure_heights(detections, spec, z_min, z_max, occupied, class_heights_m,
-                           ground_plane, ground_z_m)[0]  # fmt: skip
-
-
-def measure_heights(
-    detections: Boxes,
-    spec: GridSpec,
-    z_min: np.ndarray,
-    z_max: np.ndarray,
-    occupied: np.ndarray,
-    class_heights_m: Sequence[float],
-    ground_plane: tuple[float, float, float, float] | None = None,
-    ground_z_m: float = -1.73,
-) -> tuple[Boxes, np.ndarray]:
-    """``heights_from_grid`` and the (N,) span of the points in each box: its highest minus
-    its lowest point (m), NaN where it holds none (the evidence ``gate_heights`` checks)."""
     n = len(detections)
     if n == 0:
         return detections, np.zeros(0)
@@ -259,7 +245,7 @@ def measure_heights(
             top[k] = float(z_max[rows, cols].max())
             bottom[k] = float(z_min[rows, cols].min())
     seen = np.isfinite(top)
-    span = np.where(seen, top - np.where(seen, bottom, 0.0), np.nan)
+    span = np.where(seen, top - bottom, np.nan)  # unseen: -inf - inf, replaced
     bottom = np.where(seen, np.minimum(bottom, ground) if plane else bottom, ground)
     height = np.where(seen, top - bottom, prior)
     thin = ~seen | (height < MIN_HEIGHT_SHARE * prior)
@@ -278,14 +264,14 @@ def gate_heights(
 ) -> Boxes:
     """The detections whose height is plausible for their class (a limit of 0: none).
 
-    A detection is dropped when its height (from ``heights_from_grid``) is above its class's
+    A detection is dropped when its height (from ``measure_heights``) is above its class's
     maximum, or when its points span less than the class's minimum (or it holds no point);
     labels outside the lists have no limits. config.CLASS_MAX_HEIGHTS_M and
     CLASS_MIN_SPANS_M say why and what it does on the simulator's frames.
 
     Args:
         detections: boxes with heights from the grid.
-        span: (N,) the points' span in each box (``heights_from_grid(return_span=True)``).
+        span: (N,) the points' span in each box (``measure_heights``).
         class_min_spans_m, class_max_heights_m: (K,) limits per class.
     """
     if len(detections) == 0:
