@@ -41,6 +41,7 @@ class StandInPipeline:
     """
 
     class_names = CLASSES
+    score_thresholds = (0.0,) * len(CLASSES)  # it keeps every box it makes
     grid_spec = GridSpec((0.0, 40.0), (-20.0, 20.0), 0.5)
     feature_set = feature_set('F1')
     source = 'test double'

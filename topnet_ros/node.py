@@ -114,9 +114,7 @@ class DetectorNode(Node):
             'score thresholds '
             + ', '.join(
                 f'{c} {t:.3f}'
-                for c, t in zip(
-                    self.pipeline.class_names, getattr(self.pipeline, 'score_thresholds', ())
-                )
+                for c, t in zip(self.pipeline.class_names, self.pipeline.score_thresholds)
             )
         )
 

@@ -319,7 +319,7 @@ class NodeCore:
 
     Args:
         pipeline: a topnet_ros.pipeline.Pipeline (or anything with the same call and
-            ``class_names``, ``grid_spec``).
+            ``class_names``, ``grid_spec``, ``score_thresholds``).
         config: the node's parameters.
         family: the message family (RclpyFamily in the node, RosbagsFamily in replay).
     """
@@ -450,11 +450,7 @@ class NodeCore:
 
     def label_info(self, stamp_ns: int, frame_id: str = '') -> Any:
         """The class map (vision_msgs/LabelInfo) with the lowest score threshold in use."""
-        used = getattr(self.pipeline, 'score_thresholds', None)
-        if used is None:  # a stand-in pipeline
-            thresholds = self.config.score_thresholds()
-            used = [thresholds.get(c, 0.0) for c in self.class_names]
-        used = list(used) or [0.0]
+        used = list(self.pipeline.score_thresholds) or [0.0]
         header = make_header(self.family, stamp_ns, frame_id)
         return to_label_info(self.class_names, header, self.family, min(used))
 
