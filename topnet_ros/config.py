@@ -255,6 +255,17 @@ _DEFAULT_HEIGHT_M = 1.7
 CLASS_MAX_HEIGHTS_M: dict[str, float] = {'Pedestrian': 2.2, 'Person_sitting': 2.2, 'Cyclist': 2.2}
 CLASS_MIN_SPANS_M: dict[str, float] = {'Car': 0.3, 'Van': 0.3, 'Pedestrian': 0.9, 'Cyclist': 0.9}
 
+# DetectorConfig fields that only the training losses and samplers read: two model files that
+# differ only in these detect alike from the same weights (topnet average relies on it).
+TRAINING_ONLY_FIELDS: frozenset[str] = frozenset({
+    'rpn_positive_iou', 'rpn_negative_iou', 'rpn_force_match_top_k', 'rpn_force_match_min_iou',
+    'rpn_small_box_m2', 'rpn_small_box_negative_iou', 'rpn_batch_size', 'rpn_positive_fraction',
+    'rpn_pre_nms_train', 'rpn_post_nms_train', 'roi_batch_size', 'roi_positive_fraction',
+    'roi_positive_iou', 'add_gt_proposals', 'roi_balance_objects', 'rpn_objectness_weight',
+    'rpn_box_weight', 'classification_weight', 'axis_box_weight', 'rotated_box_weight',
+    'heading_weight',
+})  # fmt: skip
+
 
 def _choice(owner: str, field_name: str, value: str, allowed: tuple[str, ...]) -> None:
     if value not in allowed:

@@ -118,7 +118,11 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     return content
 
 
-def _strip_prefix(state: dict[str, Any], prefix: str) -> dict[str, Any]:
+def weights_of(content: Mapping[str, Any]) -> dict[str, Any]:
+    """The state dict of a checkpoint dict, without the 'module.' that DistributedDataParallel
+    puts before every name."""
+    state = dict(content['state_dict'])
+    prefix = 'module.'
     if state and all(k.startswith(prefix) for k in state):
         return {k[len(prefix) :]: v for k, v in state.items()}
     return state
@@ -140,9 +144,7 @@ def model_from_checkpoint(
         model = TopNetDetector(config, feature_set=features)
     except ConfigError as err:
         raise ModelError(f'model file {source}: {err}') from None
-    # DistributedDataParallel prefixes every name with 'module.'.
-    state = _strip_prefix(dict(content['state_dict']), 'module.')
-    result = model.load_state_dict(state, strict=False)
+    result = model.load_state_dict(weights_of(content), strict=False)
     if result.missing_keys or result.unexpected_keys:
         raise ModelError(f'model file {source}: weights do not fit the {config.name!r} model '
                          f'(missing {result.missing_keys[:5]}, unexpected '
@@ -179,7 +181,7 @@ def export_checkpoint(
     model_from_checkpoint(content, 'cpu', str(source))
     out = {k: content[k] for k in MODEL_KEYS if k in content}
     out['metadata'] = {**dict(content.get('metadata') or {}), **dict(metadata or {})}
-    out['state_dict'] = _strip_prefix(dict(content['state_dict']), 'module.')
+    out['state_dict'] = weights_of(content)
     return save_checkpoint(destination, out)
 
 

@@ -1,0 +1,179 @@
+"""topnet average: the mean of several runs' weights as one model file."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from kitti_toy import toy_frame, toy_model_config, write_toy_split
+
+from topnet_ros import cli
+from topnet_ros.average import average_checkpoints, tune_thresholds
+from topnet_ros.config import TRAINING_ONLY_FIELDS, DetectorConfig, ModelConfig
+from topnet_ros.detector.checkpoint import (
+    load_model,
+    model_file_dict,
+    read_checkpoint,
+    save_checkpoint,
+)
+from topnet_ros.detector.model import TopNetDetector
+from topnet_ros.errors import ModelError
+from topnet_ros.evaluate import evaluate
+from topnet_ros.pipeline import Pipeline
+from topnet_ros.predict import predict_split
+
+
+def model_dict(seed: int, config: ModelConfig | None = None) -> dict:
+    torch.manual_seed(seed)
+    model = TopNetDetector(config or toy_model_config())
+    # Batch-norm running statistics that differ per model, as after training.
+    for module in model.modules():
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.running_mean.uniform_(-1, 1)
+            module.running_var.uniform_(0.5, 2)
+            module.num_batches_tracked.fill_(seed + 1)
+    return model_file_dict(model, {'iterations': 100 * seed, 'data': f'toy seed {seed}'})
+
+
+def test_weights_are_the_element_wise_mean() -> None:
+    parts = [model_dict(s) for s in (1, 2, 3)]
+    out = average_checkpoints(parts, ['a.pt', 'b.pt', 'c.pt'])
+    assert out['model_config'] == parts[0]['model_config']
+    assert out['feature_set'] == parts[0]['feature_set']
+    for key, value in out['state_dict'].items():
+        values = [p['state_dict'][key] for p in parts]
+        if value.is_floating_point():
+            # A plain loop over elements of one tensor as the reference.
+            a, b, c = (v.double().flatten().tolist() for v in values)
+            want = [(x + y + z) / 3 for x, y, z in zip(a, b, c)]
+            got = value.double().flatten().tolist()
+            assert got == pytest.approx(want, rel=1e-6, abs=1e-7), key
+            assert value.dtype == values[0].dtype
+        else:
+            assert torch.equal(value, values[0]), key  # the batch counters of the first
+    meta = out['metadata']
+    assert [p['file'] for p in meta['averaged_from']] == ['a.pt', 'b.pt', 'c.pt']
+    assert [p['iterations'] for p in meta['averaged_from']] == [100, 200, 300]
+    assert 'score_thresholds' not in meta
+
+
+def test_mean_of_one_model_with_itself_is_that_model(tmp_path: Path) -> None:
+    part = model_dict(4)
+    part['metadata']['score_thresholds'] = {'Car': 0.9}
+    out = average_checkpoints([part, part])
+    path = save_checkpoint(tmp_path / 'avg.pt', out)
+    x = torch.rand(1, 5, 160, 160, generator=torch.Generator().manual_seed(0))
+    loaded = load_model(path).model
+    reference = load_model(save_checkpoint(tmp_path / 'one.pt', part)).model
+    with torch.no_grad():
+        got, want = loaded(x).roi, reference(x).roi
+    torch.testing.assert_close(got.cls_logits, want.cls_logits, rtol=0, atol=0)
+    # Tuned thresholds belong to one set of weights and are not inherited.
+    assert 'score_thresholds' not in read_checkpoint(path)['metadata']
+
+
+def test_ddp_prefixed_checkpoints_average() -> None:
+    a, b = model_dict(1), model_dict(2)
+    b['state_dict'] = {f'module.{k}': v for k, v in b['state_dict'].items()}
+    out = average_checkpoints([a, b])
+    assert out['state_dict'].keys() == a['state_dict'].keys()
+
+
+def test_different_models_are_refused() -> None:
+    base = toy_model_config()
+    other = dataclasses.replace(base, detector=dataclasses.replace(base.detector, nms_iou=0.5))
+    with pytest.raises(ModelError, match=r'b\.pt and a\.pt are different models.*nms_iou'):
+        average_checkpoints([model_dict(1, base), model_dict(2, other)], ['a.pt', 'b.pt'])
+    wider = dataclasses.replace(
+        base, detector=dataclasses.replace(base.detector, light_channels=64)
+    )
+    with pytest.raises(ModelError, match='light_channels'):
+        average_checkpoints([model_dict(1, base), model_dict(2, wider)], ['a.pt', 'b.pt'])
+    classes = dataclasses.replace(base, class_names=('Car', 'Cyclist'))
+    with pytest.raises(ModelError, match='class_names'):
+        average_checkpoints([model_dict(1, base), model_dict(2, classes)], ['a.pt', 'b.pt'])
+    with pytest.raises(ModelError, match='at least two'):
+        average_checkpoints([model_dict(1)], ['a.pt'])
+    broken = model_dict(2)
+    del broken['state_dict'][sorted(broken['state_dict'])[-1]]
+    with pytest.raises(ModelError, match=r'b\.pt and a\.pt hold different weights'):
+        average_checkpoints([model_dict(1), broken], ['a.pt', 'b.pt'])
+
+
+def test_training_settings_may_differ_and_are_recorded() -> None:
+    base = toy_model_config()
+    other = dataclasses.replace(
+        base, detector=dataclasses.replace(base.detector, roi_batch_size=128)
+    )
+    out = average_checkpoints([model_dict(1, base), model_dict(2, other)])
+    assert out['model_config'] == base.to_dict()
+    assert out['metadata']['training_settings_differ'] == ['roi_batch_size']
+
+
+def _changed(config: DetectorConfig, name: str) -> DetectorConfig:
+    value = getattr(config, name)
+    if isinstance(value, bool):
+        new = not value
+    elif isinstance(value, int):
+        new = value + 3
+    else:
+        new = value * 0.5 if value else 0.25
+    return dataclasses.replace(config, **{name: new})
+
+
+@pytest.mark.parametrize('name', sorted(TRAINING_ONLY_FIELDS))
+def test_training_only_fields_do_not_change_detections(name: str) -> None:
+    # The claim topnet average rests on: the same weights detect alike whatever these are.
+    base = toy_model_config()
+    torch.manual_seed(0)
+    model = TopNetDetector(base)
+    changed = dataclasses.replace(base, detector=_changed(base.detector, name))
+    assert changed.detector != base.detector
+    twin = TopNetDetector(changed)
+    twin.load_state_dict(model.state_dict())
+    points, _ = toy_frame(np.random.default_rng(3))
+    results = [Pipeline(m, m.config, score_thresholds=0.0, precision='fp32')(points).detections
+               for m in (model, twin)]  # fmt: skip
+    assert len(results[0]) > 0
+    np.testing.assert_array_equal(results[0].data, results[1].data)
+    np.testing.assert_array_equal(results[0].score, results[1].score)
+    np.testing.assert_array_equal(results[0].label, results[1].label)
+
+
+def test_cli_writes_a_loadable_file_and_tunes_on_frames(tmp_path: Path, capsys) -> None:
+    split = write_toy_split(tmp_path / 'kitti', 0, seed=2, n_val=3)
+    paths = [save_checkpoint(tmp_path / f'{s}.pt', model_dict(s)) for s in (1, 2)]
+    out = tmp_path / 'avg.pt'
+    argv = ['average', str(out), *map(str, paths), '--tune-on', str(tmp_path / 'kitti'),
+            '--split', 'val', '--workers', '0', '--no-progress']  # fmt: skip
+    assert cli.main(argv) == 0
+    text = capsys.readouterr().out
+    assert f'{out}: mean of 2 model files' in text
+    content = read_checkpoint(out)
+    averaged = average_checkpoints([read_checkpoint(p) for p in paths])
+    for key, value in averaged['state_dict'].items():
+        assert torch.equal(content['state_dict'][key], value), key
+    # The stored thresholds are the best-F1 ones of the averaged model on those frames.
+    loaded = load_model(out)
+    pipeline = Pipeline(loaded.model, loaded.config, feature_set=loaded.feature_set)
+    _, gt, det = predict_split(pipeline, split, ['000000', '000001', '000002'], progress=False)
+    want = {c: r.f1_threshold for c, r in evaluate(gt, det, ['Car', 'Pedestrian']).classes.items()
+            if np.isfinite(r.f1_threshold)}  # fmt: skip
+    n, tuned, _ = tune_thresholds(content, tmp_path / 'kitti', 'val', progress=False)
+    assert n == 3 and tuned == want
+    assert content['metadata'].get('score_thresholds', {}) == want
+
+
+def test_cli_refuses_to_overwrite_an_input(tmp_path: Path, capsys) -> None:
+    paths = [save_checkpoint(tmp_path / f'{s}.pt', model_dict(s)) for s in (1, 2)]
+    before = paths[0].read_bytes()
+    assert cli.main(['average', str(paths[0]), *map(str, paths)]) == 1
+    assert 'is one of the inputs' in capsys.readouterr().err
+    assert paths[0].read_bytes() == before
+    assert cli.main(['average', str(tmp_path / 'o.pt'), str(paths[0]),
+                     str(tmp_path / 'missing.pt')]) == 1  # fmt: skip
+    assert 'missing.pt does not exist' in capsys.readouterr().err
+    assert not (tmp_path / 'o.pt').exists()

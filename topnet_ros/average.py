@@ -1,0 +1,198 @@
+"""``topnet average``: one model file from the mean of several runs' weights.
+
+Runs fine-tuned from the same starting weights (chunks of one recipe, seeds, learning rates)
+stay in one basin of the loss, and the element-wise mean of their weights is usually a
+better detector than any one of them, at no cost at inference ("model soups", Wortsman et
+al., ICML 2022; stochastic weight averaging, Izmailov et al., UAI 2018). Runs trained from
+different random starts do not average: their units are not aligned, and the mean is noise.
+The evaluation decides: average, then score the result beside its parts on frames none of
+them trained on.
+
+Batch-norm running statistics are averaged like the weights. Integer buffers (the batch
+counters) are taken from the first file; inference does not read them.
+
+The per-class score thresholds that ``topnet train`` stores belong to one set of weights, so
+the averaged file does not inherit them: ``--tune-on KITTI_DIR`` runs the averaged model over
+labelled frames and stores the thresholds of the best F1 (moderate), as a training run's
+final validation does. Without it the node falls back to the configured thresholds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from topnet_ros.config import TRAINING_ONLY_FIELDS
+from topnet_ros.detector.checkpoint import (
+    MODEL_KEYS,
+    model_from_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+    weights_of,
+)
+from topnet_ros.errors import ConfigError, ModelError
+
+
+def average_checkpoints(
+    contents: Sequence[Mapping[str, Any]], sources: Sequence[str] | None = None
+) -> dict[str, Any]:
+    """The model-file dict whose weights are the mean of ``contents``' (see module docstring).
+
+    Args:
+        contents: model files or training checkpoints as read by ``read_checkpoint``.
+        sources: their names, for messages and the metadata (default ``#0``, ``#1``, ...).
+
+    The files may differ in training-only settings (config.TRAINING_ONLY_FIELDS, e.g.
+    roi_batch_size); the result keeps the first file's configuration and lists the others
+    under ``metadata['training_settings_differ']``.
+
+    Raises:
+        ModelError: fewer than two, or files of different models (grid, features, classes,
+            any detector field that inference reads), weight names or shapes (the message
+            names the file that differs).
+    """
+    names = list(sources) if sources is not None else [f'#{i}' for i in range(len(contents))]
+    if len(names) != len(contents):
+        raise ConfigError(f'average: {len(contents)} checkpoints but {len(names)} names')
+    if len(contents) < 2:
+        raise ModelError(f'average: needs at least two model files, got {len(contents)}')
+    first, first_name = contents[0], names[0]
+    states = [weights_of(c) for c in contents]
+    differing: set[str] = set()
+    for content, state, name in zip(contents[1:], states[1:], names[1:]):
+        if dict(content['feature_set']) != dict(first['feature_set']):
+            raise ModelError(f'average: {name} has another feature set than {first_name}; '
+                             'only runs of one model average')  # fmt: skip
+        odd = _config_differences(content['model_config'], first['model_config'])
+        if odd - TRAINING_ONLY_FIELDS:
+            raise ModelError(f'average: {name} and {first_name} are different models (they '
+                             f'differ in {sorted(odd - TRAINING_ONLY_FIELDS)}); only runs of '
+                             'one model average')  # fmt: skip
+        differing |= odd
+        if state.keys() != states[0].keys():
+            odd = sorted(state.keys() ^ states[0].keys())[:5]
+            raise ModelError(f'average: {name} and {first_name} hold different weights '
+                             f'({odd})')  # fmt: skip
+        for key, value in state.items():
+            if value.shape != states[0][key].shape:
+                raise ModelError(f'average: {key} is {tuple(value.shape)} in {name} but '
+                                 f'{tuple(states[0][key].shape)} in {first_name}')  # fmt: skip
+    averaged = {}
+    for key, value in states[0].items():
+        if value.is_floating_point():
+            total = torch.zeros(value.shape, dtype=torch.float64)
+            for state in states:
+                total += state[key].to(torch.float64)
+            averaged[key] = (total / len(states)).to(value.dtype)
+        else:
+            averaged[key] = value.clone()
+    parts = []
+    for content, name in zip(contents, names):
+        meta = dict(content.get('metadata') or {})
+        part = {'file': name}
+        part.update({k: meta[k] for k in ('iterations', 'data', 'source') if k in meta})
+        parts.append(part)
+    out = {k: first[k] for k in MODEL_KEYS if k in first}
+    out['state_dict'] = averaged
+    out['metadata'] = {'source': f'mean of the weights of {len(contents)} model files',
+                       'averaged_from': parts}  # fmt: skip
+    if differing:
+        # The training settings of the first file stand; the others' are on record.
+        out['metadata']['training_settings_differ'] = sorted(differing)
+    return out
+
+
+def _config_differences(a: Mapping[str, Any], b: Mapping[str, Any]) -> set[str]:
+    """Names of what differs between two ModelConfig dicts: detector fields by name, any other
+    top-level entry as itself."""
+    odd = {k for k in a.keys() | b.keys() if k != 'detector' and a.get(k) != b.get(k)}
+    da, db = dict(a.get('detector') or {}), dict(b.get('detector') or {})
+    return odd | {k for k in da.keys() | db.keys() if da.get(k) != db.get(k)}
+
+
+def tune_thresholds(
+    content: Mapping[str, Any],
+    data: Path,
+    split: str | None,
+    *,
+    workers: int = 0,
+    grid_cache: Path | None = None,
+    precision: str = 'auto',
+    progress: bool = True,
+) -> tuple[int, dict[str, float], Any]:
+    """The best-F1 (moderate) score threshold per class of a model dict on labelled frames.
+
+    Returns:
+        (frames scored, {class: threshold}, the EvalResult).
+    """
+    from topnet_ros.data.kitti import list_frames, resolve_split_dir
+    from topnet_ros.evaluate import KITTI_CLASSES, evaluate
+    from topnet_ros.pipeline import Pipeline
+    from topnet_ros.predict import predict_split
+
+    loaded = model_from_checkpoint(content, 'cpu', '<averaged>')
+    pipeline = Pipeline(loaded.model, loaded.config, 'cpu', feature_set=loaded.feature_set,
+                        precision=precision)  # fmt: skip
+    split_dir = resolve_split_dir(data)
+    frame_ids = list_frames(split_dir, split)
+    _, gt, det = predict_split(pipeline, split_dir, frame_ids, workers=workers,
+                               cache_dir=grid_cache, progress=progress)  # fmt: skip
+    scored = [c for c in KITTI_CLASSES if c in loaded.config.class_names]
+    result = evaluate(gt, det, scored)
+    tuned = {c: r.f1_threshold for c, r in result.classes.items() if math.isfinite(r.f1_threshold)}
+    return len(frame_ids), tuned, result
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """Arguments of ``topnet average``."""
+    parser.add_argument('output', type=Path, help='model file to write')
+    parser.add_argument('models', type=Path, nargs='+',
+                        help='two or more model files (or checkpoints) of one model')  # fmt: skip
+    group = parser.add_argument_group('score thresholds of the averaged model')
+    group.add_argument('--tune-on', metavar='KITTI_DIR', type=Path,
+                       help='labelled frames to tune the per-class score thresholds on (best '
+                            'F1, moderate); frames the models did not train on')  # fmt: skip
+    group.add_argument('--split', metavar='NAME|FILE', default=None,
+                       help="image set of --tune-on ('val' or a file of ids; default every "
+                            'frame)')  # fmt: skip
+    group.add_argument('--grid-cache', metavar='DIR', type=Path,
+                       help="keep the frames' grids here")  # fmt: skip
+    group.add_argument('--workers', type=int, default=1, help='gridding processes (1)')
+    group.add_argument('--threads', type=int, default=1, help='torch threads (1)')
+    group.add_argument('--no-progress', action='store_true', help='no progress bar')
+
+
+def run(args: argparse.Namespace) -> int:
+    """``topnet average OUTPUT MODEL MODEL...``: write the averaged model file."""
+    if args.threads < 1:
+        raise ConfigError(f'--threads must be >= 1, got {args.threads}')
+    if args.output.resolve() in {m.resolve() for m in args.models}:
+        raise ConfigError(f'average: the output {args.output} is one of the inputs')
+    torch.set_num_threads(args.threads)
+    contents = [read_checkpoint(m) for m in args.models]
+    out = average_checkpoints(contents, [str(m) for m in args.models])
+    model_from_checkpoint(out, 'cpu', str(args.output))  # never write a file that won't load
+    if args.tune_on is not None:
+        n, tuned, result = tune_thresholds(out, args.tune_on, args.split, workers=args.workers,
+                                           grid_cache=args.grid_cache,
+                                           progress=not args.no_progress)  # fmt: skip
+        print(f'{n} frames of {args.tune_on}:')
+        print(result.table())
+        if tuned:
+            out['metadata']['score_thresholds'] = tuned
+            out['metadata']['score_thresholds_from'] = (
+                f'best F1 (moderate) on {n} frames of {args.tune_on}'
+            )
+    save_checkpoint(args.output, out)
+    thresholds = out['metadata'].get('score_thresholds')
+    said = (', '.join(f'{c} {t:.3f}' for c, t in thresholds.items()) if thresholds
+            else 'none stored (the configured thresholds apply; see --tune-on)')  # fmt: skip
+    print(f'{args.output}: mean of {len(contents)} model files; score thresholds: {said}')
+    sys.stdout.flush()
+    return 0
