@@ -76,9 +76,9 @@ def average_checkpoints(
                              'one model average')  # fmt: skip
         differing |= odd
         if state.keys() != states[0].keys():
-            odd = sorted(state.keys() ^ states[0].keys())[:5]
+            unshared = sorted(state.keys() ^ states[0].keys())[:5]
             raise ModelError(f'average: {name} and {first_name} hold different weights '
-                             f'({odd})')  # fmt: skip
+                             f'({unshared})')  # fmt: skip
         for key, value in state.items():
             if value.shape != states[0][key].shape:
                 raise ModelError(f'average: {key} is {tuple(value.shape)} in {name} but '
