@@ -59,6 +59,7 @@ test-np126: $(NP126)/.stamp
 lint: $(VENV)/.stamp-base
 	$(VENV)/bin/ruff check .
 	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 
 format: $(VENV)/.stamp-base
 	$(VENV)/bin/ruff check --fix .
@@ -72,4 +73,4 @@ bench: install
 	$(RUN_ENV) bash -c 'for b in bench/bench_*.py; do echo "== $$b"; $(VENV)/bin/python $$b || exit 1; done'
 
 clean:
-	rm -rf build demo_out .pytest_cache .ruff_cache
+	rm -rf build demo_out .pytest_cache .ruff_cache .mypy_cache

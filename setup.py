@@ -31,7 +31,7 @@ setup(
     install_requires=['numpy>=1.26', 'pyyaml', 'torch>=2.1', 'numba>=0.59', 'rosbags>=0.10'],
     extras_require={
         'render': ['matplotlib>=3.7'],
-        'test': ['pytest>=7', 'ruff>=0.6', 'mcap>=1.1', 'matplotlib>=3.7'],
+        'test': ['pytest>=7', 'ruff>=0.6', 'mypy>=1.10', 'mcap>=1.1', 'matplotlib>=3.7'],
     },
     zip_safe=True,
     entry_points={

@@ -215,7 +215,7 @@ class RclpyFamily:
         out = array.array(code)
         if out.itemsize != dt.itemsize:
             raise MessageError(f'array.array({code!r}) is not {dt} on this platform')
-        out.frombytes(np.ascontiguousarray(values, dtype=dt).reshape(-1).view(np.uint8))
+        out.frombytes(np.ascontiguousarray(values, dtype=dt).reshape(-1).view(np.uint8).data)
         return out
 
     def fixed(self, values: ArrayLike, dtype: DTypeLike) -> np.ndarray:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
-from typing import Any, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 
@@ -262,6 +262,7 @@ def grid_map_to_layers(msg: Any) -> dict[str, np.ndarray]:
         if len(dims) != 2:
             raise MessageError(f'GridMap layer {name!r} has {len(dims)} dimensions, 2 expected')
         labels = (str(dims[0].label), str(dims[1].label))
+        order: Literal['C', 'F']
         if labels == (COLUMN_INDEX, ROW_INDEX):
             cols, rows = int(dims[0].size), int(dims[1].size)
             order = 'F'

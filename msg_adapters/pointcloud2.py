@@ -14,7 +14,7 @@ import logging
 import math
 import sys
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
@@ -212,7 +212,7 @@ def to_xyzi(
             f'{height} = {row_step * height}'
         )
     big = bool(msg.is_bigendian)
-    order = '>' if big else '<'
+    order: Literal['<', '>'] = '>' if big else '<'
 
     host_order = big != _LITTLE_HOST
     if (
@@ -262,7 +262,7 @@ def _copy_columns(
     buf: Any,
     used: list[_Field],
     geometry: tuple[int, int, int, int],
-    order: str,
+    order: Literal['<', '>'],
     scale: float | None,
 ) -> bool:
     """Fill ``points`` from the buffer (intensity 0 without a 4th field); True if all finite."""
@@ -318,6 +318,7 @@ def _copy_blocks(
             block = (slice(r0, r0 + rows_per_block), slice(c0, c0 + cols_per_block))
             for src, dst, scaled in pairs:
                 if scaled:
+                    assert scale is not None
                     np.multiply(src[block], scale, out=dst[block], dtype=np.float32,
                                 casting='unsafe')  # fmt: skip
                 else:

@@ -35,8 +35,8 @@ class Boxes:
     """
 
     data: np.ndarray
-    label: np.ndarray = field(default=None)  # type: ignore[assignment]
-    score: np.ndarray = field(default=None)  # type: ignore[assignment]
+    label: np.ndarray = field(default=None)  # type: ignore[arg-type]
+    score: np.ndarray = field(default=None)  # type: ignore[arg-type]
 
     def __post_init__(self) -> None:
         data = np.asarray(self.data, dtype=np.float64).reshape(-1, 7)

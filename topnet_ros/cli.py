@@ -22,7 +22,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     'train': ('topnet_ros.train', 'train a detector on KITTI-format data'),
     'eval': ('topnet_ros.evaluate', 'KITTI BEV evaluation of result files, a model or a bag'),
     'export': ('topnet_ros.detector.checkpoint', 'export a training checkpoint for shipping'),
-    'average': ('topnet_ros.average', 'one model file from the mean of several runs\' weights'),
+    'average': ('topnet_ros.average', "one model file from the mean of several runs' weights"),
     'kitti2bag': ('topnet_ros.kitti2bag', 'convert KITTI object or raw data to a rosbag2 bag'),
     'replay': ('topnet_ros.replay', 'run the detector over a rosbag2 bag, write a new bag'),
 }

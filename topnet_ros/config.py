@@ -80,7 +80,10 @@ class GridSpec:
     def from_dict(cls, data: dict[str, Any]) -> GridSpec:
         """Inverse of to_dict; unknown keys are an error."""
         try:
-            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+            kwargs: dict[str, Any] = {
+                k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
+            }
+            return cls(**kwargs)
         except TypeError as err:
             raise ConfigError(f'GridSpec: bad fields {sorted(data)}: {err}') from None
 
@@ -169,7 +172,10 @@ class FeatureSet:
     def from_dict(cls, data: dict[str, Any]) -> FeatureSet:
         """Inverse of to_dict; unknown keys are an error."""
         try:
-            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+            kwargs: dict[str, Any] = {
+                k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
+            }
+            return cls(**kwargs)
         except TypeError as err:
             raise ConfigError(f'FeatureSet: bad fields {sorted(data)}: {err}') from None
 
@@ -436,7 +442,10 @@ class DetectorConfig:
     def from_dict(cls, data: dict[str, Any]) -> DetectorConfig:
         """Inverse of to_dict; unknown keys are an error."""
         try:
-            return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items()})
+            kwargs: dict[str, Any] = {
+                k: tuple(v) if isinstance(v, list) else v for k, v in data.items()
+            }
+            return cls(**kwargs)
         except TypeError as err:
             raise ConfigError(f'DetectorConfig: bad fields {sorted(data)}: {err}') from None
 

@@ -188,10 +188,10 @@ def _prepare(
     pairs = nd * ng
     pair_off = np.concatenate([[0], np.cumsum(pairs)]).astype(np.int64)
     # Every (det j, gt i) pair of each frame, j major, without a loop over frames.
-    frame = np.repeat(np.arange(len(ng)), pairs)
-    local = np.arange(pair_off[-1]) - pair_off[frame]
-    dj = det_off[frame] + local // np.maximum(ng[frame], 1)
-    gi = gt_off[frame] + local % np.maximum(ng[frame], 1)
+    pair_frame = np.repeat(np.arange(len(ng)), pairs)
+    local = np.arange(pair_off[-1]) - pair_off[pair_frame]
+    dj = det_off[pair_frame] + local // np.maximum(ng[pair_frame], 1)
+    gi = gt_off[pair_frame] + local % np.maximum(ng[pair_frame], 1)
     gt_bev, det_bev = _bev_of(gt), _bev_of(det)
     inter = rotated_intersection_pairs(
         torch.from_numpy(det_bev[dj]), torch.from_numpy(gt_bev[gi])
@@ -680,6 +680,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``topnet eval``: score, print the table, write the JSON and the curve."""
+    gt: list[list[KittiObject]] | None
     if args.bag is not None:
         from topnet_ros.bag_eval import read_bag_frames  # lazily: it reads bags with rosbags
 

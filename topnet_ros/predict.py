@@ -37,8 +37,10 @@ def frame_loader(dataset: GridFrameDataset, workers: int = 0) -> torch.utils.dat
     """Frames one at a time, in order, gridded by ``workers`` processes (0: in this one)."""
     if workers < 0:
         raise ConfigError(f'workers must be >= 0, got {workers}')
+    # With batch_size=None collate_fn gets one frame, not the list torch's stubs say.
     return torch.utils.data.DataLoader(
-        dataset, batch_size=None, shuffle=False, num_workers=workers, collate_fn=_unbatched,
+        dataset, batch_size=None, shuffle=False, num_workers=workers,
+        collate_fn=_unbatched,  # type: ignore[arg-type]
         generator=torch.Generator().manual_seed(0),  # leaves torch's global RNG alone
     )  # fmt: skip
 

@@ -307,8 +307,8 @@ def match_report(
             matches.append(LabelMatch(k, label_type[k], cls, float(label_dist[k]), d,
                                       float(iou[d, k]), float(detections.score[d])))  # fmt: skip
         else:
-            best = float(iou[same[:, k], k].max()) if same[:, k].any() else 0.0
-            matches.append(LabelMatch(k, label_type[k], cls, float(label_dist[k]), -1, best,
+            best_iou = float(iou[same[:, k], k].max()) if same[:, k].any() else 0.0
+            matches.append(LabelMatch(k, label_type[k], cls, float(label_dist[k]), -1, best_iou,
                                       math.nan))  # fmt: skip
     false_positives = []
     for d in unmatched:
@@ -668,6 +668,7 @@ def detection_figure(
     _legend(axes[5], dets, class_names, labs is not None)
     drawn_image: list[DrawnBox] = []
     if image_ax is not None:
+        assert image is not None
         drawn_image = _draw_photo(image_ax, image, calib, dets, class_names, labs, label_names)
         _legend(image_ax, dets, class_names, labs is not None)
     fig.suptitle(title or _default_title(grid))
@@ -993,7 +994,7 @@ def run(args: argparse.Namespace) -> int:
             title=title,
         )  # fmt: skip
         save_figure(drawn.figure, output)
-    if result is not None and scan.boxes is not None:
+    if result is not None and pipeline is not None and scan.boxes is not None:
         report = match_report(result.detections, scan.boxes, pipeline.class_names,
                               label_names=scan.class_names)  # fmt: skip
         print('\n'.join(report.lines(scan.name)))

@@ -631,7 +631,7 @@ def train(
                 (config.val_every and iteration % config.val_every == 0)
                 or iteration == config.iters
             )
-            if validate_now:
+            if validate_now and val_set is not None:
                 row = trainer.validate(val_set, iteration)
                 if row is not None and val_log is not None:
                     val_log.write(row)

@@ -176,7 +176,10 @@ class GridCache:
                 plane = data['ground_plane']
         except (OSError, KeyError, ValueError):
             return None
-        ground = tuple(float(v) for v in plane) if plane.size == 4 else None
+        ground: tuple[float, float, float, float] | None = None
+        if plane.size == 4:
+            a, b, c, d = (float(v) for v in plane)
+            ground = (a, b, c, d)
         return GridMap(self.spec, self.features, layers, observed, ground,
                        sensor_height=self.sensor_height)  # fmt: skip
 
@@ -187,7 +190,9 @@ class GridCache:
         plane = np.zeros(0) if grid.ground_plane is None else np.asarray(grid.ground_plane)
         arrays = {name: grid.layers[name] for name in self.layers}
         try:
-            np.savez(tmp, observed=grid.observed, ground_plane=plane, **arrays)
+            # Layer names never clash with savez's allow_pickle, which mypy cannot know.
+            np.savez(tmp, observed=grid.observed, ground_plane=plane,
+                     **arrays)  # type: ignore[arg-type]  # fmt: skip
             os.replace(tmp, path)
         except OSError as err:
             raise DataError(f'{path}: cannot write the grid cache: {err}') from None

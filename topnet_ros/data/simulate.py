@@ -422,7 +422,11 @@ def simulate_dataset(
     sets.mkdir(parents=True, exist_ok=True)
     for name, ids in (('train', train), ('val', val)):
         text = ''.join(f'{i}\n' for i in ids)
-        _replace_atomically(lambda p, text=text: p.write_text(text), sets / f'{name}.txt')
+
+        def write(p: Path, text: str = text) -> None:
+            p.write_text(text)
+
+        _replace_atomically(write, sets / f'{name}.txt')
     return split_dir
 
 

@@ -27,6 +27,11 @@ NORMS = ('batch', 'frozen', 'group')
 class FrozenBatchNorm2d(nn.Module):
     """Batch norm with fixed statistics and affine parameters (buffers, never trained)."""
 
+    weight: Tensor
+    bias: Tensor
+    running_mean: Tensor
+    running_var: Tensor
+
     def __init__(self, channels: int, eps: float = 1e-5) -> None:
         super().__init__()
         self.eps = eps

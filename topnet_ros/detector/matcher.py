@@ -102,6 +102,7 @@ class Matcher:
             # Each box's best candidate; a box that overlaps nothing (outside the grid) has
             # no candidate to claim. Where two boxes share a best candidate, one of them gets
             # it (the other may still have positives of its own).
+            assert box_best_iou is not None and box_best is not None
             boxes = torch.arange(iou.shape[0], device=iou.device)
             hit = box_best_iou > 0
             matches[box_best[hit]] = boxes[hit]

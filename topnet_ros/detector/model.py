@@ -92,10 +92,14 @@ def _check_implemented(config: ModelConfig) -> None:
                           f'implemented yet (resnet18/50/101 and light are)')  # fmt: skip
 
 
-def _build_extractor(det: DetectorConfig, in_channels: int) -> tuple[nn.Module, nn.Module]:
+def _build_extractor(
+    det: DetectorConfig, in_channels: int
+) -> tuple[LightBackbone | ResNetTrunk, ResNetConv5Head | LightBoxHead]:
     """The backbone and the box head for ``det`` (explicit, one branch per kind)."""
+    backbone: LightBackbone | ResNetTrunk
+    head: ResNetConv5Head | LightBoxHead
     if det.backbone == 'light':
-        backbone: nn.Module = LightBackbone(
+        backbone = LightBackbone(
             in_channels, det.light_widths, det.light_blocks,  # type: ignore[arg-type]
             det.light_channels, det.feature_stride, det.norm,
         )  # fmt: skip
@@ -103,7 +107,7 @@ def _build_extractor(det: DetectorConfig, in_channels: int) -> tuple[nn.Module, 
         backbone = ResNetTrunk(det.backbone, in_channels, det.norm)
     channels = int(backbone.out_channels)
     if det.box_head == 'resnet_conv5':
-        head: nn.Module = ResNetConv5Head(det.backbone, channels, det.norm)
+        head = ResNetConv5Head(det.backbone, channels, det.norm)
     else:
         head = LightBoxHead(channels, det.crop_size // 2, det.light_head_channels,
                             det.light_head_hidden)  # fmt: skip

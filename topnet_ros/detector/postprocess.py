@@ -162,13 +162,13 @@ def rotated_nms(
         pairs &= lab[:, None] == lab[None, :]
     ii, jj = pairs.nonzero(as_tuple=True)  # row-major: grouped by i
     suppress = box_ops.rotated_iou_pairs(b[ii], b[jj]) > iou_threshold
-    ii, jj = ii[suppress].cpu().numpy(), jj[suppress].cpu().numpy()
-    starts = np.searchsorted(ii, np.arange(n + 1))
+    sup_i, sup_j = ii[suppress].cpu().numpy(), jj[suppress].cpu().numpy()
+    starts = np.searchsorted(sup_i, np.arange(n + 1))
     alive = np.ones(n, dtype=bool)
     # Over candidates in score order (at most MAX_NMS_CANDIDATES), not points or cells.
     for i in range(n):
         if alive[i]:
-            alive[jj[starts[i] : starts[i + 1]]] = False
+            alive[sup_j[starts[i] : starts[i + 1]]] = False
     return order[torch.from_numpy(np.flatnonzero(alive)).to(order.device)]
 
 

@@ -213,7 +213,7 @@ class RoIHeads(nn.Module):
         if targets is None:
             rois = torch.cat(proposals) if proposals else torch.zeros((0, 4))
             return RoIBatch(rois, tuple(p.shape[0] for p in proposals))
-        rois, labels, boxes, counts = [], [], [], []
+        frame_rois, labels, boxes, counts = [], [], [], []
         for props, target in zip(proposals, targets):
             target = target.to(props.device)
             hulls = target.hulls
@@ -222,11 +222,11 @@ class RoIHeads(nn.Module):
             pos, neg = self.sampler(matches >= 0, matches == BELOW_NEGATIVE, objects=matches)
             picked = torch.cat([pos, neg])
             gt = matches[pos]
-            rois.append(candidates[picked])
+            frame_rois.append(candidates[picked])
             labels.append(torch.cat([target.labels[gt] + 1, torch.zeros_like(neg)]))
             boxes.append(torch.cat([target.boxes[gt], target.boxes.new_zeros((neg.numel(), 5))]))
             counts.append(picked.numel())
-        return RoIBatch(torch.cat(rois), tuple(counts), torch.cat(labels), torch.cat(boxes))
+        return RoIBatch(torch.cat(frame_rois), tuple(counts), torch.cat(labels), torch.cat(boxes))
 
     def forward(self, features: Tensor, batch: RoIBatch) -> RoIHeadOutput:
         """Predictions for every RoI of ``batch`` from (B, C, H, W) features."""

@@ -87,6 +87,7 @@ class RPNHead(nn.Module):
         self.deltas = nn.Conv2d(mid_channels, 4 * anchors_per_location, 1)
         for layer in (self.conv, self.objectness, self.deltas):
             nn.init.normal_(layer.weight, std=0.01)
+            assert layer.bias is not None
             nn.init.zeros_(layer.bias)
 
     def forward(self, features: Tensor) -> tuple[Tensor, Tensor]:

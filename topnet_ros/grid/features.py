@@ -315,7 +315,7 @@ def _checked_points(points: object) -> np.ndarray:
 
 def _checked_origin(origin_xy: object) -> tuple[float, float]:
     try:
-        ox, oy = (float(v) for v in origin_xy)  # type: ignore[union-attr]
+        ox, oy = (float(v) for v in origin_xy)  # type: ignore[attr-defined]
     except (TypeError, ValueError):
         raise ConfigError(
             f'build_grid: origin_xy must be (x, y) in m, got {origin_xy!r}'

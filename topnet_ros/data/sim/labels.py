@@ -88,13 +88,17 @@ def sensor_to_world_box(box: np.ndarray, rot: np.ndarray) -> np.ndarray:
     return world_to_sensor_box(box, rot.T)
 
 
+def _round_triple(values: tuple[float, float, float]) -> tuple[float, float, float]:
+    return (round(values[0], 2), round(values[1], 2), round(values[2], 2))
+
+
 def quantise_box(box: np.ndarray, calib: kitti.Calibration) -> np.ndarray:
     """The sensor-frame box (7,) a label file states for ``box`` (2-decimal KITTI fields)."""
     obj = kitti.boxes_to_objects(Boxes(box[None], np.zeros(1)), calib, ['x'])[0]
     obj = replace(
         obj,
-        dimensions=tuple(round(v, 2) for v in obj.dimensions),
-        location=tuple(round(v, 2) for v in obj.location),
+        dimensions=_round_triple(obj.dimensions),
+        location=_round_triple(obj.location),
         rotation_y=round(obj.rotation_y, 2),
     )
     return kitti.objects_to_boxes([obj], calib, ['x']).data[0]
@@ -253,8 +257,8 @@ def label_scene(
                 occluded=occlusion_level(visible, rules),
                 alpha=round(o.alpha, 2),
                 bbox=_round_bbox(bbox),
-                dimensions=tuple(round(v, 2) for v in o.dimensions),
-                location=tuple(round(v, 2) for v in o.location),
+                dimensions=_round_triple(o.dimensions),
+                location=_round_triple(o.location),
                 rotation_y=round(o.rotation_y, 2),
                 score=None,
             )

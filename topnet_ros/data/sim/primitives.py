@@ -9,6 +9,7 @@ albedo (the material's reflectance for that object, drawn by the scene).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -109,7 +110,7 @@ class PrimitiveBuffer:
     ) -> None:  # fmt: skip
         """An ellipsoid with semi-axes along local x, y, z (m)."""
         radius = max(semi[0], semi[1])
-        self._add(rc.PRIM_ELLIPSOID, centre, yaw, tuple(semi), radius, obj, mat, albedo,
+        self._add(rc.PRIM_ELLIPSOID, centre, yaw, semi, radius, obj, mat, albedo,
                   transp, depth)  # fmt: skip
 
     def add_vcyl(
@@ -219,7 +220,7 @@ class Placement:
     yaw: float
     obj: int
 
-    def to_world(self, local: np.ndarray) -> np.ndarray:
+    def to_world(self, local: np.ndarray | Sequence[float]) -> np.ndarray:
         """A point of the object frame in the world frame."""
         c, s = math.cos(self.yaw), math.sin(self.yaw)
         lx, ly, lz = (float(v) for v in local)

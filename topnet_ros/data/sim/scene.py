@@ -201,7 +201,7 @@ def band_offset(edges: np.ndarray, offsets: np.ndarray, slopes: np.ndarray,
     return offsets[band] + slopes[band] * lat
 
 
-def _ground_base(g: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+def _ground_base(g: np.ndarray, x: np.ndarray | float, y: np.ndarray | float) -> np.ndarray:
     """The same base ground height as raycast._ground_height, for arrays."""
     x = np.asarray(x, np.float64)
     y = np.asarray(y, np.float64)
@@ -611,14 +611,14 @@ def _place_objects(
         if not occ.free(footprint(box, margin), h):
             return False
         corners = footprint(box)
-        lat = road.to_road(corners[:, 0], corners[:, 1])[1]
-        band = np.searchsorted(bands[0], lat, side='right')
+        corner_lat = road.to_road(corners[:, 0], corners[:, 1])[1]
+        band = np.searchsorted(bands[0], corner_lat, side='right')
         # Straddling a kerb (the crown between the road halves is no step).
         kerbside = np.isin(band, (2, 3))
         if len(set(np.where(kerbside, 2, band).tolist())) > 1 and cls != 'Pedestrian':
             return False
         z_bottom = float(np.min(_ground_base(ground, corners[:, 0], corners[:, 1])
-                                + band_offset(*bands, lat)))  # fmt: skip
+                                + band_offset(*bands, corner_lat)))  # fmt: skip
         box[2] = z_bottom + h / 2
         if quantise is not None:
             box = np.asarray(quantise(box), np.float64)
@@ -669,7 +669,7 @@ def _place_objects(
                     u += dims[1] + rng.uniform(0.8, 1.6)
 
     n = rng.poisson(cfg.objects_mean * density)
-    classes = rng.choice(names, size=n, p=free) if n else []
+    classes: np.ndarray | list[str] = rng.choice(names, size=n, p=free) if n else []
     for cls in classes:
         cls = str(cls)
         for _ in range(15):
