@@ -162,7 +162,7 @@ def test_cli_writes_a_loadable_file_and_tunes_on_frames(tmp_path: Path, capsys) 
     _, gt, det = predict_split(pipeline, split, ['000000', '000001', '000002'], progress=False)
     want = {c: r.f1_threshold for c, r in evaluate(gt, det, ['Car', 'Pedestrian']).classes.items()
             if np.isfinite(r.f1_threshold)}  # fmt: skip
-    n, tuned, _ = tune_thresholds(content, tmp_path / 'kitti', 'val', progress=False)
+    n, tuned, _ = tune_thresholds(loaded, tmp_path / 'kitti', 'val', progress=False)
     assert n == 3 and tuned == want
     assert content['metadata'].get('score_thresholds', {}) == want
 

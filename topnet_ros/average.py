@@ -20,23 +20,26 @@ final validation does. Without it the node falls back to the configured threshol
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
 
 from topnet_ros.config import TRAINING_ONLY_FIELDS
 from topnet_ros.detector.checkpoint import (
     MODEL_KEYS,
+    LoadedModel,
     model_from_checkpoint,
     read_checkpoint,
     save_checkpoint,
     weights_of,
 )
 from topnet_ros.errors import ConfigError, ModelError
+
+if TYPE_CHECKING:
+    from topnet_ros.evaluate import EvalResult
 
 
 def average_checkpoints(
@@ -117,7 +120,7 @@ def _config_differences(a: Mapping[str, Any], b: Mapping[str, Any]) -> set[str]:
 
 
 def tune_thresholds(
-    content: Mapping[str, Any],
+    loaded: LoadedModel,
     data: Path,
     split: str | None,
     *,
@@ -125,8 +128,8 @@ def tune_thresholds(
     grid_cache: Path | None = None,
     precision: str = 'auto',
     progress: bool = True,
-) -> tuple[int, dict[str, float], Any]:
-    """The best-F1 (moderate) score threshold per class of a model dict on labelled frames.
+) -> tuple[int, dict[str, float], EvalResult]:
+    """The best-F1 (moderate) score threshold per class of a model on labelled frames.
 
     Returns:
         (frames scored, {class: threshold}, the EvalResult).
@@ -136,7 +139,6 @@ def tune_thresholds(
     from topnet_ros.pipeline import Pipeline
     from topnet_ros.predict import predict_split
 
-    loaded = model_from_checkpoint(content, 'cpu', '<averaged>')
     pipeline = Pipeline(loaded.model, loaded.config, 'cpu', feature_set=loaded.feature_set,
                         precision=precision)  # fmt: skip
     split_dir = resolve_split_dir(data)
@@ -145,8 +147,7 @@ def tune_thresholds(
                                cache_dir=grid_cache, progress=progress)  # fmt: skip
     scored = [c for c in KITTI_CLASSES if c in loaded.config.class_names]
     result = evaluate(gt, det, scored)
-    tuned = {c: r.f1_threshold for c, r in result.classes.items() if math.isfinite(r.f1_threshold)}
-    return len(frame_ids), tuned, result
+    return len(frame_ids), result.f1_thresholds(), result
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -177,9 +178,9 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     contents = [read_checkpoint(m) for m in args.models]
     out = average_checkpoints(contents, [str(m) for m in args.models])
-    model_from_checkpoint(out, 'cpu', str(args.output))  # never write a file that won't load
+    loaded = model_from_checkpoint(out, 'cpu', str(args.output))  # never write one that won't load
     if args.tune_on is not None:
-        n, tuned, result = tune_thresholds(out, args.tune_on, args.split, workers=args.workers,
+        n, tuned, result = tune_thresholds(loaded, args.tune_on, args.split, workers=args.workers,
                                            grid_cache=args.grid_cache,
                                            progress=not args.no_progress)  # fmt: skip
         print(f'{n} frames of {args.tune_on}:')

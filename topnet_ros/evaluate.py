@@ -93,6 +93,13 @@ class EvalResult:
     classes: dict[str, ClassResult]
     n_frames: int
 
+    def f1_thresholds(self) -> dict[str, float]:
+        """Per class, the score threshold of the best F1 at moderate difficulty, where there
+        is one (what a model file stores as its ``score_thresholds``)."""
+        return {
+            c: r.f1_threshold for c, r in self.classes.items() if math.isfinite(r.f1_threshold)
+        }
+
     def to_json_dict(self) -> dict[str, dict[str, dict[str, list[float | None]]]]:
         """``{"Car": {"bev": {"ap11": [E, M, H], "ap40": [E, M, H]}}, ...}`` in percent."""
 
@@ -122,8 +129,8 @@ class EvalResult:
                 lines.append(
                     f'{r.name:<11} {r.min_overlap:>5.2f} {metric:<6} {e:>8} {m:>9} {h:>8}{note}'
                 )
-        tuned = [f'{r.name} {r.f1_threshold:.3f} (F1 {r.best_f1:.3f})'
-                 for r in self.classes.values() if math.isfinite(r.f1_threshold)]  # fmt: skip
+        tuned = [f'{c} {t:.3f} (F1 {self.classes[c].best_f1:.3f})'
+                 for c, t in self.f1_thresholds().items()]  # fmt: skip
         if tuned:
             lines.append('score threshold of the best F1 (moderate): ' + ', '.join(tuned))
         lines.append('devkit-style lines:')

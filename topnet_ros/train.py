@@ -777,10 +777,7 @@ class Trainer:
                     row[f'{cls}_{metric}_{name}'] = float(getattr(r, metric)[d])
         # The node's default per-class thresholds (Pipeline tuned_thresholds) come from the
         # final validation: the best F1 at moderate difficulty.
-        self.tuned_thresholds = (iteration, len(pairs), {
-            cls: r.f1_threshold for cls, r in result.classes.items()
-            if math.isfinite(r.f1_threshold)
-        })  # fmt: skip
+        self.tuned_thresholds = (iteration, len(pairs), result.f1_thresholds())
         summary = ', '.join(f'{c} {row[f"{c}_ap11_moderate"]:.1f}' for c in scored)
         print(f'\nvalidation at {iteration} ({len(pairs)} frames): BEV AP11 moderate {summary}',
               file=self.out, flush=True)  # fmt: skip
