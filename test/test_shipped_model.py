@@ -55,8 +55,7 @@ def test_finds_the_labelled_car_of_a_real_scan(
     ranges = np.hypot(labelled.data[:, 0], labelled.data[:, 1])
     (index,) = np.flatnonzero((labelled.label == 0) & (np.abs(ranges - car_range_m) < 0.5))
     found = shipped(points).detections
-    cars = found.data[found.label == 0]
+    cars = found.bev()[found.label == 0]
     assert len(cars) > 0, f'no car detected in {frame_id}'
-    iou = rotated_iou(torch.from_numpy(labelled.bev()[[index]]),
-                      torch.from_numpy(found.bev()[found.label == 0]))  # fmt: skip
+    iou = rotated_iou(torch.from_numpy(labelled.bev()[[index]]), torch.from_numpy(cars))
     assert iou.max().item() >= 0.5, f'{frame_id}: best IoU {iou.max().item():.2f}'

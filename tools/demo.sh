@@ -28,7 +28,7 @@ $T replay "$OUT/sim_bag" "$OUT/detections_bag" --copy-input --no-progress \
 echo "== KITTI BEV evaluation of the replayed bag"
 echo "(the devkit steps its recall samples by one object where a class has fewer than 40, as the"
 echo " pedestrians and cyclists of a few frames do, which caps their AP; the README's table is"
-echo " from 250 frames)"
+echo " from 1000 frames)"
 $T eval --bag "$OUT/detections_bag" --json "$OUT/eval.json"
 echo "== pictures"
 $T render "$OUT/sim" --frame 000000 --model default -o "$OUT/sim_000000.png"
