@@ -37,7 +37,7 @@ setup(
     entry_points={
         'console_scripts': [
             'detector = topnet_ros.node:main',
-            'topnet = topnet_ros.cli:main',
+            'topnet = topnet_ros.commands.cli:main',
         ],
     },
 )

@@ -33,7 +33,7 @@ import torch
 from msg_adapters.families import RosbagsFamily, make_header
 from msg_adapters.pointcloud2 import from_xyzi
 from msg_adapters.typestore import jazzy_typestore
-from topnet_ros import kitti2bag, replay
+from topnet_ros.commands import bagio, kitti2bag, replay
 from topnet_ros.data.kitti import read_velodyne
 from topnet_ros.node_core import THRESHOLD_CLASSES, NodeConfig, NodeCore
 
@@ -58,7 +58,7 @@ def sample_scans() -> tuple[list[np.ndarray], str]:
 
 def write_input_bag(path: Path, scans: list[np.ndarray], count: int) -> None:
     family = RosbagsFamily(jazzy_typestore())
-    with replay.BagWriter(path) as bag:
+    with bagio.BagWriter(path) as bag:
         for k in range(count):
             t = kitti2bag.OBJECT_START_NS + k * kitti2bag.OBJECT_PERIOD_NS
             cloud = from_xyzi(scans[k % len(scans)], make_header(family, t, 'velo_link'), family)

@@ -68,7 +68,7 @@ def main() -> None:
         out = args.write / 'bench_simulate'
         shutil.rmtree(out, ignore_errors=True)
         w = time.perf_counter()
-        simulate_dataset(out, args.frames, args.seed, jobs=args.jobs, progress=False)
+        simulate_dataset(out, args.frames, args.seed, jobs=args.jobs)
         elapsed = time.perf_counter() - w
         print(
             f'simulate_dataset --jobs {args.jobs}: {args.frames} frames in {elapsed:.2f} s, '

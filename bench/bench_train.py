@@ -1,6 +1,6 @@
 """Training speed per model preset: iterations per second of `topnet train`'s step.
 
-One step is what the training loop does per iteration (topnet_ros.train.Trainer.step):
+One step is what the training loop does per iteration (topnet_ros.commands.train.Trainer.step):
 forward with targets, the loss, backward, gradient clipping and the SGD update, batch 1, on
 the grid of a simulated KITTI-like scan. Measured on one CPU thread by default (say so when
 quoting), with bf16 autocast off and on, and on CUDA when there is one. The data side (read
@@ -20,6 +20,7 @@ import time
 import numpy as np
 import torch
 
+from topnet_ros.commands.train import DistContext, StepSchedule, TrainConfig, Trainer
 from topnet_ros.config import MODEL_PRESETS, model_preset
 from topnet_ros.data.augment import Augmentation
 from topnet_ros.data.dataset import target_boxes
@@ -30,7 +31,6 @@ from topnet_ros.errors import ConfigError
 from topnet_ros.grid import build_grid
 from topnet_ros.grid.fov import ImageFov
 from topnet_ros.pipeline import cpu_has_fast_bf16
-from topnet_ros.train import DistContext, StepSchedule, TrainConfig, Trainer
 
 
 def _step_times(preset: str, device: torch.device, bf16: bool, warmup: int, iters: int,

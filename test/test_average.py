@@ -10,8 +10,9 @@ import pytest
 import torch
 from kitti_toy import toy_frame, toy_model_config, write_toy_split
 
-from topnet_ros import cli
-from topnet_ros.average import average_checkpoints, tune_thresholds
+from topnet_ros.commands import cli
+from topnet_ros.commands.average import average_checkpoints, tune_thresholds
+from topnet_ros.commands.predict import predict_split
 from topnet_ros.config import TRAINING_ONLY_FIELDS, DetectorConfig, ModelConfig
 from topnet_ros.detector.checkpoint import (
     load_model,
@@ -23,7 +24,6 @@ from topnet_ros.detector.model import TopNetDetector
 from topnet_ros.errors import ModelError
 from topnet_ros.evaluate import evaluate
 from topnet_ros.pipeline import Pipeline
-from topnet_ros.predict import predict_split
 
 
 def model_dict(seed: int, config: ModelConfig | None = None) -> dict:

@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
-from topnet_ros import cli
+from topnet_ros.commands import cli
 from topnet_ros.config import FeatureSet, GridSpec, ModelConfig, model_preset
 from topnet_ros.detector.checkpoint import (
     MODEL_KEYS,

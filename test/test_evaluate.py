@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from topnet_ros import cli
+from topnet_ros.commands import cli
 from topnet_ros.data.kitti import KittiObject, read_label, write_label
 from topnet_ros.errors import DataError
 from topnet_ros.evaluate import (

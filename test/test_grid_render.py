@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 
 from topnet_ros.boxes import Boxes
-from topnet_ros.cli import main
+from topnet_ros.commands.cli import main
+from topnet_ros.commands.render import box_corners_xy, grid_figure, render_grid
 from topnet_ros.config import GridSpec
 from topnet_ros.errors import DataError
 from topnet_ros.grid import build_grid
-from topnet_ros.render import box_corners_xy, grid_figure, render_grid
 
 
 def test_box_corners() -> None:
@@ -83,7 +83,8 @@ def test_render_a_bag_message(tmp_path: Path) -> None:
     from msg_adapters.families import RosbagsFamily, make_header
     from msg_adapters.pointcloud2 import from_xyzi
     from msg_adapters.typestore import jazzy_typestore
-    from topnet_ros.replay import POINTCLOUD2, BagWriter
+    from topnet_ros.commands.bagio import BagWriter
+    from topnet_ros.commands.replay import POINTCLOUD2
 
     family = RosbagsFamily(jazzy_typestore())
     bag = tmp_path / 'scans'
@@ -107,7 +108,7 @@ def test_render_errors_name_the_problem(tmp_path: Path, capsys: pytest.CaptureFi
     assert main(['render', str(tmp_path / 'notes.txt')]) == 1
     assert 'not a velodyne .bin' in capsys.readouterr().err
     with pytest.raises(DataError):
-        from topnet_ros.render import load_velodyne_file
+        from topnet_ros.commands.render import load_velodyne_file
 
         (tmp_path / 'velodyne').mkdir()
         (tmp_path / 'velodyne' / 'x.bin').write_bytes(b'\0' * 16)

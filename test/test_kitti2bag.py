@@ -17,8 +17,9 @@ pytest.importorskip('rosbags')
 from msg_adapters.detections import from_detection3d_array
 from msg_adapters.families import as_array, stamp_to_ns
 from msg_adapters.pointcloud2 import to_xyzi
-from topnet_ros import kitti2bag
-from topnet_ros.cli import main as topnet_main
+from topnet_ros.commands import kitti2bag
+from topnet_ros.commands.bagio import read_messages
+from topnet_ros.commands.cli import main as topnet_main
 from topnet_ros.data.kitti import (
     Calibration,
     default_calibration,
@@ -29,7 +30,6 @@ from topnet_ros.data.kitti import (
     write_velodyne,
 )
 from topnet_ros.errors import DataError
-from topnet_ros.replay import read_messages
 
 LABELS = [
     'Car 0.00 0 1.85 387.63 181.54 423.81 203.12 1.67 1.87 3.69 -16.53 2.39 58.49 1.57\n'

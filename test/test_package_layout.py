@@ -43,7 +43,10 @@ def test_data_files_for_colcon(setup_kwargs: dict) -> None:
 
 def test_console_scripts(setup_kwargs: dict) -> None:
     scripts = dict(s.split(' = ') for s in setup_kwargs['entry_points']['console_scripts'])
-    assert scripts == {'detector': 'topnet_ros.node:main', 'topnet': 'topnet_ros.cli:main'}
+    assert scripts == {
+        'detector': 'topnet_ros.node:main',
+        'topnet': 'topnet_ros.commands.cli:main',
+    }
 
 
 def test_setup_cfg_puts_scripts_where_ros2_run_looks() -> None:
@@ -71,10 +74,10 @@ def test_pyproject_has_no_project_table() -> None:
 
 
 def test_topnet_help_lists_subcommands() -> None:
-    from topnet_ros.cli import available_commands
+    from topnet_ros.commands.cli import available_commands
 
     result = subprocess.run(
-        [sys.executable, '-m', 'topnet_ros.cli', '--help'], capture_output=True, text=True
+        [sys.executable, '-m', 'topnet_ros.commands.cli', '--help'], capture_output=True, text=True
     )
     assert result.returncode == 0, result.stderr
     names = list(available_commands())
@@ -82,7 +85,7 @@ def test_topnet_help_lists_subcommands() -> None:
         assert name in result.stdout
     for name in names:
         sub = subprocess.run(
-            [sys.executable, '-m', 'topnet_ros.cli', name, '--help'],
+            [sys.executable, '-m', 'topnet_ros.commands.cli', name, '--help'],
             capture_output=True, text=True,
         )  # fmt: skip
         assert sub.returncode == 0, f'topnet {name} --help: {sub.stderr}'

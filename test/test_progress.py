@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 
-from topnet_ros.progress import Progress
+from topnet_ros.commands.progress import Progress
 
 
 def test_counts_fields_and_final_line_on_a_pipe() -> None:

@@ -9,12 +9,8 @@ import numpy as np
 import pytest
 
 from topnet_ros.boxes import Boxes
-from topnet_ros.cli import main
-from topnet_ros.config import GridSpec
-from topnet_ros.data.kitti import KITTI_IMAGE_SIZE, default_calibration, project_boxes_to_image
-from topnet_ros.errors import DataError
-from topnet_ros.grid import build_grid
-from topnet_ros.render import (
+from topnet_ros.commands.cli import main
+from topnet_ros.commands.render import (
     BOX_EDGES,
     CLASS_NAMES,
     DETECTION_COLOURS,
@@ -26,6 +22,10 @@ from topnet_ros.render import (
     match_report,
     project_box_edges,
 )
+from topnet_ros.config import GridSpec
+from topnet_ros.data.kitti import KITTI_IMAGE_SIZE, default_calibration, project_boxes_to_image
+from topnet_ros.errors import DataError
+from topnet_ros.grid import build_grid
 
 MODEL_CLASSES = ('Car', 'Pedestrian', 'Cyclist')
 

@@ -21,9 +21,9 @@ from msg_adapters.detections import from_detection3d_array
 from msg_adapters.families import RosbagsFamily, make_header, stamp_to_ns
 from msg_adapters.pointcloud2 import FLOAT64, UINT16, from_xyzi, to_xyzi
 from msg_adapters.typestore import jazzy_typestore
-from topnet_ros import kitti2bag, replay
 from topnet_ros.boxes import Boxes
-from topnet_ros.cli import main as topnet_main
+from topnet_ros.commands import bagio, kitti2bag, replay
+from topnet_ros.commands.cli import main as topnet_main
 from topnet_ros.config import GridSpec, feature_set
 from topnet_ros.errors import DataError
 from topnet_ros.grid import build_grid
@@ -76,10 +76,10 @@ def rosbags_core(pipeline: Any = None, config: NodeConfig | None = None) -> Node
 
 def outputs(bag: Path) -> dict[str, list[tuple[int, Any]]]:
     """Every message of ``bag`` by topic: [(log time, decoded message), ...]."""
-    with replay.BagReader(bag) as reader:
+    with bagio.BagReader(bag) as reader:
         topics = {c.topic for c in reader.connections}
     got: dict[str, list[tuple[int, Any]]] = {t: [] for t in topics}
-    for topic, log_ns, msg in replay.read_messages(bag, topics):
+    for topic, log_ns, msg in bagio.read_messages(bag, topics):
         got[topic].append((log_ns, msg))
     return got
 
@@ -137,7 +137,7 @@ def test_replay_writes_what_node_core_builds(tmp_path: Path) -> None:
     kitti2bag.convert(make_object_layout(tmp_path / 'kitti'), in_bag, progress=False)
     out_bag = tmp_path / 'out.bag'
     replay.replay_bag(in_bag, out_bag, rosbags_core(), progress=False)
-    with replay.BagReader(out_bag) as reader:
+    with bagio.BagReader(out_bag) as reader:
         written: dict[str, list[bytes]] = {}
         for conn, _, raw in reader.messages():
             written.setdefault(conn.topic, []).append(bytes(raw))
@@ -252,10 +252,10 @@ def test_copy_input_copies_every_input_message(tmp_path: Path) -> None:
     out_bag = tmp_path / 'out.bag'
     summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), copy_input=True,
                                 progress=False)  # fmt: skip
-    with replay.BagReader(in_bag) as reader:
+    with bagio.BagReader(in_bag) as reader:
         raw_in = [(c.topic, t, bytes(d)) for c, t, d in reader.messages()]
         qos_in = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
-    with replay.BagReader(out_bag) as reader:
+    with bagio.BagReader(out_bag) as reader:
         raw_out = [(c.topic, t, bytes(d)) for c, t, d in reader.messages()
                    if c.topic.startswith('/kitti') or c.topic == '/tf_static']  # fmt: skip
         qos_out = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
@@ -510,7 +510,7 @@ def replayed_kitti_bag(tmp_path: Path) -> tuple[Path, Path, dict[str, Boxes]]:
 
 
 def test_eval_bag_pairs_labels_with_detections(tmp_path: Path) -> None:
-    from topnet_ros.bag_eval import read_bag_frames
+    from topnet_ros.commands.bag_eval import read_bag_frames
     from topnet_ros.data.kitti import boxes_to_objects, read_calib, read_label
     from topnet_ros.evaluate import evaluate
 
@@ -555,7 +555,7 @@ def test_eval_bag_command(tmp_path: Path, capsys: pytest.CaptureFixture) -> None
 
 
 def test_eval_bag_needs_labels_and_detections(tmp_path: Path) -> None:
-    from topnet_ros.bag_eval import read_bag_frames
+    from topnet_ros.commands.bag_eval import read_bag_frames
 
     in_bag = tmp_path / 'in.bag'
     kitti2bag.convert(make_object_layout(tmp_path / 'kitti'), in_bag, progress=False)
@@ -568,7 +568,7 @@ def test_eval_bag_needs_labels_and_detections(tmp_path: Path) -> None:
 
 
 def test_eval_bag_leaves_out_frames_without_detections(tmp_path: Path) -> None:
-    from topnet_ros.bag_eval import read_bag_frames
+    from topnet_ros.commands.bag_eval import read_bag_frames
 
     in_bag = five_frame_bag(tmp_path)
 

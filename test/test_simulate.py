@@ -9,8 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from topnet_ros import cli
 from topnet_ros.boxes import Boxes
+from topnet_ros.commands import cli
 from topnet_ros.data import kitti
 from topnet_ros.data import simulate as sim
 from topnet_ros.data.sim import raycast as rc
@@ -227,7 +227,7 @@ def test_scene_config_is_validated() -> None:
 
 
 def test_data_set_has_kittis_layout_and_readable_files(tmp_path: Path) -> None:
-    split = sim.simulate_dataset(tmp_path, 3, seed=4, val_fraction=0.5, progress=False)
+    split = sim.simulate_dataset(tmp_path, 3, seed=4, val_fraction=0.5)
     assert split == tmp_path / 'training'
     assert kitti.resolve_split_dir(tmp_path) == split
     assert kitti.list_frames(split) == ['000000', '000001', '000002']
@@ -236,7 +236,7 @@ def test_data_set_has_kittis_layout_and_readable_files(tmp_path: Path) -> None:
     assert sorted(train + val) == ['000000', '000001', '000002'] and not set(train) & set(val)
     assert (train, val) == sim.split_frames([0, 1, 2], 4, 0.5)
     # Growing the set keeps the frames already there and lists them all.
-    sim.simulate_dataset(tmp_path, 1, seed=4, start=3, val_fraction=0.5, progress=False)
+    sim.simulate_dataset(tmp_path, 1, seed=4, start=3, val_fraction=0.5)
     train2 = (tmp_path / 'ImageSets' / 'train.txt').read_text().split()
     val2 = (tmp_path / 'ImageSets' / 'val.txt').read_text().split()
     assert sorted(train2 + val2) == ['000000', '000001', '000002', '000003']
@@ -265,14 +265,14 @@ def test_interrupted_run_leaves_only_whole_frames(tmp_path: Path, monkeypatch) -
 
     monkeypatch.setattr(kitti, 'write_velodyne', failing)
     with pytest.raises(KeyboardInterrupt):
-        sim.simulate_dataset(tmp_path, 3, seed=1, progress=False)
+        sim.simulate_dataset(tmp_path, 3, seed=1)
     split = tmp_path / 'training'
     assert kitti.list_frames(split) == ['000000']
     assert not list(tmp_path.rglob('*.tmp'))
     assert not (tmp_path / 'ImageSets').exists()
     monkeypatch.setattr(kitti, 'write_velodyne', real_write)
     before = (split / 'velodyne' / '000000.bin').stat().st_mtime_ns
-    sim.simulate_dataset(tmp_path, 3, seed=1, resume=True, progress=False)
+    sim.simulate_dataset(tmp_path, 3, seed=1, resume=True)
     assert kitti.list_frames(split) == ['000000', '000001', '000002']
     assert (split / 'velodyne' / '000000.bin').stat().st_mtime_ns == before  # skipped
 
@@ -291,8 +291,8 @@ def test_split_is_stable_and_near_the_asked_share() -> None:
 
 
 def test_several_jobs_write_the_same_bytes(tmp_path: Path) -> None:
-    sim.simulate_dataset(tmp_path / 'one', 2, seed=3, jobs=1, progress=False)
-    sim.simulate_dataset(tmp_path / 'two', 2, seed=3, jobs=2, progress=False)
+    sim.simulate_dataset(tmp_path / 'one', 2, seed=3, jobs=1)
+    sim.simulate_dataset(tmp_path / 'two', 2, seed=3, jobs=2)
     for sub in ('velodyne/000000.bin', 'velodyne/000001.bin', 'label_2/000001.txt'):
         a = (tmp_path / 'one' / 'training' / sub).read_bytes()
         assert a == (tmp_path / 'two' / 'training' / sub).read_bytes()

@@ -6,8 +6,8 @@ import argparse
 
 import pytest
 
+from topnet_ros.commands.simulate import config_with_class_frequency, parse_class_frequency
 from topnet_ros.data.sim.scene import TABLE_I_FREQUENCY
-from topnet_ros.data.simulate import config_with_class_frequency, parse_class_frequency
 
 
 def test_parse_and_apply() -> None:

@@ -11,13 +11,8 @@ import pytest
 import torch
 from kitti_toy import toy_model_config, write_toy_split
 
-from topnet_ros import cli
-from topnet_ros.config import DetectorConfig, ModelConfig, model_preset
-from topnet_ros.data.dataset import DetectionDataset, collate
-from topnet_ros.detector.checkpoint import MODEL_KEYS, load_model, read_checkpoint
-from topnet_ros.detector.model import TopNetDetector
-from topnet_ros.errors import ConfigError, DataError
-from topnet_ros.train import (
+from topnet_ros.commands import cli
+from topnet_ros.commands.train import (
     LOSS_TERMS,
     StepSampler,
     StepSchedule,
@@ -27,6 +22,11 @@ from topnet_ros.train import (
     split_frames,
     train,
 )
+from topnet_ros.config import DetectorConfig, ModelConfig, model_preset
+from topnet_ros.data.dataset import DetectionDataset, collate
+from topnet_ros.detector.checkpoint import MODEL_KEYS, load_model, read_checkpoint
+from topnet_ros.detector.model import TopNetDetector
+from topnet_ros.errors import ConfigError, DataError
 
 
 @pytest.fixture(scope='module')

@@ -16,12 +16,12 @@ import pytest
 import torch
 from kitti_toy import write_toy_split
 
+from topnet_ros.commands.train import PAPER_LR_FROM_SCRATCH, StepSampler, TrainConfig
 from topnet_ros.config import model_preset
 from topnet_ros.data.dataset import DetectionDataset, collate
 from topnet_ros.detector.checkpoint import read_checkpoint
 from topnet_ros.detector.model import TopNetDetector
 from topnet_ros.detector.targets import FrameTargets
-from topnet_ros.train import PAPER_LR_FROM_SCRATCH, StepSampler, TrainConfig
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -33,7 +33,7 @@ def test_two_gloo_processes_average_their_gradients(tmp_path: Path) -> None:
     run = tmp_path / 'run'
     env = {**os.environ, 'OMP_NUM_THREADS': '1', 'PYTHONPATH': str(ROOT)}
     command = [sys.executable, '-m', 'torch.distributed.run', '--standalone',
-               '--nproc_per_node', '2', '-m', 'topnet_ros.cli', 'train', '--data', str(data),
+               '--nproc_per_node', '2', '-m', 'topnet_ros', 'train', '--data', str(data),
                '--out', str(run), '--iters', '2', '--checkpoint-every', '1', '--workers', '0',
                '--val-split', 'train', '--device', 'cpu', '--precision', 'fp32',
                '--no-progress']  # fmt: skip

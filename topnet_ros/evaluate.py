@@ -22,10 +22,7 @@ that numbers compare with the leaderboard and papers:
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import sys
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -35,8 +32,8 @@ import numpy as np
 import torch
 
 from topnet_ros.boxes import rotated_intersection_pairs
-from topnet_ros.data.kitti import KittiObject, list_frames, parse_label_line, read_label
-from topnet_ros.errors import DataError, TopnetError
+from topnet_ros.data.kitti import KittiObject
+from topnet_ros.errors import DataError
 
 KITTI_CLASSES = ('Car', 'Pedestrian', 'Cyclist')
 DIFFICULTIES = ('easy', 'moderate', 'hard')
@@ -589,147 +586,3 @@ def plot_accuracy_vs_iou(
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path)
     plt.close(fig)
-
-
-# ---------------------------------------------------------------------------------------------
-# Result folders
-
-
-def read_result_file(path: Path) -> list[KittiObject]:
-    """A result file: label lines with a 16th field, the score (the devkit reads no other)."""
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise DataError(f'{path}: cannot read result file: {err}') from None
-    objects = []
-    for lineno, line in enumerate(text.splitlines(), start=1):
-        if not line.strip():
-            continue
-        obj = parse_label_line(line, f'{path}:{lineno}')
-        if obj.score is None:
-            raise DataError(f'{path}:{lineno}: a result line needs a 16th field, the score')
-        objects.append(obj)
-    return objects
-
-
-def read_frames(
-    label_dir: str | Path, result_dir: str | Path, imageset: str | Path | None = None
-) -> tuple[list[str], list[list[KittiObject]], list[list[KittiObject]]]:
-    """Ground truth and detections of the frames in ``label_dir``.
-
-    The frames are the label files (or those of ``imageset``, looked up as in
-    :func:`~topnet_ros.data.kitti.list_frames` from the label folder's split folder); a frame
-    without a result file has no detections.
-
-    Returns:
-        (frame ids, ground-truth frames, detection frames).
-    """
-    label_dir, result_dir = Path(label_dir), Path(result_dir)
-    if not label_dir.is_dir():
-        raise DataError(f'{label_dir}: label folder not found')
-    if not result_dir.is_dir():
-        raise DataError(f'{result_dir}: result folder not found')
-    if imageset is None:
-        frames = sorted(p.stem for p in label_dir.glob('*.txt'))
-    else:
-        frames = list_frames(label_dir.parent, imageset)
-    if not frames:
-        raise DataError(f'{label_dir}: no label files (*.txt)')
-    gt, det = [], []
-    for frame in frames:
-        gt.append(read_label(label_dir / f'{frame}.txt'))
-        result = result_dir / f'{frame}.txt'
-        det.append(read_result_file(result) if result.is_file() else [])
-    return frames, gt, det
-
-
-# ---------------------------------------------------------------------------------------------
-# topnet eval
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Flags of ``topnet eval``."""
-    src = parser.add_argument_group('what to score (one of)')
-    src.add_argument(
-        '--gt',
-        metavar='LABEL_DIR',
-        type=Path,
-        help='ground-truth label_2 folder: its label files are the frames',
-    )
-    src.add_argument('--results', metavar='RESULT_DIR', type=Path,
-                     help='result files (KITTI label lines with a score); a missing file '
-                          'means no detections')  # fmt: skip
-    src.add_argument('--data', metavar='KITTI_DIR', type=Path,
-                     help='run a model on a KITTI root or split folder first')  # fmt: skip
-    src.add_argument('--model', metavar='CKPT', type=Path, help='checkpoint for --data')
-    src.add_argument('--bag', metavar='BAG', type=Path, help='score a replayed rosbag2 bag')
-    parser.add_argument('--split', metavar='NAME|FILE',
-                        help="image set: 'val' (ImageSets/val.txt of the KITTI root) or a file "
-                             'of frame ids; default every frame')  # fmt: skip
-    out = parser.add_argument_group('output')
-    out.add_argument('--json', metavar='FILE', type=Path,
-                     help='write {"Car": {"bev": {"ap11": [E, M, H], "ap40": [...]}}, ...} '
-                          '(percent)')  # fmt: skip
-    out.add_argument(
-        '--curve',
-        metavar='PNG',
-        type=Path,
-        help='write the accuracy-versus-IoU figure (paper Figure 3)',
-    )
-    out.add_argument('--curve-difficulty', choices=DIFFICULTIES, default='easy',
-                     help='difficulty of the curve (default easy, as in the paper)')  # fmt: skip
-    out.add_argument('--curve-metric', choices=('ap11', 'ap40'), default='ap11',
-                     help='AP of the curve (default ap11, as in the paper)')  # fmt: skip
-    from topnet_ros.predict import add_data_arguments  # the --data flags live beside their code
-
-    add_data_arguments(parser)
-
-
-def run(args: argparse.Namespace) -> int:
-    """``topnet eval``: score, print the table, write the JSON and the curve."""
-    gt: list[list[KittiObject]] | None
-    if args.bag is not None:
-        from topnet_ros.bag_eval import read_bag_frames  # lazily: it reads bags with rosbags
-
-        what, frames, gt, det = read_bag_frames(args.bag, args.split)
-        result = evaluate(gt, det)
-        print(what)
-    elif args.data is not None:
-        from topnet_ros.predict import predict_for_eval  # lazily: the model and its workers
-
-        what, frames, gt, det = predict_for_eval(args)
-        if gt is None:
-            return 0  # a split without labels (KITTI testing): result files only
-        result = evaluate(gt, det)
-        print(what)
-    elif args.model is not None:
-        raise TopnetError('topnet eval --model needs --data KITTI_DIR (the frames to run on)')
-    else:
-        if args.gt is None or args.results is None:
-            raise TopnetError('topnet eval needs --gt LABEL_DIR and --results RESULT_DIR, or '
-                              '--data KITTI_DIR [--model CKPT]')  # fmt: skip
-        frames, gt, det = read_frames(args.gt, args.results, args.split)
-        result = evaluate(gt, det)
-        print(f'{len(frames)} frames from {args.gt}, detections from {args.results}')
-        unscored = {p.stem for p in args.results.glob('*.txt')} - set(frames)
-        if unscored:
-            print(f'note: {len(unscored)} result files have no frame among these labels; '
-                  'not scored')  # fmt: skip
-    print(result.table())
-    if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result.to_json_dict(), indent=2) + '\n')
-        print(f'wrote {args.json}')
-    if args.curve is not None:
-        curves = accuracy_vs_iou(gt, det)
-        plot_accuracy_vs_iou(curves, args.curve, args.curve_difficulty, args.curve_metric)
-        d = DIFFICULTIES.index(args.curve_difficulty)
-        print(f'{args.curve_metric.upper()} ({args.curve_difficulty}) vs IoU:')
-        print('  IoU  ' + ' '.join(f'{c:>10}' for c in KITTI_CLASSES))
-        for iou, r in curves.items():
-            values = ' '.join(f'{getattr(r.classes[c], args.curve_metric)[d]:>10.2f}'
-                              for c in KITTI_CLASSES)  # fmt: skip
-            print(f'  {iou:.2f} {values}')
-        print(f'wrote {args.curve}')
-    sys.stdout.flush()
-    return 0

@@ -1,7 +1,7 @@
 """NodeCore: one PointCloud2 in, the detector's output messages out, for a message family.
 
 ROS-free (no rclpy, no rosbags): the node (topnet_ros/node.py) and bag replay
-(topnet_ros/replay.py) are thin shells around it, so they cannot drift apart. The node
+(topnet_ros/commands/replay.py) are thin shells around it, so they cannot drift apart. The node
 configuration lives here too, as one frozen dataclass: it is the single source of the ROS
 parameters, config/detector.yaml and the README's parameter table (a test checks all three).
 """

@@ -18,7 +18,6 @@ also draws its sensor response and mounting within real ranges (:class:`Randomis
 
 from __future__ import annotations
 
-import argparse
 import os
 import time
 from collections.abc import Callable, Iterator
@@ -38,7 +37,7 @@ from topnet_ros.data.sim.labels import (
     sensor_to_world_box,
     world_to_sensor_box,
 )
-from topnet_ros.data.sim.scene import TABLE_I_FREQUENCY, Scene, SceneConfig, generate_scene
+from topnet_ros.data.sim.scene import Scene, SceneConfig, generate_scene
 from topnet_ros.data.sim.sensor import Hdl64, SensorPose
 from topnet_ros.errors import ConfigError, DataError
 
@@ -377,7 +376,7 @@ def simulate_dataset(
     val_fraction: float = 0.2,
     resume: bool = False,
     config: SimConfig | None = None,
-    progress: bool = True,
+    on_frames: Callable[[int], None] | None = None,
 ) -> Path:
     """Write a synthetic KITTI object data set.
 
@@ -391,7 +390,8 @@ def simulate_dataset(
             seed and its index; ImageSets list every whole frame in the folder).
         resume: skip frames whose files are all there.
         config: simulator settings.
-        progress: draw a progress bar on stderr.
+        on_frames: called with each number of frames done (those skipped by ``resume``
+            first), e.g. to draw a progress bar.
 
     Returns:
         The split folder (OUT/training).
@@ -410,12 +410,10 @@ def simulate_dataset(
     todo = [
         i for i in range(start, start + n_frames) if not (resume and _frame_done(split_dir, i))
     ]
-    from topnet_ros.progress import Progress
-
-    with Progress(n_frames, 'frames', desc='simulate', enabled=progress) as bar:
-        bar.update(n_frames - len(todo))
-        for _ in _run_jobs([(str(split_dir), seed, i, config) for i in todo], jobs):
-            bar.update(1)
+    report = on_frames or (lambda n: None)
+    report(n_frames - len(todo))
+    for _ in _run_jobs([(str(split_dir), seed, i, config) for i in todo], jobs):
+        report(1)
     # Every whole frame in the folder, so a data set grown with --start lists all of them.
     train, val = split_frames(_whole_frames(split_dir), seed, val_fraction)
     sets = root / 'ImageSets'
@@ -441,70 +439,3 @@ def _run_jobs(work: list[tuple[str, int, int, SimConfig]], jobs: int) -> Iterato
     ctx = multiprocessing.get_context('spawn')
     with ctx.Pool(min(jobs, len(work))) as pool:
         yield from pool.imap_unordered(_work, work, chunksize=1)
-
-
-# ---------------------------------------------------------------------------------------------
-# Command line
-
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``topnet simulate``."""
-    parser.add_argument('out', type=Path, help='output folder (KITTI object layout)')
-    parser.add_argument('--frames', type=int, default=100, help='number of frames (100)')
-    parser.add_argument('--seed', type=int, default=0, help='data set seed (0)')
-    parser.add_argument('--jobs', type=int, default=1, help='worker processes (1)')
-    parser.add_argument('--start', type=int, default=0, help='index of the first frame (0)')
-    parser.add_argument('--val-fraction', type=float, default=0.2,
-                        help='share of frames in ImageSets/val.txt (0.2)')  # fmt: skip
-    parser.add_argument('--resume', action='store_true', help='skip frames already written')
-    parser.add_argument('--class-frequency', type=parse_class_frequency, default=None,
-                        metavar='CLASS=W,...',
-                        help='relative class frequencies to change, e.g. Pedestrian=25,Cyclist=15 '
-                             '(default: the paper\'s Table I; a training set may boost rare '
-                             'classes, a validation set should not)')  # fmt: skip
-    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
-
-
-def parse_class_frequency(text: str) -> dict[str, float]:
-    """'Pedestrian=25,Cyclist=15' -> {'Pedestrian': 25.0, 'Cyclist': 15.0} (checked)."""
-    out: dict[str, float] = {}
-    for item in filter(None, (part.strip() for part in text.split(','))):
-        name, sep, value = item.partition('=')
-        if not sep or name not in TABLE_I_FREQUENCY:
-            raise argparse.ArgumentTypeError(
-                f'{item!r}: expected CLASS=WEIGHT with CLASS one of {list(TABLE_I_FREQUENCY)}'
-            )
-        try:
-            weight = float(value)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f'{item!r}: {value!r} is not a number') from None
-        if not weight >= 0:
-            raise argparse.ArgumentTypeError(f'{item!r}: a weight must be >= 0')
-        out[name] = weight
-    return out
-
-
-def config_with_class_frequency(changes: dict[str, float] | None) -> SimConfig | None:
-    """The default SimConfig with some class frequencies changed (None: no change)."""
-    if not changes:
-        return None
-    base = SimConfig()
-    frequency = {**base.scene.class_frequency, **changes}
-    return replace(base, scene=replace(base.scene, class_frequency=frequency))
-
-
-def run(args: argparse.Namespace) -> int:
-    """Run ``topnet simulate``."""
-    split_dir = simulate_dataset(
-        args.out, args.frames, args.seed, jobs=args.jobs, start=args.start,
-        val_fraction=args.val_fraction, resume=args.resume, progress=not args.no_progress,
-        config=config_with_class_frequency(args.class_frequency),
-    )  # fmt: skip
-    print(f'wrote {args.frames} frames to {split_dir}')
-    return 0
-
-
-__all__ = [
-    'PoseJitter', 'Randomisation', 'SimConfig', 'SimFrame', 'add_arguments', 'frame_id',
-    'hit_materials', 'run', 'simulate_dataset', 'simulate_frame', 'split_frames', 'write_frame',
-]  # fmt: skip

@@ -82,7 +82,7 @@ def predict_split(
         (frame ids, ground-truth objects per frame (empty lists without labels),
         detections per frame).
     """
-    from topnet_ros.progress import Progress
+    from topnet_ros.commands.progress import Progress
 
     dataset = GridFrameDataset(
         split_dir, frame_ids, spec=pipeline.grid_spec, features=pipeline.feature_set,

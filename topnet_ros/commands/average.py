@@ -134,10 +134,10 @@ def tune_thresholds(
     Returns:
         (frames scored, {class: threshold}, the EvalResult).
     """
+    from topnet_ros.commands.predict import predict_split
     from topnet_ros.data.kitti import list_frames, resolve_split_dir
     from topnet_ros.evaluate import KITTI_CLASSES, evaluate
     from topnet_ros.pipeline import Pipeline
-    from topnet_ros.predict import predict_split
 
     pipeline = Pipeline(loaded.model, loaded.config, 'cpu', feature_set=loaded.feature_set,
                         precision=precision)  # fmt: skip

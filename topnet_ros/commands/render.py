@@ -841,7 +841,8 @@ def load_velodyne_file(path: Path, fov: str) -> Scan:
 def load_bag_message(path: Path, topic: str | None, index: int, fov: str) -> Scan:
     """The ``index``-th PointCloud2 of ``topic`` in a rosbag2 bag (the bag tools read it)."""
     from msg_adapters.pointcloud2 import to_xyzi
-    from topnet_ros.replay import POINTCLOUD2, cloud_topic, open_reader
+    from topnet_ros.commands.bagio import open_reader
+    from topnet_ros.commands.replay import POINTCLOUD2, cloud_topic
 
     if index < 0:
         raise ConfigError(f'--index must be >= 0, got {index}')

@@ -7,7 +7,7 @@ at each cloud's log time, the frame's label file (/kitti/label_2), calib file
 into KITTI result objects with the frame's calibration, for the KITTI BEV metric
 (``topnet eval --bag``).
 
-ROS-free: the bag is read through topnet_ros.replay, imported when a bag is read.
+ROS-free: the bag is read through topnet_ros.commands.replay, imported when a bag is read.
 """
 
 from __future__ import annotations
@@ -68,12 +68,12 @@ def read_bag_frames(
             detections are not in velo_link.
     """
     from msg_adapters.detections import from_detection3d_array
-    from topnet_ros import replay
+    from topnet_ros.commands import bagio
 
     bag = Path(bag)
     topics = (LABEL_TOPIC, CALIB_TOPIC, FRAME_ID_TOPIC, DETECTIONS_TOPIC, LABEL_INFO_TOPIC)
     found: dict[str, dict[int, Any]] = {t: {} for t in topics}
-    for topic, log_ns, msg in replay.read_messages(bag, topics):
+    for topic, log_ns, msg in bagio.read_messages(bag, topics):
         found[topic][log_ns] = msg
     labels, detections = found[LABEL_TOPIC], found[DETECTIONS_TOPIC]
     if not labels:

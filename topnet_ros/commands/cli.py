@@ -17,14 +17,17 @@ from topnet_ros.errors import TopnetError
 
 # name -> (module, one-line help). Explicit, in the order `topnet --help` lists them.
 COMMANDS: dict[str, tuple[str, str]] = {
-    'simulate': ('topnet_ros.data.simulate', 'write a synthetic KITTI-format LiDAR data set'),
-    'render': ('topnet_ros.render', 'draw the grid map layers (and boxes) of a scan as a PNG'),
-    'train': ('topnet_ros.train', 'train a detector on KITTI-format data'),
-    'eval': ('topnet_ros.evaluate', 'KITTI BEV evaluation of result files, a model or a bag'),
-    'export': ('topnet_ros.detector.checkpoint', 'export a training checkpoint for shipping'),
-    'average': ('topnet_ros.average', "one model file from the mean of several runs' weights"),
-    'kitti2bag': ('topnet_ros.kitti2bag', 'convert KITTI object or raw data to a rosbag2 bag'),
-    'replay': ('topnet_ros.replay', 'run the detector over a rosbag2 bag, write a new bag'),
+    name: (f'topnet_ros.commands.{module}', help_text)
+    for name, module, help_text in (
+        ('simulate', 'simulate', 'write a synthetic KITTI-format LiDAR data set'),
+        ('render', 'render', 'draw the grid map layers (and boxes) of a scan as a PNG'),
+        ('train', 'train', 'train a detector on KITTI-format data'),
+        ('eval', 'eval', 'KITTI BEV evaluation of result files, a model or a bag'),
+        ('export', 'export', 'export a training checkpoint for shipping'),
+        ('average', 'average', "one model file from the mean of several runs' weights"),
+        ('kitti2bag', 'kitti2bag', 'convert KITTI object or raw data to a rosbag2 bag'),
+        ('replay', 'replay', 'run the detector over a rosbag2 bag, write a new bag'),
+    )
 }
 
 

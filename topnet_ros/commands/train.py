@@ -23,8 +23,8 @@ and a run stopped at N/2 and resumed give the same weights bit for bit on a CPU.
 Data loading: DataLoader worker processes read and grid the frames (numba), so the model
 is not kept waiting; validation frames are gridded once into an optional cache.
 
-Multi-GPU: ``torchrun --nproc_per_node G -m topnet_ros.cli train ...``; every process trains
-on its share of each global batch (``--batch`` per process) under DistributedDataParallel
+Multi-GPU: ``torchrun --nproc_per_node G -m topnet_ros train ...``; every process trains on
+its share of each global batch (``--batch`` per process) under DistributedDataParallel
 (NCCL on CUDA, gloo on CPU), rank 0 writes logs and checkpoints.
 """
 
@@ -598,7 +598,7 @@ def train(
     final = config.iters if stop_at is None else min(stop_at, config.iters)
     validation: list[dict[str, Any]] = []
     last_saved: Path | None = None
-    from topnet_ros.progress import Progress
+    from topnet_ros.commands.progress import Progress
 
     bar = Progress(final - iteration, 'it', desc='train', enabled=progress and ctx.main)
     window: list[torch.Tensor] = []
@@ -745,9 +745,9 @@ class Trainer:
 
     def validate(self, val_set: GridFrameDataset, iteration: int) -> dict[str, Any] | None:
         """KITTI BEV AP of the model on the validation frames (rank 0 gets the row)."""
+        from topnet_ros.commands.predict import detect_frames, frame_loader
         from topnet_ros.evaluate import DIFFICULTIES, KITTI_CLASSES, evaluate
         from topnet_ros.pipeline import Pipeline
-        from topnet_ros.predict import detect_frames, frame_loader
 
         precision = 'bf16' if self.autocast is not None else 'fp32'
         pipeline = Pipeline(self.model, self.mconf, self.ctx.device,

@@ -45,6 +45,8 @@ from msg_adapters.families import MessageFamily, RosbagsFamily, make_header
 from msg_adapters.pointcloud2 import from_xyzi
 from msg_adapters.typestore import jazzy_typestore
 from topnet_ros.boxes import Boxes
+from topnet_ros.commands.bagio import STORAGES, BagWriter, prepare_output, qos_profile
+from topnet_ros.commands.replay import add_output_arguments
 from topnet_ros.data.kitti import (
     KITTI_IMAGE_SIZE,
     Calibration,
@@ -62,13 +64,6 @@ from topnet_ros.data.kitti import (
     resolve_split_dir,
 )
 from topnet_ros.errors import DataError
-from topnet_ros.replay import (
-    STORAGES,
-    BagWriter,
-    add_output_arguments,
-    prepare_output,
-    qos_profile,
-)
 
 CLOUD_TOPIC = '/kitti/velo/pointcloud'
 TF_STATIC_TOPIC = '/tf_static'
@@ -592,7 +587,7 @@ def write_frames(
     A Ctrl-C or a bad input file still closes the bag before the error goes on: the bag is
     readable and holds the frames before it (the one interrupted possibly in part).
     """
-    from topnet_ros.progress import Progress
+    from topnet_ros.commands.progress import Progress
 
     out_bag = prepare_output(out_bag, force)
     typestore = jazzy_typestore()
