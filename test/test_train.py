@@ -19,11 +19,11 @@ from topnet_ros.commands.train import (
     TrainConfig,
     epoch_order,
     milestones,
-    split_frames,
     train,
 )
 from topnet_ros.config import DetectorConfig, ModelConfig, model_preset
 from topnet_ros.data.dataset import DetectionDataset, collate
+from topnet_ros.data.sources import frames_of
 from topnet_ros.detector.checkpoint import MODEL_KEYS, load_model, read_checkpoint
 from topnet_ros.detector.model import TopNetDetector
 from topnet_ros.errors import ConfigError, DataError
@@ -89,12 +89,12 @@ def test_train_config_validates_and_round_trips() -> None:
 
 def test_split_frames_defaults_to_image_sets(toy_root: Path) -> None:
     split = toy_root / 'training'
-    assert split_frames(split, None, 'train') == ['000000', '000001', '000002']
-    assert split_frames(split, None, 'val') == ['000003']
-    assert split_frames(split, 'none', 'val') == []
-    assert split_frames(split, 'train', 'val') == ['000000', '000001', '000002']
+    assert frames_of(split, None, 'train') == ['000000', '000001', '000002']
+    assert frames_of(split, None, 'val') == ['000003']
+    assert frames_of(split, 'none', 'val') == []
+    assert frames_of(split, 'train', 'val') == ['000000', '000001', '000002']
     with pytest.raises(DataError, match='image set'):
-        split_frames(split, 'test', 'train')
+        frames_of(split, 'test', 'train')
 
 
 def test_workers_give_the_same_batches_as_the_main_process(toy_root: Path) -> None:

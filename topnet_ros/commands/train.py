@@ -38,18 +38,34 @@ import math
 import os
 import sys
 import time
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TextIO
 
 import numpy as np
 import torch
 from torch import nn
 
 from topnet_ros.config import ModelConfig, model_preset, with_detector_settings
-from topnet_ros.data.dataset import DetectionDataset, GridFrameDataset, collate
-from topnet_ros.data.kitti import list_frames, resolve_split_dir
+from topnet_ros.data.dataset import (
+    DetectionDataset,
+    GridFrameDataset,
+    collate,
+    load_frame,
+    target_boxes,
+)
+from topnet_ros.data.paste import ObjectBank, PasteConfig, bank_key
+from topnet_ros.data.sources import (
+    MixedDataset,
+    ResolvedSource,
+    SourceSpec,
+    epoch_order,
+    parse_source,
+    read_source_file,
+    resolve_sources,
+)
 from topnet_ros.detector.checkpoint import (
     model_file_dict,
     model_from_checkpoint,
@@ -68,61 +84,112 @@ PAPER_MILESTONES = (200_000, 300_000)
 PAPER_LR_FROM_SCRATCH = 1e-3  # the ResNet pretraining rate
 PAPER_LR_FINE_TUNE = 5e-4  # "lowered by a factor of 2" when starting from trained weights
 PRECISIONS = ('auto', 'fp32', 'bf16')
-LOSS_TERMS = ('rpn_objectness', 'rpn_box', 'classification', 'axis_box', 'rotated_box',
-              'heading', 'total')  # fmt: skip
-_SHORT = {'rpn_objectness': 'rpn_obj', 'rpn_box': 'rpn_box', 'classification': 'cls',
-          'axis_box': 'v', 'rotated_box': 'u', 'heading': 'head', 'total': 'loss'}  # fmt: skip
+LOSS_TERMS = (
+    'rpn_objectness',
+    'rpn_box',
+    'classification',
+    'axis_box',
+    'rotated_box',
+    'heading',
+    'total',
+)
+_SHORT = {
+    'rpn_objectness': 'rpn_obj',
+    'rpn_box': 'rpn_box',
+    'classification': 'cls',
+    'axis_box': 'v',
+    'rotated_box': 'u',
+    'heading': 'head',
+    'total': 'loss',
+}
 CHECKPOINT_KIND = 'training'
+# Objects tried per scan of a source that pastes and names no counts (SECOND pastes 15 cars;
+# these scans hold few pedestrians and cyclists, which are what the grid confuses with poles).
+DEFAULT_PASTE_COUNTS = {'Car': 3, 'Pedestrian': 6, 'Cyclist': 4}
 
 
 # ---------------------------------------------------------------------------------------------
 # Configuration
 
 
+def _flag(flag: str, help_text: str, kind: type = int, **argparse_options: Any) -> Any:
+    """A TrainConfig field's command-line flag: ``topnet train``'s arguments are made from
+    these (the help shows the default)."""
+    return {'flag': flag, 'help': help_text, 'type': kind, 'argparse': argparse_options}
+
+
 @dataclass(frozen=True)
 class TrainConfig:
     """How a run trains (saved in every checkpoint; the model's own config travels apart).
 
-    Attributes:
-        iters: total iterations (steps of the optimiser).
-        batch_size: frames per step and process.
-        lr: base learning rate (None: 1e-3 from scratch, 5e-4 from --init-from weights).
-        momentum: SGD momentum.
-        weight_decay: L2 penalty on the weights.
-        warmup_iters: linear warm-up of the learning rate over this many iterations.
-        clip_grad_norm: clip the gradient norm to this (0: off).
-        seed: seeds the weights, the frame order, the augmentation and the samplers.
-        augment: flip and rotate the training frames.
-        max_rotation_deg: rotation range of the augmentation.
-        val_every: validate every this many iterations (0: only at the end).
-        checkpoint_every: write last.pt and a kept copy every this many iterations.
-        log_every: write a train_log.csv row (window means) every this many iterations.
-        workers: DataLoader worker processes per training process (0: grid in-process).
-        precision: 'auto' (bf16 autocast where the hardware computes bf16 natively), 'fp32'
-            or 'bf16'.
-        sensor_height: velodyne height above the ground, m.
+    Each field's metadata holds its ``topnet train`` flag and help (see :func:`add_arguments`).
     """
 
-    iters: int = PAPER_ITERATIONS
-    batch_size: int = 1
-    lr: float | None = None
-    momentum: float = 0.9
-    weight_decay: float = 0.0
-    warmup_iters: int = 0
-    clip_grad_norm: float = 10.0
-    seed: int = 0
-    augment: bool = True
-    max_rotation_deg: float = 15.0
-    val_every: int = 5000
-    checkpoint_every: int = 5000
-    log_every: int = 20
-    workers: int = 2
-    precision: str = 'auto'
-    sensor_height: float = 1.73
+    iters: int = field(default=PAPER_ITERATIONS, metadata=_flag('--iters', 'iterations'))
+    batch_size: int = field(default=1, metadata=_flag('--batch', 'frames per step and process'))
+    lr: float | None = field(
+        default=None,
+        metadata=_flag(
+            '--lr',
+            f'base learning rate ({PAPER_LR_FROM_SCRATCH:g}; {PAPER_LR_FINE_TUNE:g} with '
+            f'--init-from)',
+            float,
+        ),
+    )
+    momentum: float = field(default=0.9, metadata=_flag('--momentum', 'SGD momentum', float))
+    weight_decay: float = field(
+        default=0.0, metadata=_flag('--weight-decay', 'L2 weight decay', float)
+    )
+    warmup_iters: int = field(
+        default=0, metadata=_flag('--warmup', 'linear warm-up of the rate, iterations')
+    )
+    clip_grad_norm: float = field(
+        default=10.0, metadata=_flag('--clip-grad', 'gradient norm clip, 0 = off', float)
+    )
+    seed: int = field(
+        default=0, metadata=_flag('--seed', 'seed of weights, frame order, augmentation')
+    )
+    augment: bool = field(
+        default=True, metadata=_flag('--no-augment', 'no flip, rotation, scaling or pasting', bool)
+    )
+    max_rotation_deg: float = field(
+        default=15.0,
+        metadata=_flag('--max-rotation', 'rotation range of the augmentation, degrees', float),
+    )
+    val_every: int = field(
+        default=5000, metadata=_flag('--val-every', 'validate every K iterations, 0 = at the end')
+    )
+    checkpoint_every: int = field(
+        default=5000, metadata=_flag('--checkpoint-every', 'checkpoint every K iterations')
+    )
+    log_every: int = field(default=20, metadata=_flag('--log-every', 'CSV row every K iterations'))
+    workers: int = field(
+        default=2, metadata=_flag('--workers', 'data loading processes per training process')
+    )
+    precision: str = field(
+        default='auto',
+        metadata=_flag(
+            '--precision',
+            'auto: bf16 autocast where the hardware has bf16',
+            str,
+            choices=PRECISIONS,
+        ),
+    )
+    sensor_height: float = field(
+        default=1.73,
+        metadata=_flag('--sensor-height', 'velodyne height above the ground, m', float),
+    )
 
     def __post_init__(self) -> None:
-        counts = {'iters': 1, 'batch_size': 1, 'warmup_iters': 0, 'val_every': 0,
-                  'checkpoint_every': 1, 'log_every': 1, 'workers': 0}  # fmt: skip
+        counts = {
+            'iters': 1,
+            'batch_size': 1,
+            'warmup_iters': 0,
+            'val_every': 0,
+            'checkpoint_every': 1,
+            'log_every': 1,
+            'workers': 0,
+        }
         for name, low in counts.items():
             value = getattr(self, name)
             if not isinstance(value, int) or isinstance(value, bool) or value < low:
@@ -134,8 +201,9 @@ class TrainConfig:
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f'train: {name} must be >= 0, got {value}')
         if self.precision not in PRECISIONS:
-            raise ConfigError(f'train: precision must be one of {list(PRECISIONS)}, got '
-                              f'{self.precision!r}')  # fmt: skip
+            raise ConfigError(
+                f'train: precision must be one of {list(PRECISIONS)}, got {self.precision!r}'
+            )
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types, for checkpoints."""
@@ -188,11 +256,6 @@ class StepSchedule:
 
 # ---------------------------------------------------------------------------------------------
 # Which frames each step sees
-
-
-def epoch_order(n_frames: int, seed: int, epoch: int) -> np.ndarray:
-    """(n_frames,) int64: the frame order of ``epoch`` (a permutation drawn from seed, epoch)."""
-    return np.random.default_rng([int(seed), int(epoch), 0x0DE7]).permutation(n_frames)
 
 
 class StepSampler(torch.utils.data.Sampler):
@@ -270,8 +333,9 @@ def setup_distributed(device: str = 'auto') -> DistContext:
 
     if dev.type == 'cuda':
         if local_rank >= torch.cuda.device_count():
-            raise ConfigError(f'LOCAL_RANK {local_rank} but only {torch.cuda.device_count()} '
-                              f'CUDA devices here')  # fmt: skip
+            raise ConfigError(
+                f'LOCAL_RANK {local_rank} but only {torch.cuda.device_count()} CUDA devices here'
+            )
         dev = torch.device('cuda', local_rank)
         torch.cuda.set_device(dev)
     if not dist.is_initialized():
@@ -333,8 +397,9 @@ def val_columns(class_names: Sequence[str]) -> list[str]:
     from topnet_ros.evaluate import DIFFICULTIES, KITTI_CLASSES
 
     scored = [c for c in KITTI_CLASSES if c in class_names]
-    return ['iteration'] + [f'{c}_{m}_{d}' for c in scored for m in ('ap11', 'ap40')
-                            for d in DIFFICULTIES]  # fmt: skip
+    return ['iteration'] + [
+        f'{c}_{m}_{d}' for c in scored for m in ('ap11', 'ap40') for d in DIFFICULTIES
+    ]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -353,19 +418,15 @@ class TrainResult:
     validation: list[dict[str, Any]]  # val_log rows of this run
 
 
-def split_frames(split_dir: Path, imageset: str | None, default: str) -> list[str]:
-    """Frames of ``imageset`` ('none': no frames); with none given, ImageSets/<default>.txt
-    where it exists, else every frame for 'train' and no frames for 'val'."""
-    if imageset is not None:
-        return [] if str(imageset).lower() == 'none' else list_frames(split_dir, imageset)
-    for candidate in (split_dir.parent / 'ImageSets', split_dir / 'ImageSets'):
-        if (candidate / f'{default}.txt').is_file():
-            return list_frames(split_dir, default)
-    return list_frames(split_dir) if default == 'train' else []
-
-
 def _digest(frame_ids: Sequence[str]) -> str:
     return hashlib.sha1('\n'.join(frame_ids).encode()).hexdigest()[:16]
+
+
+def _sources_digest(sources: Sequence[ResolvedSource]) -> str:
+    """What --resume checks: the training frames (one source: its ids, as runs always did)."""
+    if len(sources) == 1:
+        return _digest(sources[0].train_ids)
+    return _digest([f'{s.spec.name}:{s.spec.weight:g}:{_digest(s.train_ids)}' for s in sources])
 
 
 def _to_targets(boxes: Sequence[Any], num_classes: int, device: torch.device) -> list:
@@ -383,10 +444,16 @@ def _loader(
     # RNG, which the detector's samplers use (exact resume).
     generator = torch.Generator().manual_seed(seed)
     return torch.utils.data.DataLoader(
-        dataset, batch_size=config.batch_size, sampler=sampler, num_workers=config.workers,
-        collate_fn=collate, generator=generator, pin_memory=pin_memory,
-        persistent_workers=False, prefetch_factor=2 if config.workers else None,
-    )  # fmt: skip
+        dataset,
+        batch_size=config.batch_size,
+        sampler=sampler,
+        num_workers=config.workers,
+        collate_fn=collate,
+        generator=generator,
+        pin_memory=pin_memory,
+        persistent_workers=False,
+        prefetch_factor=2 if config.workers else None,
+    )
 
 
 def _resolve_model(
@@ -399,8 +466,10 @@ def _resolve_model(
     if resume_content is not None:
         loaded = model_from_checkpoint(resume_content, device, 'last.pt')
         if model_config is not None and model_config != loaded.config:
-            raise ConfigError(f'--resume: the run trains {loaded.config.name!r}; the preset '
-                              f'{model_config.name!r} differs (leave --preset out)')  # fmt: skip
+            raise ConfigError(
+                f'--resume: the run trains {loaded.config.name!r}; the preset '
+                f'{model_config.name!r} differs (leave --preset out)'
+            )
         return loaded.model, 'resumed'
     if init_from is not None:
         content = read_checkpoint(init_from)
@@ -425,30 +494,183 @@ def _weights_into(
     weights would silently lose them.
     """
     old = loaded.config
-    same = {'grid': config.grid == old.grid, 'features': config.features == old.features,
-            'class_names': config.class_names == old.class_names}  # fmt: skip
+    same = {
+        'grid': config.grid == old.grid,
+        'features': config.features == old.features,
+        'class_names': config.class_names == old.class_names,
+    }
     differ = [name for name, ok in same.items() if not ok]
     if differ:
-        raise ConfigError(f'--init-from {source}: the preset {config.name!r} has another '
-                          f'{", ".join(differ)} than the file\'s model (leave --preset out to '
-                          f'train the file\'s model)')  # fmt: skip
+        raise ConfigError(
+            f'--init-from {source}: the preset {config.name!r} has another '
+            f"{', '.join(differ)} than the file's model (leave --preset out to "
+            f"train the file's model)"
+        )
     model = TopNetDetector(config, loaded.feature_set).to(device)
     try:
         model.load_state_dict(loaded.model.state_dict(), strict=True)
     except RuntimeError as err:
-        raise ConfigError(f'--init-from {source}: its weights do not fit the preset '
-                          f'{config.name!r}: {str(err).splitlines()[0]}') from None  # fmt: skip
+        raise ConfigError(
+            f'--init-from {source}: its weights do not fit the preset '
+            f'{config.name!r}: {str(err).splitlines()[0]}'
+        ) from None
     return model
 
 
+def _specs(
+    data: str | Path | SourceSpec | Sequence[str | Path | SourceSpec] | None,
+    train_split: str | None,
+    val_split: str | None,
+) -> list[SourceSpec] | None:
+    """The run's sources from train()'s arguments (None: the resumed run's)."""
+    if data is None:
+        return None
+    items = [data] if isinstance(data, str | Path | SourceSpec) else list(data)
+    specs = [s if isinstance(s, SourceSpec) else SourceSpec(str(s)) for s in items]
+    if train_split is not None or val_split is not None:
+        if len(specs) != 1:
+            raise ConfigError(
+                '--split and --val-split name the frames of one --data folder; '
+                'with several, give split=... and val=... per source'
+            )
+        specs = [
+            replace(specs[0], split=train_split or specs[0].split, val=val_split or specs[0].val)
+        ]
+    return specs
+
+
+def _stored_sources(content: Mapping[str, Any], last_path: Path) -> list[SourceSpec]:
+    stored = content.get('data_sources')
+    if not stored:
+        raise DataError(
+            f'--resume: {last_path} was written before runs recorded their data; '
+            f'give --data as the run started'
+        )
+    return [SourceSpec.from_dict(s) for s in stored]
+
+
+def _val_source(sources: Sequence[ResolvedSource], name: str | None) -> ResolvedSource | None:
+    if name is not None:
+        for source in sources:
+            if source.spec.name == name:
+                if not source.val_ids:
+                    raise DataError(
+                        f'--val-source {name}: that source has no validation '
+                        f'frames (give it val=FILE)'
+                    )
+                return source
+        raise ConfigError(
+            f'--val-source {name}: no such source; the run has {[s.spec.name for s in sources]}'
+        )
+    return next((s for s in sources if s.val_ids), None)
+
+
+def _object_bank(
+    sources: Sequence[ResolvedSource],
+    names: Sequence[str],
+    model_config: ModelConfig,
+    paste: PasteConfig,
+    cache_dir: Path,
+    seed: int,
+    out: TextIO,
+) -> ObjectBank:
+    """The objects of the training frames of ``names``, each source's gathered once into
+    ``cache_dir`` (keyed by its folder, frames, the classes and the bank settings)."""
+    by_name = {s.spec.name: s for s in sources}
+    merged: dict[str, list[Any]] = {c: [] for c in model_config.class_names}
+    for name in names:
+        source = by_name[name]
+        what = {'split': str(source.split_dir.resolve()), 'frames': _digest(source.train_ids),
+                'classes': list(model_config.class_names), 'min_points': paste.min_points,
+                'max_per_class': paste.max_per_class, 'seed': seed, 'version': 1}  # fmt: skip
+        path = cache_dir / f'bank-{name}-{bank_key(what)}.npz'
+        if path.is_file():
+            bank = ObjectBank.load(path)
+        else:
+            print(f'gathering the objects of {name} into {path}', file=out, flush=True)
+            frames = []
+            for frame_id in source.train_ids:
+                frame = load_frame(source.split_dir, frame_id)
+                boxes = target_boxes(frame.objects, frame.calib, model_config.class_names)
+                frames.append((frame_id, frame.points, boxes))
+            bank = ObjectBank.from_frames(frames, model_config.class_names, paste, name, seed)
+            bank.save(path)
+        for cls_name, items in bank.objects.items():
+            merged.setdefault(cls_name, []).extend(items)
+    return ObjectBank(merged, '+'.join(names))
+
+
+def _training_set(
+    sources: Sequence[ResolvedSource],
+    model: TopNetDetector,
+    config: TrainConfig,
+    bank_dir: Path,
+    out: TextIO,
+    main: bool,
+) -> tuple[torch.utils.data.Dataset, int, list[dict[str, Any]]]:
+    """The training samples of all sources, the number of keys of an epoch, and what to
+    record of each source (its spec, frames and the objects of its bank)."""
+    mconf = model.config
+    parts = []
+    record = []
+    for k, source in enumerate(sources):
+        spec = source.spec
+        paste = None
+        info = source.summary()
+        if spec.paste and config.augment and spec.augment:
+            names = [spec.name if n == 'self' else n for n in spec.paste]
+            paste_config = PasteConfig(counts=spec.paste_counts or DEFAULT_PASTE_COUNTS)
+            if not main:
+                # Rank 0 gathers (and caches) the bank; the others wait for it.
+                torch.distributed.barrier()
+            bank = _object_bank(sources, names, mconf, paste_config, bank_dir, config.seed, out)
+            if main and torch.distributed.is_available() and torch.distributed.is_initialized():
+                torch.distributed.barrier()
+            paste = (bank, paste_config)
+            info['paste_bank'] = bank.counts()
+            info['paste_counts'] = dict(paste_config.counts)
+        rotation = config.max_rotation_deg if spec.rotation_deg is None else spec.rotation_deg
+        parts.append(
+            DetectionDataset(
+                source.split_dir,
+                source.train_ids,
+                spec=mconf.grid,
+                features=model.feature_set,
+                class_names=mconf.class_names,
+                augment=config.augment and spec.augment,
+                # The first source draws as a one-source run always did.
+                seed=config.seed + 1009 * k,
+                sensor_height=config.sensor_height,
+                max_rotation_deg=rotation,
+                scale_range=spec.scale,
+                paste=paste,
+                name=spec.name,
+            )
+        )
+        record.append(info)
+    if len(parts) == 1:
+        return parts[0], len(parts[0]), record
+    mixed = MixedDataset(parts, [s.spec.weight for s in sources], config.seed)
+    for info, count in zip(record, mixed.counts, strict=True):
+        info['samples_per_mixed_epoch'] = count
+    return mixed, len(mixed), record
+
+
+@dataclass
+class _Logs:
+    train: CsvLog | None = None
+    val: CsvLog | None = None
+
+
 def train(
-    data_dir: str | Path,
+    data_dir: str | Path | SourceSpec | Sequence[str | Path | SourceSpec] | None,
     run_dir: str | Path,
     model_config: ModelConfig | None = None,
     config: TrainConfig | None = None,
     *,
     train_split: str | None = None,
     val_split: str | None = None,
+    val_source: str | None = None,
     resume: bool = False,
     init_from: str | Path | None = None,
     device: str = 'auto',
@@ -456,19 +678,24 @@ def train(
     stop_at: int | None = None,
     max_minutes: float | None = None,
     progress: bool = True,
-    log: Any = None,
+    log: TextIO | None = None,
 ) -> TrainResult:
-    """Train a detector on a KITTI-format data set.
+    """Train a detector on one or several KITTI-format data sets.
 
     Args:
-        data_dir: a KITTI root (holding training/ and ImageSets/) or a split folder.
+        data_dir: a KITTI root (holding training/ and ImageSets/) or a split folder, a
+            :class:`~topnet_ros.data.sources.SourceSpec`, or a list of them (sampled in the
+            ratio of their weights); None with ``resume``: the sources the run started with.
         run_dir: where checkpoints and logs go.
         model_config: the model (a preset); None: the checkpoint's or init file's, else
             'default'.
         config: the training settings (None: defaults; with ``resume``, the checkpoint's).
-        train_split: frames to train on (an ImageSets name or file; default 'train' if
-            ImageSets/train.txt exists, else every frame).
-        val_split: frames to validate on (default 'val' if listed, else no validation).
+        train_split: frames to train on, for one source (an ImageSets name or file; default
+            'train' if ImageSets/train.txt exists, else every frame).
+        val_split: frames to validate on, for one source (default 'val' if listed, else no
+            validation).
+        val_source: the name of the source whose validation frames validate the run
+            (default: the first that has some).
         resume: continue RUN_DIR/checkpoints/last.pt exactly where it stopped.
         init_from: start from the weights of this model file or checkpoint (iteration 0,
             fresh optimiser).
@@ -486,25 +713,26 @@ def train(
     out = log or sys.stdout
     ctx = setup_distributed(device)
     run_dir = Path(run_dir)
-    ckpt_dir = run_dir / 'checkpoints'
-    last_path = ckpt_dir / 'last.pt'
+    last_path = run_dir / 'checkpoints' / 'last.pt'
     resume_content = None
     if not resume and last_path.is_file():
-        raise DataError(f'{last_path} exists: continue that run with --resume, or train into '
-                        f'another --out')  # fmt: skip
+        raise DataError(
+            f'{last_path} exists: continue that run with --resume, or train into another --out'
+        )
     if max_minutes is not None and not max_minutes > 0:
         raise ConfigError(f'--max-minutes must be > 0, got {max_minutes}')
-    if resume:
-        if not last_path.is_file():
-            raise DataError(f'--resume: {last_path} does not exist')
-        resume_content = read_checkpoint(last_path)
-        if resume_content.get('kind') != CHECKPOINT_KIND:
-            raise ModelError(f'{last_path} is a model file, not a training checkpoint')
-        stored = TrainConfig.from_dict(resume_content['train_config'])
-        config = stored if config is None else config
-    config = config or TrainConfig()
     if init_from is not None and resume:
         raise ConfigError('--resume and --init-from exclude each other')
+    specs = _specs(data_dir, train_split, val_split)
+    if resume:
+        resume_content = read_training_checkpoint(last_path)
+        stored = TrainConfig.from_dict(resume_content['train_config'])
+        config = stored if config is None else config
+        if specs is None:
+            specs = _stored_sources(resume_content, last_path)
+    if specs is None:
+        raise ConfigError('train: give the data to train on (--data)')
+    config = config or TrainConfig()
     # Same weights on every process: seed before building the model.
     torch.manual_seed(config.seed)
     model, source = _resolve_model(
@@ -516,29 +744,24 @@ def train(
         # Stored resolved, so a resumed run keeps the rate it started with.
         lr = PAPER_LR_FINE_TUNE if init_from is not None else PAPER_LR_FROM_SCRATCH
         config = replace(config, lr=lr)
-    base_lr = float(config.lr)  # type: ignore[arg-type]
-    schedule = StepSchedule(base_lr, config.iters, config.warmup_iters)
+    schedule = StepSchedule(float(config.lr), config.iters, config.warmup_iters)  # type: ignore[arg-type]
 
-    split_dir = resolve_split_dir(data_dir)
-    train_ids = split_frames(split_dir, train_split, 'train')
-    if not train_ids:
-        raise DataError(f'{split_dir}: no training frames')
-    val_ids = split_frames(split_dir, val_split, 'val')
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter('always')
+        sources = resolve_sources(specs)
+    validating = _val_source(sources, val_source)
+    frames_digest = _sources_digest(sources)
     if resume_content is not None:
         stored_digest = resume_content.get('train_frames')
-        if stored_digest is not None and stored_digest != _digest(train_ids):
-            raise DataError(f'--resume: the training frames of {split_dir} are not the ones '
-                            f'the run started with')  # fmt: skip
-
-    iteration = 0
+        if stored_digest is not None and stored_digest != frames_digest:
+            raise DataError('--resume: the training frames are not the ones the run started with')
+    iteration = 0 if resume_content is None else int(resume_content['iteration'])
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.SGD(
         params, lr=schedule.lr(0), momentum=config.momentum, weight_decay=config.weight_decay
     )
     if resume_content is not None:
-        iteration = int(resume_content['iteration'])
         optimizer.load_state_dict(resume_content['optimizer'])
-
     net: nn.Module = model
     if ctx.distributed:
         from torch.nn.parallel import DistributedDataParallel
@@ -546,131 +769,120 @@ def train(
         net = DistributedDataParallel(
             model, device_ids=[ctx.device.index] if ctx.device.type == 'cuda' else None
         )
-
-    dataset = DetectionDataset(
-        split_dir, train_ids, spec=mconf.grid, features=model.feature_set,
-        class_names=mconf.class_names, augment=config.augment, seed=config.seed,
-        sensor_height=config.sensor_height, max_rotation_deg=config.max_rotation_deg,
-    )  # fmt: skip
-    sampler = StepSampler(len(train_ids), config.batch_size, config.seed, iteration,
-                          config.iters, ctx.rank, ctx.world_size)  # fmt: skip
-    loader = _loader(dataset, sampler, config, config.seed + ctx.rank, ctx.device.type == 'cuda')
-    val_set = None
-    if val_ids:
-        val_set = GridFrameDataset(
-            split_dir, val_ids[ctx.rank :: ctx.world_size], spec=mconf.grid,
-            features=model.feature_set, cache_dir=grid_cache,
-            sensor_height=config.sensor_height,
-        )  # fmt: skip
-
-    autocast = _autocast_dtype(config.precision, ctx.device)
-    train_log = val_log = None
     if ctx.main:
         run_dir.mkdir(parents=True, exist_ok=True)
+    bank_dir = Path(grid_cache) if grid_cache is not None else run_dir / 'object_banks'
+    dataset, epoch_keys, record = _training_set(sources, model, config, bank_dir, out, ctx.main)
+    sampler = StepSampler(
+        epoch_keys,
+        config.batch_size,
+        config.seed,
+        iteration,
+        config.iters,
+        ctx.rank,
+        ctx.world_size,
+    )
+    loader = _loader(dataset, sampler, config, config.seed + ctx.rank, ctx.device.type == 'cuda')
+    val_set = None
+    if validating is not None:
+        val_set = GridFrameDataset(
+            validating.split_dir,
+            list(validating.val_ids[ctx.rank :: ctx.world_size]),
+            spec=mconf.grid,
+            features=model.feature_set,
+            cache_dir=grid_cache,
+            sensor_height=config.sensor_height,
+        )
+
+    autocast = _autocast_dtype(config.precision, ctx.device)
+    logs = _Logs()
+    n_train = sum(len(s.train_ids) for s in sources)
+    if ctx.main:
         resume_at = iteration if resume_content is not None else None
-        train_log = CsvLog(run_dir / 'train_log.csv',
-                           ['iteration', 'lr', *LOSS_TERMS, 'it_per_s', 'elapsed_s'],
-                           resume_at)  # fmt: skip
-        val_log = CsvLog(run_dir / 'val_log.csv', val_columns(mconf.class_names), resume_at)
-        about = {'model': mconf.to_dict(), 'train': config.to_dict(), 'data': str(split_dir),
-                 'train_frames': len(train_ids), 'val_frames': len(val_ids),
-                 'world_size': ctx.world_size}  # fmt: skip
+        logs = _Logs(
+            CsvLog(
+                run_dir / 'train_log.csv',
+                ['iteration', 'lr', *LOSS_TERMS, 'it_per_s', 'elapsed_s'],
+                resume_at,
+            ),
+            CsvLog(run_dir / 'val_log.csv', val_columns(mconf.class_names), resume_at),
+        )
+        about = {
+            'model': mconf.to_dict(),
+            'train': config.to_dict(),
+            'data': str(sources[0].split_dir),
+            'sources': record,
+            'validation': None if validating is None else validating.spec.name,
+            'train_frames': n_train,
+            'val_frames': 0 if validating is None else len(validating.val_ids),
+            'world_size': ctx.world_size,
+        }
         (run_dir / 'config.json').write_text(json.dumps(about, indent=2) + '\n')
-        print(f'train {mconf.name!r} ({source}) on {len(train_ids)} frames of {split_dir}, '
-              f'{len(val_ids)} for validation; {ctx.world_size} process(es) x batch '
-              f'{config.batch_size} on {ctx.device}, '
-              f'{"bf16 autocast" if autocast else "fp32"}, lr {base_lr:g} (x0.1 at '
-              f'{schedule.milestones[0]} and {schedule.milestones[1]}), '
-              f'from iteration {iteration} to {config.iters}', file=out, flush=True)  # fmt: skip
+        for warning in caught:
+            print(f'warning: {warning.message}', file=out)
+        if validating is None and not any(str(s.spec.val).lower() == 'none' for s in sources):
+            print(
+                'warning: no validation frames: the run is not validated and its model file '
+                'gets no tuned score thresholds (give val=FILE to a source, or '
+                '--val-split)',
+                file=out,
+            )
+        if len(sources) == 1:
+            mix = f'{n_train} frames of {sources[0].split_dir}'
+        else:
+            mix = ', '.join(
+                f'{r["name"]} ({r["train_frames"]} frames, weight {r["weight"]:g})' for r in record
+            )
+        n_val = 0 if validating is None else len(validating.val_ids)
+        print(
+            f'train {mconf.name!r} ({source}) on {mix}, {n_val} for validation'
+            + ('' if validating is None or len(sources) == 1 else f' ({validating.spec.name})')
+            + '; '
+            f'{ctx.world_size} process(es) x batch {config.batch_size} on {ctx.device}, '
+            f'{"bf16 autocast" if autocast else "fp32"}, lr {schedule.base_lr:g} (x0.1 at '
+            f'{schedule.milestones[0]} and {schedule.milestones[1]}), '
+            f'from iteration {iteration} to {config.iters}',
+            file=out,
+            flush=True,
+        )
 
     if resume_content is not None:
         states = resume_content.get('rng') or []
         if len(states) == ctx.world_size:
             _set_rng_state(states[ctx.rank], ctx.device)
         elif ctx.main:
-            print(f'note: the checkpoint holds RNG states of {len(states)} process(es), this '
-                  f'run has {ctx.world_size}; the samplers are reseeded', file=out)  # fmt: skip
+            print(
+                f'note: the checkpoint holds RNG states of {len(states)} process(es), this '
+                f'run has {ctx.world_size}; the samplers are reseeded',
+                file=out,
+            )
     if resume_content is None or len(resume_content.get('rng') or []) != ctx.world_size:
         torch.manual_seed(config.seed * 1000 + ctx.rank + iteration)
 
-    content_extra = {'train_frames': _digest(train_ids)}
-    trainer = Trainer(ctx, model, net, optimizer, schedule, config, autocast, mconf, out)
+    data_record = {
+        'train_frames': n_train,
+        'sources': record,
+        'validation': None if validating is None else validating.spec.name,
+    }
+    trainer = Trainer(ctx, model, net, optimizer, schedule, config, autocast, out, run_dir, logs)
+    trainer.checkpoint_extra = {
+        'train_frames': frames_digest,
+        'data_sources': [s.spec.to_dict() for s in sources],
+    }
     final = config.iters if stop_at is None else min(stop_at, config.iters)
-    validation: list[dict[str, Any]] = []
-    last_saved: Path | None = None
-    from topnet_ros.commands.progress import Progress
-
-    bar = Progress(final - iteration, 'it', desc='train', enabled=progress and ctx.main)
-    window: list[torch.Tensor] = []
-    window_start = time.monotonic()
-    start_time = time.monotonic()
-    deadline = None if max_minutes is None else start_time + 60.0 * max_minutes
-    try:
-        batches = iter(loader)
-        while iteration < final:
-            images, boxes, _ = next(batches)
-            terms = trainer.step(iteration, images, boxes)
-            iteration += 1
-            window.append(terms)
-            if deadline is not None and _time_up(deadline, ctx, iteration, config.log_every):
-                final = iteration  # out of time: stop here, with a checkpoint and an export
-            if iteration % config.log_every == 0 or iteration == final:
-                means = torch.stack(window).mean(0).tolist()
-                now = time.monotonic()
-                rate = len(window) / max(now - window_start, 1e-9)
-                window, window_start = [], now
-                values = dict(zip(LOSS_TERMS, means, strict=True))
-                if train_log is not None:
-                    train_log.write({'iteration': iteration, 'lr': schedule.lr(iteration - 1),
-                                     **values, 'it_per_s': rate,
-                                     'elapsed_s': now - start_time})  # fmt: skip
-                bar.fields.update({_SHORT[k]: f'{v:.3f}' for k, v in values.items()})
-                bar.fields['lr'] = f'{schedule.lr(iteration - 1):.3g}'
-            bar.update(1)
-            validate_now = val_set is not None and (
-                (config.val_every and iteration % config.val_every == 0)
-                or iteration == config.iters
-            )
-            if validate_now and val_set is not None:
-                row = trainer.validate(val_set, iteration)
-                if row is not None and val_log is not None:
-                    val_log.write(row)
-                    validation.append(row)
-            if iteration % config.checkpoint_every == 0 or iteration == final:
-                keep = iteration % config.checkpoint_every == 0
-                last_saved = trainer.save(ckpt_dir, iteration, keep, content_extra)
-    except KeyboardInterrupt:
-        # One process only: under torchrun the others may not be there to gather RNG states.
-        if iteration > 0 and not ctx.distributed:
-            trainer.save(ckpt_dir, iteration, False, content_extra)
-            if ctx.main:
-                print(f'\ninterrupted at iteration {iteration}: wrote {last_path} '
-                      f'(continue with --resume)', file=out)  # fmt: skip
-        raise
-    finally:
-        bar.close()
+    deadline = None if max_minutes is None else time.monotonic() + 60.0 * max_minutes
+    iteration = trainer.run(loader, val_set, iteration, final, deadline, progress)
     exported = None
     if ctx.main and iteration > 0:
-        # The export always holds the latest weights: a run cut into chunks (--stop-at,
-        # --max-minutes) ships, or starts the next run (--init-from), from any chunk.
-        finished = iteration >= config.iters
-        metadata = {
-            'iterations': iteration, 'finished': finished, 'data': str(split_dir),
-            'train_frames': len(train_ids), 'source': source,
-        }  # fmt: skip
-        tuned = trainer.tuned_thresholds
-        if tuned is not None and tuned[0] == iteration and tuned[2]:
-            metadata['score_thresholds'] = tuned[2]
-            metadata['score_thresholds_from'] = (
-                f'best F1 (moderate) on {tuned[1]} validation frames at iteration {iteration}'
-            )
-        exported = save_model(run_dir / 'model.pt', model, metadata)
-        if finished:
-            print(f'done: {iteration} iterations; wrote {last_path} and {exported}', file=out)
-        else:
-            print(f'stopped at iteration {iteration} of {config.iters}: wrote {last_path} '
-                  f'(continue with --resume) and {exported}', file=out)  # fmt: skip
-    return TrainResult(model, iteration, run_dir, last_saved, exported, validation)
+        exported = trainer.export(
+            iteration,
+            {
+                'data': str(sources[0].split_dir),
+                **data_record,
+                'source': source,
+            },
+        )
+    return TrainResult(model, iteration, run_dir, trainer.last_saved, exported, trainer.validation)
 
 
 def _time_up(deadline: float, ctx: DistContext, iteration: int, every: int) -> bool:
@@ -688,7 +900,7 @@ def _time_up(deadline: float, ctx: DistContext, iteration: int, every: int) -> b
 
 
 class Trainer:
-    """One step, one validation, one checkpoint of a run (the loop lives in train())."""
+    """A run's loop: steps, logs, validations, checkpoints and the export."""
 
     def __init__(
         self,
@@ -699,15 +911,112 @@ class Trainer:
         schedule: StepSchedule,
         config: TrainConfig,
         autocast: torch.dtype | None,
-        mconf: ModelConfig,
-        out: Any,
+        out: TextIO,
+        run_dir: Path | None = None,
+        logs: _Logs | None = None,
     ) -> None:
         self.ctx, self.model, self.net, self.optimizer = ctx, model, net, optimizer
-        self.schedule, self.config, self.autocast, self.mconf = schedule, config, autocast, mconf
+        self.schedule, self.config, self.autocast = schedule, config, autocast
+        self.mconf = model.config
         self.out = out
+        self.run_dir = run_dir
+        self.logs = logs or _Logs()
+        self.checkpoint_extra: dict[str, Any] = {}
         self.skipped = 0
+        self.validation: list[dict[str, Any]] = []
+        self.last_saved: Path | None = None
         # (iteration, frames, class -> threshold) of the latest validation.
         self.tuned_thresholds: tuple[int, int, dict[str, float]] | None = None
+
+    @property
+    def ckpt_dir(self) -> Path:
+        """RUN_DIR/checkpoints."""
+        if self.run_dir is None:
+            raise ConfigError('Trainer: no run folder to write checkpoints to')
+        return self.run_dir / 'checkpoints'
+
+    def run(
+        self,
+        loader: torch.utils.data.DataLoader,
+        val_set: GridFrameDataset | None,
+        iteration: int,
+        final: int,
+        deadline: float | None,
+        progress: bool,
+    ) -> int:
+        """Train from ``iteration`` to ``final`` (or the deadline); returns where it stopped.
+
+        Ctrl-C writes a checkpoint (one process) and is raised again.
+        """
+        from topnet_ros.commands.progress import Progress
+
+        config = self.config
+        bar = Progress(final - iteration, 'it', desc='train', enabled=progress and self.ctx.main)
+        window: list[torch.Tensor] = []
+        window_start = start_time = time.monotonic()
+        try:
+            batches = iter(loader)
+            while iteration < final:
+                images, boxes, _ = next(batches)
+                window.append(self.step(iteration, images, boxes))
+                iteration += 1
+                if deadline is not None and _time_up(
+                    deadline, self.ctx, iteration, config.log_every
+                ):
+                    final = iteration  # out of time: stop here, with a checkpoint and an export
+                if iteration % config.log_every == 0 or iteration == final:
+                    now = time.monotonic()
+                    self._log(iteration, window, now - window_start, now - start_time, bar)
+                    window, window_start = [], now
+                bar.update(1)
+                if val_set is not None and (
+                    (config.val_every and iteration % config.val_every == 0)
+                    or iteration == config.iters
+                ):
+                    self.validate(val_set, iteration)
+                if iteration % config.checkpoint_every == 0 or iteration == final:
+                    keep = iteration % config.checkpoint_every == 0
+                    self.last_saved = self.save(
+                        self.ckpt_dir, iteration, keep, self.checkpoint_extra
+                    )
+        except KeyboardInterrupt:
+            # One process only: under torchrun the others may not be there to gather RNG states.
+            if iteration > 0 and not self.ctx.distributed:
+                last = self.save(self.ckpt_dir, iteration, False, self.checkpoint_extra)
+                if self.ctx.main:
+                    print(
+                        f'\ninterrupted at iteration {iteration}: wrote {last} (continue '
+                        f'with --resume)',
+                        file=self.out,
+                    )
+            raise
+        finally:
+            bar.close()
+        return iteration
+
+    def _log(
+        self,
+        iteration: int,
+        window: list[torch.Tensor],
+        span_s: float,
+        elapsed_s: float,
+        bar: Any,
+    ) -> None:
+        means = torch.stack(window).mean(0).tolist()
+        values = dict(zip(LOSS_TERMS, means, strict=True))
+        lr = self.schedule.lr(iteration - 1)
+        if self.logs.train is not None:
+            self.logs.train.write(
+                {
+                    'iteration': iteration,
+                    'lr': lr,
+                    **values,
+                    'it_per_s': len(window) / max(span_s, 1e-9),
+                    'elapsed_s': elapsed_s,
+                }
+            )
+        bar.fields.update({_SHORT[k]: f'{v:.3f}' for k, v in values.items()})
+        bar.fields['lr'] = f'{lr:.3g}'
 
     def step(self, iteration: int, images: torch.Tensor, boxes: Sequence[Any]) -> torch.Tensor:
         """One optimiser step; returns the (7,) detached loss terms (LOSS_TERMS order)."""
@@ -719,8 +1028,9 @@ class Trainer:
             group['lr'] = lr
         # The loss inside autocast too: autocast computes the loss functions in float32
         # whatever the dtype of the predictions.
-        with torch.autocast(device.type, dtype=self.autocast or torch.bfloat16,
-                            enabled=self.autocast is not None):  # fmt: skip
+        with torch.autocast(
+            device.type, dtype=self.autocast or torch.bfloat16, enabled=self.autocast is not None
+        ):
             output = self.net(images, targets)
             losses: DetectorLosses = self.model.loss(output, targets)
         self.optimizer.zero_grad(set_to_none=True)
@@ -736,26 +1046,40 @@ class Trainer:
         else:
             self.skipped += 1
             if self.ctx.main:
-                print(f'\nwarning: non-finite loss at iteration {iteration + 1}; step skipped',
-                      file=self.out)  # fmt: skip
+                print(
+                    f'\nwarning: non-finite loss at iteration {iteration + 1}; step skipped',
+                    file=self.out,
+                )
             if self.skipped >= 10:
-                raise TopnetError(f'train: 10 non-finite losses in a row at iteration '
-                                  f'{iteration + 1}; lower --lr')  # fmt: skip
+                raise TopnetError(
+                    f'train: 10 non-finite losses in a row at iteration '
+                    f'{iteration + 1}; lower --lr'
+                )
         return terms.cpu()
 
     def validate(self, val_set: GridFrameDataset, iteration: int) -> dict[str, Any] | None:
-        """KITTI BEV AP of the model on the validation frames (rank 0 gets the row)."""
+        """KITTI BEV AP of the model on the validation frames (rank 0 gets the row, which
+        also goes to val_log.csv)."""
         from topnet_ros.commands.predict import detect_frames, frame_loader
         from topnet_ros.evaluate import DIFFICULTIES, KITTI_CLASSES, evaluate
         from topnet_ros.pipeline import Pipeline
 
         precision = 'bf16' if self.autocast is not None else 'fp32'
-        pipeline = Pipeline(self.model, self.mconf, self.ctx.device,
-                            feature_set=self.model.feature_set, precision=precision,
-                            sensor_height=self.config.sensor_height)  # fmt: skip
+        pipeline = Pipeline(
+            self.model,
+            self.mconf,
+            self.ctx.device,
+            feature_set=self.model.feature_set,
+            precision=precision,
+            sensor_height=self.config.sensor_height,
+        )
         try:
-            pairs = [(frame.objects, det) for frame, det in detect_frames(
-                pipeline, frame_loader(val_set, self.config.workers))]  # fmt: skip
+            pairs = [
+                (frame.objects, det)
+                for frame, det in detect_frames(
+                    pipeline, frame_loader(val_set, self.config.workers)
+                )
+            ]
         finally:
             self.model.train()
         if self.ctx.distributed:
@@ -779,8 +1103,14 @@ class Trainer:
         # final validation: the best F1 at moderate difficulty.
         self.tuned_thresholds = (iteration, len(pairs), result.f1_thresholds())
         summary = ', '.join(f'{c} {row[f"{c}_ap11_moderate"]:.1f}' for c in scored)
-        print(f'\nvalidation at {iteration} ({len(pairs)} frames): BEV AP11 moderate {summary}',
-              file=self.out, flush=True)  # fmt: skip
+        print(
+            f'\nvalidation at {iteration} ({len(pairs)} frames): BEV AP11 moderate {summary}',
+            file=self.out,
+            flush=True,
+        )
+        if self.logs.val is not None:
+            self.logs.val.write(row)
+        self.validation.append(row)
         return row
 
     def save(self, ckpt_dir: Path, iteration: int, keep: bool, extra: Mapping[str, Any]) -> Path:
@@ -796,20 +1126,63 @@ class Trainer:
         if not self.ctx.main:
             return last
         content = model_file_dict(self.model, {'iterations': iteration})
-        content.update({
-            'kind': CHECKPOINT_KIND,
-            'iteration': iteration,
-            'optimizer': self.optimizer.state_dict(),
-            'scheduler': self.schedule.state_dict(),
-            'train_config': self.config.to_dict(),
-            'rng': states,
-            'world_size': self.ctx.world_size,
-            **extra,
-        })  # fmt: skip
+        content.update(
+            {
+                'kind': CHECKPOINT_KIND,
+                'iteration': iteration,
+                'optimizer': self.optimizer.state_dict(),
+                'scheduler': self.schedule.state_dict(),
+                'train_config': self.config.to_dict(),
+                'rng': states,
+                'world_size': self.ctx.world_size,
+                **extra,
+            }
+        )
         save_checkpoint(last, content)
         if keep:
             save_checkpoint(ckpt_dir / f'iter_{iteration:07d}.pt', content)
         return last
+
+    def export(self, iteration: int, metadata: Mapping[str, Any]) -> Path:
+        """RUN_DIR/model.pt with the latest weights: a run cut into chunks (--stop-at,
+        --max-minutes) ships, or starts the next run (--init-from), from any chunk."""
+        if self.run_dir is None:
+            raise ConfigError('Trainer: no run folder to export to')
+        finished = iteration >= self.config.iters
+        meta = {'iterations': iteration, 'finished': finished, **metadata}
+        tuned = self.tuned_thresholds
+        if tuned is not None and tuned[0] == iteration and tuned[2]:
+            meta['score_thresholds'] = tuned[2]
+            meta['score_thresholds_from'] = (
+                f'best F1 (moderate) on {tuned[1]} validation frames at iteration {iteration}'
+            )
+        exported = save_model(self.run_dir / 'model.pt', self.model, meta)
+        last = self.ckpt_dir / 'last.pt'
+        if finished:
+            print(f'done: {iteration} iterations; wrote {last} and {exported}', file=self.out)
+        else:
+            print(
+                f'stopped at iteration {iteration} of {self.config.iters}: wrote {last} '
+                f'(continue with --resume) and {exported}',
+                file=self.out,
+            )
+        return exported
+
+
+def read_training_checkpoint(path: Path) -> dict[str, Any]:
+    """A run's last.pt, refused (naming the file) when it is a model file or lacks a part."""
+    if not path.is_file():
+        raise DataError(f'--resume: {path} does not exist')
+    content = read_checkpoint(path)
+    if content.get('kind') != CHECKPOINT_KIND:
+        raise ModelError(
+            f'{path} is a model file, not a training checkpoint (continue from it '
+            f'with --init-from instead of --resume)'
+        )
+    missing = [k for k in ('train_config', 'iteration', 'optimizer') if k not in content]
+    if missing:
+        raise ModelError(f'{path}: not a whole training checkpoint (no {", ".join(missing)})')
+    return content
 
 
 # ---------------------------------------------------------------------------------------------
@@ -817,124 +1190,143 @@ class Trainer:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Flags of ``topnet train`` (None defaults: take the checkpoint's value on --resume)."""
-    d = TrainConfig()
-    parser.add_argument(
+    """Flags of ``topnet train``: the data, the model, the run, and one per TrainConfig field
+    (from its metadata; None defaults take the checkpoint's value on --resume)."""
+    data = parser.add_argument_group('data')
+    data.add_argument(
         '--data',
-        metavar='KITTI_DIR',
-        type=Path,
-        required=True,
-        help='KITTI root (training/, ImageSets/) or a split folder',
+        metavar='DIR[,KEY=VALUE...]',
+        action='append',
+        default=[],
+        help='a KITTI root or split folder to train on (repeatable: the sources '
+        'are sampled in the ratio of their weights); keys: name, weight, '
+        'split, val, paste, paste_counts, scale, rotation, augment (see '
+        "README); with --resume: the run's own",
     )
-    parser.add_argument(
+    data.add_argument(
+        '--sources',
+        metavar='YAML',
+        type=Path,
+        help='the data sources as a YAML list of mappings with the same keys (and path)',
+    )
+    data.add_argument(
+        '--split',
+        metavar='NAME|FILE',
+        help='training frames of the one --data (default ImageSets/train.txt, else every frame)',
+    )
+    data.add_argument(
+        '--val-split',
+        metavar='NAME|FILE',
+        help='validation frames of the one --data (default ImageSets/val.txt '
+        "where it lists frames; 'none' for no validation)",
+    )
+    data.add_argument(
+        '--val-source',
+        metavar='NAME',
+        help='the source whose validation frames validate the run (default: '
+        'the first that has some)',
+    )
+    data.add_argument(
+        '--grid-cache',
+        metavar='DIR',
+        type=Path,
+        help='keep the validation grids here between validations and runs',
+    )
+    model = parser.add_argument_group('model')
+    model.add_argument(
+        '--preset',
+        help="model preset: net1..net8 or 'default' (default: "
+        "'default', or the model of --init-from / --resume)",
+    )
+    model.add_argument(
+        '--set',
+        action='append',
+        default=[],
+        metavar='FIELD=VALUE',
+        help='a DetectorConfig field of the preset, e.g. roi_batch_size=128 '
+        '(repeatable; needs --preset)',
+    )
+    model.add_argument(
+        '--init-from',
+        metavar='CKPT',
+        type=Path,
+        help='start from these weights (model file or checkpoint)',
+    )
+    run_group = parser.add_argument_group('run')
+    run_group.add_argument(
         '--out',
         metavar='RUN_DIR',
         type=Path,
         required=True,
         help='run folder: checkpoints/, logs, model.pt',
     )
-    parser.add_argument(
-        '--preset',
-        help="model preset: net1..net8 or 'default' (default: "
-        "'default', or the model of --init-from / --resume)",
-    )
-    parser.add_argument(
-        '--set',
-        action='append',
-        default=[],
-        metavar='FIELD=VALUE',
-        help='a DetectorConfig field of the preset, e.g. roi_batch_size=128 (repeatable; '
-        'needs --preset)',
-    )
-    parser.add_argument('--iters', type=int, help=f'iterations ({d.iters})')
-    parser.add_argument('--batch', type=int, help=f'frames per step and process ({d.batch_size})')
-    parser.add_argument(
-        '--lr',
-        type=float,
-        help=f'base learning rate ({PAPER_LR_FROM_SCRATCH:g};'
-        f' {PAPER_LR_FINE_TUNE:g} with --init-from)',
-    )
-    parser.add_argument('--warmup', type=int, help='linear warm-up iterations (0)')
-    parser.add_argument('--weight-decay', type=float, help=f'L2 weight decay ({d.weight_decay})')
-    parser.add_argument(
-        '--clip-grad', type=float, help=f'gradient norm clip, 0 = off ({d.clip_grad_norm})'
-    )
-    parser.add_argument(
-        '--seed', type=int, help=f'seed of weights, order, augmentation ({d.seed})'
-    )
-    parser.add_argument('--no-augment', action='store_true', help='no flip / rotation')
-    parser.add_argument(
-        '--val-every',
-        type=int,
-        help=f'validate every K iterations, 0 = at the end ({d.val_every})',
-    )
-    parser.add_argument(
-        '--checkpoint-every',
-        type=int,
-        help=f'checkpoint every K iterations ({d.checkpoint_every})',
-    )
-    parser.add_argument(
-        '--log-every', type=int, help=f'CSV row every K iterations ({d.log_every})'
-    )
-    parser.add_argument(
-        '--workers', type=int, help=f'data loading processes per training process ({d.workers})'
-    )
-    parser.add_argument(
-        '--precision',
-        choices=PRECISIONS,
-        help='auto: bf16 autocast where the hardware has bf16 (default)',
-    )
-    parser.add_argument(
-        '--split',
-        metavar='NAME|FILE',
-        help='training frames (default ImageSets/train.txt, else every frame)',
-    )
-    parser.add_argument('--val-split', metavar='NAME|FILE',
-                        help="validation frames (default ImageSets/val.txt if there; 'none' "
-                             'for no validation)')  # fmt: skip
-    parser.add_argument(
-        '--grid-cache',
-        metavar='DIR',
-        type=Path,
-        help='keep the validation grids here between validations and runs',
-    )
-    parser.add_argument('--resume', action='store_true', help='continue RUN_DIR exactly')
-    parser.add_argument(
-        '--init-from',
-        metavar='CKPT',
-        type=Path,
-        help='start from these weights (model file or checkpoint)',
-    )
-    parser.add_argument(
+    run_group.add_argument('--resume', action='store_true', help='continue RUN_DIR exactly')
+    run_group.add_argument(
         '--stop-at',
         type=int,
         metavar='ITER',
         help='stop with a checkpoint at this iteration (resume later)',
     )
-    parser.add_argument('--max-minutes', type=float, metavar='MIN',
-                        help='stop with a checkpoint after this much wall time')  # fmt: skip
-    parser.add_argument('--device', default='auto', help='cpu, cuda or auto (default)')
-    parser.add_argument(
+    run_group.add_argument(
+        '--max-minutes',
+        type=float,
+        metavar='MIN',
+        help='stop with a checkpoint after this much wall time',
+    )
+    run_group.add_argument('--device', default='auto', help='cpu, cuda or auto (default)')
+    run_group.add_argument(
         '--threads', type=int, default=1, help='torch threads per training process (1)'
     )
-    parser.add_argument('--no-progress', action='store_true', help='no progress bar')
-
-
-_FLAG_FIELDS = {'iters': 'iters', 'batch': 'batch_size', 'lr': 'lr', 'warmup': 'warmup_iters',
-                'weight_decay': 'weight_decay', 'clip_grad': 'clip_grad_norm', 'seed': 'seed',
-                'val_every': 'val_every', 'checkpoint_every': 'checkpoint_every',
-                'log_every': 'log_every', 'workers': 'workers',
-                'precision': 'precision'}  # fmt: skip
+    run_group.add_argument('--no-progress', action='store_true', help='no progress bar')
+    settings = parser.add_argument_group('training settings (TrainConfig)')
+    defaults = TrainConfig()
+    for f in fields(TrainConfig):
+        meta = f.metadata
+        default = getattr(defaults, f.name)
+        if meta['type'] is bool:
+            settings.add_argument(
+                meta['flag'],
+                dest=f.name,
+                action='store_const',
+                const=not default,
+                default=None,
+                help=meta['help'],
+            )
+            continue
+        shown = (
+            'see above'
+            if default is None
+            else f'{default:g}'
+            if isinstance(default, float)
+            else str(default)
+        )
+        help_text = meta['help'] if default is None else f'{meta["help"]} ({shown})'
+        settings.add_argument(
+            meta['flag'],
+            dest=f.name,
+            type=meta['type'],
+            default=None,
+            help=help_text,
+            **meta['argparse'],
+        )
 
 
 def config_from_args(args: argparse.Namespace, base: TrainConfig | None = None) -> TrainConfig:
     """A TrainConfig: ``base`` (or the defaults) with the flags that were given."""
     changes = {
-        f: getattr(args, a) for a, f in _FLAG_FIELDS.items() if getattr(args, a) is not None
+        f.name: getattr(args, f.name)
+        for f in fields(TrainConfig)
+        if getattr(args, f.name, None) is not None
     }
-    if args.no_augment:
-        changes['augment'] = False
     return replace(base or TrainConfig(), **changes)
+
+
+def sources_from_args(args: argparse.Namespace) -> list[SourceSpec] | None:
+    """The data sources of ``--data`` and ``--sources`` (None: none given)."""
+    specs = [parse_source(text) for text in args.data]
+    if args.sources is not None:
+        specs += read_source_file(args.sources)
+    return specs or None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -945,20 +1337,32 @@ def run(args: argparse.Namespace) -> int:
     base = None
     if args.resume:
         last = args.out / 'checkpoints' / 'last.pt'
-        base = TrainConfig.from_dict(read_checkpoint(last)['train_config'])
+        base = TrainConfig.from_dict(read_training_checkpoint(last)['train_config'])
     config = config_from_args(args, base)
     model_config = model_preset(args.preset) if args.preset else None
     if args.set:
         if model_config is None:
             raise ConfigError('--set changes a preset: give --preset as well')
         model_config = with_detector_settings(model_config, args.set)
+    specs = sources_from_args(args)
+    if specs is None and not args.resume:
+        raise ConfigError('topnet train needs --data DIR (or --sources FILE)')
     result = train(
-        args.data, args.out, model_config, config, train_split=args.split,
-        val_split=args.val_split, resume=args.resume, init_from=args.init_from,
-        device=args.device, grid_cache=args.grid_cache, stop_at=args.stop_at,
+        specs,
+        args.out,
+        model_config,
+        config,
+        train_split=args.split,
+        val_split=args.val_split,
+        val_source=args.val_source,
+        resume=args.resume,
+        init_from=args.init_from,
+        device=args.device,
+        grid_cache=args.grid_cache,
+        stop_at=args.stop_at,
         max_minutes=args.max_minutes,
         progress=not args.no_progress,
-    )  # fmt: skip
+    )
     if torch.distributed.is_available() and torch.distributed.is_initialized():
         torch.distributed.barrier()
         torch.distributed.destroy_process_group()

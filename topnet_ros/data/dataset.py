@@ -41,6 +41,7 @@ from topnet_ros.data.kitti import (
     read_label,
     read_velodyne,
 )
+from topnet_ros.data.paste import ObjectBank, PasteConfig, paste_objects
 from topnet_ros.errors import DataError
 from topnet_ros.grid import GridMap, build_grid
 from topnet_ros.grid.fov import ImageFov
@@ -180,8 +181,9 @@ class GridCache:
         if plane.size == 4:
             a, b, c, d = (float(v) for v in plane)
             ground = (a, b, c, d)
-        return GridMap(self.spec, self.features, layers, observed, ground,
-                       sensor_height=self.sensor_height)  # fmt: skip
+        return GridMap(
+            self.spec, self.features, layers, observed, ground, sensor_height=self.sensor_height
+        )
 
     def save(self, frame_id: str, grid: GridMap) -> None:
         """Store the layers of ``grid`` this cache keeps (atomic rename)."""
@@ -191,8 +193,7 @@ class GridCache:
         arrays = {name: grid.layers[name] for name in self.layers}
         try:
             # Layer names never clash with savez's allow_pickle, which mypy cannot know.
-            np.savez(tmp, observed=grid.observed, ground_plane=plane,
-                     **arrays)  # type: ignore[arg-type]  # fmt: skip
+            np.savez(tmp, observed=grid.observed, ground_plane=plane, **arrays)  # type: ignore[arg-type]
             os.replace(tmp, path)
         except OSError as err:
             raise DataError(f'{path}: cannot write the grid cache: {err}') from None
@@ -226,6 +227,11 @@ class DetectionDataset(torch.utils.data.Dataset):
         cache_dir: where non-augmented grids are kept between runs (ignored with augment).
         sensor_height: velodyne height above ground, m (KITTI: 1.73).
         max_rotation_deg: the rotation range of the augmentation.
+        scale_range: the global scaling range of the augmentation ((1, 1): none).
+        paste: objects of a bank pasted into each augmented sample (ground-truth sampling,
+            see topnet_ros.data.paste), with its settings; None: none.
+        name: the source's name ('<name>/<frame>' keeps a bank's frame from getting its own
+            objects back).
     """
 
     def __init__(
@@ -241,6 +247,9 @@ class DetectionDataset(torch.utils.data.Dataset):
         cache_dir: str | Path | None = None,
         sensor_height: float = 1.73,
         max_rotation_deg: float = 15.0,
+        scale_range: tuple[float, float] = (1.0, 1.0),
+        paste: tuple[ObjectBank, PasteConfig] | None = None,
+        name: str = '',
     ) -> None:
         self.split_dir = Path(split_dir)
         _check_split(self.split_dir)
@@ -248,6 +257,9 @@ class DetectionDataset(torch.utils.data.Dataset):
         self.spec = spec
         self.features = feature_set(features)
         self.class_names = tuple(class_names)
+        self.scale_range = (float(scale_range[0]), float(scale_range[1]))
+        self.paste = paste
+        self.name = name
         self.augment = augment
         self.seed = int(seed)
         self.epoch = 0
@@ -271,7 +283,9 @@ class DetectionDataset(torch.utils.data.Dataset):
         if not self.augment:
             return Augmentation()
         rng = np.random.default_rng([self.seed, epoch, index])
-        return Augmentation.draw(rng, self.max_rotation_deg)
+        return Augmentation.draw(
+            rng, self.max_rotation_deg, self.scale_range, ground_z_m=-self.sensor_height
+        )
 
     def __getitem__(self, key: SampleKey) -> Sample:
         epoch, index = _split_key(key, self.epoch)
@@ -291,13 +305,57 @@ class DetectionDataset(torch.utils.data.Dataset):
             # The labels cover the camera view only: crop there, in the original pose.
             fov = ImageFov.from_calibration(frame.calib, KITTI_IMAGE_SIZE)
             aug = self.augmentation(epoch, index)
-            points = aug.apply_points(frame.points[fov.mask(frame.points)])
+            points = frame.points[fov.mask(frame.points)]
+            if self.paste is not None:
+                points, boxes = self._paste(frame, points, boxes, fov, epoch, index)
+            points = aug.apply_points(points)
             boxes = aug.apply_boxes(boxes)
             grid = build_grid(
                 points, self.spec, self.features, fov=None, sensor_height=self.sensor_height
             )
             image = grid.to_tensor()
         return Sample(frame_id, torch.from_numpy(image), boxes[inside_grid(boxes, self.spec)])
+
+    def _paste(
+        self,
+        frame: Frame,
+        points: np.ndarray,
+        boxes: Boxes,
+        fov: ImageFov,
+        epoch: int,
+        index: int,
+    ) -> tuple[np.ndarray, Boxes]:
+        """``points`` and ``boxes`` with objects of the bank pasted in (only where the camera
+        sees them, as labels are), drawn from their own stream of (seed, epoch, index)."""
+        assert self.paste is not None
+        bank, config = self.paste
+        rng = np.random.default_rng([self.seed, epoch, index, 0x9A57])
+        others = objects_to_boxes(
+            merge_classes([o for o in frame.objects if o.type != 'DontCare']),
+            frame.calib,
+            self.class_names,
+        )
+        pasted_points, pasted, n = paste_objects(
+            points,
+            boxes,
+            bank,
+            config,
+            self.class_names,
+            rng,
+            frame_source=f'{self.name}/{frame.frame_id}',
+            ground_z_m=-self.sensor_height,
+            obstacles=others.data[others.label < 0],
+            visible=fov.mask,
+        )
+        return (pasted_points, pasted) if n else (points, boxes)
+        new = pasted[len(boxes) :]
+        seen = fov.mask(new.data[:, :3].astype(np.float32))
+        if seen.all():
+            return pasted_points, pasted
+        # An object outside the camera view would be an unlabelled one: paste again without.
+        kept = ObjectBank({}, bank.name)
+        del kept
+        return points, boxes
 
 
 class GridFrameDataset(torch.utils.data.Dataset):
