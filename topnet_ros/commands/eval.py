@@ -20,6 +20,17 @@ from topnet_ros.evaluate import (
     evaluate,
     plot_accuracy_vs_iou,
 )
+from topnet_ros.recall import count_detections, counts_table
+
+
+def _lowest_scores(det: list[list[KittiObject]]) -> dict[str, float]:
+    """Per KITTI class, the lowest score among the detections (0 where there are none)."""
+    lowest = dict.fromkeys(KITTI_CLASSES, 0.0)
+    for cls in KITTI_CLASSES:
+        scores = [d.score or 0.0 for frame in det for d in frame if d.type == cls]
+        lowest[cls] = min(scores) if scores else 0.0
+    return lowest
+
 
 # ---------------------------------------------------------------------------------------------
 # Result folders
@@ -110,48 +121,67 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                      help='difficulty of the curve (default easy, as in the paper)')  # fmt: skip
     out.add_argument('--curve-metric', choices=('ap11', 'ap40'), default='ap11',
                      help='AP of the curve (default ap11, as in the paper)')  # fmt: skip
-    from topnet_ros.commands.predict import (
-        add_data_arguments,  # the --data flags live beside their code
+    out.add_argument(
+        '--replicate',
+        type=int,
+        default=1,
+        metavar='N',
+        help='score the labels and detections N times over (e.g. 40 for a set '
+        "with under 41 objects of a class, whose AP the devkit's 41 recall "
+        'samples would cap)',
     )
+    from topnet_ros.commands.predict import add_data_arguments  # beside their code
 
     add_data_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     """``topnet eval``: score, print the table, write the JSON and the curve."""
-    gt: list[list[KittiObject]] | None
+    if args.replicate < 1:
+        raise TopnetError(f'--replicate must be >= 1, got {args.replicate}')
+    counts = None
     if args.bag is not None:
-        from topnet_ros.commands.bag_eval import (
-            read_bag_frames,  # lazily: it reads bags with rosbags
-        )
+        from topnet_ros.commands.bag_eval import read_bag_frames  # lazily: rosbags
 
         what, frames, gt, det = read_bag_frames(args.bag, args.split)
-        result = evaluate(gt, det)
         print(what)
+        counts = count_detections(gt, det, _lowest_scores(det))
+        counts_what = 'of every detection in the bag'
     elif args.data is not None:
-        from topnet_ros.commands.predict import (
-            predict_for_eval,  # lazily: the model and its workers
-        )
+        from topnet_ros.commands.predict import predict_for_eval  # lazily: the model
 
-        what, frames, gt, det = predict_for_eval(args)
-        if gt is None:
+        ran = predict_for_eval(args)
+        if ran.gt is None:
             return 0  # a split without labels (KITTI testing): result files only
-        result = evaluate(gt, det)
+        what, frames, gt, det, counts = ran.what, ran.ids, ran.gt, ran.det, ran.counts
         print(what)
+        counts_what = "at the model's publishing thresholds"
     elif args.model is not None:
         raise TopnetError('topnet eval --model needs --data KITTI_DIR (the frames to run on)')
     else:
         if args.gt is None or args.results is None:
-            raise TopnetError('topnet eval needs --gt LABEL_DIR and --results RESULT_DIR, or '
-                              '--data KITTI_DIR [--model CKPT]')  # fmt: skip
+            raise TopnetError(
+                'topnet eval needs --gt LABEL_DIR and --results RESULT_DIR, or '
+                '--data KITTI_DIR [--model CKPT]'
+            )
         frames, gt, det = read_frames(args.gt, args.results, args.split)
-        result = evaluate(gt, det)
         print(f'{len(frames)} frames from {args.gt}, detections from {args.results}')
         unscored = {p.stem for p in args.results.glob('*.txt')} - set(frames)
         if unscored:
-            print(f'note: {len(unscored)} result files have no frame among these labels; '
-                  'not scored')  # fmt: skip
+            print(
+                f'note: {len(unscored)} result files have no frame among these labels; not scored'
+            )
+        counts = count_detections(gt, det, _lowest_scores(det))
+        counts_what = 'of every detection in the result files'
+    if args.replicate > 1:
+        print(
+            f'labels and detections replicated {args.replicate}x for AP, so that the '
+            f"devkit's 41 recall samples do not cap classes with few objects"
+        )
+    result = evaluate(gt * args.replicate, det * args.replicate)
     print(result.table())
+    if counts:
+        print(counts_table(counts, counts_what))
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result.to_json_dict(), indent=2) + '\n')

@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Iterable, Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -26,7 +27,9 @@ from topnet_ros.data.kitti import (
     write_label,
 )
 from topnet_ros.errors import ConfigError, DataError
-from topnet_ros.pipeline import PRECISIONS, Pipeline, default_model_path
+from topnet_ros.evaluate import KITTI_CLASSES
+from topnet_ros.pipeline import PRECISIONS, Pipeline, class_thresholds, default_model_path
+from topnet_ros.recall import ClassCounts, count_detections, merge_counts
 
 
 def _unbatched(frame: GridFrame) -> GridFrame:
@@ -110,70 +113,153 @@ def predict_split(
 # The --data path of topnet eval
 
 
+# The lowest score ``topnet eval --data`` keeps by default: AP wants every recall level, so
+# the model's publishing thresholds (a node matter) do not apply; the README's figures are
+# measured at this floor.
+EVAL_SCORE_FLOOR = 0.05
+
+
 def add_data_arguments(parser: argparse.ArgumentParser) -> None:
     """The flags ``topnet eval --data`` adds (beside --data, --model, --split)."""
     group = parser.add_argument_group('running a model (--data)')
-    group.add_argument('--results-out', metavar='DIR', type=Path,
-                       help='write the KITTI result files of the run here')  # fmt: skip
+    group.add_argument(
+        '--fold',
+        nargs=2,
+        action='append',
+        metavar=('SPLIT', 'MODEL'),
+        help='cross-validation: run MODEL on the frames of SPLIT (an image set '
+        'file); repeat per fold, the folds are scored together',
+    )
+    group.add_argument(
+        '--results-out',
+        metavar='DIR',
+        type=Path,
+        help='write the KITTI result files of the run here',
+    )
     group.add_argument('--device', default='auto', help='cpu, cuda or auto (default)')
-    group.add_argument('--precision', choices=PRECISIONS, default='auto',
-                       help='auto: bf16 on a CPU with native bf16, else fp32')  # fmt: skip
+    group.add_argument(
+        '--precision',
+        choices=PRECISIONS,
+        default='auto',
+        help='auto: bf16 on a CPU with native bf16, else fp32',
+    )
     group.add_argument('--workers', type=int, default=2, help='gridding processes (2)')
-    group.add_argument('--grid-cache', metavar='DIR', type=Path,
-                       help='keep the frames\' grids here for the next run')  # fmt: skip
+    group.add_argument(
+        '--grid-cache',
+        metavar='DIR',
+        type=Path,
+        help="keep the frames' grids here for the next run",
+    )
     group.add_argument('--threads', type=int, default=1, help='torch threads (1)')
-    group.add_argument('--score-threshold', type=float, default=None, metavar='T',
-                       help='keep detections scoring at least T (default: the model\'s); AP '
-                            'wants a low one (e.g. 0.05) to see all recall levels')  # fmt: skip
-    group.add_argument('--no-height-gate', action='store_true',
-                       help='keep detections of implausible height for their class (the '
-                            "model config's class_max_heights_m, class_min_spans_m)")  # fmt: skip
+    group.add_argument(
+        '--score-threshold',
+        type=float,
+        default=None,
+        metavar='T',
+        help=f'keep detections scoring at least T for AP (default '
+        f'{EVAL_SCORE_FLOOR}, so that AP sees every recall level; the '
+        f"counts use the model's publishing thresholds)",
+    )
+    group.add_argument(
+        '--no-height-gate',
+        action='store_true',
+        help='keep detections of implausible height for their class (the '
+        "model config's class_max_heights_m, class_min_spans_m)",
+    )
 
 
-def predict_for_eval(
-    args: argparse.Namespace,
-) -> tuple[str, list[str], list[list[KittiObject]] | None, list[list[KittiObject]]]:
-    """``topnet eval --data``: run the model, write result files, hand back what to score.
+@dataclass
+class ModelRun:
+    """What ``topnet eval --data`` ran: a line saying so, the frames, their ground truth
+    (None for a split without label_2/), the detections, and the counts of found objects and
+    false positives at each model's publishing thresholds (None without labels)."""
 
-    Returns:
-        (a line saying what ran, frame ids, ground truth per frame, detections per frame);
-        the ground truth is None for a split without label_2/ (KITTI's testing split),
-        whose result files are all there is.
-    """
+    what: str
+    ids: list[str]
+    gt: list[list[KittiObject]] | None
+    det: list[list[KittiObject]]
+    counts: dict[str, ClassCounts] | None
+
+
+def _publishing(pipeline: Pipeline) -> dict[str, float]:
+    return {
+        c: t
+        for c, t in zip(pipeline.class_names, pipeline.score_thresholds, strict=True)
+        if c in KITTI_CLASSES
+    }
+
+
+def predict_for_eval(args: argparse.Namespace) -> ModelRun:
+    """``topnet eval --data``: run the model (or each fold's), write result files, hand back
+    what to score."""
     if args.threads < 1:
         raise ConfigError(f'--threads must be >= 1, got {args.threads}')
     torch.set_num_threads(args.threads)
-    model = args.model if args.model is not None else default_model_path()
-    if not Path(model).is_file():
-        raise DataError(f'--model: {model} does not exist (train one with topnet train, or '
-                        f'give a model file)')  # fmt: skip
     split_dir = resolve_split_dir(args.data)
-    frame_ids = list_frames(split_dir, args.split)
+    if args.fold:
+        if args.model is not None or args.split is not None:
+            raise ConfigError(
+                '--fold SPLIT MODEL gives the frames and the model of each fold: '
+                'leave --model and --split out'
+            )
+        runs = [(split, Path(model)) for split, model in args.fold]
+    else:
+        runs = [(args.split, Path(args.model) if args.model is not None else default_model_path())]
+    for _, model in runs:
+        if not model.is_file():
+            raise DataError(
+                f'model {model} does not exist (train one with topnet train, or give a model file)'
+            )
     labels = (split_dir / 'label_2').is_dir()
     if not labels and args.results_out is None:
-        raise DataError(f'{split_dir} has no label_2/ to score against; give --results-out '
-                        f'DIR to write the result files')  # fmt: skip
-    pipeline = Pipeline.from_checkpoint(
-        model,
-        args.device,
-        precision=args.precision,
-        score_thresholds=args.score_threshold,
-        height_gate=not args.no_height_gate,
-    )
-    ids, gt, det = predict_split(
-        pipeline, split_dir, frame_ids, labels=labels, workers=args.workers,
-        cache_dir=args.grid_cache, results_out=args.results_out,
-        progress=not getattr(args, 'no_progress', False),
-    )  # fmt: skip
+        raise DataError(
+            f'{split_dir} has no label_2/ to score against; give --results-out '
+            f'DIR to write the result files'
+        )
+    floor = EVAL_SCORE_FLOOR if args.score_threshold is None else args.score_threshold
+    ids: list[str] = []
+    gt: list[list[KittiObject]] = []
+    det: list[list[KittiObject]] = []
+    counts = []
+    names = []
+    for split, model in runs:
+        pipeline = Pipeline.from_checkpoint(
+            model,
+            args.device,
+            precision=args.precision,
+            tuned_thresholds=True,
+            height_gate=not args.no_height_gate,
+        )
+        published = _publishing(pipeline)
+        pipeline.score_thresholds = class_thresholds(floor, pipeline.class_names, floor)
+        frame_ids = list_frames(split_dir, split)
+        part_ids, part_gt, part_det = predict_split(
+            pipeline,
+            split_dir,
+            frame_ids,
+            labels=labels,
+            workers=args.workers,
+            cache_dir=args.grid_cache,
+            results_out=args.results_out,
+            progress=not getattr(args, 'no_progress', False),
+        )
+        ids += part_ids
+        gt += part_gt
+        det += part_det
+        if labels:
+            counts.append(count_detections(part_gt, part_det, published))
+        names.append(f'{model} ({pipeline.model_config.name!r})')
     n_det = sum(len(d) for d in det)
-    name = pipeline.model_config.name
-    what = f'{len(ids)} frames of {split_dir}, model {model} ({name!r}, {pipeline.device}): '
-    what += f'{n_det} detections'
+    what = (
+        f'{len(ids)} frames of {split_dir}, '
+        + (f'model {names[0]}' if len(names) == 1 else f'{len(names)} folds: ' + ', '.join(names))
+        + f' on {pipeline.device}: {n_det} detections scoring {floor:g} or more'
+    )
     if args.results_out is not None:
         what += f'; result files in {args.results_out}'
     if not labels:
         print(what)
         print(f'{split_dir} has no label_2/: nothing to score')
         sys.stdout.flush()
-        return what, ids, None, det
-    return what, ids, gt, det
+        return ModelRun(what, ids, None, det, None)
+    return ModelRun(what, ids, gt, det, merge_counts(counts))

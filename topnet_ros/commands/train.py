@@ -820,7 +820,7 @@ def train(
         (run_dir / 'config.json').write_text(json.dumps(about, indent=2) + '\n')
         for warning in caught:
             print(f'warning: {warning.message}', file=out)
-        if validating is None and not any(str(s.spec.val).lower() == 'none' for s in sources):
+        if validating is None and not any((s.spec.val or '').lower() == 'none' for s in sources):
             print(
                 'warning: no validation frames: the run is not validated and its model file '
                 'gets no tuned score thresholds (give val=FILE to a source, or '
