@@ -25,6 +25,12 @@ COMMANDS: dict[str, tuple[str, str]] = {
         ('eval', 'eval', 'KITTI BEV evaluation of result files, a model or a bag'),
         ('export', 'export', 'export a training checkpoint for shipping'),
         ('average', 'average', "one model file from the mean of several runs' weights"),
+        (
+            'adapt',
+            'adapt',
+            'adapt a model to unlabelled scans of a sensor (batch-norm statistics)',
+        ),
+        ('pseudo-label', 'pseudo_label', 'label unlabelled scans with a model (self-training)'),
         ('kitti2bag', 'kitti2bag', 'convert KITTI object or raw data to a rosbag2 bag'),
         ('replay', 'replay', 'run the detector over a rosbag2 bag, write a new bag'),
     )

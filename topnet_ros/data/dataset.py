@@ -42,6 +42,7 @@ from topnet_ros.data.kitti import (
     read_velodyne,
 )
 from topnet_ros.data.paste import ObjectBank, PasteConfig, paste_objects
+from topnet_ros.detector.targets import IGNORE
 from topnet_ros.errors import DataError
 from topnet_ros.grid import GridMap, build_grid
 from topnet_ros.grid.fov import ImageFov
@@ -71,7 +72,7 @@ class Sample:
 
     frame_id: str
     image: torch.Tensor  # (C, rows, cols) float32, the normalised grid map
-    boxes: Boxes  # targets in the (augmented) sensor frame, label = class index
+    boxes: Boxes  # targets in the (augmented) sensor frame: label = class index, or IGNORE (-1)
 
 
 @dataclass(frozen=True)
@@ -116,6 +117,20 @@ def target_boxes(
     """The training targets of a frame: merged classes, only those in ``class_names``."""
     boxes = objects_to_boxes(merge_classes(objects), calib, class_names)
     return boxes[boxes.label >= 0]
+
+
+def ignore_boxes(objects: Sequence[KittiObject], calib: Calibration) -> Boxes:
+    """DontCare objects that carry a 3D box (KITTI's own have none, -1 sizes and a -1000
+    location; a pseudo-label writes its doubtful detections this way) as Boxes of label
+    IGNORE: regions training counts neither as objects nor as background."""
+    regions = [
+        o for o in objects
+        if o.type == 'DontCare' and min(o.dimensions) > 0 and o.location[2] > -999
+    ]  # fmt: skip
+    if not regions:
+        return Boxes.empty()
+    boxes = objects_to_boxes(regions, calib, ())
+    return Boxes(boxes.data, np.full(len(boxes), IGNORE), boxes.score)
 
 
 def _split_key(key: SampleKey, default_epoch: int) -> tuple[int, int]:
@@ -294,6 +309,9 @@ class DetectionDataset(torch.utils.data.Dataset):
         frame_id = self.frame_ids[index]
         frame = load_frame(self.split_dir, frame_id)
         boxes = target_boxes(frame.objects, frame.calib, self.class_names)
+        ignore = ignore_boxes(frame.objects, frame.calib)
+        if len(ignore):
+            boxes = Boxes.concat([boxes, ignore])
         if not self.augment:
             grid = self.cache.load(frame_id) if self.cache is not None else None
             if grid is None:

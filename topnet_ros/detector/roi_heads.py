@@ -219,7 +219,10 @@ class RoIHeads(nn.Module):
             hulls = target.hulls
             candidates = torch.cat([props, hulls]) if self.add_gt_proposals else props
             matches = self.matcher(box_ops.box_iou(hulls, candidates))
-            pos, neg = self.sampler(matches >= 0, matches == BELOW_NEGATIVE, objects=matches)
+            negative = matches == BELOW_NEGATIVE
+            if target.ignore.shape[0]:
+                negative &= ~target.ignored(candidates, self.matcher.negative_iou)
+            pos, neg = self.sampler(matches >= 0, negative, objects=matches)
             picked = torch.cat([pos, neg])
             gt = matches[pos]
             frame_rois.append(candidates[picked])

@@ -206,7 +206,10 @@ class RegionProposalNetwork(nn.Module):
                                           targets):  # fmt: skip
             hulls = target.hulls.to(anchors.device)
             matches = self.match(box_ops.box_iou(hulls, anchors), target.boxes)  # (N,)
-            pos, neg = self.sampler(matches >= 0, matches == BELOW_NEGATIVE)
+            negative = matches == BELOW_NEGATIVE
+            if target.ignore.shape[0]:
+                negative &= ~target.ignored(anchors, self.matcher.negative_iou)
+            pos, neg = self.sampler(matches >= 0, negative)
             sampled = torch.cat([pos, neg])
             labels = torch.cat([torch.ones_like(pos), torch.zeros_like(neg)]).float()
             count = max(sampled.numel(), 1)
