@@ -32,11 +32,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from topnet_ros import boxes as box_ops
 from topnet_ros.commands.train import split_frames
 from topnet_ros.config import ModelConfig, model_preset, with_detector_settings
 from topnet_ros.data.dataset import GridFrameDataset, inside_grid, merge_classes
 from topnet_ros.data.kitti import objects_to_boxes
+from topnet_ros.detector import box_ops
 from topnet_ros.detector.checkpoint import model_from_checkpoint, read_checkpoint
 from topnet_ros.detector.matcher import BELOW_NEGATIVE
 from topnet_ros.detector.model import TopNetDetector

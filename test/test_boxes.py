@@ -1,5 +1,6 @@
-"""Rotated BEV boxes: corners, hulls, IoU (against hand geometry and a plain clipper), NMS,
-and the B1 / B2 / B3 encodings."""
+"""Rotated BEV boxes: the numpy Boxes (topnet_ros.boxes) and the torch geometry
+(topnet_ros.detector.box_ops): corners, hulls, IoU (against hand geometry and a plain clipper),
+NMS, and the B1 / B2 / B3 encodings."""
 
 from __future__ import annotations
 
@@ -9,9 +10,9 @@ import numpy as np
 import pytest
 import torch
 
-from topnet_ros.boxes import (
+from topnet_ros.boxes import Boxes, bev_corners
+from topnet_ros.detector.box_ops import (
     B1_LAB_WEIGHTS,
-    Boxes,
     axis_aligned_hull,
     box_iou,
     corners,
@@ -110,6 +111,28 @@ def test_boxes_bev_and_corners() -> None:
     np.testing.assert_array_equal(boxes.bev(), [[1.0, 2.0, 4.0, 2.0, math.pi / 2]])
     np.testing.assert_allclose(boxes.corners_bev()[0], [[0, 4], [0, 0], [2, 0], [2, 4]],
                                atol=1e-12)  # fmt: skip
+
+
+def test_numpy_corners_are_the_torch_corners() -> None:
+    rng = np.random.default_rng(19)
+    n = 2000
+    bev_np = np.column_stack([rng.uniform(-80, 80, (n, 2)), rng.uniform(0.3, 20, (n, 2)),
+                              rng.uniform(-7, 7, n)])  # fmt: skip
+    bev_np[:8, 4] = [0, math.pi / 2, -math.pi / 2, math.pi, -math.pi, math.pi / 4, 1e-9, -3.0]
+    got = bev_corners(bev_np)
+    want = corners(torch.from_numpy(bev_np)).numpy()
+    assert got.dtype == want.dtype == np.float64
+    # The same arithmetic in the same order: equal to the bit wherever both libraries give the
+    # same sine and cosine. torch's vectorised float64 sin / cos differ from numpy's by one unit
+    # in the last place for about one angle in a thousand; there the corners may too.
+    yaw = torch.from_numpy(bev_np[:, 4])
+    same_trig = (np.cos(bev_np[:, 4]) == torch.cos(yaw).numpy()) & (
+        np.sin(bev_np[:, 4]) == torch.sin(yaw).numpy()
+    )
+    assert same_trig.mean() > 0.99
+    np.testing.assert_array_equal(got[same_trig], want[same_trig])
+    ulp = np.spacing(np.abs(want).max(axis=(1, 2)))[:, None, None]
+    assert np.all(np.abs(got - want) <= 2 * ulp)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -3,7 +3,9 @@
 - the core (``topnet_ros/`` outside ``commands/``, ``node.py`` and ``__main__.py``) imports
   neither rclpy, tf2_ros nor rosbags, and never a command;
 - only ``topnet_ros/node.py`` imports rclpy and tf2_ros;
-- rosbags only in ``msg_adapters/typestore.py`` and ``topnet_ros/commands/``.
+- rosbags only in ``msg_adapters/typestore.py`` and ``topnet_ros/commands/``;
+- ``topnet_ros.boxes``, ``topnet_ros.data.kitti`` and ``msg_adapters`` import no torch (the
+  torch box geometry is ``topnet_ros.detector.box_ops``).
 
 Two checks: importing every core module in a process where the forbidden modules are blocked
 (what runs at import time), and a scan of every import statement, lazy ones inside functions
@@ -117,16 +119,45 @@ def test_the_scan_catches_a_broken_rule(relative: str, statement: str, rule: str
     assert any(rule in v for v in found), found
 
 
-def test_msg_adapters_import_without_rosbags() -> None:
-    # rosbags is imported by msg_adapters.typestore only when a typestore is asked for.
-    modules = ['msg_adapters'] + [
+def msg_adapter_modules() -> list[str]:
+    return ['msg_adapters'] + [
         f'msg_adapters.{p.stem}' for p in sorted((ROOT / 'msg_adapters').glob('*.py'))
         if p.stem != '__init__'
     ]  # fmt: skip
+
+
+def test_msg_adapters_import_without_rosbags() -> None:
+    # rosbags is imported by msg_adapters.typestore only when a typestore is asked for.
     result = subprocess.run(
-        [sys.executable, '-c', BLOCKER, *modules], capture_output=True, text=True, cwd=ROOT
+        [sys.executable, '-c', BLOCKER, *msg_adapter_modules()], capture_output=True, text=True,
+        cwd=ROOT,
+    )  # fmt: skip
+    assert result.returncode == 0, result.stderr
+
+
+TORCH_PROBE = """
+import importlib, sys
+for module in sys.argv[1:]:
+    importlib.import_module(module)
+print('torch' in sys.modules)
+"""
+
+
+def imports_torch(modules: list[str]) -> bool:
+    """Whether importing ``modules`` in a fresh interpreter pulls torch in."""
+    result = subprocess.run(
+        [sys.executable, '-c', TORCH_PROBE, *modules], capture_output=True, text=True, cwd=ROOT
     )
     assert result.returncode == 0, result.stderr
+    return result.stdout.split()[-1] == 'True'
+
+
+def test_boxes_kitti_and_msg_adapters_import_without_torch() -> None:
+    assert not imports_torch(['topnet_ros.boxes', 'topnet_ros.data.kitti', *msg_adapter_modules()])
+
+
+def test_torch_probe_sees_torch() -> None:
+    assert imports_torch(['topnet_ros.detector.box_ops'])
 
 
 @pytest.mark.parametrize('module', ['rosbags', 'topnet_ros.commands.progress'])

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
-from topnet_ros import boxes as box_ops
 from topnet_ros.config import GridSpec
+from topnet_ros.detector import box_ops
 from topnet_ros.detector.backbone import LightBoxHead
 from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
 from topnet_ros.detector.matcher import Matcher

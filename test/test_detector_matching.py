@@ -7,8 +7,8 @@ import math
 import pytest
 import torch
 
-from topnet_ros import boxes as box_ops
 from topnet_ros.config import DetectorConfig, GridSpec, ModelConfig, model_preset
+from topnet_ros.detector import box_ops
 from topnet_ros.detector.anchors import AnchorGenerator
 from topnet_ros.detector.box_coder import AxisAlignedCoder
 from topnet_ros.detector.matcher import BELOW_NEGATIVE, BETWEEN_THRESHOLDS, Matcher

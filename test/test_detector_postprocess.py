@@ -1,4 +1,4 @@
-"""Postprocess: thresholds, NMS (against topnet_ros.boxes' plain NMS), heights from the grid."""
+"""Postprocess: thresholds, NMS (against box_ops' plain NMS), heights from the grid."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 import torch
 
-from topnet_ros import boxes as box_ops
 from topnet_ros.boxes import Boxes
 from topnet_ros.config import GridSpec
+from topnet_ros.detector import box_ops
 from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
 from topnet_ros.detector.postprocess import (
     Postprocessor,

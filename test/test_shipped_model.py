@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
-from topnet_ros.boxes import rotated_iou
 from topnet_ros.data import kitti
+from topnet_ros.detector.box_ops import rotated_iou
 from topnet_ros.detector.checkpoint import read_checkpoint
 from topnet_ros.pipeline import Pipeline, default_model_path
 

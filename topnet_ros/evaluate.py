@@ -31,8 +31,8 @@ import numba
 import numpy as np
 import torch
 
-from topnet_ros.boxes import rotated_intersection_pairs
 from topnet_ros.data.kitti import KittiObject
+from topnet_ros.detector.box_ops import rotated_intersection_pairs
 from topnet_ros.errors import DataError
 
 KITTI_CLASSES = ('Car', 'Pedestrian', 'Cyclist')

@@ -270,7 +270,7 @@ def match_report(
     """
     import torch
 
-    from topnet_ros.boxes import rotated_iou
+    from topnet_ros.detector.box_ops import rotated_iou
 
     class_names = tuple(class_names)
     label_names = class_names if label_names is None else tuple(label_names)

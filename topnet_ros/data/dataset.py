@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from topnet_ros.boxes import Boxes, axis_aligned_hull
+from topnet_ros.boxes import Boxes
 from topnet_ros.config import FeatureSet, GridSpec, feature_set
 from topnet_ros.data.augment import Augmentation
 from topnet_ros.data.kitti import (
@@ -41,6 +41,7 @@ from topnet_ros.data.kitti import (
     read_label,
     read_velodyne,
 )
+from topnet_ros.detector.box_ops import axis_aligned_hull
 from topnet_ros.errors import DataError
 from topnet_ros.grid import GridMap, build_grid
 from topnet_ros.grid.fov import ImageFov

@@ -3,8 +3,8 @@
 ``AxisAlignedCoder`` is Faster R-CNN's encoding (the paper's v and the RPN's): centre offsets
 over the reference's extents and log extent ratios, times scale factors (the TF Object
 Detection API's [10, 10, 5, 5]). ``RotatedCoder`` wraps the rotated encodings B1, B2 and B3 of
-``topnet_ros.boxes`` (the paper's u) with their scale factors. Both clamp the log terms of a
-network's output before exponentiating, so a wild prediction gives a large box, not inf.
+``box_ops`` (the paper's u) with their scale factors. Both clamp the log terms of a network's
+output before exponentiating, so a wild prediction gives a large box, not inf.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from collections.abc import Callable
 import torch
 from torch import Tensor
 
-from topnet_ros import boxes as box_ops
+from topnet_ros.detector import box_ops
 from topnet_ros.errors import ConfigError
 
 # exp() of more than this (a box 62.5 times its reference) is a diverging prediction.

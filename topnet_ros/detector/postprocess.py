@@ -17,9 +17,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from topnet_ros import boxes as box_ops
 from topnet_ros.boxes import Boxes
 from topnet_ros.config import GridSpec
+from topnet_ros.detector import box_ops
 from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
 from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput, heading_choice
 from topnet_ros.errors import ConfigError
@@ -129,7 +129,7 @@ def rotated_nms(
 ) -> Tensor:
     """Greedy NMS on exact rotated IoU, computing it only for pairs that could exceed it.
 
-    The same result as ``topnet_ros.boxes.nms_rotated``. A rotated intersection is at most
+    The same result as ``box_ops.nms_rotated``. A rotated intersection is at most
     the intersection of the two axis-aligned hulls, so ``IoU <= h / (A + B - h)`` with ``h``
     the hull intersection and ``A``, ``B`` the box areas: pairs whose bound is at or below
     the threshold cannot suppress each other and skip the exact polygon clipping, which is

@@ -21,8 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from topnet_ros import boxes as box_ops
 from topnet_ros.config import GridSpec
+from topnet_ros.detector import box_ops
 from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
 from topnet_ros.detector.matcher import BELOW_NEGATIVE, Matcher
 from topnet_ros.detector.sampler import BalancedSampler

@@ -9,8 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from topnet_ros import boxes as box_ops
 from topnet_ros.config import GridSpec
+from topnet_ros.detector import box_ops
 from topnet_ros.detector.anchors import AnchorGenerator
 from topnet_ros.detector.box_coder import AxisAlignedCoder
 from topnet_ros.detector.matcher import BELOW_NEGATIVE, Matcher
@@ -44,8 +44,8 @@ class RPNLosses:
 def greedy_nms_top(boxes: Tensor, iou_threshold: float, max_kept: int) -> Tensor:
     """Greedy NMS of axis-aligned boxes sorted by decreasing score, stopping at ``max_kept``.
 
-    The same result as ``topnet_ros.boxes.nms`` truncated to ``max_kept`` (a box is dropped
-    when its IoU with a kept one exceeds the threshold), without the N x N IoU matrix: the
+    The same result as ``box_ops.nms`` truncated to ``max_kept`` (a box is dropped when
+    its IoU with a kept one exceeds the threshold), without the N x N IoU matrix: the
     RPN keeps 100-300 of 600-2000 candidates, so one IoU row per kept box is far cheaper.
 
     Args:

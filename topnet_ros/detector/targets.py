@@ -7,8 +7,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor
 
-from topnet_ros import boxes as box_ops
 from topnet_ros.boxes import Boxes
+from topnet_ros.detector import box_ops
 from topnet_ros.errors import DataError
 
 
