@@ -10,7 +10,7 @@ Axis-aligned box: (N, 4) [x1, y1, x2, y2] with x1 <= x2, y1 <= y2 (m).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 import torch
@@ -241,6 +241,19 @@ def _same_label(iou: torch.Tensor, labels: torch.Tensor | None) -> torch.Tensor:
     return torch.where(labels[:, None] == labels[None, :], iou, torch.zeros_like(iou))
 
 
+def _nms(
+    pairwise_iou: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    boxes: torch.Tensor,
+    scores: torch.Tensor,
+    iou_threshold: float,
+    labels: torch.Tensor | None,
+) -> torch.Tensor:
+    if boxes.shape[0] == 0:
+        return torch.zeros(0, dtype=torch.int64, device=boxes.device)
+    iou = _same_label(pairwise_iou(boxes, boxes), labels)
+    return _greedy_nms(iou, scores, iou_threshold)
+
+
 def nms(
     boxes: torch.Tensor,
     scores: torch.Tensor,
@@ -260,10 +273,7 @@ def nms(
         (K,) int64 indices of kept boxes, by decreasing score.
     """
     _nms_args(boxes, scores, labels, 4, 'nms')
-    if boxes.shape[0] == 0:
-        return torch.zeros(0, dtype=torch.int64, device=boxes.device)
-    iou = _same_label(box_iou(boxes, boxes), labels)
-    return _greedy_nms(iou, scores, iou_threshold)
+    return _nms(box_iou, boxes, scores, iou_threshold, labels)
 
 
 def nms_rotated(
@@ -272,22 +282,10 @@ def nms_rotated(
     iou_threshold: float,
     labels: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Greedy NMS of BEV boxes on their exact rotated IoU (see :func:`nms`).
-
-    Args:
-        boxes: (N, 5) [x, y, length, width, yaw].
-        scores: (N,).
-        iou_threshold: IoU above which the lower-scoring box is suppressed.
-        labels: (N,) optional class index; boxes of different classes never suppress each other.
-
-    Returns:
-        (K,) int64 indices of kept boxes, by decreasing score.
-    """
+    """Greedy NMS of BEV boxes (N, 5) [x, y, length, width, yaw] on their exact rotated IoU;
+    the other arguments and the result as in :func:`nms`."""
     _nms_args(boxes, scores, labels, 5, 'nms_rotated')
-    if boxes.shape[0] == 0:
-        return torch.zeros(0, dtype=torch.int64, device=boxes.device)
-    iou = _same_label(rotated_iou(boxes, boxes), labels)
-    return _greedy_nms(iou, scores, iou_threshold)
+    return _nms(rotated_iou, boxes, scores, iou_threshold, labels)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -412,8 +410,7 @@ def encode_b3(
 
     Args:
         boxes: (N, 5) [x, y, length, width, yaw].
-        proposals: (N, 4) [x1, y1, x2, y2], axis-aligned.
-        weights: optional (5,) factors multiplied into the codes.
+        proposals, weights: as for :func:`encode_b2`.
 
     Returns:
         (N, 5) in the dtype of ``boxes``.
