@@ -30,7 +30,7 @@ from visualization_msgs.msg import MarkerArray  # noqa: E402
 from msg_adapters.families import RclpyFamily, make_header, stamp_to_ns  # noqa: E402
 from msg_adapters.pointcloud2 import from_xyzi  # noqa: E402
 from topnet_ros.node import DetectorNode  # noqa: E402
-from topnet_ros.node_core import NodeConfig  # noqa: E402
+from topnet_ros.node_core import OUTPUT_TOPICS, NodeConfig  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 CLASSES = ('car', 'pedestrian', 'cyclist')
@@ -122,6 +122,24 @@ def test_node_publishes_every_output_with_the_cloud_stamp(context, model_file) -
     values = {kv.key: kv.value for kv in probe.got['/diagnostics'][-1].status[0].values}
     assert int(values['clouds_processed']) >= 1 and values['bad_clouds'] == '0'
     assert 'latency_network_ms_p95' in values
+    # Names, types and QoS as in the table of the outputs (no namespace here).
+    publishers = [
+        (OUTPUT_TOPICS.detections, node.pub_detections),
+        (OUTPUT_TOPICS.markers, node.pub_markers),
+        (OUTPUT_TOPICS.grid, node.pub_layers['observations']),
+        (OUTPUT_TOPICS.grid_map, node.pub_grid_map),
+        (OUTPUT_TOPICS.label_info, node.pub_label_info),
+        (OUTPUT_TOPICS.diagnostics, node.pub_diagnostics),
+    ]
+    for output, pub in publishers:
+        if pub is None:  # grid_map_msgs is not installed
+            continue
+        assert pub.topic_name == output.bag_topic('observations')
+        assert pub.msg_type.__name__ == output.msgtype.split('/')[-1]
+        assert pub.qos_profile.depth == output.depth
+        assert pub.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+        latched = pub.qos_profile.durability == DurabilityPolicy.TRANSIENT_LOCAL
+        assert latched == output.transient_local
     executor.shutdown()
     node.destroy_node()
 

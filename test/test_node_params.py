@@ -8,7 +8,7 @@ from pathlib import Path
 
 import yaml
 
-from topnet_ros.node_core import NodeConfig, parameter_descriptions
+from topnet_ros.node_core import OUTPUT_TOPICS, NodeConfig, parameter_descriptions
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / 'tools'))
@@ -42,6 +42,22 @@ def test_readme_table_matches() -> None:
     assert block.group(1) == node_params.markdown_table()
     names = re.findall(r'^\| `([^`]+)` \|', block.group(1), re.M)
     assert names == list(parameter_descriptions())
+
+
+def test_readme_topic_table_matches_the_outputs() -> None:
+    readme = (ROOT / 'README.md').read_text()
+    rows = re.findall(r'^\| `([^`]+)` \| out \| ([^|]+) \| ([^|]+) \|$', readme, re.M)
+    want = [
+        (
+            t.name,
+            t.msgtype.replace('/msg/', '/'),
+            'reliable, ' + ('transient local, ' if t.transient_local else '') + f'depth {t.depth}',
+        )
+        for t in OUTPUT_TOPICS
+    ]
+    # The type column may go on after the type ("..., one per publish_layers entry").
+    got = [(name, re.split(r'[ ,:]', kind, maxsplit=1)[0], qos) for name, kind, qos in rows]
+    assert got == want
 
 
 def test_every_parameter_is_described() -> None:

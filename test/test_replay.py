@@ -27,9 +27,15 @@ from topnet_ros.commands.cli import main as topnet_main
 from topnet_ros.config import GridSpec, feature_set
 from topnet_ros.errors import DataError
 from topnet_ros.grid import build_grid
-from topnet_ros.node_core import NodeConfig, NodeCore
+from topnet_ros.node_core import OUTPUT_TOPICS, NodeConfig, NodeCore
 
 FRAMES5 = ('000000', '000001', '000002', '000003', '000004')
+# The output topics of a replayed bag: the node's, in the root namespace.
+DETECTIONS = OUTPUT_TOPICS.detections.bag_topic()
+MARKERS = OUTPUT_TOPICS.markers.bag_topic()
+GRID_MAP = OUTPUT_TOPICS.grid_map.bag_topic()
+LABEL_INFO = OUTPUT_TOPICS.label_info.bag_topic()
+DIAGNOSTICS = OUTPUT_TOPICS.diagnostics.bag_topic()
 CLASSES = ('Car', 'Pedestrian', 'Cyclist')
 
 
@@ -100,7 +106,7 @@ def assert_replayed(in_bag: Path, out_bag: Path, n: int, pipeline: Any = None) -
     config = NodeConfig()
     clouds = outputs(in_bag)[kitti2bag.CLOUD_TOPIC]
     got = outputs(out_bag)
-    dets = got[replay.DETECTIONS_TOPIC]
+    dets = got[DETECTIONS]
     assert len(clouds) == len(dets) == n
     assert [t for t, _ in dets] == [t for t, _ in clouds]
     assert [stamp_to_ns(m.header) for _, m in dets] == [stamp_to_ns(c.header) for _, c in clouds]
@@ -113,10 +119,10 @@ def assert_replayed(in_bag: Path, out_bag: Path, n: int, pipeline: Any = None) -
         np.testing.assert_array_equal(boxes.label, want.label)
         np.testing.assert_allclose(boxes.score, want.score, rtol=1e-6)
     for layer in config.publish_layers:
-        grids = got[replay.GRID_TOPIC_PREFIX + layer]
+        grids = got[OUTPUT_TOPICS.grid.bag_topic(layer)]
         assert [t for t, _ in grids] == [t for t, _ in clouds]
-    assert len(got[replay.MARKERS_TOPIC]) == len(got[replay.GRID_MAP_TOPIC]) == n
-    (label_info,) = got[replay.LABEL_INFO_TOPIC]
+    assert len(got[MARKERS]) == len(got[GRID_MAP]) == n
+    (label_info,) = got[LABEL_INFO]
     assert [c.class_name for c in label_info[1].class_map] == list(CLASSES)
 
 
@@ -141,22 +147,31 @@ def test_replay_writes_what_node_core_builds(tmp_path: Path) -> None:
         written: dict[str, list[bytes]] = {}
         for conn, _, raw in reader.messages():
             written.setdefault(conn.topic, []).append(bytes(raw))
+        connections = {c.topic: c for c in reader.connections}
+    # Every output with the node's type and QoS (node_core.OUTPUT_TOPICS).
+    layers = NodeConfig().publish_layers
+    for output in OUTPUT_TOPICS:
+        for name in {output.bag_topic(layer) for layer in layers}:
+            qos = bagio.connection_qos(connections[name])
+            assert connections[name].msgtype == output.msgtype, name
+            assert qos.depth == output.depth and qos.reliability.name == 'RELIABLE', name
+            assert (qos.durability.name == 'TRANSIENT_LOCAL') == output.transient_local, name
     typestore = jazzy_typestore()
     core = rosbags_core()
     for k, (_, cloud) in enumerate(outputs(in_bag)[kitti2bag.CLOUD_TOPIC]):
         out = core.process(cloud)
         expected = {
-            replay.DETECTIONS_TOPIC: (out.detections, 'vision_msgs/msg/Detection3DArray'),
-            replay.MARKERS_TOPIC: (out.markers, 'visualization_msgs/msg/MarkerArray'),
-            replay.GRID_MAP_TOPIC: (out.grid_map, 'grid_map_msgs/msg/GridMap'),
+            DETECTIONS: (out.detections, 'vision_msgs/msg/Detection3DArray'),
+            MARKERS: (out.markers, 'visualization_msgs/msg/MarkerArray'),
+            GRID_MAP: (out.grid_map, 'grid_map_msgs/msg/GridMap'),
         }
         for layer, grid in out.grids.items():
-            expected[replay.GRID_TOPIC_PREFIX + layer] = (grid, 'nav_msgs/msg/OccupancyGrid')
+            expected[OUTPUT_TOPICS.grid.bag_topic(layer)] = (grid, 'nav_msgs/msg/OccupancyGrid')
         assert len(expected) == 3 + len(NodeConfig().publish_layers)
         for topic, (msg, msgtype) in expected.items():
             assert written[topic][k] == bytes(typestore.serialize_cdr(msg, msgtype)), topic
     label_info = core.label_info(1_000_000_000)
-    assert written[replay.LABEL_INFO_TOPIC] == [
+    assert written[LABEL_INFO] == [
         bytes(typestore.serialize_cdr(label_info, 'vision_msgs/msg/LabelInfo'))
     ]
 
@@ -169,7 +184,7 @@ def test_replay_raw_drive_bag(tmp_path: Path) -> None:
     assert summary.processed == 3
     assert_replayed(in_bag, out_bag, 3)
     # The nanosecond stamps of the drive carry through.
-    stamps = [stamp_to_ns(m.header) for _, m in outputs(out_bag)[replay.DETECTIONS_TOPIC]]
+    stamps = [stamp_to_ns(m.header) for _, m in outputs(out_bag)[DETECTIONS]]
     assert stamps[0] == 1317042145964389445
     assert summary.first_stamp_ns == stamps[0] and summary.last_stamp_ns == stamps[-1]
 
@@ -237,7 +252,7 @@ def test_replay_any_bag_picks_the_topic(tmp_path: Path) -> None:
                                 storage='sqlite3', progress=False)  # fmt: skip
     assert summary.processed == 4 and list(out_bag.glob('*.db3'))
     pipeline = StandInPipeline()
-    dets = outputs(out_bag)[replay.DETECTIONS_TOPIC]
+    dets = outputs(out_bag)[DETECTIONS]
     assert [t for t, _ in dets] == [m[2] for m in msgs if m[0] == '/lidar_a']
     for k, (_, det) in enumerate(dets):
         assert det.header.frame_id == 'lidar_a'
@@ -272,7 +287,7 @@ def test_replaying_a_replayed_bag_does_not_duplicate_outputs(tmp_path: Path) -> 
     replay.replay_bag(in_bag, once, rosbags_core(), copy_input=True, progress=False)
     replay.replay_bag(once, twice, rosbags_core(), copy_input=True, progress=False)
     got = outputs(twice)
-    assert len(got[replay.DETECTIONS_TOPIC]) == 3 and len(got[replay.LABEL_INFO_TOPIC]) == 1
+    assert len(got[DETECTIONS]) == 3 and len(got[LABEL_INFO]) == 1
     assert len(got[kitti2bag.LABEL_TOPIC]) == 3
 
 
@@ -287,7 +302,7 @@ def assert_valid_partial(out_bag: Path, n: int) -> None:
     from mcap.reader import make_reader
 
     assert (out_bag / 'metadata.yaml').is_file()
-    dets = outputs(out_bag)[replay.DETECTIONS_TOPIC]
+    dets = outputs(out_bag)[DETECTIONS]
     assert [stamp_to_ns(m.header) for _, m in dets] == [
         1_000_000_000 + k * 100_000_000 for k in range(n)
     ]
@@ -298,7 +313,7 @@ def assert_valid_partial(out_bag: Path, n: int) -> None:
     counts = {
         summary.channels[c].topic: v for c, v in summary.statistics.channel_message_counts.items()
     }
-    assert counts[replay.DETECTIONS_TOPIC] == n
+    assert counts[DETECTIONS] == n
 
 
 def test_ctrl_c_leaves_a_valid_bag_of_what_was_done(tmp_path: Path) -> None:
@@ -393,10 +408,10 @@ def test_bad_cloud_is_rejected_and_the_replay_goes_on(tmp_path: Path) -> None:
     assert 'cloud 2: bad cloud' in summary.errors[0]
     assert "cloud 3: internal error: RuntimeError('an internal failure')" in summary.errors[1]
     assert core.bad == 2  # counted as the node counts them, for /diagnostics
-    dets = outputs(out_bag)[replay.DETECTIONS_TOPIC]
+    dets = outputs(out_bag)[DETECTIONS]
     assert [t for t, _ in dets] == [msgs[k][2] for k in (0, 3)]
     # The one /diagnostics (4 clouds within a second) comes after the last and warns.
-    ((log_ns, diag),) = outputs(out_bag)[replay.DIAGNOSTICS_TOPIC]
+    ((log_ns, diag),) = outputs(out_bag)[DIAGNOSTICS]
     (status,) = diag.status
     values = {kv.key: kv.value for kv in status.values}
     assert log_ns == msgs[3][2] and status.level == 1 and '2 bad clouds' in status.message
@@ -408,7 +423,7 @@ def test_diagnostics_every_period_of_bag_time(tmp_path: Path) -> None:
     out_bag = tmp_path / 'out.bag'
     core = rosbags_core(config=NodeConfig(diagnostics_period_s=0.15))
     replay.replay_bag(in_bag, out_bag, core, copy_input=True, progress=False)
-    diags = outputs(out_bag)[replay.DIAGNOSTICS_TOPIC]
+    diags = outputs(out_bag)[DIAGNOSTICS]
     # Due 0.15 s after the first cloud: written after the one at 1.2 s, then after 1.4 s,
     # which is also the last (no second copy at the end).
     assert [t for t, _ in diags] == [1_200_000_000, 1_400_000_000]
@@ -419,7 +434,7 @@ def test_diagnostics_every_period_of_bag_time(tmp_path: Path) -> None:
     # A replayed bag's /diagnostics are not copied into the next replay: it writes its own.
     twice = tmp_path / 'twice.bag'
     replay.replay_bag(out_bag, twice, rosbags_core(), copy_input=True, progress=False)
-    assert len(outputs(twice)[replay.DIAGNOSTICS_TOPIC]) == 1
+    assert len(outputs(twice)[DIAGNOSTICS]) == 1
 
 
 def test_refuses_to_overwrite_out_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
@@ -435,7 +450,7 @@ def test_refuses_to_overwrite_out_bag(tmp_path: Path, monkeypatch: pytest.Monkey
     assert 'exists; pass --force to overwrite it' in capsys.readouterr().err
     assert (out_bag / 'metadata.yaml').read_text() == first
     assert topnet_main([*argv, '--force']) == 0
-    assert len(outputs(out_bag)[replay.DETECTIONS_TOPIC]) == 2
+    assert len(outputs(out_bag)[DETECTIONS]) == 2
     with pytest.raises(DataError, match='cannot be the input bag'):
         replay.replay_bag(in_bag, in_bag, rosbags_core(), force=True, progress=False)
 
@@ -463,7 +478,7 @@ def test_params_file_sets_the_node_config(tmp_path: Path) -> None:
     out_bag = tmp_path / 'out.bag'
     replay.replay_bag(in_bag, out_bag, rosbags_core(config=config), progress=False)
     got = outputs(out_bag)
-    assert replay.MARKERS_TOPIC not in got and len(got[replay.DETECTIONS_TOPIC]) == 2
+    assert MARKERS not in got and len(got[DETECTIONS]) == 2
     (tmp_path / 'bad.yaml').write_text('fov: off\n')
     from topnet_ros.errors import ConfigError
 

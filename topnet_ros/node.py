@@ -4,9 +4,9 @@ Subscribes to ``points`` (sensor_msgs/PointCloud2) and publishes, with the cloud
 ``detections`` (vision_msgs/Detection3DArray), ``detections/markers``
 (visualization_msgs/MarkerArray), ``grid/<layer>`` (nav_msgs/OccupancyGrid), ``grid_map``
 (grid_map_msgs/GridMap, where that package is importable), ``label_info``
-(vision_msgs/LabelInfo, transient local) and ``/diagnostics``. The work itself is NodeCore's;
-this shell handles parameters, QoS, threading (only the newest cloud waits while one is
-processed) and tf2.
+(vision_msgs/LabelInfo, transient local) and ``/diagnostics``: names, types and QoS as in
+node_core.OUTPUT_TOPICS. The work itself is NodeCore's; this shell handles parameters, QoS,
+threading (only the newest cloud waits while one is processed) and tf2.
 """
 
 from __future__ import annotations
@@ -19,8 +19,7 @@ from typing import Any
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import DiagnosticArray, KeyValue
-from nav_msgs.msg import OccupancyGrid
+from diagnostic_msgs.msg import KeyValue
 from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
@@ -36,14 +35,14 @@ from rclpy.qos import (
 )
 from rclpy.time import Time
 from sensor_msgs.msg import PointCloud2
-from vision_msgs.msg import Detection3DArray, LabelInfo
-from visualization_msgs.msg import MarkerArray
 
 from msg_adapters.families import RclpyFamily, stamp_to_ns
 from topnet_ros.errors import ConfigError, ModelError
 from topnet_ros.node_core import (
+    OUTPUT_TOPICS,
     NodeConfig,
     NodeCore,
+    OutputTopic,
     Wanted,
     load_pipeline,
     parameter_descriptions,
@@ -118,27 +117,31 @@ class DetectorNode(Node):
             )
         )
 
+    def _publisher(self, output: OutputTopic, layer: str = '') -> Any:
+        qos = QoSProfile(
+            depth=output.depth,
+            durability=DurabilityPolicy.TRANSIENT_LOCAL
+            if output.transient_local
+            else DurabilityPolicy.VOLATILE,
+            reliability=ReliabilityPolicy.RELIABLE,
+        )
+        msg_class = self.family.message_class(output.msgtype)
+        return self.create_publisher(msg_class, output.topic(layer), qos)
+
     def _make_publishers(self) -> None:
-        self.pub_detections = self.create_publisher(Detection3DArray, 'detections', 10)
+        out = OUTPUT_TOPICS
+        self.pub_detections = self._publisher(out.detections)
         self.pub_markers = None
         if self.config.publish_markers:
-            self.pub_markers = self.create_publisher(MarkerArray, 'detections/markers', 10)
+            self.pub_markers = self._publisher(out.markers)
         self.pub_layers = {
-            name: self.create_publisher(OccupancyGrid, f'grid/{name}', 5)
-            for name in self.config.publish_layers
+            name: self._publisher(out.grid, name) for name in self.config.publish_layers
         }
         self.pub_grid_map = None
         if self.config.publish_grid_map and _grid_map_available():
-            from grid_map_msgs.msg import GridMap
-
-            self.pub_grid_map = self.create_publisher(GridMap, 'grid_map', 5)
-        latched = QoSProfile(
-            depth=1,
-            durability=DurabilityPolicy.TRANSIENT_LOCAL,
-            reliability=ReliabilityPolicy.RELIABLE,
-        )
-        self.pub_label_info = self.create_publisher(LabelInfo, 'label_info', latched)
-        self.pub_diagnostics = self.create_publisher(DiagnosticArray, '/diagnostics', 10)
+            self.pub_grid_map = self._publisher(out.grid_map)
+        self.pub_label_info = self._publisher(out.label_info)
+        self.pub_diagnostics = self._publisher(out.diagnostics)
 
     def _make_subscription(self) -> None:
         reliability = (

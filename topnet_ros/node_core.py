@@ -14,7 +14,7 @@ import time
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -42,6 +42,59 @@ OCCUPANCY_SCALING: dict[str, tuple[float, float]] = {
     'path_length': (0.0, 20.0),
     'decay_rate': (0.0, 20.0),
 }
+# What stands for the layer name in the name of the per-layer grid topics.
+GRID_LAYER = '<layer>'
+
+
+@dataclass(frozen=True)
+class OutputTopic:
+    """A topic the detector publishes; every output is reliable and keep-last.
+
+    Attributes:
+        name: relative to the node's namespace, except ``/diagnostics`` (absolute, where the
+            ROS diagnostics tools look); :data:`GRID_LAYER` in it stands for a layer name.
+        msgtype: the ROS message type, 'pkg/msg/Name'.
+        depth: the QoS history depth.
+        transient_local: latched: a subscriber that comes late still gets the last message.
+    """
+
+    name: str
+    msgtype: str
+    depth: int
+    transient_local: bool = False
+
+    def topic(self, layer: str = '') -> str:
+        """The name the node publishes on, ``layer`` filled in for a per-layer topic."""
+        return self.name.replace(GRID_LAYER, layer)
+
+    def bag_topic(self, layer: str = '') -> str:
+        """The name in a replayed bag: the node's, in the root namespace."""
+        name = self.topic(layer)
+        return name if name.startswith('/') else f'/{name}'
+
+
+class OutputTopics(NamedTuple):
+    """The detector's outputs, one :class:`OutputTopic` each."""
+
+    detections: OutputTopic
+    markers: OutputTopic
+    grid: OutputTopic
+    grid_map: OutputTopic
+    label_info: OutputTopic
+    diagnostics: OutputTopic
+
+
+# The one table of the outputs: the node's publishers, the topics and QoS of `topnet replay`,
+# the topics `topnet eval --bag` reads and the README's topic table (a test compares) agree
+# with it.
+OUTPUT_TOPICS = OutputTopics(
+    detections=OutputTopic('detections', 'vision_msgs/msg/Detection3DArray', 10),
+    markers=OutputTopic('detections/markers', 'visualization_msgs/msg/MarkerArray', 10),
+    grid=OutputTopic(f'grid/{GRID_LAYER}', 'nav_msgs/msg/OccupancyGrid', 5),
+    grid_map=OutputTopic('grid_map', 'grid_map_msgs/msg/GridMap', 5),
+    label_info=OutputTopic('label_info', 'vision_msgs/msg/LabelInfo', 1, transient_local=True),
+    diagnostics=OutputTopic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 10),
+)
 
 
 def _param(default: Any, description: str, ros_name: str | None = None) -> Any:

@@ -24,12 +24,14 @@ from topnet_ros.data.kitti import (
     parse_label_line,
 )
 from topnet_ros.errors import DataError
+from topnet_ros.node_core import OUTPUT_TOPICS
 
 LABEL_TOPIC = '/kitti/label_2'
 CALIB_TOPIC = '/kitti/calib'
 FRAME_ID_TOPIC = '/kitti/frame_id'
-DETECTIONS_TOPIC = '/detections'
-LABEL_INFO_TOPIC = '/label_info'
+# What topnet replay writes (the node's outputs in the root namespace).
+DETECTIONS_TOPIC = OUTPUT_TOPICS.detections.bag_topic()
+LABEL_INFO_TOPIC = OUTPUT_TOPICS.label_info.bag_topic()
 VELO_FRAME = 'velo_link'
 
 

@@ -4,7 +4,8 @@ The clouds go through :class:`~topnet_ros.node_core.NodeCore` exactly as the nod
 (same configuration, same pipeline loading, same messages), so a replayed bag holds what the
 node would have published: ``/detections``, ``/detections/markers``, ``/grid/<layer>``,
 ``/grid_map`` and ``/label_info``, each output at the log time of its input cloud and with the
-cloud's header. Input bags may be mcap or sqlite3 and are decoded with the message definitions
+cloud's header; names, types and QoS are the node's (node_core.OUTPUT_TOPICS), in the root
+namespace. Input bags may be mcap or sqlite3 and are decoded with the message definitions
 they carry (the Jazzy typestore where they carry none).
 
 Bags are read and written through :mod:`topnet_ros.commands.bagio`.
@@ -37,14 +38,9 @@ from topnet_ros.commands.bagio import (
     qos_profile,
 )
 from topnet_ros.errors import ConfigError, DataError
+from topnet_ros.node_core import OUTPUT_TOPICS, OutputTopic
 
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
-DETECTIONS_TOPIC = '/detections'
-MARKERS_TOPIC = '/detections/markers'
-GRID_TOPIC_PREFIX = '/grid/'
-GRID_MAP_TOPIC = '/grid_map'
-LABEL_INFO_TOPIC = '/label_info'
-DIAGNOSTICS_TOPIC = '/diagnostics'
 # ---------------------------------------------------------------------------------------------
 # Replay
 
@@ -140,13 +136,14 @@ def cloud_topic(connections: Iterable[Connection], topic: str | None) -> str:
 
 def output_topics(config: Any) -> list[str]:
     """The topics a replay with NodeConfig ``config`` writes."""
-    topics = [DETECTIONS_TOPIC, LABEL_INFO_TOPIC]
+    out = OUTPUT_TOPICS
+    topics = [out.detections.bag_topic(), out.label_info.bag_topic()]
     if config.publish_markers:
-        topics.append(MARKERS_TOPIC)
-    topics += [GRID_TOPIC_PREFIX + name for name in config.publish_layers]
+        topics.append(out.markers.bag_topic())
+    topics += [out.grid.bag_topic(name) for name in config.publish_layers]
     if config.publish_grid_map:
-        topics.append(GRID_MAP_TOPIC)
-    topics.append(DIAGNOSTICS_TOPIC)
+        topics.append(out.grid_map.bag_topic())
+    topics.append(out.diagnostics.bag_topic())
     return topics
 
 
@@ -330,8 +327,7 @@ def _period_ns(core: Any) -> int:
 def _write_diagnostics(writer: BagWriter, core: Any, log_ns: int, summary: ReplaySummary) -> None:
     """NodeCore's /diagnostics as the node publishes them, in bag time: every
     ``diagnostics_period_s`` of log time, and once after the last cloud."""
-    writer.write(DIAGNOSTICS_TOPIC, 'diagnostic_msgs/msg/DiagnosticArray', log_ns,
-                 core.diagnostics(log_ns), qos_profile(10))  # fmt: skip
+    _write(writer, OUTPUT_TOPICS.diagnostics, log_ns, core.diagnostics(log_ns))
     summary.diagnostics_due_ns = log_ns + _period_ns(core)
     summary.diagnosed_clouds = summary.clouds_read
 
@@ -348,6 +344,12 @@ def _copy(writer: BagWriter, conn: Connection, log_ns: int, raw: bytes | memoryv
                      qos=connection_qos(conn))  # fmt: skip
 
 
+def _write(writer: BagWriter, output: OutputTopic, log_ns: int, msg: Any, layer: str = '') -> None:
+    """One message on an output topic, offered with the node's QoS for it."""
+    qos = qos_profile(output.depth, transient_local=output.transient_local)
+    writer.write(output.bag_topic(layer), output.msgtype, log_ns, msg, qos)
+
+
 def _write_outputs(
     writer: BagWriter, core: Any, out: Any, log_ns: int, summary: ReplaySummary
 ) -> None:
@@ -355,21 +357,15 @@ def _write_outputs(
     if summary.processed == 0:
         # The node publishes its class map once, latched; the bag gets it before the first
         # detections so a late subscriber of a played bag still receives it.
-        latched = qos_profile(1, transient_local=True)
-        info = core.label_info(out.stamp_ns)
-        writer.write(LABEL_INFO_TOPIC, 'vision_msgs/msg/LabelInfo', log_ns, info, latched)
+        _write(writer, OUTPUT_TOPICS.label_info, log_ns, core.label_info(out.stamp_ns))
         summary.first_stamp_ns = out.stamp_ns
-    writer.write(DETECTIONS_TOPIC, 'vision_msgs/msg/Detection3DArray', log_ns, out.detections,
-                 qos_profile(10))  # fmt: skip
+    _write(writer, OUTPUT_TOPICS.detections, log_ns, out.detections)
     if out.markers is not None:
-        writer.write(MARKERS_TOPIC, 'visualization_msgs/msg/MarkerArray', log_ns, out.markers,
-                     qos_profile(10))  # fmt: skip
+        _write(writer, OUTPUT_TOPICS.markers, log_ns, out.markers)
     for layer, grid in out.grids.items():
-        writer.write(GRID_TOPIC_PREFIX + layer, 'nav_msgs/msg/OccupancyGrid', log_ns, grid,
-                     qos_profile(5))  # fmt: skip
+        _write(writer, OUTPUT_TOPICS.grid, log_ns, grid, layer)
     if out.grid_map is not None:
-        writer.write(GRID_MAP_TOPIC, 'grid_map_msgs/msg/GridMap', log_ns, out.grid_map,
-                     qos_profile(5))  # fmt: skip
+        _write(writer, OUTPUT_TOPICS.grid_map, log_ns, out.grid_map)
     summary.processed += 1
     summary.last_stamp_ns = out.stamp_ns
 
