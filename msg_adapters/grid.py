@@ -37,11 +37,19 @@ COLUMN_INDEX, ROW_INDEX = 'column_index', 'row_index'
 
 
 class GridGeometry(Protocol):
-    """What the adapters read of a GridSpec (topnet_ros.config.GridSpec fits)."""
+    """What the adapters read of a GridSpec (topnet_ros.config.GridSpec fits).
 
-    x_range: tuple[float, float]
-    y_range: tuple[float, float]
-    cell_size: float
+    Read-only members, so that a frozen dataclass fits too.
+    """
+
+    @property
+    def x_range(self) -> tuple[float, float]: ...
+
+    @property
+    def y_range(self) -> tuple[float, float]: ...
+
+    @property
+    def cell_size(self) -> float: ...
 
 
 def _shape(spec: GridGeometry) -> tuple[int, int]:
