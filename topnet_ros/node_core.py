@@ -14,7 +14,7 @@ import time
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
-from typing import Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
@@ -26,6 +26,9 @@ from msg_adapters.pointcloud2 import to_xyzi
 from topnet_ros.config import GRID_LAYERS
 from topnet_ros.errors import ConfigError
 from topnet_ros.grid.fov import AngleFov
+
+if TYPE_CHECKING:
+    from topnet_ros.pipeline import PipelineResult
 
 _log = logging.getLogger(__name__)
 
@@ -367,6 +370,24 @@ class InputMonitor:
         return (len(self.arrivals) - 1) / (self.arrivals[-1] - self.arrivals[0])
 
 
+class _RejectedCloud(Exception):
+    """A cloud NodeCore does not process: counted and reported, never raised to the caller."""
+
+    def __init__(self, stamp_ns: int, reason: str) -> None:
+        super().__init__(reason)
+        self.stamp_ns = stamp_ns
+        self.reason = reason
+
+
+class _Messages(NamedTuple):
+    """The output messages of one cloud (None, or no grids, where not wanted)."""
+
+    detections: Any
+    markers: Any
+    grids: dict[str, Any]
+    grid_map: Any
+
+
 class NodeCore:
     """A Pipeline plus msg_adapters: PointCloud2 in, output messages out.
 
@@ -413,6 +434,9 @@ class NodeCore:
     ) -> NodeOutput:
         """Run one cloud through the pipeline; never raises for a bad cloud.
 
+        Three steps: :meth:`_decode` (the cloud to points), :meth:`_detect` (the pipeline)
+        and :meth:`_to_messages` (the outputs), each timed.
+
         Args:
             msg: a sensor_msgs/PointCloud2 of this core's family.
             want: which outputs to build (default: all enabled ones).
@@ -424,9 +448,45 @@ class NodeCore:
         start = time.perf_counter()
         self.received += 1
         try:
+            stamp_ns, points = self._decode(msg, arrival_s)
+            decode_ms = (time.perf_counter() - start) * 1e3
+            result = self._detect(stamp_ns, points, transform)
+        except _RejectedCloud as rejected:
+            return self._bad(rejected.stamp_ns, rejected.reason)
+        header = copy_header(self.family, msg.header)
+        if frame_id is not None:
+            header = make_header(self.family, stamp_ns, frame_id)
+        t0 = time.perf_counter()
+        messages = self._to_messages(result, header, want)
+        timings = {'decode': decode_ms, **result.timings_ms}
+        timings['messages'] = (time.perf_counter() - t0) * 1e3
+        timings['total'] = (time.perf_counter() - start) * 1e3
+        for stage, ms in timings.items():
+            self.latency_ms.setdefault(stage, deque(maxlen=100)).append(ms)
+        self.processed += 1
+        return NodeOutput(
+            stamp_ns=stamp_ns,
+            detections=messages.detections,
+            markers=messages.markers,
+            grids=messages.grids,
+            grid_map=messages.grid_map,
+            timings_ms=timings,
+            n_points=len(points),
+            n_detections=len(result.detections),
+        )
+
+    def _decode(self, msg: Any, arrival_s: float | None) -> tuple[int, np.ndarray]:
+        """The cloud's stamp (ns) and its (N, 4) float32 [x y z intensity] points, in its frame.
+
+        Also feeds the input monitor, which warns once when clouds go missing.
+
+        Raises:
+            _RejectedCloud: the header or the cloud cannot be read.
+        """
+        try:
             stamp_ns = stamp_to_ns(msg.header)
         except (AttributeError, TypeError, ValueError) as err:
-            return self._bad(0, f'cloud header unreadable: {err}')
+            raise _RejectedCloud(0, f'cloud header unreadable: {err}') from None
         missing = self.monitor.observe(
             stamp_ns, time.monotonic() if arrival_s is None else arrival_s
         )
@@ -445,29 +505,37 @@ class NodeCore:
                 self.config.intensity_scale,
             )  # fmt: skip
         except MessageError as err:
-            return self._bad(stamp_ns, f'bad cloud: {err}')
-        decode_ms = (time.perf_counter() - start) * 1e3
+            raise _RejectedCloud(stamp_ns, f'bad cloud: {err}') from None
+        return stamp_ns, points
+
+    def _detect(
+        self, stamp_ns: int, points: np.ndarray, transform: np.ndarray | None
+    ) -> PipelineResult:
+        """The pipeline's grid and boxes for ``points``, moved by ``transform`` first if given.
+
+        Raises:
+            _RejectedCloud: the pipeline refused the cloud (e.g. a degenerate scan).
+        """
         if transform is not None:
             points = np.array(points, copy=True)
             xyz = points[:, :3].astype(np.float64) @ transform[:3, :3].T + transform[:3, 3]
             points[:, :3] = xyz
         try:
-            result = self.pipeline(
+            return self.pipeline(
                 points,
                 fov=self.fov,
                 origin_xy=(self.config.sensor_origin_x, self.config.sensor_origin_y),
             )
         except ValueError as err:  # data errors of the cloud (e.g. a degenerate scan)
-            return self._bad(stamp_ns, f'cloud rejected by the pipeline: {err}')
-        header = copy_header(self.family, msg.header)
-        if frame_id is not None:
-            header = make_header(self.family, stamp_ns, frame_id)
+            raise _RejectedCloud(stamp_ns, f'cloud rejected by the pipeline: {err}') from None
+
+    def _to_messages(self, result: PipelineResult, header: Any, want: Wanted) -> _Messages:
+        """The wanted output messages of one pipeline result, all with ``header``."""
         boxes = result.detections
-        t0 = time.perf_counter()
-        out_det = to_detection3d_array(boxes, self.class_names, header, self.family)
-        out_markers = None
+        detections = to_detection3d_array(boxes, self.class_names, header, self.family)
+        markers = None
         if want.markers:
-            out_markers = to_marker_array(boxes, self.class_names, header, self.family)
+            markers = to_marker_array(boxes, self.class_names, header, self.family)
         grid = result.grid
         grids: dict[str, Any] = {}
         if want.layers:
@@ -476,25 +544,10 @@ class NodeCore:
             grids = to_occupancy_grids(
                 layers, grid.observed, grid.spec, header, self.family, scaling
             )
-        out_grid_map = None
+        grid_map = None
         if want.grid_map:
-            out_grid_map = to_grid_map(grid.layers, grid.observed, grid.spec, header, self.family)
-        timings = {'decode': decode_ms, **result.timings_ms}
-        timings['messages'] = (time.perf_counter() - t0) * 1e3
-        timings['total'] = (time.perf_counter() - start) * 1e3
-        for stage, ms in timings.items():
-            self.latency_ms.setdefault(stage, deque(maxlen=100)).append(ms)
-        self.processed += 1
-        return NodeOutput(
-            stamp_ns=stamp_ns,
-            detections=out_det,
-            markers=out_markers,
-            grids=grids,
-            grid_map=out_grid_map,
-            timings_ms=timings,
-            n_points=len(points),
-            n_detections=len(boxes),
-        )
+            grid_map = to_grid_map(grid.layers, grid.observed, grid.spec, header, self.family)
+        return _Messages(detections, markers, grids, grid_map)
 
     def _bad(self, stamp_ns: int, error: str) -> NodeOutput:
         self.bad += 1
