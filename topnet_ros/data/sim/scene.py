@@ -425,6 +425,29 @@ def generate_scene(
     )
 
 
+@dataclass(frozen=True)
+class _Street:
+    """What the background builders of one scene share.
+
+    Attributes:
+        buf: the scene's primitives.
+        occ: the footprints taken; the furniture that objects must keep clear of goes in here.
+        road: the road frame.
+        z_of: ground height (m) at road position (u, lat).
+        rng: the scene's randomness (the draw order is part of a seeded data set).
+        span: (u0, u1) the stretch of road that gets a background, m.
+        dens: the scene's density factor of trees, bushes, poles and clutter.
+    """
+
+    buf: PrimitiveBuffer
+    occ: _Occupancy
+    road: bg.RoadFrame
+    z_of: Callable[[float, float], float]
+    rng: np.random.Generator
+    span: tuple[float, float]
+    dens: float
+
+
 def _add_background(
     buf: PrimitiveBuffer,
     occ: _Occupancy,
@@ -434,100 +457,160 @@ def _add_background(
     rng: np.random.Generator,
     cfg: SceneConfig,
 ) -> None:
-    """Street furniture along both sides, registered so objects keep clear of it."""
-    u0, u1 = cfg.u_range_m[0] - 20.0, cfg.u_range_m[1] + 10.0
-    dens = cfg.clutter_density * rng.uniform(0.6, 1.4)
+    """Street furniture along both sides, registered so objects keep clear of it.
+
+    Each side gets its frontage, the backdrop behind it, then trees, poles and clutter on the
+    sidewalk; the street ends come last. The order of the random draws is that of the data
+    sets made so far, so keep it when changing a step.
+    """
+    span = (cfg.u_range_m[0] - 20.0, cfg.u_range_m[1] + 10.0)
+    street = _Street(buf, occ, road, z_of, rng, span, cfg.clutter_density * rng.uniform(0.6, 1.4))
     for side in layout.sides:
-        s = side.sign
-        out = side.outer_lat
-        if side.frontage == 'building':
-            bg.add_building_row(buf, road, side, z_of, rng, (u0, u1), rng.uniform(0.0, 1.5))
-        elif side.frontage == 'garden':
-            # Front gardens: a fence, wall or hedge at the sidewalk, houses behind, bushes.
-            bg.add_fence(buf, road, side, z_of, rng, (u0, u1), out + s * 0.3)
-            bg.add_building_row(buf, road, side, z_of, rng, (u0, u1), rng.uniform(3.0, 8.0),
-                                gaps=0.35)  # fmt: skip
-            for u in np.arange(u0, u1, rng.uniform(4.0, 10.0) / dens):
-                lat = out + s * rng.uniform(1.0, 3.0)
-                uu = u + rng.uniform(-1, 1)
-                if rng.random() < 0.4:
-                    bg.add_tree(buf, road, uu, lat, z_of(uu, lat), rng, scale=0.7)
-                else:
-                    bg.add_bush(buf, road, uu, lat, z_of(uu, lat), rng)
-        elif side.frontage == 'vegetation':
-            if rng.random() < 0.6:
-                bg.add_fence(buf, road, side, z_of, rng, (u0, u1), out + s * 0.5)
-            for u in np.arange(u0, u1, rng.uniform(4.0, 9.0) / dens):
-                lat = out + s * rng.uniform(1.0, 8.0)
-                uu = u + rng.uniform(-2, 2)
-                bg.add_tree(buf, road, uu, lat, z_of(uu, lat), rng)
-                if rng.random() < 0.6:
-                    lat = out + s * rng.uniform(0.8, 4.0)
-                    bg.add_bush(buf, road, uu + 2.0, lat, z_of(uu, lat), rng)
-        elif side.frontage == 'lot':
-            back = out + s * rng.uniform(18.0, 30.0)
-            bg.add_building_row(
-                buf,
-                road,
-                bg.Side(s, side.kerb_lat, back, 'building', side.level),
-                z_of,
-                rng,
-                (u0, u1),
-                0.0,
-            )
-        else:  # open land: scattered trees and bushes, a tree line farther back
-            for u in np.arange(u0, u1, rng.uniform(5.0, 12.0) / dens):
-                lat = out + s * rng.uniform(3.0, 40.0)
-                uu = u + rng.uniform(-3, 3)
-                if rng.random() < 0.5:
-                    bg.add_tree(buf, road, uu, lat, z_of(uu, lat), rng)
-                else:
-                    bg.add_bush(buf, road, uu, lat, z_of(uu, lat), rng)
-        # What shows through the gaps: the next row of buildings or a tree line behind.
-        back = out + s * rng.uniform(14.0, 30.0)
-        bg.add_backdrop(buf, road, bg.Side(s, side.kerb_lat, back, 'building', side.level),
-                        z_of, rng, (u0, u1))  # fmt: skip
-        # Sidewalk furniture: trees, poles and clutter near the kerb.
-        walk = abs(out - side.kerb_lat)
-        if walk > 2.0 and rng.random() < 0.6:
-            for u in np.arange(u0, u1, rng.uniform(8.0, 18.0) / dens):
-                lat = side.kerb_lat + s * rng.uniform(0.6, min(1.5, walk - 0.5))
-                uu = u + rng.uniform(-1, 1)
-                x, y = road.to_world(uu, lat)
-                z = z_of(uu, lat)
-                bg.add_tree(buf, road, uu, lat, z, rng, scale=0.8)
-                occ.add(footprint(np.array([x, y, 0, 0.6, 0.6, 0, 0.0])))
-                crown = buf.pars[-1]
-                crown_bottom = crown[rc.P_CZ] - crown[rc.P_C] - z
-                reach = 2.4 * max(crown[rc.P_A], crown[rc.P_B])  # lobes included
-                occ.add(footprint(np.array([x, y, 0, reach, reach, 0, road.psi])), crown_bottom)
-        for u in np.arange(u0, u1, rng.uniform(12.0, 35.0) / dens):
-            lat = side.kerb_lat + s * rng.uniform(0.3, 0.6)
-            uu = u + rng.uniform(-2, 2)
-            x, y = road.to_world(uu, lat)
-            bg.add_pole(buf, road, uu, lat, z_of(uu, lat), rng, s)
-            occ.add(footprint(np.array([x, y, 0, 0.5, 0.5, 0, 0.0])))
-            occ.add(footprint(np.array([x, y, 0, 4.5, 4.5, 0, 0.0])), 4.8)
-        for _ in range(rng.poisson(6 * dens)):
-            uu = rng.uniform(u0, u1)
-            lat = out - s * rng.uniform(0.2, 0.6)
-            x, y = road.to_world(uu, lat)
-            if occ.free(footprint(np.array([x, y, 0, 1.2, 1.2, 0, road.psi])), 5.0):
-                bg.add_clutter(buf, road, uu, lat, z_of(uu, lat), rng)
-                occ.add(footprint(np.array([x, y, 0, 2.0, 2.0, 0, road.psi])))
-    # Where the street ends or bends: buildings or trees across the view ahead and behind.
+        _FRONTAGE_BUILDERS[side.frontage](street, side)
+        _add_backdrop(street, side)
+        _add_sidewalk_trees(street, side)
+        _add_poles(street, side)
+        _add_clutter(street, side)
+    _add_street_ends(street, layout)
+
+
+def _behind(side: bg.Side, back_lat: float) -> bg.Side:
+    """A row of buildings on ``side`` reaching back to ``back_lat`` (m)."""
+    return bg.Side(side.sign, side.kerb_lat, back_lat, 'building', side.level)
+
+
+def _tree_or_bush(street: _Street, u: float, lat: float, p_tree: float,
+                  tree_scale: float = 1.0) -> None:  # fmt: skip
+    """A tree with probability ``p_tree``, else a bush, at road position (u, lat)."""
+    if street.rng.random() < p_tree:
+        bg.add_tree(street.buf, street.road, u, lat, street.z_of(u, lat), street.rng,
+                    scale=tree_scale)  # fmt: skip
+    else:
+        bg.add_bush(street.buf, street.road, u, lat, street.z_of(u, lat), street.rng)
+
+
+def _building_frontage(street: _Street, side: bg.Side) -> None:
+    """Buildings right behind the sidewalk."""
+    bg.add_building_row(street.buf, street.road, side, street.z_of, street.rng, street.span,
+                        street.rng.uniform(0.0, 1.5))  # fmt: skip
+
+
+def _garden_frontage(street: _Street, side: bg.Side) -> None:
+    """Front gardens: a fence, wall or hedge at the sidewalk, houses behind, bushes."""
+    s, out, rng = side.sign, side.outer_lat, street.rng
+    bg.add_fence(street.buf, street.road, side, street.z_of, rng, street.span, out + s * 0.3)
+    bg.add_building_row(street.buf, street.road, side, street.z_of, rng, street.span,
+                        rng.uniform(3.0, 8.0), gaps=0.35)  # fmt: skip
+    for u in np.arange(*street.span, rng.uniform(4.0, 10.0) / street.dens):
+        lat = out + s * rng.uniform(1.0, 3.0)
+        _tree_or_bush(street, u + rng.uniform(-1, 1), lat, 0.4, tree_scale=0.7)
+
+
+def _vegetation_frontage(street: _Street, side: bg.Side) -> None:
+    """Trees with bushes among them, sometimes behind a fence."""
+    s, out, rng = side.sign, side.outer_lat, street.rng
+    if rng.random() < 0.6:
+        bg.add_fence(street.buf, street.road, side, street.z_of, rng, street.span, out + s * 0.5)
+    for u in np.arange(*street.span, rng.uniform(4.0, 9.0) / street.dens):
+        lat = out + s * rng.uniform(1.0, 8.0)
+        uu = u + rng.uniform(-2, 2)
+        bg.add_tree(street.buf, street.road, uu, lat, street.z_of(uu, lat), rng)
+        if rng.random() < 0.6:
+            lat = out + s * rng.uniform(0.8, 4.0)
+            # The ground is taken at the tree's u, as the data sets so far were made.
+            bg.add_bush(street.buf, street.road, uu + 2.0, lat, street.z_of(uu, lat), rng)
+
+
+def _lot_frontage(street: _Street, side: bg.Side) -> None:
+    """A parking lot (its cars are placed with the objects), the buildings far back."""
+    back = side.outer_lat + side.sign * street.rng.uniform(18.0, 30.0)
+    bg.add_building_row(street.buf, street.road, _behind(side, back), street.z_of, street.rng,
+                        street.span, 0.0)  # fmt: skip
+
+
+def _open_frontage(street: _Street, side: bg.Side) -> None:
+    """Open land: scattered trees and bushes (the backdrop adds a tree line farther back)."""
+    s, out, rng = side.sign, side.outer_lat, street.rng
+    for u in np.arange(*street.span, rng.uniform(5.0, 12.0) / street.dens):
+        lat = out + s * rng.uniform(3.0, 40.0)
+        _tree_or_bush(street, u + rng.uniform(-3, 3), lat, 0.5)
+
+
+# One builder per entry of FRONTAGES.
+_FRONTAGE_BUILDERS: dict[str, Callable[[_Street, bg.Side], None]] = {
+    'building': _building_frontage,
+    'garden': _garden_frontage,
+    'vegetation': _vegetation_frontage,
+    'lot': _lot_frontage,
+    'open': _open_frontage,
+}
+
+
+def _add_backdrop(street: _Street, side: bg.Side) -> None:
+    """What shows through the gaps: the next row of buildings or a tree line behind."""
+    back = side.outer_lat + side.sign * street.rng.uniform(14.0, 30.0)
+    bg.add_backdrop(street.buf, street.road, _behind(side, back), street.z_of, street.rng,
+                    street.span)  # fmt: skip
+
+
+def _add_sidewalk_trees(street: _Street, side: bg.Side) -> None:
+    """Trees near the kerb of a wide sidewalk (some of them); trunk and crown take room."""
+    s, rng, road = side.sign, street.rng, street.road
+    walk = abs(side.outer_lat - side.kerb_lat)
+    if not (walk > 2.0 and rng.random() < 0.6):
+        return
+    for u in np.arange(*street.span, rng.uniform(8.0, 18.0) / street.dens):
+        lat = side.kerb_lat + s * rng.uniform(0.6, min(1.5, walk - 0.5))
+        uu = u + rng.uniform(-1, 1)
+        x, y = road.to_world(uu, lat)
+        z = street.z_of(uu, lat)
+        bg.add_tree(street.buf, road, uu, lat, z, rng, scale=0.8)
+        street.occ.add(footprint(np.array([x, y, 0, 0.6, 0.6, 0, 0.0])))
+        crown = street.buf.pars[-1]
+        crown_bottom = crown[rc.P_CZ] - crown[rc.P_C] - z
+        reach = 2.4 * max(crown[rc.P_A], crown[rc.P_B])  # lobes included
+        street.occ.add(footprint(np.array([x, y, 0, reach, reach, 0, road.psi])), crown_bottom)
+
+
+def _add_poles(street: _Street, side: bg.Side) -> None:
+    """Street lights, sign posts and bollards at the kerb; what hangs above 4.8 m takes room."""
+    s, rng, road = side.sign, street.rng, street.road
+    for u in np.arange(*street.span, rng.uniform(12.0, 35.0) / street.dens):
+        lat = side.kerb_lat + s * rng.uniform(0.3, 0.6)
+        uu = u + rng.uniform(-2, 2)
+        x, y = road.to_world(uu, lat)
+        bg.add_pole(street.buf, road, uu, lat, street.z_of(uu, lat), rng, s)
+        street.occ.add(footprint(np.array([x, y, 0, 0.5, 0.5, 0, 0.0])))
+        street.occ.add(footprint(np.array([x, y, 0, 4.5, 4.5, 0, 0.0])), 4.8)
+
+
+def _add_clutter(street: _Street, side: bg.Side) -> None:
+    """Bins, planters, hydrants and bike stands at the frontage edge, where there is room."""
+    s, rng, road = side.sign, street.rng, street.road
+    for _ in range(rng.poisson(6 * street.dens)):
+        uu = rng.uniform(*street.span)
+        lat = side.outer_lat - s * rng.uniform(0.2, 0.6)
+        x, y = road.to_world(uu, lat)
+        if street.occ.free(footprint(np.array([x, y, 0, 1.2, 1.2, 0, road.psi])), 5.0):
+            bg.add_clutter(street.buf, road, uu, lat, street.z_of(uu, lat), rng)
+            street.occ.add(footprint(np.array([x, y, 0, 2.0, 2.0, 0, road.psi])))
+
+
+def _add_street_ends(street: _Street, layout: _Layout) -> None:
+    """Where the street ends or bends: buildings or trees across the view ahead and behind."""
+    rng = street.rng
     right, left = layout.sides
     for sign in (1.0, -1.0):
         if rng.random() < 0.85:
             u_end = sign * rng.uniform(30.0, 90.0)
             gap = (right.outer_lat - rng.uniform(0, 4), left.outer_lat + rng.uniform(0, 4))
-            bg.add_cross_row(buf, road, z_of, rng, u_end, (gap[0] - 60.0, gap[1] + 60.0), gap,
-                             sign)  # fmt: skip
+            bg.add_cross_row(street.buf, street.road, street.z_of, rng, u_end,
+                             (gap[0] - 60.0, gap[1] + 60.0), gap, sign)  # fmt: skip
             # The road goes on through the gap and bends: more of the town beyond.
             if rng.random() < 0.7:
                 u_far = u_end + sign * rng.uniform(15.0, 50.0)
-                bg.add_cross_row(buf, road, z_of, rng, u_far, (gap[0] - 20.0, gap[1] + 20.0),
-                                 (0.0, 0.0), sign)  # fmt: skip
+                bg.add_cross_row(street.buf, street.road, street.z_of, rng, u_far,
+                                 (gap[0] - 20.0, gap[1] + 20.0), (0.0, 0.0), sign)  # fmt: skip
 
 
 def _draw_position(
