@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from topnet_ros.boxes import Boxes, axis_aligned_hull
+from topnet_ros.boxes import Boxes
 from topnet_ros.config import FeatureSet, GridSpec, feature_set
 from topnet_ros.data.augment import Augmentation
 from topnet_ros.data.kitti import (
@@ -42,6 +42,7 @@ from topnet_ros.data.kitti import (
     read_velodyne,
 )
 from topnet_ros.data.paste import ObjectBank, PasteConfig, paste_objects
+from topnet_ros.detector.box_ops import axis_aligned_hull
 from topnet_ros.detector.targets import IGNORE
 from topnet_ros.errors import DataError
 from topnet_ros.grid import GridMap, build_grid
