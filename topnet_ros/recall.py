@@ -23,8 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from topnet_ros.detector.box_ops import rotated_iou
 from topnet_ros.data.kitti import KittiObject
+from topnet_ros.detector.box_ops import rotated_iou
 from topnet_ros.evaluate import MAX_OCCLUSION, MAX_TRUNCATION, MIN_HEIGHT, MIN_OVERLAP
 
 HARD = 2  # the index of the devkit's broadest difficulty
