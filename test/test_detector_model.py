@@ -232,3 +232,46 @@ def test_every_norm_trains_at_batch_size_one_and_infers_per_image(norm: str) -> 
         batched = model.backbone(torch.cat([image, torch.rand_like(image)]))[:1]
     # In eval mode an image's features do not depend on what else is in the batch.
     torch.testing.assert_close(alone, batched, rtol=1e-4, atol=1e-5)
+
+
+def test_ignore_regions_are_neither_objects_nor_background() -> None:
+    from topnet_ros.detector.targets import IGNORE
+
+    image, target = frame()
+    # A doubtful detection (a DontCare box) at an empty place of the grid.
+    region = torch.tensor([[20.0, -8.0, 3.9, 1.6, 0.0]])
+    boxes = Boxes(
+        torch.cat([target.boxes, region]).double().numpy()[:, [0, 1, 0, 2, 3, 2, 4]],
+        [0, 1, 2, IGNORE],
+    )
+    boxes.data[:, 2] = -1.0
+    boxes.data[:, 5] = 1.5
+    with_ignore = FrameTargets.from_boxes(boxes, 3)
+    assert len(with_ignore) == 3 and with_ignore.ignore.shape == (1, 5)
+    torch.testing.assert_close(with_ignore.ignore, region)
+    with pytest.raises(DataError, match='ignore'):
+        FrameTargets.from_boxes(Boxes(boxes.data[:1], [-2]), 3)
+    model = TopNetDetector(small_config()).train()
+    seen: dict[str, list[torch.Tensor]] = {'rpn': [], 'roi': []}
+    for name, part in (('rpn', model.rpn), ('roi', model.roi_heads)):
+        sampler = part.sampler
+
+        def spy(positive, negative, *args, _name=name, _sampler=sampler, **kwargs):  # type: ignore[no-untyped-def]
+            seen[_name].append(negative.clone())
+            return _sampler(positive, negative, *args, **kwargs)
+
+        part.sampler = spy
+    for targets in ([target], [with_ignore]):
+        torch.manual_seed(0)
+        output = model(image, targets)
+        model.loss(output, targets)
+    plain, ignoring = seen['rpn']
+    # Exactly the anchors overlapping the region by more than the negative IoU are left out.
+    from topnet_ros.detector.box_ops import box_iou
+
+    overlap = box_iou(with_ignore.ignore_hulls, output.rpn.anchors)[0]
+    near = overlap > model.rpn.matcher.negative_iou
+    assert bool(near.any()) and int(ignoring.sum()) > 0
+    assert torch.equal(plain & ~ignoring, plain & near)
+    plain_roi, ignoring_roi = seen['roi']
+    assert int(ignoring_roi.sum()) <= int(plain_roi.sum())
