@@ -1,8 +1,8 @@
 """Tiny hand-made KITTI-format data sets for the training and dataset tests.
 
-Each frame is a flat ground of points 1.73 m below the sensor and a few boxes (cars and
-pedestrians) whose faces are covered with points, written with the real KITTI file writers
-and the default calibration, so every reader and the metric see ordinary KITTI frames.
+Each frame is a flat ground of points KITTI's sensor height below the sensor and a few boxes
+(cars and pedestrians) whose faces are covered with points, written with the real KITTI file
+writers and the default calibration, so every reader and the metric see ordinary KITTI frames.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ import numpy as np
 from topnet_ros.boxes import Boxes
 from topnet_ros.config import DetectorConfig, GridSpec, ModelConfig, model_preset
 from topnet_ros.data import kitti
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M as SENSOR_HEIGHT_M
 
-SENSOR_HEIGHT_M = 1.73
 # (length, width, height) m and reflectance per class.
 SIZES = {'Car': (3.9, 1.6, 1.5), 'Pedestrian': (0.8, 0.6, 1.75)}
 REFLECTANCE = {'Car': 0.7, 'Pedestrian': 0.35}

@@ -6,6 +6,8 @@ from pathlib import Path
 
 import numpy as np
 
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
+
 
 def random_model_file(path: Path, seed: int = 0) -> Path:
     """The `default` preset with random weights (it emits boxes at a score threshold of 0)."""
@@ -20,10 +22,11 @@ def random_model_file(path: Path, seed: int = 0) -> Path:
 
 
 def street_cloud(seed: int = 0, n: int = 20000) -> np.ndarray:
-    """(n, 4) float32: a ground plane 1.73 m below the sensor and two box-shaped objects."""
+    """(n, 4) float32: a ground plane KITTI_SENSOR_HEIGHT_M below the sensor and two boxes."""
     rng = np.random.default_rng(seed)
+    road_z = -KITTI_SENSOR_HEIGHT_M
     ground = np.c_[rng.uniform(2, 60, n // 2), rng.uniform(-30, 30, n // 2),
-                   np.full(n // 2, -1.73), rng.uniform(0, 0.4, n // 2)]  # fmt: skip
+                   np.full(n // 2, road_z), rng.uniform(0, 0.4, n // 2)]  # fmt: skip
     k = n - n // 2
     car = np.c_[rng.uniform(10, 14, k // 2), rng.uniform(-3, -1, k // 2),
                 rng.uniform(-1.7, -0.3, k // 2), rng.uniform(0, 1, k // 2)]  # fmt: skip

@@ -16,6 +16,7 @@ from topnet_ros.detector.model import TopNetDetector
 from topnet_ros.detector.postprocess import gate_heights, measure_heights
 from topnet_ros.errors import ConfigError, DataError, ModelError
 from topnet_ros.grid import build_grid
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 from topnet_ros.pipeline import Pipeline, PipelineResult, class_thresholds, default_model_path
 
 SPEC = GridSpec((0.0, 12.0), (-6.0, 6.0), 0.15)
@@ -39,8 +40,9 @@ def model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def scan(seed: int = 0) -> np.ndarray:
     """Ground points and a box-shaped object, (N, 4) float32."""
     rng = np.random.default_rng(seed)
+    road_z = -KITTI_SENSOR_HEIGHT_M
     ground = np.column_stack([rng.uniform(1, 12, 3000), rng.uniform(-6, 6, 3000),
-                              np.full(3000, -1.73), rng.uniform(0, 0.3, 3000)])  # fmt: skip
+                              np.full(3000, road_z), rng.uniform(0, 0.3, 3000)])  # fmt: skip
     car = np.column_stack([rng.uniform(5, 9, 800), rng.uniform(-1, 1, 800),
                            rng.uniform(-1.7, -0.3, 800), rng.uniform(0, 1, 800)])  # fmt: skip
     return np.concatenate([ground, car]).astype(np.float32)

@@ -27,6 +27,7 @@ from topnet_ros.commands.cli import main as topnet_main
 from topnet_ros.config import GridSpec, feature_set
 from topnet_ros.errors import DataError
 from topnet_ros.grid import build_grid
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 from topnet_ros.node_core import NodeConfig, NodeCore
 
 FRAMES5 = ('000000', '000001', '000002', '000003', '000004')
@@ -611,8 +612,9 @@ def tiny_model_file(path: Path) -> Path:
 def near_scan(seed: int) -> np.ndarray:
     """Ground and a box-shaped object inside the tiny model's grid, (N, 4) float32."""
     rng = np.random.default_rng(seed)
+    road_z = -KITTI_SENSOR_HEIGHT_M
     ground = np.column_stack([rng.uniform(1, 12, 3000), rng.uniform(-6, 6, 3000),
-                              np.full(3000, -1.73), rng.uniform(0, 0.3, 3000)])  # fmt: skip
+                              np.full(3000, road_z), rng.uniform(0, 0.3, 3000)])  # fmt: skip
     car = np.column_stack([rng.uniform(5, 9, 800), rng.uniform(-1, 1, 800),
                            rng.uniform(-1.7, -0.3, 800), rng.uniform(0, 1, 800)])  # fmt: skip
     return np.concatenate([ground, car]).astype(np.float32)

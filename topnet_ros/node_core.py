@@ -26,6 +26,7 @@ from msg_adapters.pointcloud2 import to_xyzi
 from topnet_ros.config import GRID_LAYERS
 from topnet_ros.errors import ConfigError
 from topnet_ros.grid.fov import AngleFov
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 _log = logging.getLogger(__name__)
 
@@ -71,7 +72,10 @@ class NodeConfig:
     fov_max_deg: float = _param(41.0, 'left edge of the crop, degrees about +x (KITTI camera)')
     sensor_origin_x: float = _param(0.0, 'ray origin x in the cloud frame, m')
     sensor_origin_y: float = _param(0.0, 'ray origin y in the cloud frame, m')
-    sensor_height: float = _param(1.73, 'sensor height above the ground, m (KITTI: 1.73)')
+    sensor_height: float = _param(
+        KITTI_SENSOR_HEIGHT_M,
+        f'sensor height above the ground, m (KITTI: {KITTI_SENSOR_HEIGHT_M:g})',
+    )
     score_threshold_car: float = _param(
         -1.0,
         "minimum score of a Car; negative: the model file's tuned one, else 0.3",

@@ -26,9 +26,9 @@ from topnet_ros.detector.model import TopNetDetector
 from topnet_ros.detector.postprocess import gate_heights, measure_heights
 from topnet_ros.errors import ConfigError, DataError, ModelError
 from topnet_ros.grid import GridMap, build_grid
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 PRECISIONS = ('auto', 'fp32', 'bf16')
-KITTI_SENSOR_HEIGHT_M = 1.73
 # "No fov argument": build_grid's own default (the KITTI camera's horizontal view).
 _GRID_DEFAULT: Any = object()
 

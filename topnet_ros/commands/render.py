@@ -39,6 +39,7 @@ import numpy as np
 from topnet_ros.config import FEATURE_SETS, GridSpec, feature_set
 from topnet_ros.errors import ConfigError, DataError
 from topnet_ros.grid import AngleFov, FovCrop, GridMap, ImageFov, build_grid
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 # KITTI label classes drawn, with their colours; other classes are drawn grey.
 CLASS_NAMES = ('Car', 'Van', 'Truck', 'Pedestrian', 'Person_sitting', 'Cyclist', 'Tram', 'Misc')
@@ -905,7 +906,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--fov', choices=('auto', 'camera', 'angle', 'off'), default='auto',
                         help='crop: camera (KITTI calib; the default for KITTI), angle '
                         '(-40..41 degrees; the default for bags), off')  # fmt: skip
-    parser.add_argument('--sensor-height', type=float, default=1.73, help='m above ground')
+    parser.add_argument('--sensor-height', type=float, default=KITTI_SENSOR_HEIGHT_M,
+                        help='m above ground')  # fmt: skip
     parser.add_argument('--no-boxes', action='store_true', help='do not draw label boxes')
     parser.add_argument('--model', metavar='PATH|default',
                         help="run this detector on the scan (with the picture's crop) and draw "

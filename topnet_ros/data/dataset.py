@@ -44,6 +44,7 @@ from topnet_ros.data.kitti import (
 from topnet_ros.errors import DataError
 from topnet_ros.grid import GridMap, build_grid
 from topnet_ros.grid.fov import ImageFov
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 # The paper merges these into the class they resemble (section 4.D).
 CLASS_MERGE: dict[str, str] = {'Van': 'Car', 'Person_sitting': 'Pedestrian'}
@@ -224,7 +225,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         augment: draw a flip and a rotation per sample (training).
         seed: the augmentation seed.
         cache_dir: where non-augmented grids are kept between runs (ignored with augment).
-        sensor_height: velodyne height above ground, m (KITTI: 1.73).
+        sensor_height: velodyne height above ground, m (KITTI: KITTI_SENSOR_HEIGHT_M).
         max_rotation_deg: the rotation range of the augmentation.
     """
 
@@ -239,7 +240,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         augment: bool = False,
         seed: int = 0,
         cache_dir: str | Path | None = None,
-        sensor_height: float = 1.73,
+        sensor_height: float = KITTI_SENSOR_HEIGHT_M,
         max_rotation_deg: float = 15.0,
     ) -> None:
         self.split_dir = Path(split_dir)
@@ -321,7 +322,7 @@ class GridFrameDataset(torch.utils.data.Dataset):
         features: str | FeatureSet,
         labels: bool = True,
         cache_dir: str | Path | None = None,
-        sensor_height: float = 1.73,
+        sensor_height: float = KITTI_SENSOR_HEIGHT_M,
     ) -> None:
         self.split_dir = Path(split_dir)
         _check_split(self.split_dir)

@@ -22,8 +22,7 @@ import numpy as np
 
 from topnet_ros.boxes import Boxes, wrap_angle
 from topnet_ros.errors import DataError
-
-KITTI_IMAGE_SIZE = (1242, 375)  # image_2 width, height in px
+from topnet_ros.kitti_constants import KITTI_IMAGE_SIZE
 
 # Calibration keys in file order, with the matrix shape each holds.
 CALIB_KEYS: dict[str, tuple[int, int]] = {

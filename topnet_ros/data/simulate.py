@@ -40,6 +40,7 @@ from topnet_ros.data.sim.labels import (
 from topnet_ros.data.sim.scene import Scene, SceneConfig, generate_scene
 from topnet_ros.data.sim.sensor import Hdl64, SensorPose
 from topnet_ros.errors import ConfigError, DataError
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 # Farthest distance a ray is followed (returns beyond the sensor's max range are dropped).
 _T_MAX_M = 100.0
@@ -52,12 +53,12 @@ class PoseJitter:
     """Per-scan spread of the sensor mounting (the car pitches and rolls on its springs).
 
     Attributes:
-        height_m: mean sensor height above the ground, m (1.73 m in KITTI).
+        height_m: mean sensor height above the ground, m (KITTI: KITTI_SENSOR_HEIGHT_M).
         height_std_m: its standard deviation, m.
         pitch_std_rad, roll_std_rad: tilt of the sensor against the world, rad (0.15 deg).
     """
 
-    height_m: float = 1.73
+    height_m: float = KITTI_SENSOR_HEIGHT_M
     height_std_m: float = 0.02
     pitch_std_rad: float = 0.0026
     roll_std_rad: float = 0.0026

@@ -44,6 +44,7 @@ from topnet_ros.detector.rpn import RegionProposalNetwork, RPNHead, RPNLosses, R
 from topnet_ros.detector.sampler import BalancedSampler
 from topnet_ros.detector.targets import FrameTargets
 from topnet_ros.errors import ConfigError, DataError
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 
 @dataclass(frozen=True)
@@ -238,7 +239,7 @@ class TopNetDetector(nn.Module):
         output: DetectorOutput,
         score_thresholds: Sequence[float] | None = None,
         nms_iou: float | None = None,
-        ground_z_m: float = -1.73,
+        ground_z_m: float = -KITTI_SENSOR_HEIGHT_M,
     ) -> list[Boxes]:
         """Rotated detections per image, best first.
 

@@ -23,6 +23,7 @@ from topnet_ros.config import GridSpec
 from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
 from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput, heading_choice
 from topnet_ros.errors import ConfigError
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 # Candidates (RoI, class) kept by score before NMS: bounds its cost at low thresholds.
 MAX_NMS_CANDIDATES = 1000
@@ -69,7 +70,7 @@ class Postprocessor:
         self.class_heights_m = tuple(float(h) for h in class_heights_m)
 
     def __call__(
-        self, output: RoIHeadOutput, batch: RoIBatch, ground_z_m: float = -1.73
+        self, output: RoIHeadOutput, batch: RoIBatch, ground_z_m: float = -KITTI_SENSOR_HEIGHT_M
     ) -> list[Boxes]:
         """Detections per image, best first, with prior z and height on ground ``ground_z_m``."""
         probs = torch.softmax(output.cls_logits.float(), dim=1)[:, 1:]  # (R, K)
@@ -180,7 +181,7 @@ def measure_heights(
     occupied: np.ndarray,
     class_heights_m: Sequence[float],
     ground_plane: tuple[float, float, float, float] | None = None,
-    ground_z_m: float = -1.73,
+    ground_z_m: float = -KITTI_SENSOR_HEIGHT_M,
 ) -> tuple[Boxes, np.ndarray]:
     """z and height of each box from the z layers of the cells whose centre lies inside it.
 

@@ -60,9 +60,9 @@ from topnet_ros.errors import ConfigError, DataError
 from topnet_ros.grid.fov import AngleFov, FovCrop, fov_mask
 from topnet_ros.grid.ground import GroundFit, above_plane_mask, fit_ground_plane
 from topnet_ros.grid.raycast import MIN_PIECE_M, cast_rays
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 DEFAULT_FOV: FovCrop = AngleFov()  # the KITTI camera's horizontal view, about +x
-KITTI_SENSOR_HEIGHT_M = 1.73
 
 
 @dataclass

@@ -26,8 +26,7 @@ import numba
 import numpy as np
 
 from topnet_ros.errors import ConfigError
-
-KITTI_IMAGE_SIZE = (1242, 375)  # image_2 width, height in px
+from topnet_ros.kitti_constants import KITTI_IMAGE_SIZE
 
 
 class FovCrop:

@@ -35,6 +35,8 @@ from dataclasses import dataclass
 import numba
 import numpy as np
 
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
+
 # Graduated Cauchy scales (m) and the most Newton steps at each; the last is the paper's.
 _SCALES_M = np.array([0.5, 0.2, 0.05])
 _STEPS = np.array([3, 3, 30])
@@ -80,7 +82,7 @@ def nominal_plane(sensor_height: float) -> tuple[float, float, float, float]:
 
 def fit_ground_plane(
     xyz: np.ndarray,
-    sensor_height: float = 1.73,
+    sensor_height: float = KITTI_SENSOR_HEIGHT_M,
     *,
     scale_m: float = 0.05,
     band_m: float = 1.0,

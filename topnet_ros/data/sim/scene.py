@@ -24,6 +24,7 @@ from topnet_ros.data.sim import raycast as rc
 from topnet_ros.data.sim.primitives import Placement, PrimitiveBuffer, SceneArrays
 from topnet_ros.data.sim.shapes import BUILDERS
 from topnet_ros.errors import ConfigError
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 # Table I of the paper: share of each class among KITTI's labelled objects, percent.
 TABLE_I_FREQUENCY: dict[str, float] = {
@@ -374,7 +375,7 @@ def _markings(layout: _Layout) -> np.ndarray:
 def generate_scene(
     rng: np.random.Generator,
     cfg: SceneConfig,
-    height_m: float = 1.73,
+    height_m: float = KITTI_SENSOR_HEIGHT_M,
     quantise: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> Scene:
     """A random street scene.

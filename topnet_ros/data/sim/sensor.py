@@ -20,6 +20,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from topnet_ros.errors import ConfigError
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 N_BEAMS = 64
 
@@ -153,7 +154,7 @@ class SensorPose:
         roll_rad: rotation about x, rad.
     """
 
-    height_m: float = 1.73
+    height_m: float = KITTI_SENSOR_HEIGHT_M
     pitch_rad: float = 0.0
     roll_rad: float = 0.0
 
