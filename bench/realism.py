@@ -33,6 +33,7 @@ import numpy as np
 from topnet_ros.data import kitti
 from topnet_ros.data.sim.sensor import N_BEAMS
 from topnet_ros.data.simulate import SimConfig, simulate_frame
+from topnet_ros.kitti_constants import KITTI_CLASSES, KITTI_IMAGE_SIZE
 
 ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_REFERENCE = ROOT.parent / 'shared' / 'reference' / 'kitti-real-stats.json'
@@ -41,7 +42,7 @@ DEFAULT_SAMPLES = ROOT.parent / 'shared' / 'kitti-samples'
 ELEV_EDGES = np.round(np.arange(-26.0, 4.0 + 1e-9, 0.1), 6)
 RANGE_EDGES = np.arange(0.0, 121.0, 1.0)
 REFL_EDGES = np.round(np.arange(0.0, 1.0 + 1e-9, 0.05), 6)
-CLASSES = ('Car', 'Pedestrian', 'Cyclist')
+CLASSES = KITTI_CLASSES
 AT_DISTANCES = (10.0, 20.0, 40.0)
 # Real slots per beam per revolution (the reference's effective azimuth step).
 REAL_SLOTS = 2154.0469757722462
@@ -86,9 +87,10 @@ class Accumulator:
         p = points.astype(np.float64)
         self.n_points.append(len(p))
         uv, depth = calib.project_velo_to_image(p[:, :3])
+        width, height = KITTI_IMAGE_SIZE
         with np.errstate(invalid='ignore'):
-            fov = (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < 1242) & (uv[:, 1] >= 0)
-            fov &= uv[:, 1] < 375
+            fov = (depth > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < width) & (uv[:, 1] >= 0)
+            fov &= uv[:, 1] < height
         self.frac_fov.append(float(fov.mean()))
         ground = p[:, 2] < -1.5
         self.frac_ground.append(float(ground.mean()))

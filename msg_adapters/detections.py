@@ -18,6 +18,7 @@ import numpy as np
 from msg_adapters.errors import MessageError
 from msg_adapters.families import MessageFamily, make_header
 from topnet_ros.boxes import Boxes
+from topnet_ros.kitti_constants import class_colour
 
 DETECTION3D_ARRAY = 'vision_msgs/msg/Detection3DArray'
 MARKER_ARRAY = 'visualization_msgs/msg/MarkerArray'
@@ -26,15 +27,6 @@ LABEL_INFO = 'vision_msgs/msg/LabelInfo'
 # visualization_msgs/Marker constants.
 LINE_LIST, TEXT_VIEW_FACING = 5, 9
 ADD, DELETEALL = 0, 3
-
-# RGB in [0, 1] by lower-case class name, as drawn in the paper: cars green, cyclists
-# aquamarine, pedestrians cyan.
-CLASS_COLOURS: dict[str, tuple[float, float, float]] = {
-    'car': (0.0, 1.0, 0.0),
-    'cyclist': (127 / 255, 1.0, 212 / 255),
-    'pedestrian': (0.0, 1.0, 1.0),
-}
-OTHER_COLOUR = (1.0, 0.5, 0.0)  # any other class
 
 # Corner k of a box, in the box frame, is (+-length/2, +-width/2, +-height/2) with the signs
 # from the bits of k = 4 * (z > 0) + 2 * (y > 0) + (x > 0); edges join corners one bit apart.
@@ -46,11 +38,6 @@ _EDGES = (
     (0, 2), (1, 3), (4, 6), (5, 7),  # along width
     (0, 4), (1, 5), (2, 6), (3, 7),  # vertical
 )  # fmt: skip
-
-
-def class_colour(name: str) -> tuple[float, float, float]:
-    """The RGB colour (each in [0, 1]) that markers of class ``name`` are drawn in."""
-    return CLASS_COLOURS.get(name.lower(), OTHER_COLOUR)
 
 
 def yaw_to_quaternion(yaw_rad: float) -> tuple[float, float, float, float]:
@@ -240,7 +227,7 @@ def to_marker_array(
     vanish; then per box ``k`` a LINE_LIST of its 12 edges (id 2k; pose = box centre and yaw,
     points in the box frame, ``scale.x`` = line width) and a TEXT_VIEW_FACING label
     '<class> <score>' above the box (id 2k + 1; ``scale.z`` = text height), both in the class
-    colour (CLASS_COLOURS: cars green, cyclists aquamarine, pedestrians cyan).
+    colour (kitti_constants.class_colour: cars green, cyclists aquamarine, pedestrians cyan).
 
     Args:
         boxes: detections in the frame of ``header``.

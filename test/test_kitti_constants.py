@@ -89,3 +89,52 @@ def test_image_size_defaults_are_the_constant() -> None:
     assert _default(labels.truncation, 'image_size') == KITTI_IMAGE_SIZE
     assert _default(ImageFov.from_calibration, 'image_size') == KITTI_IMAGE_SIZE
     assert _default(ImageFov, 'image_size') == KITTI_IMAGE_SIZE
+
+
+def test_the_aliases_map_as_the_paper_merges() -> None:
+    from topnet_ros.data.dataset import merge_classes
+    from topnet_ros.data.kitti import KittiObject
+    from topnet_ros.evaluate import NEIGHBOUR_CLASS
+    from topnet_ros.kitti_constants import CLASS_ALIASES, KITTI_CLASSES, KITTI_TYPES
+
+    assert CLASS_ALIASES == {'Van': 'Car', 'Person_sitting': 'Pedestrian'}
+    assert set(CLASS_ALIASES) <= set(KITTI_TYPES) and set(CLASS_ALIASES.values()) <= set(
+        KITTI_CLASSES
+    )
+    # The devkit's neighbouring classes, lower case as its strcasecmp compares.
+    assert NEIGHBOUR_CLASS == {'car': 'van', 'pedestrian': 'person_sitting'}
+    objects = [
+        KittiObject(t, 0.0, 0, 0.0, (0, 0, 1, 1), (1, 1, 1), (0, 0, 5), 0.0) for t in KITTI_TYPES
+    ]
+    merged = [o.type for o in merge_classes(objects)]
+    assert merged == ['Car', 'Car', 'Truck', 'Pedestrian', 'Pedestrian', 'Cyclist', 'Tram', 'Misc']
+
+
+def test_the_class_tables_are_the_core_ones() -> None:
+    from topnet_ros.commands import kitti2bag, render
+    from topnet_ros.config import PAPER_CLASSES, ModelConfig, model_preset
+    from topnet_ros.data.sim.labels import SIM_CLASSES
+    from topnet_ros.evaluate import KITTI_CLASSES as SCORED
+    from topnet_ros.kitti_constants import KITTI_CLASSES, KITTI_TYPES
+    from topnet_ros.node_core import THRESHOLD_CLASSES
+
+    assert SCORED is KITTI_CLASSES and kitti2bag.KITTI_TYPES is KITTI_TYPES
+    assert ModelConfig().class_names == KITTI_CLASSES == model_preset('default').class_names
+    assert THRESHOLD_CLASSES is PAPER_CLASSES and set(PAPER_CLASSES) <= set(KITTI_TYPES)
+    # The simulator labels every KITTI type (in Table I's order, which its draws follow).
+    assert sorted(SIM_CLASSES) == sorted(KITTI_TYPES)
+    assert set(render.LABEL_TYPE_COLOURS) == set(KITTI_TYPES)
+    assert _default(render.detection_figure, 'class_names') == KITTI_CLASSES
+    assert _default(render.detection_figure, 'label_names') == KITTI_TYPES
+
+
+def test_class_colours() -> None:
+    from topnet_ros.kitti_constants import CLASS_COLOURS, OTHER_COLOUR, class_colour
+
+    assert CLASS_COLOURS == {
+        'Car': (0.0, 1.0, 0.0),
+        'Pedestrian': (0.0, 1.0, 1.0),
+        'Cyclist': (127 / 255, 1.0, 212 / 255),
+    }
+    assert class_colour('Car') == class_colour('car') == (0.0, 1.0, 0.0)
+    assert class_colour('Truck') == class_colour('') == OTHER_COLOUR == (1.0, 0.5, 0.0)

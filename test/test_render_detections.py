@@ -12,11 +12,8 @@ from topnet_ros.boxes import Boxes
 from topnet_ros.commands.cli import main
 from topnet_ros.commands.render import (
     BOX_EDGES,
-    CLASS_NAMES,
-    DETECTION_COLOURS,
     LABEL_COLOUR_BEV,
     NEAR_PLANE_M,
-    OTHER_DETECTION_COLOUR,
     box_corners_xy,
     detection_figure,
     match_report,
@@ -26,6 +23,7 @@ from topnet_ros.config import GridSpec
 from topnet_ros.data.kitti import KITTI_IMAGE_SIZE, default_calibration, project_boxes_to_image
 from topnet_ros.errors import DataError
 from topnet_ros.grid import build_grid
+from topnet_ros.kitti_constants import CLASS_COLOURS, KITTI_TYPES
 
 MODEL_CLASSES = ('Car', 'Pedestrian', 'Cyclist')
 
@@ -35,8 +33,8 @@ def box(x: float, y: float, length: float, width: float, yaw: float = 0.0) -> li
 
 
 def labels_of(rows: list[tuple[str, list[float]]]) -> Boxes:
-    """Label boxes whose ``label`` indexes render.CLASS_NAMES (KITTI's types)."""
-    return Boxes(np.array([r for _, r in rows]), np.array([CLASS_NAMES.index(t) for t, _ in rows]))
+    """Label boxes whose ``label`` indexes KITTI_TYPES."""
+    return Boxes(np.array([r for _, r in rows]), np.array([KITTI_TYPES.index(t) for t, _ in rows]))
 
 
 def detections_of(rows: list[tuple[str, list[float], float]]) -> Boxes:
@@ -45,11 +43,12 @@ def detections_of(rows: list[tuple[str, list[float], float]]) -> Boxes:
                  np.array([s for _, _, s in rows]))  # fmt: skip
 
 
-def test_detection_colours_are_the_markers_colours() -> None:
-    from msg_adapters.detections import CLASS_COLOURS, OTHER_COLOUR
+def test_detections_are_drawn_in_the_markers_colours() -> None:
+    from msg_adapters import detections
+    from topnet_ros import kitti_constants
+    from topnet_ros.commands import render
 
-    assert {k.lower(): v for k, v in DETECTION_COLOURS.items()} == CLASS_COLOURS
-    assert OTHER_DETECTION_COLOUR == OTHER_COLOUR
+    assert render.class_colour is detections.class_colour is kitti_constants.class_colour
 
 
 # ---------------------------------------------------------------------------------------------
@@ -74,7 +73,7 @@ def test_match_report_on_hand_made_boxes() -> None:
         ('Car', box(40.0, 0.0, 4.0, 2.0), 0.4),        # D5: IoU 8 / 20 with the Truck
         ('Cyclist', box(50.0, 20.0, 1.8, 0.6), 0.3),   # D6: on nothing
     ])  # fmt: skip
-    report = match_report(dets, labels, MODEL_CLASSES, label_names=CLASS_NAMES)
+    report = match_report(dets, labels, MODEL_CLASSES, label_names=KITTI_TYPES)
 
     by_label = {m.label_index: m for m in report.labels}
     assert sorted(by_label) == [0, 1, 2, 3, 5]  # the Truck is not a model class
@@ -104,13 +103,13 @@ def test_match_report_on_hand_made_boxes() -> None:
     assert 'overlaps a Truck label box at IoU 0.40' in text
 
     # A looser threshold lets D2 find L1.
-    loose = match_report(dets, labels, MODEL_CLASSES, label_names=CLASS_NAMES, iou_threshold=0.3)
+    loose = match_report(dets, labels, MODEL_CLASSES, label_names=KITTI_TYPES, iou_threshold=0.3)
     assert {m.label_index: m.detection_index for m in loose.found} == {0: 0, 1: 2, 3: 4}
 
 
 def test_match_report_empty_sides() -> None:
     labels = labels_of([('Car', box(10.0, 0.0, 4.0, 2.0)), ('Misc', box(5.0, 5.0, 1.0, 1.0))])
-    none = match_report(Boxes.empty(), labels, MODEL_CLASSES, label_names=CLASS_NAMES)
+    none = match_report(Boxes.empty(), labels, MODEL_CLASSES, label_names=KITTI_TYPES)
     assert [(m.label_index, m.found, m.iou) for m in none.labels] == [(0, False, 0.0)]
     assert none.false_positives == ()
     dets = detections_of([('Car', box(10.0, 0.0, 4.0, 2.0), 0.5)])
@@ -228,7 +227,7 @@ def test_detection_figure_draws_every_box(tmp_path: Path) -> None:
         for ax in drawn.layer_axes:
             outlines = [ln for ln in ax.lines if ln.get_gid() == 'detection']
             assert [to_rgb(ln.get_color()) for ln in outlines] == [
-                DETECTION_COLOURS[c] for c in MODEL_CLASSES
+                CLASS_COLOURS[c] for c in MODEL_CLASSES
             ]
             # Outlines in (y, x) data coordinates, closed.
             np.testing.assert_allclose(outlines[0].get_xydata()[:4],
@@ -256,7 +255,7 @@ def test_detection_figure_draws_every_box(tmp_path: Path) -> None:
         collections = [c for c in drawn.image_axes.collections if c.get_gid() == 'detection']
         np.testing.assert_allclose(
             [c.get_colors()[0][:3] for c in collections],
-            [DETECTION_COLOURS['Car'], DETECTION_COLOURS['Pedestrian']],
+            [CLASS_COLOURS['Car'], CLASS_COLOURS['Pedestrian']],
         )
         # (far first, so that near boxes are drawn over them)
     finally:

@@ -13,6 +13,7 @@ from dataclasses import asdict, dataclass, fields, replace
 from typing import Any
 
 from topnet_ros.errors import ConfigError
+from topnet_ros.kitti_constants import KITTI_CLASSES
 
 # Relative tolerance when checking that an extent is a whole number of cells.
 _CELL_TOLERANCE = 1e-6
@@ -467,7 +468,7 @@ class ModelConfig:
     grid: GridSpec = GridSpec()
     features: str = 'F1'
     detector: DetectorConfig = DetectorConfig()
-    class_names: tuple[str, ...] = ('Car', 'Pedestrian', 'Cyclist')
+    class_names: tuple[str, ...] = KITTI_CLASSES
     class_heights_m: tuple[float, ...] = ()
     class_max_heights_m: tuple[float, ...] = ()
     class_min_spans_m: tuple[float, ...] = ()
@@ -576,7 +577,7 @@ MODEL_PRESETS: dict[str, ModelConfig] = {
             nms='rotated',
             nms_iou=0.3,
         ),
-        ('Car', 'Pedestrian', 'Cyclist'),
+        KITTI_CLASSES,
     ),
 }
 

@@ -23,7 +23,7 @@ from msg_adapters.detections import to_detection3d_array, to_label_info, to_mark
 from msg_adapters.families import MessageFamily, copy_header, make_header, stamp_to_ns
 from msg_adapters.grid import to_grid_map, to_occupancy_grids
 from msg_adapters.pointcloud2 import to_xyzi
-from topnet_ros.config import GRID_LAYERS
+from topnet_ros.config import GRID_LAYERS, PAPER_CLASSES
 from topnet_ros.errors import ConfigError
 from topnet_ros.grid.fov import AngleFov
 from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
@@ -31,7 +31,7 @@ from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 _log = logging.getLogger(__name__)
 
 # Classes with their own score threshold parameter (score_threshold.<lower-case name>).
-THRESHOLD_CLASSES = ('Car', 'Pedestrian', 'Cyclist', 'Truck', 'Misc', 'Tram')
+THRESHOLD_CLASSES = PAPER_CLASSES
 DEFAULT_LAYERS = ('intensity', 'z_min', 'z_max', 'detections', 'observations', 'decay_rate')
 # Fixed OccupancyGrid scaling per layer, so a colour means the same in every frame.
 OCCUPANCY_SCALING: dict[str, tuple[float, float]] = {

@@ -64,6 +64,7 @@ from topnet_ros.data.kitti import (
     resolve_split_dir,
 )
 from topnet_ros.errors import DataError
+from topnet_ros.kitti_constants import KITTI_TYPES
 
 CLOUD_TOPIC = '/kitti/velo/pointcloud'
 TF_STATIC_TOPIC = '/tf_static'
@@ -78,8 +79,7 @@ IMU_FRAME = 'imu_link'
 CAMERA_FRAME = 'camera_color_left'
 OBJECT_START_NS = 1_000_000_000  # stamp of the first object frame (1 s after the epoch)
 OBJECT_PERIOD_NS = 100_000_000  # 10 Hz, the Velodyne's rate
-# The object classes of KITTI labels and tracklets (ground-truth class_id strings).
-KITTI_TYPES = ('Car', 'Van', 'Truck', 'Pedestrian', 'Person_sitting', 'Cyclist', 'Tram', 'Misc')
+# Tracklet types spelt otherwise than KITTI_TYPES (the ground-truth class_id strings).
 _TRACKLET_TYPES = {'Person (sitting)': 'Person_sitting'}
 # Tracklet truncation states (KITTI raw devkit).
 TRUNC_IN_IMAGE, TRUNC_TRUNCATED = 0, 1

@@ -39,30 +39,25 @@ import numpy as np
 from topnet_ros.config import FEATURE_SETS, GridSpec, feature_set
 from topnet_ros.errors import ConfigError, DataError
 from topnet_ros.grid import AngleFov, FovCrop, GridMap, ImageFov, build_grid
-from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
+from topnet_ros.kitti_constants import (
+    CLASS_ALIASES,
+    KITTI_CLASSES,
+    KITTI_SENSOR_HEIGHT_M,
+    KITTI_TYPES,
+    class_colour,
+)
 
-# KITTI label classes drawn, with their colours; other classes are drawn grey.
-CLASS_NAMES = ('Car', 'Van', 'Truck', 'Pedestrian', 'Person_sitting', 'Cyclist', 'Tram', 'Misc')
-CLASS_COLOURS = {
+# The label boxes of the grid picture in a colour per KITTI type; other types are drawn grey.
+LABEL_TYPE_COLOURS = {
     'Car': '#1f77b4', 'Van': '#17becf', 'Truck': '#9467bd', 'Pedestrian': '#d62728',
     'Person_sitting': '#e377c2', 'Cyclist': '#2ca02c', 'Tram': '#8c564b', 'Misc': '#7f7f7f',
 }  # fmt: skip
 HEIGHT_DIFF_MAX_M = 2.5  # colour scale of the height-difference panel (m)
 
-# Detections in the paper's colours (Figure 1: cars green, cyclists aquamarine, pedestrians
-# cyan): the RGB of msg_adapters.detections.CLASS_COLOURS, copied so that the core does not
-# import the message layer (a test keeps the two equal).
-DETECTION_COLOURS: dict[str, tuple[float, float, float]] = {
-    'Car': (0.0, 1.0, 0.0),
-    'Pedestrian': (0.0, 1.0, 1.0),
-    'Cyclist': (127 / 255, 1.0, 212 / 255),
-}
-OTHER_DETECTION_COLOUR = (1.0, 0.5, 0.0)  # msg_adapters.detections.OTHER_COLOUR
-# Label boxes beside detections: neutral and dashed, so the two cannot be confused.
+# Detections are drawn in kitti_constants.class_colour, as the node's markers are; label
+# boxes beside them neutral and dashed, so the two cannot be confused.
 LABEL_COLOUR_BEV = '0.3'
 LABEL_COLOUR_IMAGE = '0.85'
-# Label types that count as a model class when matching (KITTI's neighbouring classes).
-LABEL_ALIASES = {'Van': 'Car', 'Person_sitting': 'Pedestrian'}
 MATCH_IOU = 0.5  # BEV IoU at which a detection finds a label box of its class
 NEAR_PLANE_M = 0.1  # camera depth below which projected box edges are cut
 # Edges of the 8 corners of kitti.box_corners_cam (bottom 0-3, top 4-7; corners 0, 1, 4, 5
@@ -94,7 +89,7 @@ class Scan:
     points: np.ndarray
     fov: FovCrop | None
     boxes: Any = None
-    class_names: tuple[str, ...] = CLASS_NAMES
+    class_names: tuple[str, ...] = KITTI_TYPES
     calib: Any = None
     image_path: Path | None = None
 
@@ -282,7 +277,7 @@ def match_report(
     det_class = [class_names[k] for k in det_label]
     label_type = [label_names[k] if 0 <= k < len(label_names) else 'other'
                   for k in np.asarray(labels.label)]  # fmt: skip
-    label_class = [LABEL_ALIASES.get(t, t) for t in label_type]
+    label_class = [CLASS_ALIASES.get(t, t) for t in label_type]
     iou = rotated_iou(torch.from_numpy(detections.bev()), torch.from_numpy(labels.bev())).numpy()
     same = (np.array(det_class, dtype=object)[:, None]
             == np.array(label_class, dtype=object)[None, :]).astype(bool)  # fmt: skip
@@ -402,7 +397,7 @@ def render_grid(
     path: str | Path,
     *,
     boxes: Any = None,
-    class_names: tuple[str, ...] = CLASS_NAMES,
+    class_names: tuple[str, ...] = KITTI_TYPES,
     title: str | None = None,
     dpi: int = 150,
 ) -> Path:
@@ -456,7 +451,7 @@ def grid_figure(
     grid: GridMap,
     *,
     boxes: Any = None,
-    class_names: tuple[str, ...] = CLASS_NAMES,
+    class_names: tuple[str, ...] = KITTI_TYPES,
     title: str | None = None,
 ) -> Any:
     """The matplotlib Figure of :func:`render_grid` (2 x 3 panels; the caller closes it).
@@ -527,7 +522,7 @@ def _draw_boxes(ax: Any, boxes: Any, class_names: tuple[str, ...]) -> int:
     seen: set[str] = set()
     for box_corners, label in zip(corners, boxes.label):
         name = class_names[label] if 0 <= label < len(class_names) else 'other'
-        colour = CLASS_COLOURS.get(name, '#555555')
+        colour = LABEL_TYPE_COLOURS.get(name, '#555555')
         ring = np.vstack([box_corners, box_corners[:1]])
         ax.plot(ring[:, 1], ring[:, 0], color=colour, linewidth=1.4,
                 label=None if name in seen else name)  # fmt: skip
@@ -540,11 +535,6 @@ def _draw_boxes(ax: Any, boxes: Any, class_names: tuple[str, ...]) -> int:
     if seen:
         ax.legend(loc='upper right', fontsize='small')
     return len(corners)
-
-
-def detection_colour(name: str) -> tuple[float, float, float]:
-    """The RGB (each in [0, 1]) detections of class ``name`` are drawn in."""
-    return DETECTION_COLOURS.get(name, OTHER_DETECTION_COLOUR)
 
 
 @dataclass(frozen=True)
@@ -590,9 +580,9 @@ def detection_figure(
     grid: GridMap,
     *,
     detections: Any = None,
-    class_names: tuple[str, ...] | list[str] = ('Car', 'Pedestrian', 'Cyclist'),
+    class_names: tuple[str, ...] | list[str] = KITTI_CLASSES,
     labels: Any = None,
-    label_names: tuple[str, ...] = CLASS_NAMES,
+    label_names: tuple[str, ...] = KITTI_TYPES,
     image: np.ndarray | None = None,
     calib: Any = None,
     title: str | None = None,
@@ -696,7 +686,7 @@ def _draw_detections_bev(
 ) -> None:
     for k, box in enumerate(corners):
         label = int(dets.label[k])
-        colour = detection_colour(class_names[label] if 0 <= label < len(class_names) else '')
+        colour = class_colour(class_names[label] if 0 <= label < len(class_names) else '')
         ring = np.vstack([box, box[:1]])
         ax.plot(ring[:, 1], ring[:, 0], color=colour, linewidth=1.2, path_effects=_stroke(1.2),
                 gid='detection')  # fmt: skip
@@ -713,7 +703,7 @@ def _draw_detections_bev(
 def _legend(ax: Any, dets: Any, class_names: tuple[str, ...], with_labels: bool) -> None:
     from matplotlib.lines import Line2D
 
-    handles = [Line2D([], [], color=detection_colour(name), linewidth=1.6,
+    handles = [Line2D([], [], color=class_colour(name), linewidth=1.6,
                       path_effects=_stroke(1.6), label=f'{name} detection')
                for name in class_names]  # fmt: skip
     if with_labels:
@@ -769,7 +759,7 @@ def _draw_photo(
                 continue
             label = int(dets.label[k])
             name = class_names[label] if 0 <= label < len(class_names) else 'other'
-            colour = detection_colour(name)
+            colour = class_colour(name)
             drawn.append(DrawnBox('detection', int(k), name, float(dets.score[k]),
                                   segments[k][visible[k]]))  # fmt: skip
             widths = np.where(front, 2.2, 1.2)[visible[k]]
@@ -821,7 +811,7 @@ def _kitti_scan(points: np.ndarray, split_dir: Path, frame: str, fov: str, name:
     boxes = None
     if calib is not None and label_path.is_file():
         objects = [o for o in read_label(label_path) if o.type != 'DontCare']
-        boxes = objects_to_boxes(objects, calib, CLASS_NAMES)
+        boxes = objects_to_boxes(objects, calib, KITTI_TYPES)
     crop = _fov(fov, calib)
     return Scan(name, points, crop, boxes, calib=calib,
                 image_path=image_path if image_path.is_file() else None)  # fmt: skip

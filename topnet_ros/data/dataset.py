@@ -44,10 +44,8 @@ from topnet_ros.data.kitti import (
 from topnet_ros.errors import DataError
 from topnet_ros.grid import GridMap, build_grid
 from topnet_ros.grid.fov import ImageFov
-from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
+from topnet_ros.kitti_constants import CLASS_ALIASES, KITTI_SENSOR_HEIGHT_M
 
-# The paper merges these into the class they resemble (section 4.D).
-CLASS_MERGE: dict[str, str] = {'Van': 'Car', 'Person_sitting': 'Pedestrian'}
 # Layers besides the network's that detection needs (box heights, see Pipeline).
 HEIGHT_LAYERS = ('z_min', 'z_max', 'detections')
 _CACHE_VERSION = 1
@@ -97,7 +95,7 @@ def load_frame(split_dir: str | Path, frame_id: str, *, labels: bool = True) -> 
 
 def merge_classes(objects: Sequence[KittiObject]) -> list[KittiObject]:
     """Objects with the paper's class merges applied (Van is a Car, ...)."""
-    return [replace(o, type=CLASS_MERGE.get(o.type, o.type)) for o in objects]
+    return [replace(o, type=CLASS_ALIASES.get(o.type, o.type)) for o in objects]
 
 
 def inside_grid(boxes: Boxes, spec: GridSpec) -> np.ndarray:
