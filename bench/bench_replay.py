@@ -36,6 +36,7 @@ from msg_adapters.typestore import jazzy_typestore
 from topnet_ros.commands import bagio, kitti2bag, replay
 from topnet_ros.data.kitti import read_velodyne
 from topnet_ros.node_core import THRESHOLD_CLASSES, NodeConfig, NodeCore
+from topnet_ros.pipeline import PRECISIONS
 
 SAMPLES = (
     Path(__file__).resolve().parents[2] / 'shared' / 'kitti-samples' / 'training' / 'velodyne'
@@ -116,7 +117,7 @@ def main() -> None:
     parser.add_argument('--repeats', type=int, default=3, help='timed replays (default 3)')
     parser.add_argument('--model', help='model file (default: the built-in model)')
     parser.add_argument('--bag', type=Path, help='replay this bag instead of a generated one')
-    parser.add_argument('--precision', choices=('auto', 'fp32', 'bf16'), default='auto',
+    parser.add_argument('--precision', choices=PRECISIONS, default='auto',
                         help="the pipeline's precision (the node uses auto)")  # fmt: skip
     parser.add_argument('--all-boxes', action='store_true',
                         help='score thresholds 0: every box becomes a message')  # fmt: skip
