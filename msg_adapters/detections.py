@@ -17,7 +17,7 @@ import numpy as np
 
 from msg_adapters.errors import MessageError
 from msg_adapters.families import MessageFamily, make_header
-from topnet_ros.boxes import Boxes
+from topnet_ros.boxes import BOX_CORNER_SIGNS, BOX_EDGES, Boxes
 from topnet_ros.kitti_constants import class_colour
 
 DETECTION3D_ARRAY = 'vision_msgs/msg/Detection3DArray'
@@ -28,16 +28,26 @@ LABEL_INFO = 'vision_msgs/msg/LabelInfo'
 LINE_LIST, TEXT_VIEW_FACING = 5, 9
 ADD, DELETEALL = 0, 3
 
-# Corner k of a box, in the box frame, is (+-length/2, +-width/2, +-height/2) with the signs
-# from the bits of k = 4 * (z > 0) + 2 * (y > 0) + (x > 0); edges join corners one bit apart.
-_CORNER_SIGNS = np.array(
-    [[sx, sy, sz] for sz in (-1, 1) for sy in (-1, 1) for sx in (-1, 1)], dtype=np.float64
-)
-_EDGES = (
-    (0, 1), (2, 3), (4, 5), (6, 7),  # along length
-    (0, 2), (1, 3), (4, 6), (5, 7),  # along width
-    (0, 4), (1, 5), (2, 6), (3, 7),  # vertical
-)  # fmt: skip
+
+def _marker_edges() -> np.ndarray:
+    """(12, 2) corner pairs: boxes.BOX_EDGES in the order a marker lists its points.
+
+    Each edge runs from its -length, -width or -height end; the four along the length come
+    first, then the four along the width, then the verticals, each four by their start corner
+    (its height, width and length signs, in that order): the order markers have always had,
+    so that bags replayed by any version compare equal.
+    """
+    signs = np.array(BOX_CORNER_SIGNS)
+    keyed = []
+    for a, b in BOX_EDGES:
+        axis = int(np.flatnonzero(signs[a] != signs[b])[0])
+        start, end = (a, b) if signs[a, axis] < 0 else (b, a)
+        keyed.append(((axis, *signs[start, ::-1].tolist()), (start, end)))
+    return np.array([edge for _, edge in sorted(keyed)])
+
+
+_UNIT_CORNERS = np.array(BOX_CORNER_SIGNS, dtype=np.float64) * 0.5  # (8, 3)
+_MARKER_EDGES = _marker_edges()
 
 
 def yaw_to_quaternion(yaw_rad: float) -> tuple[float, float, float, float]:
@@ -158,8 +168,8 @@ def box_edges(box: np.ndarray) -> np.ndarray:
         box: (7,) [x, y, z, length, width, height, yaw]; only the size is used, since the
             marker's pose carries centre and yaw.
     """
-    corners = _CORNER_SIGNS * (0.5 * np.asarray(box[3:6], dtype=np.float64))
-    return corners[np.asarray(_EDGES).reshape(-1)]
+    corners = _UNIT_CORNERS * np.asarray(box[3:6], dtype=np.float64)
+    return corners[_MARKER_EDGES.reshape(-1)]
 
 
 def _colour(family: MessageFamily, rgb: tuple[float, float, float], alpha: float = 1.0) -> Any:

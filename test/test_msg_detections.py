@@ -12,6 +12,7 @@ from msg_adapters.detections import (
     DELETEALL,
     LINE_LIST,
     TEXT_VIEW_FACING,
+    box_edges,
     from_detection3d_array,
     quaternion_to_yaw,
     to_detection3d_array,
@@ -171,6 +172,23 @@ def test_marker_array_draws_box_edges_and_labels(family) -> None:
         assert text.pose.position.z > box[2] + box[5] / 2
         assert (text.color.r, text.color.g, text.color.b) == pytest.approx(colours[name])
     assert markers[2].text == 'Car 0.90'
+
+
+def test_marker_edges_are_the_box_edges_in_a_fixed_order() -> None:
+    from topnet_ros.boxes import BOX_CORNER_SIGNS, BOX_EDGES
+
+    ends = box_edges(np.array([0.0, 0.0, 0.0, 4.0, 2.0, 1.0, 0.3]))  # (24, 3), box frame
+    signs = np.sign(ends).astype(int)
+    edges = {frozenset((tuple(signs[2 * e]), tuple(signs[2 * e + 1]))) for e in range(12)}
+    corner = [tuple(s) for s in BOX_CORNER_SIGNS]
+    assert edges == {frozenset((corner[a], corner[b])) for a, b in BOX_EDGES}
+    # The order of the points: the length edges, the width edges, the verticals, each from
+    # its negative end (a replayed bag's markers depend on it).
+    first = [tuple(signs[2 * e]) for e in range(12)]
+    assert first == [(-1, -1, -1), (-1, 1, -1), (-1, -1, 1), (-1, 1, 1),
+                     (-1, -1, -1), (1, -1, -1), (-1, -1, 1), (1, -1, 1),
+                     (-1, -1, -1), (1, -1, -1), (-1, 1, -1), (1, 1, -1)]  # fmt: skip
+    np.testing.assert_array_equal(np.abs(ends), np.tile([2.0, 1.0, 0.5], (24, 1)))
 
 
 def test_marker_array_without_boxes_only_deletes(family) -> None:

@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from topnet_ros.boxes import Boxes
+from topnet_ros.boxes import BOX_EDGES, Boxes
 from topnet_ros.commands.cli import main
 from topnet_ros.commands.render import (
-    BOX_EDGES,
+    FRONT_EDGES,
     LABEL_COLOUR_BEV,
     NEAR_PLANE_M,
     box_corners_xy,
@@ -124,6 +124,11 @@ def test_match_report_empty_sides() -> None:
 
 # ---------------------------------------------------------------------------------------------
 # Box edges in the image
+
+
+def test_the_front_face_is_drawn_thick() -> None:
+    assert FRONT_EDGES == (0, 4, 8, 9)
+    assert [BOX_EDGES[k] for k in FRONT_EDGES] == [(0, 1), (4, 5), (0, 4), (1, 5)]
 
 
 def reference_edges(data: np.ndarray, calib, size: tuple[int, int]) -> list:

@@ -36,6 +36,7 @@ from typing import Any
 
 import numpy as np
 
+from topnet_ros.boxes import BOX_CORNER_SIGNS, BOX_EDGES
 from topnet_ros.config import FEATURE_SETS, GridSpec, feature_set
 from topnet_ros.errors import ConfigError, DataError
 from topnet_ros.grid import AngleFov, FovCrop, GridMap, ImageFov, build_grid
@@ -60,14 +61,10 @@ LABEL_COLOUR_BEV = '0.3'
 LABEL_COLOUR_IMAGE = '0.85'
 MATCH_IOU = 0.5  # BEV IoU at which a detection finds a label box of its class
 NEAR_PLANE_M = 0.1  # camera depth below which projected box edges are cut
-# Edges of the 8 corners of kitti.box_corners_cam (bottom 0-3, top 4-7; corners 0, 1, 4, 5
-# are at the front): bottom ring, top ring, verticals.
-BOX_EDGES = (
-    (0, 1), (1, 2), (2, 3), (3, 0),
-    (4, 5), (5, 6), (6, 7), (7, 4),
-    (0, 4), (1, 5), (2, 6), (3, 7),
-)  # fmt: skip
-FRONT_EDGES = (0, 4, 8, 9)  # indices into BOX_EDGES of the front face, drawn thicker
+# Indices into BOX_EDGES of the front face (both corners at +length / 2), drawn thicker.
+FRONT_EDGES = tuple(
+    k for k, (a, b) in enumerate(BOX_EDGES) if BOX_CORNER_SIGNS[a][0] > 0 < BOX_CORNER_SIGNS[b][0]
+)
 TEXT_PX = (48.0, 9.0)  # about the size of a 'Car 0.93' score in the photo, image px
 
 

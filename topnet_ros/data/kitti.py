@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from topnet_ros.boxes import Boxes, wrap_angle
+from topnet_ros.boxes import BOX_CORNER_SIGNS, Boxes, wrap_angle
 from topnet_ros.errors import DataError
 from topnet_ros.kitti_constants import KITTI_IMAGE_SIZE
 
@@ -381,13 +381,11 @@ def objects_to_boxes(
 
 
 def box_corners_cam(boxes: Boxes, calib: Calibration) -> np.ndarray:
-    """The 8 corners of each box in rectified camera coordinates, (N, 8, 3) float64 m."""
+    """The 8 corners of each box in rectified camera coordinates, (N, 8, 3) float64 m, in the
+    order of boxes.BOX_CORNER_SIGNS."""
     d = boxes.data
     c, s = np.cos(d[:, 6]), np.sin(d[:, 6])
-    # Unit corners: 4 at the bottom, then the same 4 at the top.
-    ux = np.array([1, 1, -1, -1, 1, 1, -1, -1]) * 0.5
-    uy = np.array([1, -1, -1, 1, 1, -1, -1, 1]) * 0.5
-    uz = np.array([-1, -1, -1, -1, 1, 1, 1, 1]) * 0.5
+    ux, uy, uz = np.array(BOX_CORNER_SIGNS).T * 0.5  # (8,) each, unit box
     lx = ux[None] * d[:, 3:4]
     ly = uy[None] * d[:, 4:5]
     x = d[:, 0:1] + c[:, None] * lx - s[:, None] * ly

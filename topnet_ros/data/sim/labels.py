@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from topnet_ros.boxes import Boxes
+from topnet_ros.boxes import BOX_EDGES, Boxes
 from topnet_ros.data import kitti
 from topnet_ros.data.sim import raycast as rc
 from topnet_ros.data.sim.scene import Scene
@@ -30,9 +30,6 @@ from topnet_ros.data.sim.scene import Scene
 # The classes the simulator labels, in Table I's order.
 SIM_CLASSES = ('Car', 'Pedestrian', 'Van', 'Cyclist', 'Truck', 'Misc', 'Tram', 'Person_sitting')
 
-# Box edges as corner index pairs in kitti.box_corners_cam's order (bottom 0-3, top 4-7).
-_EDGES = ((0, 1), (1, 2), (2, 3), (3, 0), (4, 5), (5, 6), (6, 7), (7, 4),
-          (0, 4), (1, 5), (2, 6), (3, 7))  # fmt: skip
 _NEAR_M = 0.1
 
 
@@ -114,7 +111,7 @@ def image_box(
     corners = kitti.box_corners_cam(Boxes(box[None]), calib)[0]  # (8, 3)
     z = corners[:, 2]
     pts = [corners[z >= _NEAR_M]]
-    for a, b in _EDGES:
+    for a, b in BOX_EDGES:
         if (z[a] < _NEAR_M) != (z[b] < _NEAR_M):
             f = (_NEAR_M - z[a]) / (z[b] - z[a])
             pts.append((corners[a] + f * (corners[b] - corners[a]))[None])
