@@ -11,13 +11,17 @@ import pytest
 from topnet_ros.boxes import Boxes
 from topnet_ros.data.kitti import (
     KITTI_IMAGE_SIZE,
+    NEAR_PLANE_M,
     Calibration,
     KittiObject,
     boxes_to_objects,
     default_calibration,
     format_label,
+    image_extent,
     list_frames,
     objects_to_boxes,
+    project_box_edges,
+    project_boxes_to_image,
     read_calib,
     read_label,
     read_velodyne,
@@ -192,6 +196,69 @@ def test_projection_matches_hand_computation() -> None:
     assert depth[0] == pytest.approx(hom[2])
     uv, depth = calib.project_velo_to_image(np.array([[-5.0, 0.0, 0.0]]))
     assert depth[0] < 0 and np.isnan(uv).all()
+
+
+def pinhole() -> Calibration:
+    """A camera at the velodyne's origin looking along +x: f = 100 px, centre (50, 40) px."""
+    to_cam = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0]], dtype=np.float64)
+    p2 = np.array([[100, 0, 50, 0], [0, 100, 40, 0], [0, 0, 1, 0]], dtype=np.float64)
+    return Calibration(P0=p2, P1=p2, P2=p2, P3=p2, R0_rect=np.eye(3), Tr_velo_to_cam=to_cam,
+                       Tr_imu_to_velo=np.eye(3, 4))  # fmt: skip
+
+
+def test_box_projection_by_hand() -> None:
+    # A 2 m cube 10 m ahead: its near face at 9 m spans 100 / 9 px either side of the centre.
+    cube = Boxes(np.array([[10.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.0]]), np.array([0]))
+    segments, visible = project_box_edges(cube, pinhole())
+    assert visible.all()
+    # Edge 0 joins corners 0 (front left bottom) and 1 (front right bottom): at 11 m.
+    a = 100 / 11
+    np.testing.assert_allclose(segments[0, 0], [[50 - a, 40 + a], [50 + a, 40 + a]])
+    b = 100 / 9
+    expected = [50 - b, 40 - b, 50 + b, 40 + b]
+    np.testing.assert_allclose(image_extent(segments)[0], expected)
+    np.testing.assert_allclose(project_boxes_to_image(cube, pinhole(), (200, 100))[0], expected)
+
+
+def test_the_two_near_plane_rules() -> None:
+    from topnet_ros.data.sim.labels import image_box
+
+    # A 2 m cube around the camera: its front face at 1 m, its back 1 m behind.
+    cube = Boxes(np.array([[0.0, 0.0, 0.0, 2.0, 2.0, 2.0, 0.0]]), np.array([0]))
+    # Cut at the near plane (0.1 m): the section there spans 1 / 0.1 m * 100 px.
+    cut, visible = project_box_edges(cube, pinhole())
+    np.testing.assert_allclose(image_extent(cut)[0], [-950, -960, 1050, 1040])
+    # The back face's edges (BOX_EDGES 2, 6, 10, 11) lie wholly behind the plane.
+    assert np.flatnonzero(~visible[0]).tolist() == [2, 6, 10, 11]
+    assert np.isnan(cut[~visible]).all() and not np.isnan(cut[visible]).any()
+    assert image_box(cube.data[0], pinhole(), (200, 100)).tolist() == [0, 0, 199, 99]
+    # Uncut, as result files have it: only the front corners count.
+    kept, visible = project_box_edges(cube, pinhole(), cut=False)
+    np.testing.assert_allclose(image_extent(kept)[0], [-50, -60, 150, 140])
+    assert project_boxes_to_image(cube, pinhole(), (200, 100)).tolist() == [[0, 0, 150, 99]]
+    assert NEAR_PLANE_M == 0.1
+
+
+def test_results_labels_and_render_share_the_projection(monkeypatch: pytest.MonkeyPatch) -> None:
+    from topnet_ros.commands import render
+    from topnet_ros.data import kitti
+    from topnet_ros.data.sim import labels
+
+    calls: list[bool] = []
+    project = kitti.project_box_edges
+
+    def spy(*args: object, cut: bool = True, **kwargs: object) -> object:
+        calls.append(cut)
+        return project(*args, cut=cut, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(kitti, 'project_box_edges', spy)
+    box = np.array([[12.0, 1.0, -0.9, 4.0, 1.8, 1.5, 0.2]])
+    calib = default_calibration()
+    kitti.boxes_to_objects(Boxes(box, np.array([0])), calib, ['Car'])
+    assert calls == [False]
+    labels.image_box(box[0], calib)
+    render.project_box_edges(Boxes(box), calib, KITTI_IMAGE_SIZE)
+    assert calls == [False, True, True]
 
 
 def test_split_dirs_and_frame_lists(kitti_samples: Path, tmp_path: Path) -> None:

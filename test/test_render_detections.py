@@ -11,16 +11,19 @@ import pytest
 from topnet_ros.boxes import BOX_EDGES, Boxes
 from topnet_ros.commands.cli import main
 from topnet_ros.commands.render import (
-    FRONT_EDGES,
     LABEL_COLOUR_BEV,
-    NEAR_PLANE_M,
     box_corners_xy,
     detection_figure,
     match_report,
     project_box_edges,
 )
 from topnet_ros.config import GridSpec
-from topnet_ros.data.kitti import KITTI_IMAGE_SIZE, default_calibration, project_boxes_to_image
+from topnet_ros.data.kitti import (
+    KITTI_IMAGE_SIZE,
+    NEAR_PLANE_M,
+    default_calibration,
+    project_boxes_to_image,
+)
 from topnet_ros.errors import DataError
 from topnet_ros.grid import build_grid
 from topnet_ros.kitti_constants import CLASS_COLOURS, KITTI_TYPES
@@ -124,11 +127,6 @@ def test_match_report_empty_sides() -> None:
 
 # ---------------------------------------------------------------------------------------------
 # Box edges in the image
-
-
-def test_the_front_face_is_drawn_thick() -> None:
-    assert FRONT_EDGES == (0, 4, 8, 9)
-    assert [BOX_EDGES[k] for k in FRONT_EDGES] == [(0, 1), (4, 5), (0, 4), (1, 5)]
 
 
 def reference_edges(data: np.ndarray, calib, size: tuple[int, int]) -> list:
@@ -262,6 +260,10 @@ def test_detection_figure_draws_every_box(tmp_path: Path) -> None:
             [c.get_colors()[0][:3] for c in collections],
             [CLASS_COLOURS['Car'], CLASS_COLOURS['Pedestrian']],
         )
+        # Every edge of the two is in view; the front face (BOX_EDGES 0, 4, 8, 9) is thick.
+        front = [2.2 if e in ((0, 1), (4, 5), (0, 4), (1, 5)) else 1.2 for e in BOX_EDGES]
+        for c in collections:
+            np.testing.assert_array_equal(c.get_linewidths(), front)
         # (far first, so that near boxes are drawn over them)
     finally:
         plt.close(drawn.figure)

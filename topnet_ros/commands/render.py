@@ -36,7 +36,6 @@ from typing import Any
 
 import numpy as np
 
-from topnet_ros.boxes import BOX_CORNER_SIGNS, BOX_EDGES
 from topnet_ros.config import FEATURE_SETS, GridSpec, feature_set
 from topnet_ros.errors import ConfigError, DataError
 from topnet_ros.grid import AngleFov, FovCrop, GridMap, ImageFov, build_grid
@@ -60,11 +59,6 @@ HEIGHT_DIFF_MAX_M = 2.5  # colour scale of the height-difference panel (m)
 LABEL_COLOUR_BEV = '0.3'
 LABEL_COLOUR_IMAGE = '0.85'
 MATCH_IOU = 0.5  # BEV IoU at which a detection finds a label box of its class
-NEAR_PLANE_M = 0.1  # camera depth below which projected box edges are cut
-# Indices into BOX_EDGES of the front face (both corners at +length / 2), drawn thicker.
-FRONT_EDGES = tuple(
-    k for k, (a, b) in enumerate(BOX_EDGES) if BOX_CORNER_SIGNS[a][0] > 0 < BOX_CORNER_SIGNS[b][0]
-)
 TEXT_PX = (48.0, 9.0)  # about the size of a 'Car 0.93' score in the photo, image px
 
 
@@ -319,44 +313,27 @@ def match_report(
 
 
 def project_box_edges(
-    boxes: Any, calib: Any, image_size: tuple[int, int], near_m: float = NEAR_PLANE_M
+    boxes: Any, calib: Any, image_size: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray]:
     """The 12 edges of each 3D box projected into image_2, cut to what can be drawn.
 
-    An edge is cut where it passes behind the camera (depth ``near_m``) and then clipped to
-    the image ``[0, width - 1] x [0, height - 1]``, the range kitti.project_boxes_to_image
-    clips its 2D boxes to; a box wholly behind the camera or outside the image has no
-    visible edge.
+    The edges of kitti.project_box_edges (cut where they pass behind the camera's near
+    plane), clipped to the image ``[0, width - 1] x [0, height - 1]``, the range
+    kitti.project_boxes_to_image clips its 2D boxes to; a box wholly behind the camera or
+    outside the image has no visible edge.
 
     Args:
         boxes: Boxes in the velodyne frame.
         calib: the frame's KITTI Calibration.
         image_size: (width, height) px.
-        near_m: depth below which an edge is cut, m.
 
     Returns:
         (segments (N, 12, 2, 2) float64 [end][u, v] px, visible (N, 12) bool); the edges are
-        those of BOX_EDGES, segments of invisible edges are NaN.
+        those of boxes.BOX_EDGES, segments of invisible edges are NaN.
     """
-    from topnet_ros.data.kitti import box_corners_cam
+    from topnet_ros.data import kitti
 
-    n = len(boxes)
-    if n == 0:
-        return np.zeros((0, 12, 2, 2)), np.zeros((0, 12), dtype=bool)
-    corners = box_corners_cam(boxes, calib)  # (N, 8, 3) rectified camera, z forward
-    edges = np.array(BOX_EDGES)
-    p0, p1 = corners[:, edges[:, 0]], corners[:, edges[:, 1]]  # (N, 12, 3) each
-    z0, z1 = p0[..., 2:3], p1[..., 2:3]
-    visible = ((z0 >= near_m) | (z1 >= near_m))[..., 0]
-    with np.errstate(divide='ignore', invalid='ignore'):
-        t = (near_m - z0) / (z1 - z0)  # where the edge crosses the near plane
-    cut = p0 + t * (p1 - p0)
-    p0 = np.where(z0 < near_m, cut, p0)
-    p1 = np.where(z1 < near_m, cut, p1)
-    ends = np.stack([p0, p1], axis=2).reshape(-1, 3)  # (N * 12 * 2, 3)
-    hom = ends @ calib.P2[:, :3].T + calib.P2[:, 3]
-    with np.errstate(divide='ignore', invalid='ignore'):
-        uv = (hom[:, :2] / hom[:, 2:3]).reshape(n, 12, 2, 2)
+    uv, visible = kitti.project_box_edges(boxes, calib)
     width, height = image_size
     segments, inside = _clip_segments(uv, (0.0, float(width - 1)), (0.0, float(height - 1)))
     visible &= inside
@@ -710,6 +687,13 @@ def _legend(ax: Any, dets: Any, class_names: tuple[str, ...], with_labels: bool)
         ax.legend(handles=handles, loc='upper right', fontsize='small', framealpha=0.85)
 
 
+def _front_face() -> np.ndarray:
+    """(12,) bool: the edges of boxes.BOX_EDGES on a box's front face, drawn thicker."""
+    from topnet_ros.boxes import BOX_CORNER_SIGNS, BOX_EDGES
+
+    return np.array([BOX_CORNER_SIGNS[a][0] > 0 < BOX_CORNER_SIGNS[b][0] for a, b in BOX_EDGES])
+
+
 def _draw_photo(
     ax: Any,
     image: np.ndarray,
@@ -746,8 +730,7 @@ def _draw_photo(
             ax.add_collection(lines)
     if dets is not None:
         segments, visible = project_box_edges(dets, calib, (width, height))
-        front = np.zeros(12, dtype=bool)
-        front[list(FRONT_EDGES)] = True
+        front = _front_face()
         placed: list[tuple[float, float]] = []
         # Far boxes first, so that near ones are drawn over them.
         depth = np.hypot(dets.data[:, 0], dets.data[:, 1])

@@ -20,9 +20,11 @@ from pathlib import Path
 
 import numpy as np
 
-from topnet_ros.boxes import BOX_CORNER_SIGNS, Boxes, wrap_angle
+from topnet_ros.boxes import BOX_CORNER_SIGNS, BOX_EDGES, Boxes, wrap_angle
 from topnet_ros.errors import DataError
 from topnet_ros.kitti_constants import KITTI_IMAGE_SIZE
+
+NEAR_PLANE_M = 0.1  # camera depth in front of which boxes are projected into the image, m
 
 # Calibration keys in file order, with the matrix shape each holds.
 CALIB_KEYS: dict[str, tuple[int, int]] = {
@@ -395,37 +397,85 @@ def box_corners_cam(boxes: Boxes, calib: Calibration) -> np.ndarray:
     return calib.velo_to_cam(velo).reshape(-1, 8, 3)
 
 
+def project_box_edges(
+    boxes: Boxes, calib: Calibration, near_m: float = NEAR_PLANE_M, *, cut: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
+    """The 12 edges (boxes.BOX_EDGES) of each box projected into image_2, not clipped to it.
+
+    What lies behind the camera cannot be projected. With ``cut`` (simulated labels, render)
+    an edge that crosses the near plane, rectified camera z = ``near_m``, is cut there, so the
+    part of a box in front of the camera projects whole. Without it (the 2D boxes of result
+    files) an end whose image depth, the homogeneous scale of its projection, is not above
+    ``near_m`` is left out and nothing is moved.
+
+    Args:
+        boxes: Boxes in the velodyne frame.
+        calib: the frame's calibration.
+        near_m: the near plane, m.
+        cut: cut the edges at the near plane, else leave the ends behind it out.
+
+    Returns:
+        (segments (N, 12, 2, 2) float64 [end][u, v] px, NaN at the ends left out;
+        visible (N, 12) bool, the edges with an end in front).
+    """
+    n = len(boxes)
+    if n == 0:
+        return np.zeros((0, 12, 2, 2)), np.zeros((0, 12), dtype=bool)
+    corners = box_corners_cam(boxes, calib)  # (N, 8, 3)
+    edges = np.array(BOX_EDGES)
+    p0, p1 = corners[:, edges[:, 0]], corners[:, edges[:, 1]]  # (N, 12, 3) each
+    visible = np.ones((n, 12), dtype=bool)
+    if cut:
+        z0, z1 = p0[..., 2:3], p1[..., 2:3]
+        visible = ((z0 >= near_m) | (z1 >= near_m))[..., 0]
+        # (Edges parallel to the plane, or wholly behind it, cross it nowhere or anywhere.)
+        with np.errstate(divide='ignore', invalid='ignore'):
+            t = (near_m - z0) / (z1 - z0)  # where the edge crosses the near plane
+            crossing = p0 + t * (p1 - p0)
+        p0 = np.where(z0 < near_m, crossing, p0)
+        p1 = np.where(z1 < near_m, crossing, p1)
+    ends = np.stack([p0, p1], axis=2)[visible]  # (V, 2, 3)
+    uv, depth = calib.cam_to_image(ends.reshape(-1, 3))
+    if not cut:
+        uv[depth <= near_m] = np.nan
+    segments = np.full((n, 12, 2, 2), np.nan)
+    segments[visible] = uv.reshape(-1, 2, 2)
+    if not cut:
+        visible = ~np.isnan(segments).all(axis=(2, 3))
+    return segments, visible
+
+
+def image_extent(segments: np.ndarray) -> np.ndarray:
+    """The extent of projected edges (:func:`project_box_edges`): (N, 4) float64
+    [u_min, v_min, u_max, v_max] px over the ends that are not NaN; NaN for a box with none."""
+    ends = segments.reshape(len(segments), -1, 2)  # (N, 24, 2)
+    drawn = np.isfinite(ends).all(axis=2, keepdims=True)
+    lo = np.where(drawn, ends, np.inf).min(axis=1)
+    hi = np.where(drawn, ends, -np.inf).max(axis=1)
+    out = np.concatenate([lo, hi], axis=1)
+    out[~drawn.any(axis=(1, 2))] = np.nan
+    return out
+
+
 def project_boxes_to_image(
     boxes: Boxes, calib: Calibration, image_size: tuple[int, int] = KITTI_IMAGE_SIZE
 ) -> np.ndarray:
     """2D boxes in image_2 from the projected 3D corners, clipped to the image.
 
-    Only corners in front of the camera (depth > 0.1 m) count; a box with none gets
-    (0, 0, 0, 0), a zero-height box the evaluation ignores.
+    Only corners in front of the camera (image depth > NEAR_PLANE_M) count, uncut
+    (:func:`project_box_edges` with ``cut=False``); a box with none gets (0, 0, 0, 0), a
+    zero-height box the evaluation ignores.
 
     Returns:
         (N, 4) float64 [x1, y1, x2, y2] px.
     """
-    n = len(boxes)
-    if n == 0:
+    if len(boxes) == 0:
         return np.zeros((0, 4))
-    corners = box_corners_cam(boxes, calib).reshape(-1, 3)
-    uv, depth = calib.cam_to_image(corners)
-    uv = uv.reshape(n, 8, 2)
-    front = (depth > 0.1).reshape(n, 8)
-    big = np.inf
-    u = uv[..., 0]
-    v = uv[..., 1]
-    x1 = np.where(front, u, big).min(axis=1)
-    y1 = np.where(front, v, big).min(axis=1)
-    x2 = np.where(front, u, -big).max(axis=1)
-    y2 = np.where(front, v, -big).max(axis=1)
+    segments, _ = project_box_edges(boxes, calib, cut=False)
+    extent = image_extent(segments)
     width, height = image_size
-    out = np.stack(
-        [np.clip(x1, 0, width - 1), np.clip(y1, 0, height - 1),
-         np.clip(x2, 0, width - 1), np.clip(y2, 0, height - 1)], axis=1
-    )  # fmt: skip
-    out[~front.any(axis=1)] = 0.0
+    out = np.clip(extent, 0, [width - 1, height - 1, width - 1, height - 1])
+    out[np.isnan(extent).any(axis=1)] = 0.0
     return out
 
 

@@ -22,15 +22,13 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from topnet_ros.boxes import BOX_EDGES, Boxes
+from topnet_ros.boxes import Boxes
 from topnet_ros.data import kitti
 from topnet_ros.data.sim import raycast as rc
 from topnet_ros.data.sim.scene import Scene
 
 # The classes the simulator labels, in Table I's order.
 SIM_CLASSES = ('Car', 'Pedestrian', 'Van', 'Cyclist', 'Truck', 'Misc', 'Tram', 'Person_sitting')
-
-_NEAR_M = 0.1
 
 
 @dataclass(frozen=True)
@@ -106,25 +104,13 @@ def image_box(
 ) -> np.ndarray | None:
     """2D box [x1 y1 x2 y2] of a sensor-frame box in image_2, clipped; None if not in view.
 
-    The 3D box is cut at the camera's near plane (0.1 m) before projecting.
+    The 3D box is cut at the camera's near plane before projecting (kitti.project_box_edges).
     """
-    corners = kitti.box_corners_cam(Boxes(box[None]), calib)[0]  # (8, 3)
-    z = corners[:, 2]
-    pts = [corners[z >= _NEAR_M]]
-    for a, b in BOX_EDGES:
-        if (z[a] < _NEAR_M) != (z[b] < _NEAR_M):
-            f = (_NEAR_M - z[a]) / (z[b] - z[a])
-            pts.append((corners[a] + f * (corners[b] - corners[a]))[None])
-    pts_all = np.concatenate(pts)
-    if len(pts_all) == 0:
-        return None
-    uv, depth = calib.cam_to_image(pts_all)
-    uv = uv[depth > 0]
-    if len(uv) == 0:
+    segments, _ = kitti.project_box_edges(Boxes(box[None]), calib)
+    x1, y1, x2, y2 = kitti.image_extent(segments)[0]
+    if np.isnan(x1):
         return None
     width, height = image_size
-    x1, y1 = uv.min(axis=0)
-    x2, y2 = uv.max(axis=0)
     if x2 < 0 or y2 < 0 or x1 > width - 1 or y1 > height - 1:
         return None
     out = np.array([np.clip(x1, 0, width - 1), np.clip(y1, 0, height - 1),
@@ -153,7 +139,7 @@ def truncation(box: np.ndarray, calib: kitti.Calibration,
     width, height = image_size
     with np.errstate(invalid='ignore'):
         inside = (
-            (depth > _NEAR_M) & (uv[:, 0] >= 0) & (uv[:, 0] < width)
+            (depth > kitti.NEAR_PLANE_M) & (uv[:, 0] >= 0) & (uv[:, 0] < width)
             & (uv[:, 1] >= 0) & (uv[:, 1] < height)
         )  # fmt: skip
     return float(1.0 - inside.mean())
