@@ -124,6 +124,23 @@ def _changed(config: DetectorConfig, name: str) -> DetectorConfig:
     return dataclasses.replace(config, **{name: new})
 
 
+def test_training_only_fields_are_the_marked_ones() -> None:
+    fields = dataclasses.fields(DetectorConfig)
+    marked = {f.name for f in fields if f.metadata.get('training_only')}
+    assert TRAINING_ONLY_FIELDS == marked
+    assert TRAINING_ONLY_FIELDS == {
+        'rpn_positive_iou', 'rpn_negative_iou', 'rpn_force_match_top_k',
+        'rpn_force_match_min_iou', 'rpn_small_box_m2', 'rpn_small_box_negative_iou',
+        'rpn_batch_size', 'rpn_positive_fraction', 'rpn_pre_nms_train', 'rpn_post_nms_train',
+        'roi_batch_size', 'roi_positive_fraction', 'roi_positive_iou', 'add_gt_proposals',
+        'roi_balance_objects', 'rpn_objectness_weight', 'rpn_box_weight',
+        'classification_weight', 'axis_box_weight', 'rotated_box_weight', 'heading_weight',
+    }  # fmt: skip
+    # The marks leave the defaults and the model file's dict as they were.
+    assert DetectorConfig().rpn_positive_iou == 0.7 and DetectorConfig().roi_batch_size == 64
+    assert DetectorConfig.from_dict(DetectorConfig().to_dict()) == DetectorConfig()
+
+
 @pytest.mark.parametrize('name', sorted(TRAINING_ONLY_FIELDS))
 def test_training_only_fields_do_not_change_detections(name: str) -> None:
     # The claim topnet average rests on: the same weights detect alike whatever these are.

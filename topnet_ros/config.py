@@ -7,14 +7,16 @@ features it was trained with. Nothing in this module imports torch, numba or ROS
 from __future__ import annotations
 
 import ast
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Any
+from typing import Any, TypeVar
 
 from topnet_ros.errors import ConfigError
 from topnet_ros.kitti_constants import KITTI_CLASSES
 
+_T = TypeVar('_T')
 # Relative tolerance when checking that an extent is a whole number of cells.
 _CELL_TOLERANCE = 1e-6
 
@@ -262,21 +264,17 @@ _DEFAULT_HEIGHT_M = 1.7
 CLASS_MAX_HEIGHTS_M: dict[str, float] = {'Pedestrian': 2.2, 'Person_sitting': 2.2, 'Cyclist': 2.2}
 CLASS_MIN_SPANS_M: dict[str, float] = {'Car': 0.3, 'Van': 0.3, 'Pedestrian': 0.9, 'Cyclist': 0.9}
 
-# DetectorConfig fields that only the training losses and samplers read: two model files that
-# differ only in these detect alike from the same weights (topnet average relies on it).
-TRAINING_ONLY_FIELDS: frozenset[str] = frozenset({
-    'rpn_positive_iou', 'rpn_negative_iou', 'rpn_force_match_top_k', 'rpn_force_match_min_iou',
-    'rpn_small_box_m2', 'rpn_small_box_negative_iou', 'rpn_batch_size', 'rpn_positive_fraction',
-    'rpn_pre_nms_train', 'rpn_post_nms_train', 'roi_batch_size', 'roi_positive_fraction',
-    'roi_positive_iou', 'add_gt_proposals', 'roi_balance_objects', 'rpn_objectness_weight',
-    'rpn_box_weight', 'classification_weight', 'axis_box_weight', 'rotated_box_weight',
-    'heading_weight',
-})  # fmt: skip
-
 
 def _choice(owner: str, field_name: str, value: str, allowed: tuple[str, ...]) -> None:
     if value not in allowed:
         raise ConfigError(f'{owner}: {field_name} must be one of {list(allowed)}, got {value!r}')
+
+
+def _training_only(default: _T) -> _T:
+    """A DetectorConfig field that only the training losses and samplers read: two model files
+    that differ only in such fields detect alike from the same weights (topnet average relies
+    on it)."""
+    return dataclasses.field(default=default, metadata={'training_only': True})
 
 
 @dataclass(frozen=True)
@@ -285,7 +283,9 @@ class DetectorConfig:
 
     Defaults are the paper's Net 1 (Faster R-CNN, ResNet-101, B1). Distances are metres,
     strides in grid cells. ``light_*`` fields apply to the 'light' backbone and box head only.
-    ``rotated_code_weights`` left empty take the encoding's ROTATED_CODE_WEIGHTS.
+    ``rotated_code_weights`` left empty take the encoding's ROTATED_CODE_WEIGHTS. The fields
+    whose default is wrapped in ``_training_only`` are read by training alone
+    (TRAINING_ONLY_FIELDS).
     """
 
     meta_architecture: str = 'faster_rcnn'
@@ -300,22 +300,22 @@ class DetectorConfig:
     anchor_ratios: tuple[float, ...] = (1.0, 2.0, 0.5)
     # First stage.
     rpn_channels: int = 512
-    rpn_positive_iou: float = 0.7
-    rpn_negative_iou: float = 0.3
+    rpn_positive_iou: float = _training_only(0.7)
+    rpn_negative_iou: float = _training_only(0.3)
     # Each box's best anchor is positive whatever its IoU (TF's force_match_for_each_row); with
     # top_k > 1 also its next top_k - 1 best anchors of IoU >= rpn_force_match_min_iou.
-    rpn_force_match_top_k: int = 1
-    rpn_force_match_min_iou: float = 0.0
+    rpn_force_match_top_k: int = _training_only(1)
+    rpn_force_match_min_iou: float = _training_only(0.0)
     # Boxes of a footprint (length x width) under rpn_small_box_m2 (0: none) make anchors
     # negatives only below rpn_small_box_negative_iou, a wider ignore band around them.
-    rpn_small_box_m2: float = 0.0
-    rpn_small_box_negative_iou: float = 0.3
-    rpn_batch_size: int = 256
-    rpn_positive_fraction: float = 0.5
+    rpn_small_box_m2: float = _training_only(0.0)
+    rpn_small_box_negative_iou: float = _training_only(0.3)
+    rpn_batch_size: int = _training_only(256)
+    rpn_positive_fraction: float = _training_only(0.5)
     rpn_nms_iou: float = 0.7
-    rpn_pre_nms_train: int = 2000
+    rpn_pre_nms_train: int = _training_only(2000)
     rpn_pre_nms_test: int = 1000
-    rpn_post_nms_train: int = 300
+    rpn_post_nms_train: int = _training_only(300)
     rpn_post_nms_test: int = 300
     rpn_min_size_m: float = 0.05
     # Second stage.
@@ -328,24 +328,24 @@ class DetectorConfig:
     box_head: str = 'resnet_conv5'
     light_head_channels: int = 48
     light_head_hidden: int = 256
-    roi_batch_size: int = 64
-    roi_positive_fraction: float = 0.25
-    roi_positive_iou: float = 0.5
-    add_gt_proposals: bool = False
+    roi_batch_size: int = _training_only(64)
+    roi_positive_fraction: float = _training_only(0.25)
+    roi_positive_iou: float = _training_only(0.5)
+    add_gt_proposals: bool = _training_only(False)
     # Draw second-stage positives round-robin over the objects (one per object first), so
     # that the few pedestrians of a frame are not crowded out by the proposals on its cars.
-    roi_balance_objects: bool = False
+    roi_balance_objects: bool = _training_only(False)
     box_encoding: str = 'B1'
     heading_classifier: bool = False
     axis_code_weights: tuple[float, ...] = (10.0, 10.0, 5.0, 5.0)
     rotated_code_weights: tuple[float, ...] = ()
     # Loss weights: L_rpn + L_cls + 2 L_loc1 + 2 L_loc2 (+ heading).
-    rpn_objectness_weight: float = 1.0
-    rpn_box_weight: float = 2.0
-    classification_weight: float = 1.0
-    axis_box_weight: float = 2.0
-    rotated_box_weight: float = 2.0
-    heading_weight: float = 1.0
+    rpn_objectness_weight: float = _training_only(1.0)
+    rpn_box_weight: float = _training_only(2.0)
+    classification_weight: float = _training_only(1.0)
+    axis_box_weight: float = _training_only(2.0)
+    rotated_box_weight: float = _training_only(2.0)
+    heading_weight: float = _training_only(1.0)
     # Postprocess.
     score_threshold: float = 0.3
     nms: str = 'axis_aligned'
@@ -449,6 +449,12 @@ class DetectorConfig:
             return cls(**kwargs)
         except TypeError as err:
             raise ConfigError(f'DetectorConfig: bad fields {sorted(data)}: {err}') from None
+
+
+# The DetectorConfig fields marked training-only (see _training_only).
+TRAINING_ONLY_FIELDS: frozenset[str] = frozenset(
+    f.name for f in fields(DetectorConfig) if f.metadata.get('training_only')
+)
 
 
 @dataclass(frozen=True)
