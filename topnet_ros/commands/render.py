@@ -104,6 +104,11 @@ def box_corners_xy(data: np.ndarray) -> np.ndarray:
     return np.stack([x, y], axis=-1)
 
 
+def _box_name(names: tuple[str, ...], label: int) -> str:
+    """The class name of a box's label, 'other' where it is not an index into ``names``."""
+    return names[label] if 0 <= label < len(names) else 'other'
+
+
 # ---------------------------------------------------------------------------------------------
 # Which label boxes the detections find
 
@@ -266,8 +271,7 @@ def match_report(
         raise DataError(f'match_report: detection labels {sorted(set(det_label.tolist()))} are '
                         f'not all indices into the classes {list(class_names)}')  # fmt: skip
     det_class = [class_names[k] for k in det_label]
-    label_type = [label_names[k] if 0 <= k < len(label_names) else 'other'
-                  for k in np.asarray(labels.label)]  # fmt: skip
+    label_type = [_box_name(label_names, k) for k in np.asarray(labels.label)]
     label_class = [CLASS_ALIASES.get(t, t) for t in label_type]
     iou = rotated_iou(torch.from_numpy(detections.bev()), torch.from_numpy(labels.bev())).numpy()
     same = (np.array(det_class, dtype=object)[:, None]
@@ -495,7 +499,7 @@ def _draw_boxes(ax: Any, boxes: Any, class_names: tuple[str, ...]) -> int:
     corners = box_corners_xy(boxes.data)
     seen: set[str] = set()
     for box_corners, label in zip(corners, boxes.label):
-        name = class_names[label] if 0 <= label < len(class_names) else 'other'
+        name = _box_name(class_names, label)
         colour = LABEL_TYPE_COLOURS.get(name, '#555555')
         ring = np.vstack([box_corners, box_corners[:1]])
         ax.plot(ring[:, 1], ring[:, 0], color=colour, linewidth=1.4,
@@ -584,14 +588,45 @@ def detection_figure(
     Raises:
         DataError: an image without calib, or not an (H, W, 3|4) array.
     """
-    plt = _pyplot()
-    if image is not None:
-        image = np.asarray(image)
-        if image.ndim != 3 or image.shape[2] not in (3, 4):
-            raise DataError(f'detection_figure: image must be (H, W, 3 or 4), got {image.shape}')
-        if calib is None:
-            raise DataError('detection_figure: an image needs the calibration of its frame')
+    image = _checked_photo(image, calib)
     class_names = tuple(class_names)
+    fig, grid_spec = _figure_grid(image)
+    first = 0 if image is None else 1  # the photo's row comes first
+    axes = [fig.add_subplot(grid_spec[first + r, c]) for r in range(2) for c in range(3)]
+    _draw_layers(fig, axes, grid)
+    image_ax = fig.add_subplot(grid_spec[0, :]) if image is not None else None
+    dets = detections if detections is not None and len(detections) else None
+    labs = labels if labels is not None and len(labels) else None
+    drawn_bev = _draw_top_view_boxes(axes, dets, class_names, labs, label_names)
+    n_lab = 0 if labs is None else len(labs)
+    if detections is None:
+        axes[5].set_title(f'label boxes ({n_lab}, dashed) over occupied cells')
+    else:
+        axes[5].set_title(f'detections ({0 if dets is None else len(dets)}), label boxes '
+                          f'({n_lab}, dashed)')  # fmt: skip
+    _legend(axes[5], dets, class_names, labs is not None)
+    drawn_image: list[DrawnBox] = []
+    if image_ax is not None and image is not None:
+        drawn_image = _draw_photo(image_ax, image, calib, dets, class_names, labs, label_names)
+    fig.suptitle(title or _default_title(grid))
+    return DetectionFigure(fig, axes, image_ax, drawn_bev, drawn_image)
+
+
+def _checked_photo(image: np.ndarray | None, calib: Any) -> np.ndarray | None:
+    """The photo as an array, refused unless (H, W, 3 or 4) and with a calibration."""
+    if image is None:
+        return None
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise DataError(f'detection_figure: image must be (H, W, 3 or 4), got {image.shape}')
+    if calib is None:
+        raise DataError('detection_figure: an image needs the calibration of its frame')
+    return image
+
+
+def _figure_grid(image: np.ndarray | None) -> tuple[Any, Any]:
+    """The figure and its grid of panels: two rows of three layers, below the photo if any."""
+    plt = _pyplot()
     height_in = 11.5
     rows, ratios = 2, [1.0, 1.0]
     if image is not None:
@@ -602,42 +637,32 @@ def detection_figure(
         rows, ratios = 3, [photo_in / (height_in / 2), 1.0, 1.0]
         height_in += photo_in
     fig = plt.figure(figsize=(16.5, height_in), constrained_layout=True)
-    gs = fig.add_gridspec(rows, 3, height_ratios=ratios)
-    first = rows - 2
-    axes = [fig.add_subplot(gs[first + r, c]) for r in range(2) for c in range(3)]
-    _draw_layers(fig, axes, grid)
-    image_ax = fig.add_subplot(gs[0, :]) if image is not None else None
-    dets = detections if detections is not None and len(detections) else None
-    labs = labels if labels is not None and len(labels) else None
-    drawn_bev: list[DrawnBox] = []
+    return fig, fig.add_gridspec(rows, 3, height_ratios=ratios)
+
+
+def _draw_top_view_boxes(
+    axes: list[Any],
+    dets: Any,
+    class_names: tuple[str, ...],
+    labs: Any,
+    label_names: tuple[str, ...],
+) -> list[DrawnBox]:
+    """The label boxes, then the detections, on every top view; what was drawn."""
+    drawn: list[DrawnBox] = []
     if labs is not None:
-        names = [label_names[k] if 0 <= k < len(label_names) else 'other' for k in labs.label]
         corners = box_corners_xy(labs.data)
-        for k, name in enumerate(names):
-            drawn_bev.append(DrawnBox('label', k, name, 1.0, corners[k]))
+        for k, label in enumerate(labs.label):
+            drawn.append(DrawnBox('label', k, _box_name(label_names, label), 1.0, corners[k]))
         for ax in axes:
             _draw_label_outlines(ax, corners)
     if dets is not None:
         corners = box_corners_xy(dets.data)
         for k, label in enumerate(dets.label):
-            name = class_names[label] if 0 <= label < len(class_names) else 'other'
-            drawn_bev.append(DrawnBox('detection', k, name, float(dets.score[k]), corners[k]))
+            name = _box_name(class_names, label)
+            drawn.append(DrawnBox('detection', k, name, float(dets.score[k]), corners[k]))
         for ax in axes:
             _draw_detections_bev(ax, dets, corners, class_names)
-    n_det = 0 if dets is None else len(dets)
-    n_lab = 0 if labs is None else len(labs)
-    if detections is None:
-        axes[5].set_title(f'label boxes ({n_lab}, dashed) over occupied cells')
-    else:
-        axes[5].set_title(f'detections ({n_det}), label boxes ({n_lab}, dashed)')
-    _legend(axes[5], dets, class_names, labs is not None)
-    drawn_image: list[DrawnBox] = []
-    if image_ax is not None:
-        assert image is not None
-        drawn_image = _draw_photo(image_ax, image, calib, dets, class_names, labs, label_names)
-        _legend(image_ax, dets, class_names, labs is not None)
-    fig.suptitle(title or _default_title(grid))
-    return DetectionFigure(fig, axes, image_ax, drawn_bev, drawn_image)
+    return drawn
 
 
 def _stroke(width: float) -> list[Any]:
@@ -660,7 +685,7 @@ def _draw_detections_bev(
 ) -> None:
     for k, box in enumerate(corners):
         label = int(dets.label[k])
-        colour = class_colour(class_names[label] if 0 <= label < len(class_names) else '')
+        colour = class_colour(_box_name(class_names, label))
         ring = np.vstack([box, box[:1]])
         ax.plot(ring[:, 1], ring[:, 0], color=colour, linewidth=1.2, path_effects=_stroke(1.2),
                 gid='detection')  # fmt: skip
@@ -703,8 +728,7 @@ def _draw_photo(
     labs: Any,
     label_names: tuple[str, ...],
 ) -> list[DrawnBox]:
-    from matplotlib.collections import LineCollection
-
+    """The photo with the label boxes and detections projected into it; what was drawn."""
     height, width = image.shape[:2]
     ax.imshow(image)
     ax.set_xlim(-0.5, width - 0.5)
@@ -712,51 +736,70 @@ def _draw_photo(
     ax.set_axis_off()
     drawn: list[DrawnBox] = []
     if labs is not None:
-        segments, visible = project_box_edges(labs, calib, (width, height))
-        for k in range(len(labs)):
-            if not visible[k].any():
-                continue
-            lab = int(labs.label[k])
-            name = label_names[lab] if 0 <= lab < len(label_names) else 'other'
-            drawn.append(DrawnBox('label', k, name, 1.0, segments[k][visible[k]]))
-            lines = LineCollection(
-                segments[k][visible[k]],
-                colors=LABEL_COLOUR_IMAGE,
-                linewidths=0.8,
-                linestyles='--',
-                zorder=3,
-            )
-            lines.set_gid('label')
-            ax.add_collection(lines)
+        drawn += _draw_photo_labels(ax, labs, label_names, calib, (width, height))
     if dets is not None:
-        segments, visible = project_box_edges(dets, calib, (width, height))
-        front = _front_face()
-        placed: list[tuple[float, float]] = []
-        # Far boxes first, so that near ones are drawn over them.
-        depth = np.hypot(dets.data[:, 0], dets.data[:, 1])
-        for k in np.argsort(-depth, kind='stable'):
-            if not visible[k].any():
-                continue
-            label = int(dets.label[k])
-            name = class_names[label] if 0 <= label < len(class_names) else 'other'
-            colour = class_colour(name)
-            drawn.append(DrawnBox('detection', int(k), name, float(dets.score[k]),
-                                  segments[k][visible[k]]))  # fmt: skip
-            widths = np.where(front, 2.2, 1.2)[visible[k]]
-            ax.add_collection(LineCollection(segments[k][visible[k]], colors=[colour],
-                                             linewidths=widths, gid='detection'))  # fmt: skip
-            corner = np.nanmin(segments[k][visible[k]].reshape(-1, 2), axis=0)
-            u, v = float(corner[0]), max(float(corner[1]) - 2.0, 0.0)
-            # Boxes side by side far away would print their scores over each other: lift a
-            # score above any placed within a text's size of it.
-            while any(abs(u - pu) < TEXT_PX[0] and abs(v - pv) < TEXT_PX[1] for pu, pv in placed):
-                v -= TEXT_PX[1]
-            placed.append((u, v))
-            ax.text(u, v, f'{name[:3]} {dets.score[k]:.2f}', fontsize=6, color=colour,
-                    ha='left', va='bottom', clip_on=True, path_effects=_stroke(0.2),
-                    gid='score')  # fmt: skip
+        drawn += _draw_photo_detections(ax, dets, class_names, calib, (width, height))
     ax.set_title('image_2 with the boxes projected (detections solid, front face thick; '
                  'label boxes dashed)')  # fmt: skip
+    _legend(ax, dets, class_names, labs is not None)
+    return drawn
+
+
+def _draw_photo_labels(
+    ax: Any, labs: Any, label_names: tuple[str, ...], calib: Any, size: tuple[int, int]
+) -> list[DrawnBox]:
+    from matplotlib.collections import LineCollection
+
+    drawn = []
+    segments, visible = project_box_edges(labs, calib, size)
+    for k in range(len(labs)):
+        if not visible[k].any():
+            continue
+        name = _box_name(label_names, int(labs.label[k]))
+        drawn.append(DrawnBox('label', k, name, 1.0, segments[k][visible[k]]))
+        lines = LineCollection(
+            segments[k][visible[k]],
+            colors=LABEL_COLOUR_IMAGE,
+            linewidths=0.8,
+            linestyles='--',
+            zorder=3,
+        )
+        lines.set_gid('label')
+        ax.add_collection(lines)
+    return drawn
+
+
+def _draw_photo_detections(
+    ax: Any, dets: Any, class_names: tuple[str, ...], calib: Any, size: tuple[int, int]
+) -> list[DrawnBox]:
+    from matplotlib.collections import LineCollection
+
+    drawn = []
+    segments, visible = project_box_edges(dets, calib, size)
+    front = _front_face()
+    placed: list[tuple[float, float]] = []
+    # Far boxes first, so that near ones are drawn over them.
+    depth = np.hypot(dets.data[:, 0], dets.data[:, 1])
+    for k in np.argsort(-depth, kind='stable'):
+        if not visible[k].any():
+            continue
+        name = _box_name(class_names, int(dets.label[k]))
+        colour = class_colour(name)
+        drawn.append(DrawnBox('detection', int(k), name, float(dets.score[k]),
+                              segments[k][visible[k]]))  # fmt: skip
+        widths = np.where(front, 2.2, 1.2)[visible[k]]
+        ax.add_collection(LineCollection(segments[k][visible[k]], colors=[colour],
+                                         linewidths=widths, gid='detection'))  # fmt: skip
+        corner = np.nanmin(segments[k][visible[k]].reshape(-1, 2), axis=0)
+        u, v = float(corner[0]), max(float(corner[1]) - 2.0, 0.0)
+        # Boxes side by side far away would print their scores over each other: lift a
+        # score above any placed within a text's size of it.
+        while any(abs(u - pu) < TEXT_PX[0] and abs(v - pv) < TEXT_PX[1] for pu, pv in placed):
+            v -= TEXT_PX[1]
+        placed.append((u, v))
+        ax.text(u, v, f'{name[:3]} {dets.score[k]:.2f}', fontsize=6, color=colour,
+                ha='left', va='bottom', clip_on=True, path_effects=_stroke(0.2),
+                gid='score')  # fmt: skip
     return drawn
 
 
