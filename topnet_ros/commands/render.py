@@ -736,9 +736,11 @@ def _draw_photo(
     ax.set_axis_off()
     drawn: list[DrawnBox] = []
     if labs is not None:
-        drawn += _draw_photo_labels(ax, labs, label_names, calib, (width, height))
+        segments, visible = project_box_edges(labs, calib, (width, height))
+        drawn += _draw_photo_labels(ax, labs, label_names, segments, visible)
     if dets is not None:
-        drawn += _draw_photo_detections(ax, dets, class_names, calib, (width, height))
+        segments, visible = project_box_edges(dets, calib, (width, height))
+        drawn += _draw_photo_detections(ax, dets, class_names, segments, visible)
     ax.set_title('image_2 with the boxes projected (detections solid, front face thick; '
                  'label boxes dashed)')  # fmt: skip
     _legend(ax, dets, class_names, labs is not None)
@@ -746,51 +748,46 @@ def _draw_photo(
 
 
 def _draw_photo_labels(
-    ax: Any, labs: Any, label_names: tuple[str, ...], calib: Any, size: tuple[int, int]
+    ax: Any, labs: Any, label_names: tuple[str, ...], segments: np.ndarray, visible: np.ndarray
 ) -> list[DrawnBox]:
+    """Label boxes dashed, from their projected edges (:func:`project_box_edges`)."""
     from matplotlib.collections import LineCollection
 
     drawn = []
-    segments, visible = project_box_edges(labs, calib, size)
     for k in range(len(labs)):
-        if not visible[k].any():
-            continue
-        name = _box_name(label_names, int(labs.label[k]))
-        drawn.append(DrawnBox('label', k, name, 1.0, segments[k][visible[k]]))
-        lines = LineCollection(
-            segments[k][visible[k]],
-            colors=LABEL_COLOUR_IMAGE,
-            linewidths=0.8,
-            linestyles='--',
-            zorder=3,
-        )
-        lines.set_gid('label')
-        ax.add_collection(lines)
+        if visible[k].any():
+            edges = segments[k][visible[k]]
+            drawn.append(DrawnBox('label', k, _box_name(label_names, int(labs.label[k])), 1.0,
+                                  edges))  # fmt: skip
+            lines = LineCollection(edges, colors=LABEL_COLOUR_IMAGE, linewidths=0.8,
+                                   linestyles='--', zorder=3)  # fmt: skip
+            lines.set_gid('label')
+            ax.add_collection(lines)
     return drawn
 
 
 def _draw_photo_detections(
-    ax: Any, dets: Any, class_names: tuple[str, ...], calib: Any, size: tuple[int, int]
+    ax: Any, dets: Any, class_names: tuple[str, ...], segments: np.ndarray, visible: np.ndarray
 ) -> list[DrawnBox]:
+    """Detections in their class colours, front face thick, each with its score; far boxes
+    first, so that near ones are drawn over them."""
     from matplotlib.collections import LineCollection
 
-    drawn = []
-    segments, visible = project_box_edges(dets, calib, size)
     front = _front_face()
+    drawn = []
     placed: list[tuple[float, float]] = []
-    # Far boxes first, so that near ones are drawn over them.
     depth = np.hypot(dets.data[:, 0], dets.data[:, 1])
     for k in np.argsort(-depth, kind='stable'):
         if not visible[k].any():
             continue
+        edges = segments[k][visible[k]]
         name = _box_name(class_names, int(dets.label[k]))
         colour = class_colour(name)
-        drawn.append(DrawnBox('detection', int(k), name, float(dets.score[k]),
-                              segments[k][visible[k]]))  # fmt: skip
-        widths = np.where(front, 2.2, 1.2)[visible[k]]
-        ax.add_collection(LineCollection(segments[k][visible[k]], colors=[colour],
-                                         linewidths=widths, gid='detection'))  # fmt: skip
-        corner = np.nanmin(segments[k][visible[k]].reshape(-1, 2), axis=0)
+        drawn.append(DrawnBox('detection', int(k), name, float(dets.score[k]), edges))
+        ax.add_collection(LineCollection(edges, colors=[colour],
+                                         linewidths=np.where(front, 2.2, 1.2)[visible[k]],
+                                         gid='detection'))  # fmt: skip
+        corner = np.nanmin(edges.reshape(-1, 2), axis=0)
         u, v = float(corner[0]), max(float(corner[1]) - 2.0, 0.0)
         # Boxes side by side far away would print their scores over each other: lift a
         # score above any placed within a text's size of it.
