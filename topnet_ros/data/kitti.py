@@ -428,7 +428,7 @@ def project_box_edges(
     if cut:
         z0, z1 = p0[..., 2:3], p1[..., 2:3]
         visible = ((z0 >= near_m) | (z1 >= near_m))[..., 0]
-        # (Edges parallel to the plane, or wholly behind it, cross it nowhere or anywhere.)
+        # (An edge parallel to the plane crosses it nowhere: its t is inf or NaN, unused.)
         with np.errstate(divide='ignore', invalid='ignore'):
             t = (near_m - z0) / (z1 - z0)  # where the edge crosses the near plane
             crossing = p0 + t * (p1 - p0)
