@@ -23,9 +23,10 @@ from msg_adapters.detections import to_detection3d_array, to_label_info, to_mark
 from msg_adapters.families import MessageFamily, copy_header, make_header, stamp_to_ns
 from msg_adapters.grid import to_grid_map, to_occupancy_grids
 from msg_adapters.pointcloud2 import to_xyzi
-from topnet_ros.config import GRID_LAYERS
+from topnet_ros.config import GRID_LAYERS, PAPER_CLASSES
 from topnet_ros.errors import ConfigError
 from topnet_ros.grid.fov import AngleFov
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 if TYPE_CHECKING:
     from topnet_ros.pipeline import PipelineResult
@@ -33,7 +34,7 @@ if TYPE_CHECKING:
 _log = logging.getLogger(__name__)
 
 # Classes with their own score threshold parameter (score_threshold.<lower-case name>).
-THRESHOLD_CLASSES = ('Car', 'Pedestrian', 'Cyclist', 'Truck', 'Misc', 'Tram')
+THRESHOLD_CLASSES = PAPER_CLASSES
 DEFAULT_LAYERS = ('intensity', 'z_min', 'z_max', 'detections', 'observations', 'decay_rate')
 # Fixed OccupancyGrid scaling per layer, so a colour means the same in every frame.
 OCCUPANCY_SCALING: dict[str, tuple[float, float]] = {
@@ -127,7 +128,10 @@ class NodeConfig:
     fov_max_deg: float = _param(41.0, 'left edge of the crop, degrees about +x (KITTI camera)')
     sensor_origin_x: float = _param(0.0, 'ray origin x in the cloud frame, m')
     sensor_origin_y: float = _param(0.0, 'ray origin y in the cloud frame, m')
-    sensor_height: float = _param(1.73, 'sensor height above the ground, m (KITTI: 1.73)')
+    sensor_height: float = _param(
+        KITTI_SENSOR_HEIGHT_M,
+        f'sensor height above the ground, m (KITTI: {KITTI_SENSOR_HEIGHT_M:g})',
+    )
     score_threshold_car: float = _param(
         -1.0,
         "minimum score of a Car; negative: the model file's tuned one, else 0.3",

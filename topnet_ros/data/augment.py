@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from topnet_ros.boxes import Boxes, wrap_angle
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 
 @dataclass(frozen=True)
@@ -25,7 +26,7 @@ class Augmentation:
     flip: bool = False
     angle_rad: float = 0.0
     scale: float = 1.0
-    ground_z_m: float = -1.73
+    ground_z_m: float = -KITTI_SENSOR_HEIGHT_M
 
     @classmethod
     def draw(
@@ -33,7 +34,7 @@ class Augmentation:
         rng: np.random.Generator,
         max_angle_deg: float = 15.0,
         scale_range: tuple[float, float] = (1.0, 1.0),
-        ground_z_m: float = -1.73,
+        ground_z_m: float = -KITTI_SENSOR_HEIGHT_M,
     ) -> Augmentation:
         """A random flip (p = 0.5), a rotation uniform in [-max, max] degrees and, when
         ``scale_range`` is not (1, 1), a scale uniform in it (drawn last, so that the draws
