@@ -5,17 +5,20 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from kitti_toy import toy_model_config, write_toy_split
 
+from topnet_ros.boxes import Boxes
 from topnet_ros.commands import cli
-from topnet_ros.data.dataset import GridFrameDataset, ignore_boxes
+from topnet_ros.data.dataset import GridFrameDataset, ignore_boxes, target_boxes
 from topnet_ros.data.kitti import read_calib, read_label
 from topnet_ros.detector.adapt import batch_norms, reestimate_batch_norm
 from topnet_ros.detector.checkpoint import load_model, save_model
 from topnet_ros.detector.model import TopNetDetector
 from topnet_ros.errors import DataError
+from topnet_ros.pipeline import Pipeline
 
 
 @pytest.fixture(scope='module')
@@ -74,39 +77,43 @@ def test_topnet_adapt_writes_a_model_with_the_scans_statistics(
 
 
 def test_pseudo_labels_are_confident_labels_and_doubtful_dontcare_boxes(
-    scans: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
-) -> None:
-    torch.manual_seed(3)
-    model = save_model(tmp_path / 'm.pt', TopNetDetector(toy_model_config()))
+    scans: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:  # fmt: skip
+    model = save_model(tmp_path / 'm.pt', TopNetDetector(toy_model_config()),
+                       {'score_thresholds': {'Car': 0.8, 'Pedestrian': 0.6}})  # fmt: skip
+    # The detector's answer on every scan: a sure car, a doubtful pedestrian and a car below
+    # the doubtful band.
+    found = Boxes(np.array([[10.0, 1.0, -0.95, 3.9, 1.6, 1.5, 0.3],
+                            [14.0, -2.0, -0.85, 0.8, 0.6, 1.75, 0.0],
+                            [18.0, 3.0, -0.95, 3.9, 1.6, 1.5, 1.0]]),
+                  np.array([0, 1, 0]), np.array([0.9, 0.5, 0.2]))  # fmt: skip
+    monkeypatch.setattr(Pipeline, 'detect', lambda self, grid: found)
     out = tmp_path / 'pseudo'
-    # An untrained model scores about 1/3 everywhere: a confident bar just above the lowest
-    # scores and a doubtful one below gives both kinds of lines.
     args = ['pseudo-label', str(scans), str(out), '--model', str(model), '--workers', '0',
-            '--confident', 'Car=0.34,Pedestrian=0.34', '--doubtful', '0.2', '--no-progress']
+            '--doubtful', '0.3', '--no-progress']
     assert cli.main(args) == 0
-    printed = capsys.readouterr().out
+    assert 'Car 3 (+0 doubtful), Pedestrian 0 (+3 doubtful)' in capsys.readouterr().out
     record = json.loads((out / 'pseudo_labels.json').read_text())
-    assert record['frames'] == 3 and record['confident'] == {'Car': 0.34, 'Pedestrian': 0.34}
-    assert f"Car {record['labels'].get('Car', 0)}" in printed
-    lines = []
-    for frame in ('000000', '000001', '000002'):
-        objects = read_label(out / 'training' / 'label_2' / f'{frame}.txt')
-        assert (out / 'training' / 'velodyne' / f'{frame}.bin').read_bytes() == (
-            scans / 'training' / 'velodyne' / f'{frame}.bin').read_bytes()  # fmt: skip
-        lines += objects
-        regions = ignore_boxes(objects, read_calib(out / 'training' / 'calib' / f'{frame}.txt'))
-        assert len(regions) == sum(o.type == 'DontCare' for o in objects)
-    labelled = [o for o in lines if o.type != 'DontCare']
-    doubtful = [o for o in lines if o.type == 'DontCare']
-    assert len(labelled) == sum(record['labels'].values())
-    assert len(doubtful) == sum(record['dontcare'].values())
-    assert labelled and doubtful
-    assert all(o.score is None for o in lines)
+    assert record['frames'] == 3 and record['confident'] == {'Car': 0.8, 'Pedestrian': 0.6}
+    calib = read_calib(out / 'training' / 'calib' / '000000.txt')
+    objects = read_label(out / 'training' / 'label_2' / '000000.txt')
+    assert [o.type for o in objects] == ['Car', 'DontCare']
+    assert all(o.score is None for o in objects)
+    # The car's label and the pedestrian's ignore region keep their 3D boxes.
+    np.testing.assert_allclose(
+        target_boxes(objects, calib, ('Car', 'Pedestrian')).data, found.data[:1], atol=1e-6)
+    np.testing.assert_allclose(ignore_boxes(objects, calib).data, found.data[1:2], atol=1e-6)
+    assert (out / 'training' / 'velodyne' / '000001.bin').read_bytes() == (
+        scans / 'training' / 'velodyne' / '000001.bin').read_bytes()  # fmt: skip
     assert (out / 'ImageSets' / 'train.txt').read_text().split() == ['000000', '000001', '000002']
+    # --confident overrides the model's thresholds; OUT is not replaced without --force.
+    assert cli.main([*args, '--confident', 'Pedestrian=0.4']) == 1
+    assert 'pass --force' in capsys.readouterr().err
+    assert cli.main([*args, '--confident', 'Pedestrian=0.4', '--force']) == 0
+    assert 'Pedestrian 3 (+0 doubtful)' in capsys.readouterr().out
+    monkeypatch.undo()
     # The folder trains as a source, its DontCare boxes as ignore regions.
     assert cli.main(['train', '--data', str(out), '--out', str(tmp_path / 'run'), '--iters', '1',
                      '--workers', '0', '--device', 'cpu', '--precision', 'fp32',
                      '--no-progress', '--init-from', str(model)]) == 0  # fmt: skip
-    assert cli.main(args) == 1
-    assert 'pass --force' in capsys.readouterr().err
-    assert cli.main([*args, '--force']) == 0
