@@ -112,6 +112,19 @@ def test_detector_settings_from_strings() -> None:
         with_detector_settings(base, ['roi_min_crop_m=-0.5'])
 
 
+def test_settings_vary_features_and_cell_size_like_table_2() -> None:
+    base = model_preset('default')
+    got = with_detector_settings(base, ['features=F1star', 'cell_size=0.10'])
+    assert got.features == 'F1*' and got.grid.cell_size == 0.10
+    # The preset's 60 x 60 m extent at 0.10 m: 600 x 600 cells instead of 400 x 400.
+    assert (got.grid.rows, got.grid.cols) == (600, 600)
+    assert got.grid.x_range == base.grid.x_range and got.detector == base.detector
+    with pytest.raises(ConfigError, match='features'):
+        with_detector_settings(base, ['features=F9'])
+    with pytest.raises(ConfigError, match='cell_size'):
+        with_detector_settings(base, ['cell_size=0.13'])
+
+
 def test_feature_alias_is_stored_canonically() -> None:
     config = ModelConfig(features='F1star')
     assert config.features == 'F1*'

@@ -596,13 +596,20 @@ def model_preset(name: str) -> ModelConfig:
     return MODEL_PRESETS[key]
 
 
+# ModelConfig fields that ``with_detector_settings`` accepts beside the DetectorConfig ones.
+MODEL_LEVEL_SETTINGS = ('features', 'cell_size')
+
+
 def with_detector_settings(config: ModelConfig, items: Sequence[str]) -> ModelConfig:
     """``config`` with DetectorConfig fields set from ``FIELD=VALUE`` strings.
 
     Values are Python literals (``0.5``, ``True``, ``(1.0, 2.0)``; lists become tuples), else
-    taken as strings. Unknown fields and invalid values fail naming the field.
+    taken as strings. Two model-level fields are accepted as well, so that one preset can be
+    varied the way the paper's Table 2 varies Net 1: ``features`` (a FEATURE_SETS name) and
+    ``cell_size`` (m; the grid keeps the preset's ranges). Unknown fields and invalid values
+    fail naming the field.
     """
-    known = {f.name for f in fields(DetectorConfig)}
+    known = {f.name for f in fields(DetectorConfig)} | set(MODEL_LEVEL_SETTINGS)
     changes: dict[str, Any] = {}
     for item in items:
         key, eq, text = item.partition('=')
@@ -617,7 +624,11 @@ def with_detector_settings(config: ModelConfig, items: Sequence[str]) -> ModelCo
         changes[key] = tuple(value) if isinstance(value, list) else value
     if not changes:
         return config
+    features = changes.pop('features', config.features)
+    cell_size = changes.pop('cell_size', config.grid.cell_size)
     try:
-        return replace(config, detector=replace(config.detector, **changes))
+        grid = replace(config.grid, cell_size=float(cell_size))
+        detector = replace(config.detector, **changes)
+        return replace(config, grid=grid, features=str(features), detector=detector)
     except (TypeError, ValueError) as err:
         raise ConfigError(f'detector settings {list(items)}: {err}') from None

@@ -1243,8 +1243,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action='append',
         default=[],
         metavar='FIELD=VALUE',
-        help='a DetectorConfig field of the preset, e.g. roi_batch_size=128 '
-        '(repeatable; needs --preset)',
+        help='a DetectorConfig field of the preset, e.g. roi_batch_size=128, or the '
+        'features / cell_size of its grid, e.g. features=F2 (repeatable; needs --preset)',
     )
     model.add_argument(
         '--init-from',
