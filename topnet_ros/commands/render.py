@@ -32,7 +32,7 @@ import argparse
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -46,6 +46,10 @@ from topnet_ros.kitti_constants import (
     KITTI_TYPES,
     class_colour,
 )
+
+if TYPE_CHECKING:
+    from topnet_ros.boxes import Boxes
+    from topnet_ros.data.kitti import Calibration
 
 # The label boxes of the grid picture in a colour per KITTI type; other types are drawn grey.
 LABEL_TYPE_COLOURS = {
@@ -79,9 +83,9 @@ class Scan:
     name: str
     points: np.ndarray
     fov: FovCrop | None
-    boxes: Any = None
+    boxes: Boxes | None = None
     class_names: tuple[str, ...] = KITTI_TYPES
-    calib: Any = None
+    calib: Calibration | None = None
     image_path: Path | None = None
 
 
