@@ -21,7 +21,7 @@ from topnet_ros.commands.train import (
     milestones,
     train,
 )
-from topnet_ros.config import DetectorConfig, ModelConfig, model_preset
+from topnet_ros.config import DetectorConfig, ModelConfig, model_preset, with_detector_settings
 from topnet_ros.data.dataset import DetectionDataset, collate
 from topnet_ros.data.sources import frames_of
 from topnet_ros.detector.checkpoint import MODEL_KEYS, load_model, read_checkpoint
@@ -227,6 +227,31 @@ def test_init_from_into_a_preset_with_new_training_options(toy_root: Path, tmp_p
     with pytest.raises(ConfigError, match='do not fit'):
         train(toy_root, tmp_path / 'three', other, _config(iters=1), init_from=exported,
               **common)  # fmt: skip
+
+
+def test_init_partial_takes_the_weights_that_fit_another_feature_set(
+    toy_root: Path, tmp_path: Path
+) -> None:
+    # Transfer to F3 (3 input layers instead of F1's 5): only the first convolution starts
+    # fresh; every other weight is the file's.
+    common = dict(val_split='none', device='cpu', progress=False, log=_quiet())
+    train(toy_root, tmp_path / 'one', toy_model_config(), _config(iters=1), **common)
+    exported = tmp_path / 'one' / 'model.pt'
+    start = load_model(exported).model.state_dict()
+    f3 = with_detector_settings(toy_model_config(), ['features=F3'])
+    with pytest.raises(ConfigError, match='features'):
+        train(toy_root, tmp_path / 'two', f3, _config(iters=1), init_from=exported, **common)
+    run = train(toy_root, tmp_path / 'three', f3, _config(iters=1, lr=1e-9),
+                init_from=exported, init_partial=True, **common)  # fmt: skip
+    assert run.model.config.features == 'F3'
+    mine = dict(run.model.named_parameters())  # (batch-norm statistics move in one step)
+    differ = sorted(n for n, v in mine.items() if v.shape != start[n].shape)
+    # The first convolution alone: its input side is 3 layers wide now, not 5.
+    assert len(differ) == 1 and mine[differ[0]].dim() == 4
+    assert (mine[differ[0]].shape[1], start[differ[0]].shape[1]) == (3, 5)
+    for name, value in mine.items():
+        if name not in differ:
+            assert torch.allclose(value, start[name], atol=1e-5), name
 
 
 def test_resume_without_a_checkpoint_is_an_error(toy_root: Path, tmp_path: Path) -> None:

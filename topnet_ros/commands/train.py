@@ -461,6 +461,7 @@ def _resolve_model(
     init_from: Path | None,
     resume_content: Mapping[str, Any] | None,
     device: torch.device,
+    init_partial: bool = False,
 ) -> tuple[TopNetDetector, str]:
     """The model to train: resumed, initialised from a file, or fresh; and where from."""
     if resume_content is not None:
@@ -476,6 +477,13 @@ def _resolve_model(
         loaded = model_from_checkpoint(content, device, str(init_from))
         if model_config is None or model_config == loaded.config:
             return loaded.model, f'weights of {init_from}'
+        if init_partial:
+            model, fresh = _fitting_weights_into(model_config, loaded.model, device)
+            what = ', '.join(fresh) if fresh else 'none'
+            return model, (
+                f'weights of {init_from} where they fit the preset {model_config.name!r} '
+                f'(fresh: {what})'
+            )
         return _weights_into(model_config, loaded, init_from, device), (
             f'weights of {init_from} in the preset {model_config.name!r}'
         )
@@ -515,6 +523,29 @@ def _weights_into(
             f'{config.name!r}: {str(err).splitlines()[0]}'
         ) from None
     return model
+
+
+def _fitting_weights_into(
+    config: ModelConfig, source: torch.nn.Module, device: torch.device
+) -> tuple[TopNetDetector, list[str]]:
+    """A fresh model of ``config`` that takes every weight and buffer of ``source`` whose
+    name and shape it shares (transfer to another feature set, cell size or box encoding);
+    returns it with the names of the modules that kept fresh weights, shortened to the
+    module that holds them."""
+    model = TopNetDetector(config).to(device)
+    theirs = source.state_dict()
+    state = model.state_dict()
+    fresh: list[str] = []
+    for name, value in state.items():
+        other = theirs.get(name)
+        if other is not None and other.shape == value.shape:
+            state[name] = other.to(value.device, value.dtype)
+        else:
+            module = name.rsplit('.', 1)[0]
+            if module not in fresh:
+                fresh.append(module)
+    model.load_state_dict(state, strict=True)
+    return model, fresh
 
 
 def _specs(
@@ -673,6 +704,7 @@ def train(
     val_source: str | None = None,
     resume: bool = False,
     init_from: str | Path | None = None,
+    init_partial: bool = False,
     device: str = 'auto',
     grid_cache: str | Path | None = None,
     stop_at: int | None = None,
@@ -699,6 +731,8 @@ def train(
         resume: continue RUN_DIR/checkpoints/last.pt exactly where it stopped.
         init_from: start from the weights of this model file or checkpoint (iteration 0,
             fresh optimiser).
+        init_partial: with ``init_from`` and another preset, take the weights that fit by
+            name and shape and start the rest fresh (instead of refusing).
         device: 'cpu', 'cuda' or 'auto' (under torchrun: this process's GPU).
         grid_cache: folder for the validation frames' grids (gridded once per setting).
         stop_at: stop (with a checkpoint) once this iteration is reached; the run can be
@@ -723,6 +757,8 @@ def train(
         raise ConfigError(f'--max-minutes must be > 0, got {max_minutes}')
     if init_from is not None and resume:
         raise ConfigError('--resume and --init-from exclude each other')
+    if init_partial and init_from is None:
+        raise ConfigError('--init-partial needs --init-from')
     specs = _specs(data_dir, train_split, val_split)
     if resume:
         resume_content = read_training_checkpoint(last_path)
@@ -736,7 +772,11 @@ def train(
     # Same weights on every process: seed before building the model.
     torch.manual_seed(config.seed)
     model, source = _resolve_model(
-        model_config, None if init_from is None else Path(init_from), resume_content, ctx.device
+        model_config,
+        None if init_from is None else Path(init_from),
+        resume_content,
+        ctx.device,
+        init_partial=init_partial,
     )
     model.train()
     mconf = model.config
@@ -1252,6 +1292,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         help='start from these weights (model file or checkpoint)',
     )
+    model.add_argument(
+        '--init-partial',
+        action='store_true',
+        help='with --init-from and a --preset / --set that changes layer shapes (another '
+        'feature set, box encoding, no heading bin): take the weights that fit, start the '
+        'rest fresh',
+    )
     run_group = parser.add_argument_group('run')
     run_group.add_argument(
         '--out',
@@ -1357,6 +1404,7 @@ def run(args: argparse.Namespace) -> int:
         val_source=args.val_source,
         resume=args.resume,
         init_from=args.init_from,
+        init_partial=args.init_partial,
         device=args.device,
         grid_cache=args.grid_cache,
         stop_at=args.stop_at,
