@@ -359,6 +359,31 @@ def test_corrupt_cloud_stops_with_a_valid_bag(tmp_path: Path) -> None:
     assert_valid_partial(out_bag, 2)
 
 
+@pytest.mark.parametrize('cut_bytes', [200, 300_000])
+def test_cut_input_mcap_is_replayed_up_to_its_cut(
+    tmp_path: Path, cut_bytes: int, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture,
+) -> None:  # fmt: skip
+    """A recorder that crashed leaves an mcap without its end (and no metadata.yaml): replay
+    reads the clouds of its whole records and says so."""
+    msgs = kitti_like_messages(30)
+    in_bag = tmp_path / 'crashed'
+    write_bag(in_bag, msgs, 'mcap')
+    (mcap_file,) = in_bag.glob('*.mcap')
+    data = mcap_file.read_bytes()
+    mcap_file.write_bytes(data[:-cut_bytes])
+    (in_bag / 'metadata.yaml').unlink()
+    monkeypatch.setattr(replay, 'load_pipeline', lambda config: StandInPipeline())
+    out_bag = tmp_path / 'out.bag'
+    assert topnet_main(['replay', str(in_bag), str(out_bag), '--no-progress']) == 0
+    text = capsys.readouterr().out
+    kept = 30 if cut_bytes == 200 else 22  # 22 clouds fill the first 1 MiB chunk
+    assert f'{kept}/{kept} clouds of /kitti/velo/pointcloud replayed' in text
+    assert 'read up to its last whole record instead' in text
+    dets = outputs(out_bag)[replay.DETECTIONS_TOPIC]
+    assert [t for t, _ in dets] == [m[2] for m in msgs[:kept]]
+
+
 def test_cli_reports_how_far_it_got(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                     capsys: pytest.CaptureFixture) -> None:  # fmt: skip
     msgs = kitti_like_messages(4)

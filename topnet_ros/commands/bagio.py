@@ -1,16 +1,22 @@
 """rosbag2 input and output for the commands: one reader, one writer, shared by ``topnet
 replay``, ``topnet kitti2bag``, ``topnet eval --bag`` and ``topnet render BAG``.
 
+Bags are read through rosbags' AnyReader (the definitions a bag stores, Jazzy's where it
+stores none); beside it, the recovery of an mcap cut short, read up to its last whole record.
 With msg_adapters/typestore.py, the commands are the only code that imports rosbags.
 """
 
 from __future__ import annotations
 
+import io
+import logging
+import os
 import shutil
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+from rosbags.highlevel import AnyReader
 from rosbags.interfaces import (
     Connection,
     MessageDefinitionFormat,
@@ -22,10 +28,12 @@ from rosbags.interfaces import (
     QosTime,
 )
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer
-from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
+from rosbags.typesys import get_types_from_msg
 
 from msg_adapters.typestore import jazzy_typestore
 from topnet_ros.errors import ConfigError, DataError
+
+_log = logging.getLogger(__name__)
 
 STORAGES: dict[str, StoragePlugin] = {'mcap': StoragePlugin.MCAP, 'sqlite3': StoragePlugin.SQLITE3}
 # What a stored message's bytes may start with: the CDR encapsulation header (little or
@@ -156,13 +164,30 @@ class BagWriter:
         self.close()
 
 
+class _Rosbag2AnyReader(AnyReader):
+    """rosbags' AnyReader, reading every path as rosbag2.
+
+    AnyReader takes a path ending in ``.bag`` for a ROS 1 bag, while a rosbag2 folder may be
+    named so (``out.bag``); ROS 1 bags are not read here at all.
+    """
+
+    def __init__(self, paths: Sequence[Any], default_typestore: Any) -> None:
+        super().__init__(paths, default_typestore=default_typestore)
+        if not self.is2:
+            self.is2 = True
+            self.readers = [Reader(path) for path in paths]
+
+
 class BagReader:
     """A rosbag2 bag (folder with metadata.yaml, or a lone .mcap/.db3 file), opened.
 
-    Messages decode with the definitions the bag carries, as rosbags' AnyReader does; types
-    a bag stores without a definition (rosbag2 before format 8) fall back to Jazzy's. Unlike
-    AnyReader this takes a folder named ``*.bag`` as rosbag2 (AnyReader reads any ``.bag``
-    as ROS 1).
+    Read through rosbags' AnyReader: messages decode with the definitions the bag carries,
+    and types it stores without one (rosbag2 before format 8, or a recorder that did not find
+    the definition) with Jazzy's. A folder named ``*.bag`` is read as rosbag2.
+
+    An mcap bag that cannot be opened whole (cut short by a crash or a full disk: no summary,
+    no footer, possibly no metadata.yaml) is read up to its last whole record instead;
+    ``recovered`` then says what was found, and a warning is logged.
 
     Raises:
         DataError: the path is missing or not a readable rosbag2 bag.
@@ -172,17 +197,21 @@ class BagReader:
         self.path = Path(path)
         if not self.path.exists():
             raise DataError(f'{self.path}: bag not found')
+        self.recovered: str | None = None
+        jazzy = jazzy_typestore()
         try:
-            self._reader = Reader(self.path)
-            self._reader.open()
+            self._reader = _open_any([self.path], jazzy)
         except Exception as err:  # rosbags raises several error types for unreadable bags
-            raise DataError(f'{self.path}: cannot open as a rosbag2 bag: {err}') from None
+            reason = f'{self.path}: cannot open as a rosbag2 bag: {err}'
+            self._reader, self.recovered = _recover(self.path, jazzy, str(err), reason)
+            _log.warning('%s', self.recovered)
         self.connections: list[Connection] = list(self._reader.connections)
         try:
-            self.typestore = _bag_typestore(self.connections)
+            _add_jazzy_definitions(self._reader.typestore, self.connections, jazzy)
         except Exception as err:
             self._reader.close()
             raise DataError(f'{self.path}: bad message definitions: {err}') from None
+        self.typestore = self._reader.typestore
 
     def messages(
         self, connections: Iterable[Connection] = ()
@@ -191,12 +220,23 @@ class BagReader:
         return self._reader.messages(connections=list(connections))
 
     def deserialize(self, raw: bytes | memoryview, msgtype: str) -> Any:
-        """Decode CDR bytes with the bag's definition of ``msgtype``."""
-        return self.typestore.deserialize_cdr(raw, msgtype)
+        """Decode CDR bytes with the bag's definition of ``msgtype``.
+
+        Raises:
+            DataError: the bytes are not a ``msgtype`` message, or the bag has no definition
+                of it and it is not a Jazzy type.
+        """
+        if msgtype not in self.typestore.fielddefs:
+            raise DataError(f'{msgtype} has no definition in the bag and is not a ROS 2 Jazzy '
+                            'type')  # fmt: skip
+        try:
+            return self.typestore.deserialize_cdr(raw, msgtype)
+        except Exception as err:  # a corrupt message: rosbags and struct raise several types
+            raise DataError(f'not a valid {msgtype} message: {err}') from None
 
     def close(self) -> None:
         """Close the bag."""
-        if self._reader.is_open:
+        if self._reader.stack is not None:
             self._reader.close()
 
     def __enter__(self) -> BagReader:
@@ -206,31 +246,165 @@ class BagReader:
         self.close()
 
 
-def _bag_typestore(connections: Iterable[Connection]) -> Any:
-    """A typestore of the definitions stored with ``connections`` (Jazzy's where none)."""
-    jazzy = jazzy_typestore()
-    types: dict[str, Any] = {}
-    for conn in connections:
-        fmt, text = conn.msgdef.format, conn.msgdef.data
-        if fmt == MessageDefinitionFormat.MSG:
-            types.update(get_types_from_msg(text, conn.msgtype))
-        elif fmt == MessageDefinitionFormat.IDL:
-            # Several IDL files concatenated, each after a '=' * 80 line and an 'IDL: ' line.
-            sep = '=' * 80 + '\n'
-            if text.startswith(sep + 'IDL: '):
-                parts = [part.split('\n', 1)[1] for part in text.split(sep)[1:]]
-            else:
-                parts = [text]
-            for part in parts:
-                types.update(get_types_from_idl(part))
-        elif conn.msgtype in jazzy.fielddefs:
-            types[conn.msgtype] = jazzy.fielddefs[conn.msgtype]
+def _open_any(paths: Sequence[Any], jazzy: Any) -> AnyReader:
+    reader = _Rosbag2AnyReader(paths, jazzy)
+    reader.open()
+    return reader
+
+
+def _add_jazzy_definitions(typestore: Any, connections: Iterable[Connection], jazzy: Any) -> None:
+    """Register Jazzy's definition (and those it uses) of each type the bag stores none of.
+
+    AnyReader falls back to its default typestore only when no topic carries a definition;
+    in a bag where some do, the others would not decode.
+    """
+    missing = {c.msgtype for c in connections if c.msgtype not in typestore.fielddefs}
+    for msgtype in sorted(missing & set(jazzy.fielddefs)):
+        text, _ = jazzy.generate_msgdef(msgtype, ros_version=2)
+        types = get_types_from_msg(text, msgtype)
+        typestore.register({k: v for k, v in types.items() if k not in typestore.fielddefs})
+
+
+# ---------------------------------------------------------------------------------------------
+# Reading what a cut mcap holds
+
+MCAP_MAGIC = b'\x89MCAP0\r\n'
+_OP_HEADER, _OP_FOOTER, _OP_DATA_END, _LAST_OP = 0x01, 0x02, 0x0F, 0x10
+# What a cut mcap gets in place of the end it lost: a Data End record (no CRC), a Footer that
+# points to no summary section, and the closing magic. A reader then scans the records, as
+# it does for an mcap written without a summary.
+MCAP_END = (
+    bytes([_OP_DATA_END]) + (4).to_bytes(8, 'little') + bytes(4)
+    + bytes([_OP_FOOTER]) + (20).to_bytes(8, 'little') + bytes(20)
+    + MCAP_MAGIC
+)  # fmt: skip
+
+
+def whole_records_end(path: Path) -> int | None:
+    """Where the data section of an mcap file ends, as far as it is whole.
+
+    Records are walked by their lengths from the header on; the walk stops at the Data End
+    record (a finished file) or at the first record that does not fit in the file (one cut
+    short) or has no known opcode.
+
+    Returns:
+        The byte offset after the last whole record, or None where the file does not start
+        with the mcap magic and a whole header record.
+    """
+    with path.open('rb') as f:
+        if f.read(len(MCAP_MAGIC)) != MCAP_MAGIC:
+            return None
+        size = os.fstat(f.fileno()).st_size
+        pos = len(MCAP_MAGIC)
+        while pos + 9 <= size:
+            f.seek(pos)
+            head = f.read(9)
+            opcode, length = head[0], int.from_bytes(head[1:], 'little')
+            if opcode in (_OP_DATA_END, _OP_FOOTER) or not 0 < opcode <= _LAST_OP:
+                break
+            if (opcode == _OP_HEADER) != (pos == len(MCAP_MAGIC)) or pos + 9 + length > size:
+                break
+            pos += 9 + length
+    return pos if pos > len(MCAP_MAGIC) else None
+
+
+class _SplicedFile(io.RawIOBase):
+    """Bytes [0, end) of a file followed by ``tail``, read-only and seekable."""
+
+    def __init__(self, path: Path, end: int, tail: bytes) -> None:
+        super().__init__()
+        self._file = path.open('rb')
+        self._end, self._tail = end, tail
+        self._size = end + len(tail)
+        self._pos = 0
+
+    def readable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return self._pos
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        base = {io.SEEK_SET: 0, io.SEEK_CUR: self._pos, io.SEEK_END: self._size}[whence]
+        self._pos = max(0, base + offset)
+        return self._pos
+
+    def readinto(self, buffer: Any) -> int:
+        view = memoryview(buffer).cast('B')
+        if self._pos < self._end:
+            self._file.seek(self._pos)
+            n = self._file.readinto(view[: min(len(view), self._end - self._pos)]) or 0
         else:
-            raise DataError(f'topic {conn.topic}: {conn.msgtype} has no stored definition and is '
-                            'not a ROS 2 Jazzy type')  # fmt: skip
-    typestore = get_typestore(Stores.EMPTY)
-    typestore.register(types)
-    return typestore
+            part = self._tail[self._pos - self._end : self._pos - self._end + len(view)]
+            n = len(part)
+            view[:n] = part
+        self._pos += n
+        return n
+
+    def close(self) -> None:
+        self._file.close()
+        super().close()
+
+
+class _CutMcap:
+    """A cut mcap file as rosbags reads it (its RPath protocol): the whole records, then
+    MCAP_END."""
+
+    def __init__(self, path: Path, end: int) -> None:
+        self.path, self.end = path, end
+        self.size = path.stat().st_size
+        self.name, self.stem, self.suffix = path.name, path.stem, '.mcap'
+
+    def exists(self) -> bool:
+        return True
+
+    def is_dir(self) -> bool:
+        return False
+
+    def open(self, mode: str = 'rb') -> io.BufferedReader:
+        return io.BufferedReader(_SplicedFile(self.path, self.end, MCAP_END))
+
+    def __str__(self) -> str:
+        return str(self.path)
+
+
+def _mcap_files(path: Path) -> list[Path]:
+    """The mcap files of a bag: the file itself, or those in the folder in split order."""
+    if path.is_file():
+        return [path] if path.suffix == '.mcap' else []
+    return sorted(path.glob('*.mcap'), key=lambda p: (len(p.name), p.name))
+
+
+def _recover(path: Path, jazzy: Any, why: str, error: str) -> tuple[AnyReader, str]:
+    """An AnyReader of the whole records of a bag's mcap files, and a line saying so.
+
+    Raises:
+        DataError: ``error``, where the bag has no mcap file with a whole header or even
+            its whole records do not open.
+    """
+    parts = []
+    for file in _mcap_files(path):
+        end = whole_records_end(file)
+        if end is not None:
+            parts.append(_CutMcap(file, end))
+    if not parts:
+        raise DataError(error)
+    try:
+        reader = _open_any(parts, jazzy)
+    except Exception:
+        raise DataError(error) from None
+    count = sum(c.msgcount for c in reader.connections)
+    if count == 0:
+        reader.close()
+        raise DataError(f'{error}; not one message in it is whole')
+    topics = len({c.topic for c in reader.connections})
+    kept = ', '.join(f'{p.name}: {p.end} of {p.size} bytes' for p in parts)
+    note = (f'{path} cannot be opened whole ({why}); read up to its last whole record '
+            f'instead: {count} messages on {topics} topics ({kept})')  # fmt: skip
+    return reader, note
 
 
 def open_reader(path: str | Path) -> BagReader:

@@ -68,6 +68,8 @@ class ReplaySummary:
         stopped: None when the whole bag was replayed, else why it stopped early.
         errors: the first few rejection messages.
         counts: messages written per output topic.
+        recovered: None, or what was read of an input bag that could not be opened whole
+            (a cut mcap; see bagio.BagReader).
     """
 
     in_bag: Path
@@ -86,6 +88,7 @@ class ReplaySummary:
     stopped: str | None = None
     errors: list[str] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)
+    recovered: str | None = None
 
     def report(self) -> str:
         """A few lines for the terminal: how far it got, and where the outputs are."""
@@ -96,6 +99,8 @@ class ReplaySummary:
         if self.first_stamp_ns is not None:
             lines.append(f'  stamps {_fmt_stamp(self.first_stamp_ns)} .. '
                          f'{_fmt_stamp(self.last_stamp_ns)}')  # fmt: skip
+        if self.recovered is not None:
+            lines.append(f'  input: {self.recovered}')
         lines.extend(f'  rejected: {e}' for e in self.errors)
         if self.stopped is not None:
             lines.append(
@@ -177,7 +182,7 @@ class _Interrupt:
 
 
 def replay_bag(
-    in_bag: str | Path,
+    in_bag: str | Path | BagReader,
     out_bag: str | Path,
     core: Any,
     *,
@@ -192,7 +197,7 @@ def replay_bag(
     """Run every cloud of ``topic`` in ``in_bag`` through ``core``, writing ``out_bag``.
 
     Args:
-        in_bag: a rosbag2 bag (mcap or sqlite3).
+        in_bag: a rosbag2 bag (mcap or sqlite3), or a BagReader of one (left open).
         out_bag: the bag to create (an existing one is replaced only with ``force``).
         core: a :class:`~topnet_ros.node_core.NodeCore` of a RosbagsFamily (its typestore
             serialises the outputs).
@@ -215,15 +220,17 @@ def replay_bag(
     """
     from topnet_ros.commands.progress import Progress
 
-    in_bag, out_bag = Path(in_bag), Path(out_bag)
-    if out_bag.resolve() == in_bag.resolve():
+    out_bag = Path(out_bag)
+    in_path = in_bag.path if isinstance(in_bag, BagReader) else Path(in_bag)
+    if out_bag.resolve() == in_path.resolve():
         raise DataError(f'{out_bag}: the output bag cannot be the input bag')
-    reader = open_reader(in_bag)
+    reader = in_bag if isinstance(in_bag, BagReader) else open_reader(in_bag)
     writer: BagWriter | None = None
     try:
         name = cloud_topic(reader.connections, topic)
         cloud_conns = [c for c in reader.connections if c.topic == name]
-        summary = ReplaySummary(in_bag, out_bag, name, sum(c.msgcount for c in cloud_conns))
+        summary = ReplaySummary(in_path, out_bag, name, sum(c.msgcount for c in cloud_conns))
+        summary.recovered = reader.recovered
         written = set(output_topics(core.config))
         if copy_input:
             conns = [c for c in reader.connections if c.topic not in written]
@@ -244,7 +251,8 @@ def replay_bag(
         if writer is not None:
             writer.close()
             summary.counts = dict(writer.counts)
-        reader.close()
+        if reader is not in_bag:
+            reader.close()
     return summary
 
 
@@ -471,12 +479,12 @@ def run(args: argparse.Namespace) -> int:
     # Check the bags before paying for the model.
     if args.out_bag.exists() and not args.force:
         raise DataError(f'{args.out_bag} exists; pass --force to overwrite it')
-    open_reader(args.in_bag).close()
-    core = make_core(load_pipeline(config), config)
-    summary = replay_bag(
-        args.in_bag, args.out_bag, core, topic=args.topic, copy_input=args.copy_input,
-        force=args.force, storage=args.storage, progress=not args.no_progress,
-    )  # fmt: skip
+    with open_reader(args.in_bag) as reader:
+        core = make_core(load_pipeline(config), config)
+        summary = replay_bag(
+            reader, args.out_bag, core, topic=args.topic, copy_input=args.copy_input,
+            force=args.force, storage=args.storage, progress=not args.no_progress,
+        )  # fmt: skip
     print(summary.report())
     sys.stdout.flush()
     if summary.stopped is None:
