@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import errno
+import io
+import os
 from pathlib import Path
 from typing import Any
 
@@ -14,7 +17,7 @@ from msg_adapters.families import RosbagsFamily, make_header
 from msg_adapters.pointcloud2 import from_xyzi, to_xyzi
 from msg_adapters.typestore import jazzy_typestore
 from topnet_ros.commands import bagio
-from topnet_ros.errors import DataError
+from topnet_ros.errors import DataError, OutputError
 
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
 STRING = 'std_msgs/msg/String'
@@ -178,3 +181,105 @@ def test_not_an_mcap_is_not_recovered(tmp_path: Path) -> None:
     mcap.write_bytes(b'\x89MCAP0\r\n' + b'\xff' * 50)  # the magic, then no whole header
     with pytest.raises(DataError, match='b: cannot open as a rosbag2 bag'):
         bagio.open_reader(bag)
+
+
+# ---------------------------------------------------------------------------------------------
+# Output faults
+
+
+class FullDisk(io.RawIOBase):
+    """A file on a disk with ``room`` bytes left: a write past it gets ENOSPC, as a full disk
+    answers (the write that crosses the limit writes what fits)."""
+
+    def __init__(self, raw: Any, room: int) -> None:
+        super().__init__()
+        self.raw, self.room = raw, room
+
+    def writable(self) -> bool:
+        return True
+
+    def seekable(self) -> bool:
+        return True
+
+    def write(self, data: Any) -> int:
+        if self.room <= 0:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        n = self.raw.write(bytes(data)[: self.room])
+        self.room -= n
+        return n
+
+    def seek(self, offset: int, whence: int = io.SEEK_SET) -> int:
+        return self.raw.seek(offset, whence)
+
+    def tell(self) -> int:
+        return self.raw.tell()
+
+    def close(self) -> None:
+        self.raw.close()
+        super().close()
+
+
+def fill_disk_after(monkeypatch: pytest.MonkeyPatch, room: int) -> None:
+    """Every mcap that rosbags writes from now on has ``room`` bytes left after its header."""
+    from rosbags.rosbag2 import storage_mcap
+
+    original = storage_mcap.McapWriter.__init__
+
+    def init(self: Any, path: Path, compression: Any) -> None:
+        original(self, path, compression)
+        self.bio.flush()
+        self.bio = io.BufferedWriter(FullDisk(self.bio.detach(), room))
+
+    monkeypatch.setattr(storage_mcap.McapWriter, '__init__', init)
+
+
+def raw_messages(bag: Path) -> list[tuple[str, int, bytes]]:
+    """Every message of a bag folder, read by rosbags' plain reader (metadata.yaml and all)."""
+    from rosbags.rosbag2 import Reader
+
+    with Reader(bag) as reader:
+        return [(c.topic, t, bytes(d)) for c, t, d in reader.messages()]
+
+
+@pytest.mark.parametrize('room', [700_000, 2_500_000, 9_000_000])
+def test_full_disk_leaves_a_valid_bag_of_what_reached_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, room: int
+) -> None:
+    msgs = [m for k, c in enumerate(big_clouds(30)) for m in (c, clouds_and_notes(30)[2 * k + 1])]
+    reference = raw_messages(write_bag(tmp_path / 'whole', msgs))
+    fill_disk_after(monkeypatch, room)
+    bag = tmp_path / 'full'
+    writer = bagio.BagWriter(bag)
+    written = 0
+    with pytest.raises(OutputError, match='No space left on device') as fault:
+        for topic, msgtype, log_ns, msg in msgs:
+            writer.write(topic, msgtype, log_ns, msg)
+            written += 1
+        writer.close()  # a fault in the last chunk or the summary
+    writer.close()  # nothing more to do
+    kept = raw_messages(bag)  # a bag folder that rosbags opens, metadata.yaml and all
+    assert kept == reference[: len(kept)]  # the first messages, byte for byte
+    # Lost: at most the chunk in the making (about 1 MiB, here three or four clouds).
+    assert written - 8 <= len(kept) <= written
+    assert sum(writer.counts.values()) == len(kept)
+    assert f'closed as a valid bag of the {len(kept)} messages' in str(fault.value)
+    with bagio.open_reader(bag) as reader:
+        assert reader.recovered is None  # whole: no recovery needed
+    with pytest.raises(OutputError, match='cannot write after'):
+        writer.write('/note', STRING, 0, string('late'))
+
+
+def test_unwritable_bag_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    (tmp_path / 'file').write_text('')
+    for path, reason in ((Path('/proc/topnet/out'), 'ENOENT'),
+                         (tmp_path / 'file' / 'out', 'ENOTDIR')):  # fmt: skip
+        with pytest.raises(OutputError, match=f'cannot create the bag: .* \\({reason}\\)'):
+            bagio.BagWriter(path)
+        assert not path.exists()
+
+    def read_only(self: Path, *args: Any, **kwargs: Any) -> None:
+        raise OSError(errno.EROFS, os.strerror(errno.EROFS), str(self))
+
+    monkeypatch.setattr(Path, 'mkdir', read_only)
+    with pytest.raises(OutputError, match=r'Read-only file system \(EROFS\)'):
+        bagio.BagWriter(tmp_path / 'out')

@@ -29,7 +29,7 @@ from topnet_ros.data.kitti import (
     write_calib,
     write_velodyne,
 )
-from topnet_ros.errors import DataError
+from topnet_ros.errors import DataError, OutputError
 
 LABELS = [
     'Car 0.00 0 1.85 387.63 181.54 423.81 203.12 1.67 1.87 3.69 -16.53 2.39 58.49 1.57\n'
@@ -536,3 +536,19 @@ def test_interrupted_or_failed_conversion_leaves_a_readable_bag(
         kitti2bag.convert(root, bag, progress=False)
     got = decode_all(bag)
     assert len(got[kitti2bag.CLOUD_TOPIC]) == 1 and len(got[kitti2bag.LABEL_TOPIC]) == 1
+
+
+def test_full_disk_leaves_a_valid_bag_of_the_frames_that_reached_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from test_bagio import fill_disk_after, raw_messages
+
+    frames = tuple(f'{k:06d}' for k in range(60))
+    root = make_object_layout(tmp_path / 'kitti', frames)  # 48 kB scans: 21 to a 1 MiB chunk
+    fill_disk_after(monkeypatch, 1_500_000)
+    bag = tmp_path / 'full.bag'
+    with pytest.raises(OutputError, match=r'No space .* 4\d of 60 frames had been sent'):
+        kitti2bag.convert(root, bag, progress=False)
+    ids = [m.data for _, m in decode_all(bag)[kitti2bag.FRAME_ID_TOPIC]]
+    assert ids == list(frames[: len(ids)]) and len(ids) in (20, 21)
+    assert raw_messages(bag)  # a bag folder that rosbags opens, metadata.yaml and all

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 from pathlib import Path
 from types import SimpleNamespace
@@ -397,6 +398,40 @@ def test_cli_reports_how_far_it_got(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     assert '3/4 clouds of /kitti/velo/pointcloud replayed' in text
     assert 'stopped early after 3 of 4 clouds: cloud 4' in text
     assert_valid_partial(out_bag, 3)
+
+
+def test_full_disk_leaves_a_valid_bag_of_what_reached_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:  # fmt: skip
+    from test_bagio import fill_disk_after, raw_messages
+
+    in_bag = tmp_path / 'in.bag'
+    write_bag(in_bag, kitti_like_messages(30), 'mcap')
+    monkeypatch.setattr(replay, 'load_pipeline', lambda config: StandInPipeline())
+    whole = tmp_path / 'whole.bag'
+    assert topnet_main(['replay', str(in_bag), str(whole), '--no-progress', '--copy-input']) == 0
+    capsys.readouterr()
+    fill_disk_after(monkeypatch, 3_000_000)  # the input copy and outputs of about 12 clouds
+    out_bag = tmp_path / 'out.bag'
+    argv = ['replay', str(in_bag), str(out_bag), '--no-progress', '--copy-input']
+    assert topnet_main(argv) == 1
+    text = capsys.readouterr().out
+    assert 'No space left on device (ENOSPC); closed as a valid bag of the' in text
+    kept = {}
+    for topic, log_ns, data in raw_messages(out_bag):  # rosbags opens it, metadata.yaml too
+        kept.setdefault(topic, []).append((log_ns, data))
+    reference = {}
+    for topic, log_ns, data in raw_messages(whole):
+        reference.setdefault(topic, []).append((log_ns, data))
+    clouds = len(kept[kitti2bag.CLOUD_TOPIC])
+    processed = int(re.search(r'stopped early after (\d+) of 30 clouds', text)[1])
+    # Lost: the chunk in the making when the disk filled (1 MiB, four clouds' outputs here).
+    assert 5 <= processed - 5 <= clouds < processed
+    assert len(kept[replay.DETECTIONS_TOPIC]) in (clouds - 1, clouds)
+    for topic, messages in kept.items():  # every message before the lost chunk, byte for byte
+        if topic != replay.DIAGNOSTICS_TOPIC:  # (they hold timings)
+            assert messages == reference[topic][: len(messages)], topic
+    assert f'{kitti2bag.CLOUD_TOPIC} {clouds}' in text
 
 
 def test_bad_cloud_is_rejected_and_the_replay_goes_on(tmp_path: Path) -> None:

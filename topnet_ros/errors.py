@@ -17,3 +17,8 @@ class DataError(TopnetError, ValueError):
 
 class ModelError(TopnetError):
     """A model file is missing, unreadable, or does not fit the requested pipeline."""
+
+
+class OutputError(TopnetError):
+    """An output cannot be written (a missing folder, a read-only file system, a full disk);
+    the message names it and says what of it was kept."""

@@ -8,11 +8,14 @@ With msg_adapters/typestore.py, the commands are the only code that imports rosb
 
 from __future__ import annotations
 
+import errno
 import io
 import logging
 import os
 import shutil
+import sqlite3
 from collections.abc import Iterable, Iterator, Sequence
+from contextlib import suppress
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +34,7 @@ from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_types_from_msg
 
 from msg_adapters.typestore import jazzy_typestore
-from topnet_ros.errors import ConfigError, DataError
+from topnet_ros.errors import ConfigError, DataError, OutputError
 
 _log = logging.getLogger(__name__)
 
@@ -95,21 +98,36 @@ def prepare_output(path: str | Path, force: bool) -> Path:
 class BagWriter:
     """A rosbag2 writer (format version 9) whose topics are added on first write.
 
+    A write that fails (a full disk, a lost file system) does not lose the bag: an mcap is
+    cut back to its last whole record and finished there (the chunk being written when the
+    fault came, at most about 1 MiB of messages, is lost), metadata.yaml written for what it
+    holds, ``counts`` set to that, and an OutputError says so. sqlite3 storage keeps nothing
+    after such a fault (rosbags commits at the end).
+
     Args:
         path: the bag folder to create (must not exist; see :func:`prepare_output`).
         storage: 'mcap' (default) or 'sqlite3'.
         typestore: the rosbags typestore messages are serialised with (Jazzy by default).
+
+    Raises:
+        OutputError: the bag folder cannot be created.
     """
 
     def __init__(self, path: str | Path, storage: str = 'mcap', typestore: Any = None) -> None:
         if storage not in STORAGES:
             raise ConfigError(f'storage must be one of {list(STORAGES)}, got {storage!r}')
         self.path = Path(path)
+        self.storage = storage
         self.typestore = typestore if typestore is not None else jazzy_typestore()
         self._writer = Writer(self.path, version=9, storage_plugin=STORAGES[storage])
-        self._writer.open()
+        try:
+            self._writer.open()
+        except OSError as err:
+            shutil.rmtree(self.path, ignore_errors=True)  # it did not exist (prepare_output)
+            raise OutputError(f'{self.path}: cannot create the bag: {describe(err)}') from None
         self._connections: dict[tuple[str, str], Connection] = {}
         self.counts: dict[str, int] = {}
+        self.fault: str | None = None
 
     def _connection(
         self, topic: str, msgtype: str, qos: Qos, msgdef: str | None, digest: str | None
@@ -131,10 +149,14 @@ class BagWriter:
     def write(
         self, topic: str, msgtype: str, log_time_ns: int, msg: Any, qos: Qos | None = None
     ) -> None:
-        """Serialise ``msg`` (a message of this writer's typestore) onto ``topic``."""
-        conn = self._connection(topic, msgtype, qos or qos_profile(10), None, None)
-        self._writer.write(conn, int(log_time_ns), self.typestore.serialize_cdr(msg, msgtype))
-        self.counts[topic] = self.counts.get(topic, 0) + 1
+        """Serialise ``msg`` (a message of this writer's typestore) onto ``topic``.
+
+        Raises:
+            OutputError: the bag cannot be written any more (see the class docs).
+        """
+        raw = self.typestore.serialize_cdr(msg, msgtype)
+        self._write(self._connection(topic, msgtype, qos or qos_profile(10), None, None),
+                    log_time_ns, raw)  # fmt: skip
 
     def write_raw(
         self,
@@ -148,20 +170,110 @@ class BagWriter:
         qos: Qos,
     ) -> None:
         """Copy already serialised CDR bytes, with the definition they were written with."""
-        conn = self._connection(topic, msgtype, qos, msgdef, digest)
-        self._writer.write(conn, int(log_time_ns), data)
-        self.counts[topic] = self.counts.get(topic, 0) + 1
+        self._write(self._connection(topic, msgtype, qos, msgdef, digest), log_time_ns, data)
+
+    def _write(self, conn: Connection, log_time_ns: int, data: bytes | memoryview) -> None:
+        if self.fault is not None:
+            raise OutputError(self.fault)
+        try:
+            self._writer.write(conn, int(log_time_ns), data)
+        except (OSError, sqlite3.Error) as err:
+            raise OutputError(self._salvage(err)) from None
+        self.counts[conn.topic] = self.counts.get(conn.topic, 0) + 1
 
     def close(self) -> None:
-        """Finish the bag (index, summary and metadata.yaml): it is then complete and valid."""
-        if self._writer.storage is not None:
+        """Finish the bag (index, summary and metadata.yaml): it is then complete and valid.
+
+        Raises:
+            OutputError: the end of the bag cannot be written (see the class docs).
+        """
+        if self.fault is not None or self._writer.storage is None:
+            return
+        try:
             self._writer.close()
+        except (OSError, sqlite3.Error) as err:
+            raise OutputError(self._salvage(err)) from None
+
+    def _salvage(self, err: BaseException) -> str:
+        """After a failed write: finish the bag with what reached the disk; what happened."""
+        written = sum(self.counts.values())
+        storage = self._writer.storage
+        with suppress(Exception):  # closes the file; its buffer cannot be written either
+            self._writer.abort()
+        head = f'{self.path}: cannot write after {written} messages: {describe(err)}'
+        if self.storage != 'mcap' or storage is None:
+            self.counts = {}
+            self.fault = f'{head}; the sqlite3 bag keeps nothing (it is committed at the end)'
+            return self.fault
+        try:
+            kept = _finish_mcap(self._writer, Path(storage.path))
+        except OutputError as again:
+            self.fault = f'{head}; {again}'
+            return self.fault
+        except Exception as again:
+            self.fault = (f'{head}; {storage.path} cannot be finished either '
+                          f'({describe(again)}): topnet replay and render still read its '
+                          'whole records')  # fmt: skip
+            return self.fault
+        self.counts = kept
+        held = ', '.join(f'{topic} {n}' for topic, n in kept.items() if n)
+        self.fault = (f'{head}; closed as a valid bag of the {sum(kept.values())} messages '
+                      'that reached the disk whole' + (f' ({held})' if held else ''))  # fmt: skip
+        return self.fault
 
     def __enter__(self) -> BagWriter:
         return self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+class _FinishedMcap:
+    """Stands in for rosbags' mcap storage once the file is finished here, so that rosbags'
+    Writer.close writes metadata.yaml (which is all it does with it then)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def close(self, version: int, metadata: str) -> None:
+        """The file already has its end."""
+
+
+def _finish_mcap(writer: Writer, path: Path) -> dict[str, int]:
+    """Cut an mcap that a failed write left half-written back to its last whole record, give
+    it an end (MCAP_END) and metadata.yaml; the messages it then holds, per topic.
+
+    rosbags' Writer writes metadata.yaml from its connections, counts and time range: they
+    are set to what the finished file holds, read back by rosbags.
+    """
+    end = whole_records_end(path)
+    if end is None:
+        raise OutputError(f'{path}: not even its header was written')
+    with path.open('r+b') as f:
+        f.truncate(end)  # frees what the failed write left, so the end fits on a full disk
+        f.seek(end)
+        f.write(MCAP_END)
+    with Reader(path) as reader:
+        held = {c.id: c.msgcount for c in reader.connections}
+        start, stop = reader.start_time, reader.end_time
+    writer.connections = [c for c in writer.connections if c.id in held]
+    writer.counts = {c.id: held[c.id] for c in writer.connections}
+    if any(held.values()):
+        writer.min_timestamp, writer.max_timestamp = start, stop - 1
+    writer.storage = _FinishedMcap(path)  # type: ignore[assignment]
+    try:
+        writer.close()
+    except OSError as err:
+        raise OutputError(f'{path} was finished, but not metadata.yaml ({describe(err)}): '
+                          'rosbags reads the file alone') from None  # fmt: skip
+    return {c.topic: held[c.id] for c in writer.connections}
+
+
+def describe(err: BaseException) -> str:
+    """An OS error as 'No space left on device (ENOSPC)'; others as their text."""
+    if isinstance(err, OSError) and err.errno is not None and err.errno in errno.errorcode:
+        return f'{err.strerror} ({errno.errorcode[err.errno]})'
+    return str(err)
 
 
 class _Rosbag2AnyReader(AnyReader):

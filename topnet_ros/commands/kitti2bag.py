@@ -63,7 +63,7 @@ from topnet_ros.data.kitti import (
     read_velodyne,
     resolve_split_dir,
 )
-from topnet_ros.errors import DataError
+from topnet_ros.errors import DataError, OutputError
 
 CLOUD_TOPIC = '/kitti/velo/pointcloud'
 TF_STATIC_TOPIC = '/tf_static'
@@ -625,6 +625,7 @@ def write_frames(
                     _write_image(bag, family, frame, frame.image, sensor)
                 done += 1
                 bar.update(1)
+            bag.close()  # within reach of the handlers: finishing it writes to the disk too
         except KeyboardInterrupt:
             print(f'kitti2bag: interrupted after {done} of {len(frames)} frames; '
                   f'{out_bag} holds them', file=sys.stderr)  # fmt: skip
@@ -632,6 +633,9 @@ def write_frames(
         except DataError as err:
             raise DataError(f'{err}; stopped after {done} of {len(frames)} frames, which '
                             f'{out_bag} holds') from None  # fmt: skip
+        except OutputError as err:  # the bag is closed with what reached the disk
+            raise OutputError(f'{err}; {done} of {len(frames)} frames had been sent to '
+                              'it') from None  # fmt: skip
         finally:
             counts = dict(bag.counts)
     return ConversionSummary(out_bag, source, done, counts)

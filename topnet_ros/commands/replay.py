@@ -36,7 +36,7 @@ from topnet_ros.commands.bagio import (
     prepare_output,
     qos_profile,
 )
-from topnet_ros.errors import ConfigError, DataError
+from topnet_ros.errors import ConfigError, DataError, OutputError
 
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
 DETECTIONS_TOPIC = '/detections'
@@ -70,6 +70,8 @@ class ReplaySummary:
         counts: messages written per output topic.
         recovered: None, or what was read of an input bag that could not be opened whole
             (a cut mcap; see bagio.BagReader).
+        output_fault: True when it stopped because ``out_bag`` could not be written (a full
+            disk); ``stopped`` then says what the bag holds.
     """
 
     in_bag: Path
@@ -89,6 +91,7 @@ class ReplaySummary:
     errors: list[str] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)
     recovered: str | None = None
+    output_fault: bool = False
 
     def report(self) -> str:
         """A few lines for the terminal: how far it got, and where the outputs are."""
@@ -96,6 +99,9 @@ class ReplaySummary:
             f'{self.processed}/{self.clouds_total} clouds of {self.topic} replayed into '
             f'{self.out_bag}' + (f' ({self.rejected} rejected)' if self.rejected else '')
         ]
+        if self.output_fault:
+            held = self.counts.get(DETECTIONS_TOPIC, 0)
+            lines[0] += f'; it holds the outputs of {held} of them'
         if self.first_stamp_ns is not None:
             lines.append(f'  stamps {_fmt_stamp(self.first_stamp_ns)} .. '
                          f'{_fmt_stamp(self.last_stamp_ns)}')  # fmt: skip
@@ -103,10 +109,11 @@ class ReplaySummary:
             lines.append(f'  input: {self.recovered}')
         lines.extend(f'  rejected: {e}' for e in self.errors)
         if self.stopped is not None:
-            lines.append(
-                f'  stopped early after {self.clouds_read} of {self.clouds_total} clouds: '
-                f'{self.stopped}; {self.out_bag} is a complete bag of everything before it'
-            )
+            kept = '' if self.output_fault else (
+                f'; {self.out_bag} is a complete bag of everything before it'
+            )  # fmt: skip
+            lines.append(f'  stopped early after {self.clouds_read} of {self.clouds_total} '
+                         f'clouds: {self.stopped}{kept}')  # fmt: skip
         lines.append('  written: ' + ', '.join(f'{t} {n}' for t, n in self.counts.items()))
         return '\n'.join(lines)
 
@@ -213,7 +220,8 @@ def replay_bag(
     Returns:
         A :class:`ReplaySummary`. A Ctrl-C or a cloud that cannot be decoded stops the
         replay early (``summary.stopped`` says why); ``out_bag`` is then still a complete,
-        readable bag of everything processed before.
+        readable bag of everything processed before. A fault writing ``out_bag`` (a full
+        disk) stops it too, with the bag closed on what reached the disk (see BagWriter).
 
     Raises:
         DataError: the input cannot be opened, has no such topic, or ``out_bag`` exists.
@@ -240,13 +248,16 @@ def replay_bag(
         writer = BagWriter(out_bag, storage, core.family.typestore)
         bar = Progress(summary.clouds_total, 'scans', desc='replay', stream=stream,
                        enabled=progress)  # fmt: skip
-        with _Interrupt() as interrupt, bar:
-            _replay_loop(
-                reader, writer, core, conns, name, summary, interrupt, bar, on_output, copy_input
-            )
-        if summary.last_log_ns is not None and summary.diagnosed_clouds != summary.clouds_read:
-            # The final counts, however the replay ended.
-            _write_diagnostics(writer, core, summary.last_log_ns, summary)
+        try:
+            with _Interrupt() as interrupt, bar:
+                _replay_loop(reader, writer, core, conns, name, summary, interrupt, bar,
+                             on_output, copy_input)  # fmt: skip
+            if summary.last_log_ns is not None and summary.diagnosed_clouds != summary.clouds_read:
+                # The final counts, however the replay ended.
+                _write_diagnostics(writer, core, summary.last_log_ns, summary)
+            writer.close()
+        except OutputError as err:  # the bag is closed with what reached the disk
+            summary.stopped, summary.output_fault = str(err), True
     finally:
         if writer is not None:
             writer.close()
