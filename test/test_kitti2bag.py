@@ -552,3 +552,28 @@ def test_full_disk_leaves_a_valid_bag_of_the_frames_that_reached_it(
     ids = [m.data for _, m in decode_all(bag)[kitti2bag.FRAME_ID_TOPIC]]
     assert ids == list(frames[: len(ids)]) and len(ids) in (20, 21)
     assert raw_messages(bag)  # a bag folder that rosbags opens, metadata.yaml and all
+
+
+def test_sigterm_closes_the_bag_after_the_frame_being_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    import os
+    import signal
+
+    root = make_object_layout(tmp_path / 'kitti', ('000000', '000001', '000002', '000003'))
+    calls = []
+
+    def terminated(path: Path) -> np.ndarray:
+        calls.append(path)
+        if len(calls) == 2:  # a real SIGTERM, while the second frame is being written
+            os.kill(os.getpid(), signal.SIGTERM)
+        return scan(len(calls))
+
+    monkeypatch.setattr(kitti2bag, 'read_velodyne', terminated)
+    bag = tmp_path / 'terminated.bag'
+    argv = ['kitti2bag', str(root), str(bag), '--no-progress']
+    assert topnet_main(argv) == 128 + signal.SIGTERM
+    assert 'interrupted (SIGTERM): stopped after 2 frames' in capsys.readouterr().out
+    got = decode_all(bag)
+    assert [m.data for _, m in got[kitti2bag.FRAME_ID_TOPIC]] == ['000000', '000001']
+    assert len(got[kitti2bag.CLOUD_TOPIC]) == len(got[kitti2bag.CALIB_TOPIC]) == 2

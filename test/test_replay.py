@@ -321,6 +321,46 @@ def test_ctrl_c_leaves_a_valid_bag_of_what_was_done(tmp_path: Path) -> None:
     assert signal.getsignal(signal.SIGINT) is handler_before
 
 
+@pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGHUP])
+def test_sigterm_and_sighup_leave_a_valid_bag_of_what_was_done(
+    tmp_path: Path, signum: int, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture,
+) -> None:  # fmt: skip
+    """timeout, systemd and docker stop with SIGTERM, a closed terminal sends SIGHUP: the
+    replay ends as on Ctrl-C, with the shell's exit code of the signal."""
+    in_bag = five_frame_bag(tmp_path)
+    handler_before = signal.getsignal(signum)
+
+    def stop(call: int) -> None:
+        if call == 3:  # a real signal to this process, mid-way through the third scan
+            os.kill(os.getpid(), signum)
+
+    monkeypatch.setattr(replay, 'load_pipeline', lambda config: StandInPipeline(stop))
+    out_bag = tmp_path / 'out.bag'
+    assert topnet_main(['replay', str(in_bag), str(out_bag), '--no-progress']) == 128 + signum
+    name = signal.Signals(signum).name
+    assert f'stopped early after 3 of 5 clouds: interrupted ({name})' in capsys.readouterr().out
+    assert_valid_partial(out_bag, 3)
+    assert signal.getsignal(signum) is handler_before
+
+
+def test_ignored_sighup_stays_ignored(tmp_path: Path) -> None:
+    """Started under nohup, a replay goes on when its terminal closes."""
+    in_bag = five_frame_bag(tmp_path)
+
+    def hang_up(call: int) -> None:
+        if call == 2:
+            os.kill(os.getpid(), signal.SIGHUP)
+
+    before = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+        core = rosbags_core(StandInPipeline(hang_up))
+        summary = replay.replay_bag(in_bag, tmp_path / 'out.bag', core, progress=False)
+    finally:
+        signal.signal(signal.SIGHUP, before)
+    assert (summary.processed, summary.stopped) == (5, None)
+
+
 def test_keyboard_interrupt_inside_the_pipeline(tmp_path: Path) -> None:
     """Where no handler can be installed (not the main thread), KeyboardInterrupt stops it."""
     in_bag = five_frame_bag(tmp_path)

@@ -13,7 +13,9 @@ import io
 import logging
 import os
 import shutil
+import signal
 import sqlite3
+import threading
 from collections.abc import Iterable, Iterator, Sequence
 from contextlib import suppress
 from pathlib import Path
@@ -60,6 +62,68 @@ def qos_profile(depth: int, *, transient_local: bool = False) -> Qos:
         liveliness_lease_duration=_INFINITE,
         avoid_ros_namespace_conventions=False,
     )
+
+
+# ---------------------------------------------------------------------------------------------
+# Signals
+
+
+class StopSignals:
+    """SIGINT, SIGTERM and SIGHUP as a request to stop, which a bag-writing loop checks
+    between messages, so that its bag is closed whole with everything so far.
+
+    timeout, systemd and docker stop a process with SIGTERM and a closed terminal sends
+    SIGHUP: all three are taken as Ctrl-C. A second one raises KeyboardInterrupt (the writer
+    still closes its bag on the way out). A SIGTERM or SIGHUP that the process was started
+    ignoring (nohup) stays ignored. Outside the main thread no handler can be installed;
+    KeyboardInterrupt then stops the loop the same way.
+
+    Attributes:
+        signum: the first stop signal received, or None.
+    """
+
+    NAMES = ('SIGINT', 'SIGTERM', 'SIGHUP')
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+        self._old: dict[int, Any] = {}
+
+    @property
+    def requested(self) -> bool:
+        """True once a stop signal came."""
+        return self.signum is not None
+
+    def reason(self) -> str:
+        """'interrupted (Ctrl-C)', 'interrupted (SIGTERM)', ... (Ctrl-C when none came)."""
+        if self.signum in (None, signal.SIGINT):
+            return 'interrupted (Ctrl-C)'
+        return f'interrupted ({signal.Signals(self.signum).name})'
+
+    def exit_code(self) -> int:
+        """The shell's code of a process ended by the signal: 128 + its number."""
+        return 128 + (self.signum or signal.SIGINT)
+
+    def _handler(self, signum: int, frame: Any) -> None:
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def __enter__(self) -> StopSignals:
+        if threading.current_thread() is not threading.main_thread():
+            return self
+        for name in self.NAMES:
+            number = getattr(signal, name, None)  # no SIGHUP on Windows
+            if number is None:
+                continue
+            if number != signal.SIGINT and signal.getsignal(number) == signal.SIG_IGN:
+                continue
+            self._old[number] = signal.signal(number, self._handler)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        for number, old in self._old.items():
+            signal.signal(number, signal.SIG_DFL if old is None else old)
+        self._old.clear()
 
 
 # ---------------------------------------------------------------------------------------------

@@ -45,7 +45,13 @@ from msg_adapters.families import MessageFamily, RosbagsFamily, make_header
 from msg_adapters.pointcloud2 import from_xyzi
 from msg_adapters.typestore import jazzy_typestore
 from topnet_ros.boxes import Boxes
-from topnet_ros.commands.bagio import STORAGES, BagWriter, prepare_output, qos_profile
+from topnet_ros.commands.bagio import (
+    STORAGES,
+    BagWriter,
+    StopSignals,
+    prepare_output,
+    qos_profile,
+)
 from topnet_ros.commands.replay import add_output_arguments
 from topnet_ros.data.kitti import (
     KITTI_IMAGE_SIZE,
@@ -559,16 +565,30 @@ def _string(family: MessageFamily, text: str) -> Any:
 
 @dataclass
 class ConversionSummary:
-    """What one conversion wrote."""
+    """What one conversion wrote.
+
+    Attributes:
+        out_bag: the bag.
+        source: 'object' or 'raw'.
+        frames: frames written.
+        counts: messages written per topic.
+        stopped: None, or why it stopped before the last frame (a signal).
+        exit_code: 128 + the number of the signal that stopped it, else 0.
+    """
 
     out_bag: Path
-    source: str  # 'object' or 'raw'
+    source: str
     frames: int
     counts: dict[str, int]
+    stopped: str | None = None
+    exit_code: int = 0
 
     def report(self) -> str:
         """A few lines for the terminal."""
         lines = [f'{self.frames} {self.source} frames -> {self.out_bag}']
+        if self.stopped is not None:
+            lines.append(f'  {self.stopped}: stopped after {self.frames} frames; '
+                         f'{self.out_bag} is a complete bag of them')  # fmt: skip
         lines += [f'  {topic}: {n}' for topic, n in self.counts.items()]
         return '\n'.join(lines)
 
@@ -584,8 +604,11 @@ def write_frames(
 ) -> ConversionSummary:
     """Write ``frames`` as a rosbag2 bag (topics in the module docstring).
 
-    A Ctrl-C or a bad input file still closes the bag before the error goes on: the bag is
-    readable and holds the frames before it (the one interrupted possibly in part).
+    A Ctrl-C, SIGTERM or SIGHUP (bagio.StopSignals) ends the conversion after the frame
+    being written, with the bag closed (``stopped`` says so). A second one, or a bad input
+    file, still closes the bag before the error goes on: the bag is readable and holds the
+    frames before it (the one interrupted possibly in part). A full disk closes it on what
+    reached the disk (bagio.BagWriter).
     """
     from topnet_ros.commands.progress import Progress
 
@@ -599,9 +622,12 @@ def write_frames(
     with (
         BagWriter(out_bag, storage, typestore) as bag,
         Progress(len(frames), 'frames', desc='kitti2bag', enabled=progress) as bar,
+        StopSignals() as stop,
     ):
         try:
             for frame in frames:
+                if stop.requested:
+                    break
                 t = frame.stamp_ns
                 if written_calib is None or not _same_calib(written_calib, frame.calib):
                     bag.write(TF_STATIC_TOPIC, 'tf2_msgs/msg/TFMessage', t,
@@ -638,6 +664,8 @@ def write_frames(
                               'it') from None  # fmt: skip
         finally:
             counts = dict(bag.counts)
+    if stop.requested:
+        return ConversionSummary(out_bag, source, done, counts, stop.reason(), stop.exit_code())
     return ConversionSummary(out_bag, source, done, counts)
 
 
@@ -705,4 +733,4 @@ def run(args: argparse.Namespace) -> int:
                       storage=args.storage, force=args.force,
                       progress=not args.no_progress)  # fmt: skip
     print(summary.report())
-    return 0
+    return summary.exit_code

@@ -13,9 +13,7 @@ Bags are read and written through :mod:`topnet_ros.commands.bagio`.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -30,6 +28,7 @@ from topnet_ros.commands.bagio import (
     STORAGES,
     BagReader,
     BagWriter,
+    StopSignals,
     connection_msgdef,
     connection_qos,
     open_reader,
@@ -72,6 +71,8 @@ class ReplaySummary:
             (a cut mcap; see bagio.BagReader).
         output_fault: True when it stopped because ``out_bag`` could not be written (a full
             disk); ``stopped`` then says what the bag holds.
+        exit_code: 128 + the signal's number when a signal stopped it (130 for Ctrl-C,
+            143 for SIGTERM, 129 for SIGHUP), else 0.
     """
 
     in_bag: Path
@@ -92,6 +93,7 @@ class ReplaySummary:
     counts: dict[str, int] = field(default_factory=dict)
     recovered: str | None = None
     output_fault: bool = False
+    exit_code: int = 0
 
     def report(self) -> str:
         """A few lines for the terminal: how far it got, and where the outputs are."""
@@ -162,32 +164,6 @@ def output_topics(config: Any) -> list[str]:
     return topics
 
 
-class _Interrupt:
-    """Turns the first Ctrl-C into a flag checked between clouds (so no message is cut).
-
-    A second Ctrl-C raises KeyboardInterrupt as usual. Outside the main thread signals cannot
-    be caught; KeyboardInterrupt then stops the replay the same way.
-    """
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._old: Any = None
-
-    def _handler(self, signum: int, frame: Any) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-
-    def __enter__(self) -> _Interrupt:
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handler)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-
-
 def replay_bag(
     in_bag: str | Path | BagReader,
     out_bag: str | Path,
@@ -218,10 +194,11 @@ def replay_bag(
         on_output: called with each NodeOutput (tests, benchmarks).
 
     Returns:
-        A :class:`ReplaySummary`. A Ctrl-C or a cloud that cannot be decoded stops the
-        replay early (``summary.stopped`` says why); ``out_bag`` is then still a complete,
-        readable bag of everything processed before. A fault writing ``out_bag`` (a full
-        disk) stops it too, with the bag closed on what reached the disk (see BagWriter).
+        A :class:`ReplaySummary`. A Ctrl-C, SIGTERM or SIGHUP (see bagio.StopSignals) or a
+        cloud that cannot be decoded stops the replay early (``summary.stopped`` says why);
+        ``out_bag`` is then still a complete, readable bag of everything processed before.
+        A fault writing ``out_bag`` (a full disk) stops it too, with the bag closed on what
+        reached the disk (see BagWriter).
 
     Raises:
         DataError: the input cannot be opened, has no such topic, or ``out_bag`` exists.
@@ -249,7 +226,7 @@ def replay_bag(
         bar = Progress(summary.clouds_total, 'scans', desc='replay', stream=stream,
                        enabled=progress)  # fmt: skip
         try:
-            with _Interrupt() as interrupt, bar:
+            with StopSignals() as interrupt, bar:
                 _replay_loop(reader, writer, core, conns, name, summary, interrupt, bar,
                              on_output, copy_input)  # fmt: skip
             if summary.last_log_ns is not None and summary.diagnosed_clouds != summary.clouds_read:
@@ -274,7 +251,7 @@ def _replay_loop(
     conns: list[Connection],
     cloud_topic_name: str,
     summary: ReplaySummary,
-    interrupt: _Interrupt,
+    interrupt: StopSignals,
     bar: Any,
     on_output: Callable[[Any], None] | None,
     copy_input: bool,
@@ -283,12 +260,12 @@ def _replay_loop(
     index = 0
     while True:
         if interrupt.requested:
-            summary.stopped = 'interrupted (Ctrl-C)'
+            summary.stopped, summary.exit_code = interrupt.reason(), interrupt.exit_code()
             return
         try:
             item = next(messages, None)
         except KeyboardInterrupt:
-            summary.stopped = 'interrupted (Ctrl-C)'
+            summary.stopped, summary.exit_code = interrupt.reason(), interrupt.exit_code()
             return
         except Exception as err:  # a damaged file: rosbags and the storages raise many types
             summary.stopped = f'the input bag is unreadable after message {index}: {err}'
@@ -321,7 +298,7 @@ def _replay_loop(
             out = core.process(msg)
         except KeyboardInterrupt:
             summary.clouds_read -= 1
-            summary.stopped = 'interrupted (Ctrl-C)'
+            summary.stopped, summary.exit_code = interrupt.reason(), interrupt.exit_code()
             return
         except Exception as err:  # as in the node: one cloud never ends the run
             core.bad += 1
@@ -482,7 +459,8 @@ def add_output_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """``topnet replay``: 0 when the whole bag was replayed, 130 on Ctrl-C, 1 on corrupt input."""
+    """``topnet replay``: 0 when the whole bag was replayed, 128 + the signal's number when
+    one stopped it (130 for Ctrl-C, 143 for SIGTERM), 1 on corrupt input or a full disk."""
     config = load_node_config(args.params, args.model)
     if config.target_frame:
         raise ConfigError(f'parameter target_frame: replay works in the cloud frame (a bag has '
@@ -500,4 +478,4 @@ def run(args: argparse.Namespace) -> int:
     sys.stdout.flush()
     if summary.stopped is None:
         return 0
-    return 130 if summary.stopped.startswith('interrupted') else 1
+    return summary.exit_code or 1
