@@ -229,6 +229,14 @@ def test_bad_arguments_raise_config_errors() -> None:
         build_grid(points, ODD, fov=(-40, 41))  # type: ignore[arg-type]
 
 
+def test_grid_size_is_bounded() -> None:
+    """A grid of 400000 x 400000 cells (a model file or a flag may ask for one) is refused
+    at the spec, before any array is allocated."""
+    with pytest.raises(ConfigError, match=r'400000 x 400000 cells is more than the 16777216'):
+        GridSpec((0.0, 60000.0), (-30000.0, 30000.0), 0.15)
+    assert GridSpec((0.0, 409.6), (-204.8, 204.8), 0.1).shape == (4096, 4096)
+
+
 def test_feature_sets_are_the_papers() -> None:
     assert FEATURE_SETS['F1'].layers == (
         'intensity', 'z_min', 'z_max', 'detections', 'observations'

@@ -16,6 +16,10 @@ from topnet_ros.errors import ConfigError
 
 # Relative tolerance when checking that an extent is a whole number of cells.
 _CELL_TOLERANCE = 1e-6
+# The most cells a grid may have: 4096 x 4096, 64 MB a float32 layer (the paper's grids have
+# 400 x 400 and 600 x 600). A larger spec, as a model file or a flag may hold, is refused
+# before any array is allocated.
+MAX_GRID_CELLS = 4096 * 4096
 
 
 @dataclass(frozen=True)
@@ -50,6 +54,10 @@ class GridSpec:
                     f'GridSpec: {name} extent {hi - lo} m is not a whole number of '
                     f'{self.cell_size} m cells'
                 )
+        if self.rows * self.cols > MAX_GRID_CELLS:
+            raise ConfigError(f'GridSpec: {self.rows} x {self.cols} cells is more than the '
+                              f'{MAX_GRID_CELLS} a grid may have (4096 x 4096); use larger '
+                              'cells or a smaller area')  # fmt: skip
 
     @classmethod
     def preset(cls, cell_size: float) -> GridSpec:
