@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
+from collections.abc import Callable
 from pathlib import Path
 
 import pytest
@@ -15,6 +17,7 @@ from topnet_ros.detector.checkpoint import (
     export_checkpoint,
     load_model,
     model_file_dict,
+    parse_description,
     read_checkpoint,
     save_checkpoint,
     save_model,
@@ -142,3 +145,108 @@ def test_foreign_and_mismatched_files(tmp_path: Path) -> None:
     path = save_checkpoint(tmp_path / 'features.pt', other)
     with pytest.raises(ModelError, match='features.pt'):
         load_model(path)
+
+
+# ---------------------------------------------------------------------------------------------
+# Files of the right format with wrong contents: one ModelError from every loader
+
+
+def _set(content: dict, dotted: str, value: object) -> dict:
+    """A deep copy of ``content`` with the entry at 'a.b.c' set to ``value``."""
+    out = copy.deepcopy(content)
+    *parents, key = dotted.split('.')
+    node = out
+    for name in parents:
+        node = node[name]
+    node[key] = value
+    return out
+
+
+def _bad_shape(content: dict) -> dict:
+    out = copy.deepcopy(content)
+    name = next(k for k, v in out['state_dict'].items() if v.ndim == 4)
+    out['state_dict'][name] = out['state_dict'][name][:, :1]
+    return out
+
+
+BAD_FILES: dict[str, tuple[Callable[[dict], dict], str]] = {
+    'string cell size': (lambda c: _set(c, 'model_config.grid.cell_size', '0.15'),
+                         r"model_config\.grid\.cell_size must be a number, got '0\.15'"),
+    'list for the grid': (lambda c: _set(c, 'model_config.grid', [0.0, 60.0]),
+                          r'model_config\.grid must be a mapping, got list'),
+    'list for the config': (lambda c: _set(c, 'model_config', ['default']),
+                            r'model_config must be a mapping, got list'),
+    'string score threshold': (
+        lambda c: _set(c, 'model_config.detector.score_threshold', 'high'),
+        r"model_config\.detector\.score_threshold must be a number, got 'high'"),
+    'string tuned threshold': (lambda c: _set(c, 'metadata.score_thresholds', {'Car': 'x'}),
+                               r"metadata\.score_thresholds\.Car must be a number in \[0, 1\]"),
+    'class names as one string': (lambda c: _set(c, 'model_config.class_names', 'Car'),
+                                  r"model_config\.class_names must be a list, got 'Car'"),
+    'bool for a count': (lambda c: _set(c, 'model_config.detector.rpn_channels', True),
+                         r'model_config\.detector\.rpn_channels must be an integer, got True'),
+    'unknown field': (lambda c: _set(c, 'model_config.detector.colour', 'red'),
+                      r"model_config\.detector has no field 'colour'"),
+    'list for the features': (lambda c: _set(c, 'feature_set', ['F1']),
+                              r'feature_set must be a mapping, got list'),
+    'metadata list': (lambda c: _set(c, 'metadata', [1, 2]),
+                      r'metadata must be a mapping, got list'),
+    'state dict a list': (lambda c: _set(c, 'state_dict', list(c['state_dict'].values())),
+                          r'state_dict must be a mapping of names to tensors, got list'),
+    'state dict of numbers': (lambda c: _set(c, 'state_dict', dict.fromkeys(c['state_dict'], 1)),
+                              r"state_dict\['[\w.]+'\] must be a tensor, got int"),
+    'a grid of 400000 x 400000 cells': (
+        lambda c: _set(c, 'model_config.grid', {'x_range': [0.0, 60000.0],
+                                                'y_range': [-30000.0, 30000.0],
+                                                'cell_size': 0.15}),
+        r'400000 x 400000 cells'),
+    'a weight of the wrong shape': (_bad_shape, r'weights do not fit .*shape'),
+}  # fmt: skip
+
+
+@pytest.fixture(scope='module')
+def good_content() -> dict:
+    torch.manual_seed(0)
+    return model_file_dict(TopNetDetector(tiny_config()), {'note': 'good'})
+
+
+@pytest.mark.parametrize('case', list(BAD_FILES))
+def test_bad_model_files_are_one_model_error(
+    tmp_path: Path, good_content: dict, case: str
+) -> None:
+    """Every loader (load_model: eval, replay, render, the node; export; train --init-from;
+    average) refuses the file with one ModelError naming the file and the entry."""
+    from topnet_ros.commands.average import average_checkpoints
+    from topnet_ros.commands.train import _resolve_model
+
+    mutate, message = BAD_FILES[case]
+    path = save_checkpoint(tmp_path / 'bad.pt', mutate(good_content))
+    pattern = f'bad.pt.*{message}'
+    with pytest.raises(ModelError, match=pattern):
+        load_model(path)
+    with pytest.raises(ModelError, match=pattern):
+        export_checkpoint(path, tmp_path / 'out.pt')
+    assert not (tmp_path / 'out.pt').exists()
+    with pytest.raises(ModelError, match=pattern):
+        _resolve_model(None, path, None, torch.device('cpu'))
+    with pytest.raises(ModelError):  # read_checkpoint, or average's own shape check
+        average_checkpoints([read_checkpoint(path), good_content])
+
+
+def test_bad_model_file_through_the_command(
+    tmp_path: Path, good_content: dict, capsys: pytest.CaptureFixture[str]
+) -> None:
+    path = save_checkpoint(tmp_path / 'bad.pt', _bad_shape(good_content))
+    assert cli.main(['export', str(path), str(tmp_path / 'out.pt')]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith('topnet export: error: model file') and err.count('\n') == 1
+
+
+def test_description_alone_is_checked_the_same(good_content: dict) -> None:
+    """A model file's description (all but the weights) goes through the check alone, as the
+    sidecar of another weights format would."""
+    description = {k: v for k, v in good_content.items() if k != 'state_dict'}
+    got = parse_description(description, 'model.json')
+    assert got.config == tiny_config() and got.metadata == {'note': 'good'}
+    with pytest.raises(ModelError, match=r'model.json: .*cell_size must be a number'):
+        parse_description(_set(description, 'model_config.grid.cell_size', 'x'), 'model.json')

@@ -19,8 +19,10 @@ checkpoint down to a model file for shipping.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import tempfile
+import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -93,10 +95,14 @@ def save_model(
 
 
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """The dict of a model file or training checkpoint, tensors on the CPU.
+    """The dict of a model file or training checkpoint, tensors on the CPU, checked.
+
+    The description entries are checked by :func:`parse_description` and the weights by
+    :func:`weights_of`, so no reader meets an entry of the wrong type later.
 
     Raises:
-        ModelError: missing, unreadable or not a topnet_ros model file (names the file).
+        ModelError: missing, unreadable or not a topnet_ros model file, or an entry of the
+            wrong type (names the file and the entry).
     """
     path = Path(path)
     if not path.is_file():
@@ -106,31 +112,71 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     except Exception as err:  # torch raises many kinds for a corrupt or foreign file
         raise ModelError(f'model file {path} cannot be read as a weights-only torch file: '
                          f'{type(err).__name__}: {err}') from None  # fmt: skip
-    if not isinstance(content, dict) or content.get('format') != FORMAT:
-        raise ModelError(f'model file {path} is not a {FORMAT} file (no format tag)')
-    if content.get('version') != VERSION:
-        raise ModelError(f'model file {path} has format version {content.get("version")}; '
-                         f'this code reads version {VERSION}')  # fmt: skip
-    missing = [k for k in ('model_config', 'feature_set', 'state_dict') if k not in content]
-    if missing:
-        raise ModelError(f'model file {path} lacks {missing}')
+    parse_description(content, str(path))
+    weights_of(content, str(path))
     return content
 
 
-def weights_of(content: Mapping[str, Any]) -> dict[str, Any]:
-    """The state dict of a checkpoint dict, without the 'module.' that DistributedDataParallel
-    puts before every name."""
-    state = dict(content['state_dict'])
-    prefix = 'module.'
-    if state and all(k.startswith(prefix) for k in state):
-        return {k[len(prefix) :]: v for k, v in state.items()}
-    return state
+# ---------------------------------------------------------------------------------------------
+# The one check of a model file's contents
 
 
-def model_from_checkpoint(
-    content: Mapping[str, Any], device: torch.device | str = 'cpu', source: str = '<dict>'
-) -> LoadedModel:
-    """Build the detector of a checkpoint dict (see read_checkpoint) and load its weights."""
+@dataclass(frozen=True)
+class ModelDescription:
+    """What a model file says about its weights: what builds the detector and uses it.
+
+    A model exported in another weights format (ONNX is planned) keeps the same entries in a
+    file beside its weights, and goes through :func:`parse_description` as this one does.
+
+    Attributes:
+        config: the ModelConfig (grid, features, detector, classes).
+        feature_set: the layers and normalisation constants the weights were trained with.
+        metadata: plain values; ``score_thresholds`` (class name -> [0, 1]) is checked.
+    """
+
+    config: ModelConfig
+    feature_set: FeatureSet
+    metadata: dict[str, Any]
+
+
+class _Entry(Exception):
+    """An entry of the wrong type or shape; the message names it ('model_config.grid ...')."""
+
+
+def parse_description(content: Any, source: str) -> ModelDescription:
+    """Check every description entry of a model file and build it.
+
+    Checked, in this order: the format tag and version; ``model_config`` and
+    ``feature_set`` field by field against the fields of ModelConfig (GridSpec,
+    DetectorConfig) and FeatureSet and their annotated types (a number where a float
+    belongs, a mapping where a dataclass does, ...); then their own checks (ranges, the grid
+    size bound, a known feature set); ``metadata`` a mapping with string keys, its
+    ``score_thresholds`` a mapping of class names to numbers in [0, 1].
+
+    Args:
+        content: the file's dict (a torch model file, or the description beside other
+            weights).
+        source: the file, for messages.
+
+    Raises:
+        ModelError: 'model file SOURCE: ENTRY must be ..., got ...' for the first entry
+            that is wrong.
+    """
+    if not isinstance(content, Mapping) or content.get('format') != FORMAT:
+        raise ModelError(f'model file {source} is not a {FORMAT} file (no format tag)')
+    if content.get('version') != VERSION:
+        raise ModelError(f'model file {source} has format version {content.get("version")}; '
+                         f'this code reads version {VERSION}')  # fmt: skip
+    missing = [k for k in ('model_config', 'feature_set') if k not in content]
+    if missing:
+        raise ModelError(f'model file {source} lacks {missing}')
+    try:
+        _check_fields(ModelConfig, content['model_config'], 'model_config')
+        _check_fields(FeatureSet, content['feature_set'], 'feature_set')
+        metadata = content.get('metadata') or {}
+        _check_metadata(metadata)
+    except _Entry as err:
+        raise ModelError(f'model file {source}: {err}') from None
     try:
         config = ModelConfig.from_dict(dict(content['model_config']))
         features = FeatureSet.from_dict(dict(content['feature_set']))
@@ -139,33 +185,134 @@ def model_from_checkpoint(
     if features.name != config.features:
         raise ModelError(f'model file {source}: feature set {features.name!r} does not match '
                          f'the configuration ({config.features!r})')  # fmt: skip
+    return ModelDescription(config, features, dict(metadata))
+
+
+def _check_fields(cls: Any, data: Any, where: str) -> None:
+    """``data`` holds only fields of the dataclass ``cls``, each of its annotated type."""
+    if not isinstance(data, Mapping):
+        raise _Entry(f'{where} must be a mapping, got {type(data).__name__}')
+    hints = typing.get_type_hints(cls)
+    for key, value in data.items():
+        if not isinstance(key, str) or key not in hints:
+            raise _Entry(f'{where} has no field {_short(key)}')
+        _check_value(hints[key], value, f'{where}.{key}')
+
+
+def _check_value(hint: Any, value: Any, where: str) -> None:
+    if dataclasses.is_dataclass(hint):
+        _check_fields(hint, value, where)
+        return
+    if typing.get_origin(hint) is tuple:
+        if not isinstance(value, list | tuple):
+            raise _Entry(f'{where} must be a list, got {_short(value)}')
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            args = (args[0],) * len(value)
+        elif len(value) != len(args):
+            raise _Entry(f'{where} must hold {len(args)} values, got {len(value)}')
+        for k, (item_hint, item) in enumerate(zip(args, value)):
+            _check_value(item_hint, item, f'{where}[{k}]')
+        return
+    kinds = {float: ('a number', (int, float)), int: ('an integer', (int,)),
+             bool: ('true or false', (bool,)), str: ('a string', (str,))}  # fmt: skip
+    if hint not in kinds:  # a config field of a kind this check does not know yet
+        raise TypeError(f'{where}: no check for fields of type {hint!r}')
+    what, types = kinds[hint]
+    if not isinstance(value, types) or (hint is not bool and isinstance(value, bool)):
+        raise _Entry(f'{where} must be {what}, got {_short(value)}')
+
+
+def _check_metadata(metadata: Any) -> None:
+    if not isinstance(metadata, Mapping):
+        raise _Entry(f'metadata must be a mapping, got {type(metadata).__name__}')
+    bad = [k for k in metadata if not isinstance(k, str)]
+    if bad:
+        raise _Entry(f'metadata keys must be strings, got {_short(bad[0])}')
+    tuned = metadata.get('score_thresholds')
+    if tuned is None:
+        return
+    if not isinstance(tuned, Mapping):
+        raise _Entry(f'metadata.score_thresholds must be a mapping, got {type(tuned).__name__}')
+    for name, value in tuned.items():
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not isinstance(name, str) or not number or not 0.0 <= value <= 1.0:
+            raise _Entry(f'metadata.score_thresholds.{name} must be a number in [0, 1], got '
+                         f'{_short(value)}')  # fmt: skip
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + '...'
+
+
+def weights_of(content: Mapping[str, Any], source: str = '<dict>') -> dict[str, Any]:
+    """The state dict of a checkpoint dict, without the 'module.' that DistributedDataParallel
+    puts before every name.
+
+    Raises:
+        ModelError: it is missing or not a mapping of names to tensors.
+    """
+    state = content.get('state_dict')
+    if not isinstance(state, Mapping):
+        got = 'nothing' if state is None else type(state).__name__
+        raise ModelError(f'model file {source}: state_dict must be a mapping of names to '
+                         f'tensors, got {got}')  # fmt: skip
+    for key, value in state.items():
+        if not isinstance(key, str) or not isinstance(value, torch.Tensor):
+            raise ModelError(f'model file {source}: state_dict[{_short(key)}] must be a '
+                             f'tensor, got {type(value).__name__}')  # fmt: skip
+    prefix = 'module.'
+    if state and all(k.startswith(prefix) for k in state):
+        return {k[len(prefix) :]: v for k, v in state.items()}
+    return dict(state)
+
+
+def model_from_checkpoint(
+    content: Mapping[str, Any], device: torch.device | str = 'cpu', source: str = '<dict>'
+) -> LoadedModel:
+    """Build the detector of a checkpoint dict (see read_checkpoint) and load its weights.
+
+    Raises:
+        ModelError: an entry of the wrong type (:func:`parse_description`), a configuration
+            that cannot be built, or weights missing, unexpected or of another shape than the
+            configuration's (naming ``source``).
+    """
+    description = parse_description(content, source)
+    state = weights_of(content, source)
+    config = description.config
     try:
-        model = TopNetDetector(config, feature_set=features)
+        model = TopNetDetector(config, feature_set=description.feature_set)
     except ConfigError as err:
         raise ModelError(f'model file {source}: {err}') from None
-    result = model.load_state_dict(weights_of(content), strict=False)
-    if result.missing_keys or result.unexpected_keys:
+    except (MemoryError, RuntimeError) as err:  # layers too large to allocate
+        raise ModelError(f'model file {source}: the {config.name!r} model cannot be built: '
+                         f'{type(err).__name__}: {str(err)[:200]}') from None  # fmt: skip
+    expected = model.state_dict()
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    if missing or unexpected:
         raise ModelError(f'model file {source}: weights do not fit the {config.name!r} model '
-                         f'(missing {result.missing_keys[:5]}, unexpected '
-                         f'{result.unexpected_keys[:5]})')  # fmt: skip
-    metadata = dict(content.get('metadata') or {})
+                         f'(missing {missing[:5]}, unexpected {unexpected[:5]})')  # fmt: skip
+    shapes = [f'{k} has shape {tuple(v.shape)}, the model {tuple(expected[k].shape)}'
+              for k, v in state.items() if v.shape != expected[k].shape]  # fmt: skip
+    if shapes:
+        raise ModelError(f'model file {source}: weights do not fit the {config.name!r} model: '
+                         + '; '.join(shapes[:3]))  # fmt: skip
+    model.load_state_dict(state, strict=True)
     model.to(device).eval()
-    return LoadedModel(model, config, features, metadata, Path(source))
+    return LoadedModel(model, config, description.feature_set, description.metadata,
+                       Path(source))  # fmt: skip
 
 
 def load_model(path: str | Path, device: torch.device | str = 'cpu') -> LoadedModel:
     """Read a model file or training checkpoint into an eval-mode detector on ``device``.
 
     Raises:
-        ModelError: the file is missing, corrupt, foreign, or its weights do not fit its
-            configuration (the message names the file).
+        ModelError: the file is missing, corrupt, foreign, an entry has the wrong type, or
+            its weights do not fit its configuration (the message names the file).
     """
-    try:
-        return model_from_checkpoint(read_checkpoint(path), device, str(path))
-    except RuntimeError as err:  # size mismatches from load_state_dict
-        raise ModelError(
-            f'model file {path}: weights do not fit its configuration: {err}'
-        ) from None
+    return model_from_checkpoint(read_checkpoint(path), device, str(path))
 
 
 def export_checkpoint(
