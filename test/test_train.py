@@ -234,6 +234,22 @@ def test_resume_without_a_checkpoint_is_an_error(toy_root: Path, tmp_path: Path)
         train(toy_root, tmp_path / 'none', None, None, resume=True, progress=False, log=_quiet())
 
 
+def test_resume_on_a_model_file_is_one_line(
+    toy_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A run folder whose last.pt is a model file (an export copied there): the command says
+    so, not KeyError 'train_config'."""
+    from topnet_ros.detector.checkpoint import save_model
+
+    run = tmp_path / 'run'
+    save_model(run / 'checkpoints' / 'last.pt', TopNetDetector(toy_model_config()))
+    argv = ['train', '--data', str(toy_root), '--out', str(run), '--resume', '--device', 'cpu']
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err
+    last = run / 'checkpoints' / 'last.pt'
+    assert err == f'topnet train: error: {last} is a model file, not a training checkpoint\n'
+
+
 def test_a_time_budget_stops_with_a_checkpoint_and_an_export(
     toy_root: Path, tmp_path: Path
 ) -> None:

@@ -945,7 +945,8 @@ def run(args: argparse.Namespace) -> int:
     base = None
     if args.resume:
         last = args.out / 'checkpoints' / 'last.pt'
-        base = TrainConfig.from_dict(read_checkpoint(last)['train_config'])
+        stored = read_checkpoint(last).get('train_config')  # none in a model file: train()
+        base = None if stored is None else TrainConfig.from_dict(stored)  # refuses it
     config = config_from_args(args, base)
     model_config = model_preset(args.preset) if args.preset else None
     if args.set:
