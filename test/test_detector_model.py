@@ -232,3 +232,27 @@ def test_every_norm_trains_at_batch_size_one_and_infers_per_image(norm: str) -> 
         batched = model.backbone(torch.cat([image, torch.rand_like(image)]))[:1]
     # In eval mode an image's features do not depend on what else is in the batch.
     torch.testing.assert_close(alone, batched, rtol=1e-4, atol=1e-5)
+
+
+def test_zero_proposals_give_zero_detections() -> None:
+    """NaN weights (a diverged run) decode to no proposal at all: the first stage's NMS, the
+    second stage and the pipeline (the node's warm-up among them) give no box, no error."""
+    import numpy as np
+
+    from topnet_ros.detector.rpn import greedy_nms_top
+    from topnet_ros.pipeline import Pipeline
+
+    assert greedy_nms_top(torch.zeros((0, 4)), 0.7, 100).tolist() == []
+    torch.manual_seed(0)
+    model = TopNetDetector(small_config()).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.fill_(float('nan'))
+    image, _ = frame()
+    with torch.no_grad():
+        out = model(image)
+    assert [len(p) for p in out.proposals] == [0]
+    pipeline = Pipeline(model, model.config)
+    pipeline.warm_up()
+    points = np.random.default_rng(0).uniform(0, 20, (500, 4)).astype(np.float32)
+    assert len(pipeline(points).detections) == 0

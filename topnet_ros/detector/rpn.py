@@ -54,8 +54,11 @@ def greedy_nms_top(boxes: Tensor, iou_threshold: float, max_kept: int) -> Tensor
         max_kept: the most boxes returned.
 
     Returns:
-        (K,) int64 indices into ``boxes``, K <= max_kept, in score order.
+        (K,) int64 indices into ``boxes``, K <= max_kept, in score order; empty for no boxes
+        (every candidate dropped, e.g. by non-finite weights).
     """
+    if len(boxes) == 0:
+        return torch.zeros(0, dtype=torch.int64, device=boxes.device)
     b = boxes.detach().cpu().numpy().astype(np.float64)
     x1, y1, x2, y2 = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
     area = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
