@@ -529,6 +529,17 @@ def test_cli_errors_name_the_problem(tmp_path: Path, capsys: pytest.CaptureFixtu
     assert 'needs --gt LABEL_DIR and --results RESULT_DIR' in capsys.readouterr().err
 
 
+def test_cli_result_file_that_is_not_utf8(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    labels, results = _write_dataset(tmp_path, n=3)
+    (results / '000001.txt').write_bytes(b'Car -1 -1 0 \xff 0 10 50 1.5 1.8 4 0 1.7 20 0 0.9\n')
+    assert cli.main(['eval', '--gt', str(labels), '--results', str(results)]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith('topnet eval: error: ') and err.count('\n') == 1
+    assert "000001.txt: cannot read result file: 'utf-8' codec can't decode byte 0xff" in err
+
+
 def test_sample_labels_scored_against_themselves(kitti_samples: Path) -> None:
     label_dir = kitti_samples / 'training' / 'label_2'
     gt = [read_label(p) for p in sorted(label_dir.glob('*.txt'))]

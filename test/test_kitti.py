@@ -15,11 +15,14 @@ from topnet_ros.data.kitti import (
     KittiObject,
     boxes_to_objects,
     default_calibration,
+    format_calib,
     format_label,
     list_frames,
     objects_to_boxes,
+    parse_label_line,
     read_calib,
     read_label,
+    read_text_file,
     read_velodyne,
     resolve_split_dir,
     write_calib,
@@ -222,3 +225,51 @@ def test_calibration_rejects_wrong_shapes() -> None:
     values['R0_rect'] = np.eye(4)
     with pytest.raises(DataError, match='R0_rect needs 3x3'):
         Calibration(**values)
+
+
+# ---------------------------------------------------------------------------------------------
+# Bad files: one DataError naming the file
+
+
+@pytest.mark.parametrize('size', [1, 15, 17, 18, 20, 31])
+def test_velodyne_size_must_be_whole_points(tmp_path: Path, size: int) -> None:
+    """18 bytes read as 4 floats (a point with the last 2 bytes lost) before the size was
+    checked in bytes."""
+    path = tmp_path / 'scan.bin'
+    path.write_bytes(bytes(size))
+    with pytest.raises(DataError, match=f'scan.bin: {size} bytes is not a whole number of '):
+        read_velodyne(path)
+    path.write_bytes(bytes(32))
+    assert read_velodyne(path).shape == (2, 4)
+
+
+def test_non_utf8_text_is_a_data_error(tmp_path: Path) -> None:
+    label = tmp_path / 'label.txt'
+    label.write_bytes(b'Car 0.00 0 1.2 \xff\xfe 1 2 3\n')
+    with pytest.raises(DataError, match=r"label.txt: cannot read label file: 'utf-8' codec"):
+        read_label(label)
+    with pytest.raises(DataError, match=r"result.txt: cannot read result file: 'utf-8'"):
+        read_text_file(label.rename(tmp_path / 'result.txt'), 'result')
+
+
+@pytest.mark.parametrize('key', ['R0_rect', 'Tr_velo_to_cam', 'Tr_imu_to_velo', 'P2'])
+def test_singular_calibration_is_refused(tmp_path: Path, key: str) -> None:
+    """The code inverts these (velodyne <-> camera, the tf tree, camera 2's offset): a
+    singular one would end in numpy's LinAlgError wherever it is used first."""
+    text = format_calib(default_calibration())
+    zeros = key + ':' + ' 0' * (9 if key == 'R0_rect' else 12)
+    lines = [zeros if line.startswith(key + ':') else line for line in text.splitlines()]
+    path = tmp_path / 'calib.txt'
+    path.write_text('\n'.join(lines) + '\n')
+    with pytest.raises(DataError, match=f'calib.txt: {key} .*is singular'):
+        read_calib(path)
+
+
+def test_negative_label_size_is_refused() -> None:
+    """A negative height, width or length would become a box of negative size (DontCare
+    lines carry -1 sizes by convention and are kept)."""
+    line = 'Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 -1.67 3.64 -0.65 1.71 46.70 -1.59'
+    with pytest.raises(DataError, match=r'f.txt:3: Car has a negative size \(h w l = '):
+        parse_label_line(line, 'f.txt:3')
+    dontcare = 'DontCare -1 -1 -10 503.89 169.71 590.61 190.13 -1 -1 -1 -1000 -1000 -1000 -10'
+    assert parse_label_line(dontcare).dimensions == (-1, -1, -1)

@@ -577,3 +577,42 @@ def test_sigterm_closes_the_bag_after_the_frame_being_written(
     got = decode_all(bag)
     assert [m.data for _, m in got[kitti2bag.FRAME_ID_TOPIC]] == ['000000', '000001']
     assert len(got[kitti2bag.CLOUD_TOPIC]) == len(got[kitti2bag.CALIB_TOPIC]) == 2
+
+
+BAD_KITTI_FILES = {
+    'a label file that is not UTF-8': ('label_2/000001.txt', b'Car 0.00 0 \xff\xfe\n',
+                                       "000001.txt: cannot read label file: 'utf-8' codec"),
+    'a calib file that is not UTF-8': ('calib/000001.txt', b'P0: \xe9\n',
+                                       "000001.txt: cannot read calib file: 'utf-8' codec"),
+    'a singular calibration': ('calib/000001.txt', None, '000001.txt: R0_rect .* is singular'),
+    'a negative label size': (
+        'label_2/000001.txt',
+        b'Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 -3.64 -0.65 1.71 46.70 -1.59\n',
+        r'000001.txt:1: Car has a negative size \(h w l = 1.65 1.67 -3.64\)'),
+    'a scan of 18 bytes': ('velodyne/000001.bin', bytes(18),
+                           '000001.bin: 18 bytes is not a whole number of 16-byte points'),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize('case', list(BAD_KITTI_FILES))
+def test_bad_kitti_files_are_one_line_errors(
+    tmp_path: Path, case: str, capsys: pytest.CaptureFixture
+) -> None:
+    import re
+
+    name, data, message = BAD_KITTI_FILES[case]
+    root = make_object_layout(tmp_path / 'kitti')
+    path = root / 'training' / name
+    if data is None:  # R0_rect all zeros
+        lines = path.read_text().splitlines()
+        path.write_text('\n'.join('R0_rect:' + ' 0' * 9 if line.startswith('R0_rect:') else line
+                                  for line in lines) + '\n')  # fmt: skip
+    else:
+        path.write_bytes(data)
+    bag = tmp_path / 'out.bag'
+    assert topnet_main(['kitti2bag', str(root), str(bag), '--no-progress']) == 1
+    err = capsys.readouterr().err
+    assert err.startswith('topnet kitti2bag: error: ') and err.count('\n') == 1, err
+    assert re.search(message, err), err
+    if bag.exists():  # the scan is read while writing: the bag holds the frame before it
+        assert [m.data for _, m in decode_all(bag)[kitti2bag.FRAME_ID_TOPIC]] == ['000000']

@@ -22,6 +22,7 @@ from topnet_ros.data.kitti import (
     boxes_to_objects,
     parse_calib,
     parse_label_line,
+    read_text_file,
 )
 from topnet_ros.errors import DataError
 
@@ -129,4 +130,5 @@ def _read_imageset(imageset: str | Path | None) -> set[str] | None:
     path = Path(imageset)
     if not path.is_file():
         raise DataError(f'{path}: with --bag, --split must be a file of frame ids')
-    return {line.strip() for line in path.read_text().splitlines() if line.strip()}
+    return {line.strip() for line in read_text_file(path, 'frame id').splitlines()
+            if line.strip()}  # fmt: skip

@@ -11,7 +11,13 @@ import json
 import sys
 from pathlib import Path
 
-from topnet_ros.data.kitti import KittiObject, list_frames, parse_label_line, read_label
+from topnet_ros.data.kitti import (
+    KittiObject,
+    list_frames,
+    parse_label_line,
+    read_label,
+    read_text_file,
+)
 from topnet_ros.errors import DataError, TopnetError
 from topnet_ros.evaluate import (
     DIFFICULTIES,
@@ -27,10 +33,7 @@ from topnet_ros.evaluate import (
 
 def read_result_file(path: Path) -> list[KittiObject]:
     """A result file: label lines with a 16th field, the score (the devkit reads no other)."""
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise DataError(f'{path}: cannot read result file: {err}') from None
+    text = read_text_file(path, 'result')
     objects = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():

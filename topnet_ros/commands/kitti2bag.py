@@ -64,8 +64,9 @@ from topnet_ros.data.kitti import (
     format_label,
     list_frames,
     objects_to_boxes,
-    read_calib,
-    read_label,
+    parse_calib,
+    parse_label,
+    read_text_file,
     read_velodyne,
     resolve_split_dir,
 )
@@ -181,16 +182,18 @@ def object_frames(
     for k, name in enumerate(names):
         calib_path = split_dir / 'calib' / f'{name}.txt'
         if calib_path.is_file():
-            calib = read_calib(calib_path)
-            calib_text = calib_path.read_text()
+            calib_text = read_text_file(calib_path, 'calib')
+            calib = parse_calib(calib_text, str(calib_path))
         else:
             calib = default_calibration()
             calib_text = format_calib(calib)
         label_path = split_dir / 'label_2' / f'{name}.txt'
         label_text = ground_truth = None
         if label_path.is_file():
-            label_text = label_path.read_text()
-            ground_truth = _known(objects_to_boxes(read_label(label_path), calib, KITTI_TYPES))
+            # Read once: the text goes into the bag verbatim, its objects into the boxes.
+            label_text = read_text_file(label_path, 'label')
+            objects = parse_label(label_text, str(label_path))
+            ground_truth = _known(objects_to_boxes(objects, calib, KITTI_TYPES))
         image = split_dir / 'image_2' / f'{name}.png'
         stamp = OBJECT_START_NS + k * OBJECT_PERIOD_NS
         frames.append(Frame(
@@ -216,10 +219,7 @@ def parse_timestamps(path: Path) -> list[int]:
 
     The stamps are read as UTC, digit by digit, so no precision is lost to floats.
     """
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise DataError(f'{path}: cannot read timestamps: {err}') from None
+    text = read_text_file(path, 'timestamps')
     stamps = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -239,10 +239,7 @@ def parse_timestamps(path: Path) -> list[int]:
 
 def _read_key_values(path: Path) -> dict[str, np.ndarray]:
     """A raw calib file: 'KEY: numbers' lines (non-numeric ones such as calib_time skipped)."""
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise DataError(f'{path}: cannot read calibration: {err}') from None
+    text = read_text_file(path, 'calibration')
     values = {}
     for line in text.splitlines():
         key, sep, rest = line.partition(':')
@@ -289,12 +286,16 @@ def read_raw_calibration(drive_dir: str | Path) -> Calibration:
         return np.hstack([rotation, translation])
 
     p_rect = {k: _matrix(cam, f'P_rect_0{k}', 12, paths['cam_to_cam']) for k in range(4)}
-    return Calibration(
-        P0=p_rect[0], P1=p_rect[1], P2=p_rect[2], P3=p_rect[3],
-        R0_rect=_matrix(cam, 'R_rect_00', 9, paths['cam_to_cam']),
-        Tr_velo_to_cam=rigid(velo, paths['velo_to_cam']),
-        Tr_imu_to_velo=rigid(imu, paths['imu_to_velo']),
-    )  # fmt: skip
+    try:
+        return Calibration(
+            P0=p_rect[0], P1=p_rect[1], P2=p_rect[2], P3=p_rect[3],
+            R0_rect=_matrix(cam, 'R_rect_00', 9, paths['cam_to_cam']),
+            Tr_velo_to_cam=rigid(velo, paths['velo_to_cam']),
+            Tr_imu_to_velo=rigid(imu, paths['imu_to_velo']),
+        )  # fmt: skip
+    except DataError as err:
+        files = ', '.join(p.name for p in paths.values())
+        raise DataError(f'{drive_dir} ({files}): {err}') from None
 
 
 @dataclass(frozen=True)

@@ -35,6 +35,11 @@ CALIB_KEYS: dict[str, tuple[int, int]] = {
     'Tr_velo_to_cam': (3, 4),
     'Tr_imu_to_velo': (3, 4),
 }
+# The 3 x 3 parts the code inverts (velodyne <-> camera, the tf tree of kitti2bag, camera 2's
+# offset), which must therefore be invertible; a condition number past the bound is singular.
+_INVERTED = {'R0_rect': 'the rectifying rotation', 'Tr_velo_to_cam': 'its rotation',
+             'Tr_imu_to_velo': 'its rotation', 'P2': 'its left 3 x 3'}  # fmt: skip
+_SINGULAR_CONDITION = 1e12
 # Spellings of the same matrices in KITTI tracking / raw-style calib files.
 _CALIB_ALIASES = {'R_rect': 'R0_rect', 'Tr_velo_cam': 'Tr_velo_to_cam',
                   'Tr_imu_velo': 'Tr_imu_to_velo'}  # fmt: skip
@@ -112,6 +117,9 @@ class Calibration:
             value = value.reshape(shape)
             value.setflags(write=False)
             object.__setattr__(self, key, value)
+        for key, part in _INVERTED.items():
+            if np.linalg.cond(getattr(self, key)[:, :3]) > _SINGULAR_CONDITION:
+                raise DataError(f'Calibration: {key} ({part}) is singular: no inverse')
 
     def velo_to_cam_matrix(self) -> np.ndarray:
         """(4, 4) velodyne -> rectified camera coordinates: R0_rect @ Tr_velo_to_cam."""
@@ -173,14 +181,15 @@ def read_calib(path: str | Path) -> Calibration:
         DataError: the file is missing, a line is malformed or a matrix is missing.
     """
     path = Path(path)
-    return parse_calib(_read_text(path, 'calib'), str(path))
+    return parse_calib(read_text_file(path, 'calib'), str(path))
 
 
 def parse_calib(text: str, where: str = '<calib>') -> Calibration:
     """A calib file's text -> Calibration; ``where`` names the source in errors.
 
     Raises:
-        DataError: a line is malformed or a matrix is missing (``where:line: ...``).
+        DataError: a line is malformed, a matrix is missing, or one that is inverted is
+            singular (``where:line: ...``).
     """
     values: dict[str, np.ndarray] = {}
     for lineno, line in enumerate(text.splitlines(), start=1):
@@ -203,7 +212,10 @@ def parse_calib(text: str, where: str = '<calib>') -> Calibration:
     missing = [key for key in CALIB_KEYS if key not in values]
     if missing:
         raise DataError(f'{where}: calib lacks {", ".join(missing)}')
-    return Calibration(**values)
+    try:
+        return Calibration(**values)
+    except DataError as err:
+        raise DataError(f'{where}: {str(err).removeprefix("Calibration: ")}') from None
 
 
 def format_calib(calib: Calibration) -> str:
@@ -252,7 +264,12 @@ def default_calibration() -> Calibration:
 
 
 def parse_label_line(line: str, where: str = '<label>') -> KittiObject:
-    """One label/result line -> KittiObject; ``where`` ('file:line') goes into errors."""
+    """One label/result line -> KittiObject; ``where`` ('file:line') goes into errors.
+
+    Raises:
+        DataError: not 15 or 16 fields, a number that is not one (or not finite), or a
+            negative height, width or length on any object but DontCare.
+    """
     fields = line.split()
     if len(fields) not in (_LABEL_FIELDS, _LABEL_FIELDS + 1):
         raise DataError(f'{where}: expected 15 fields (16 with a score), got {len(fields)}')
@@ -266,6 +283,9 @@ def parse_label_line(line: str, where: str = '<label>') -> KittiObject:
         raise DataError(f'{where}: a numeric field is not finite')
     if v[1] != int(v[1]):
         raise DataError(f'{where}: occluded must be an integer, got {fields[2]}')
+    if fields[0] != 'DontCare' and min(v[7:10]) < 0:  # DontCare has -1 sizes by convention
+        raise DataError(f'{where}: {fields[0]} has a negative size (h w l = '
+                        f'{" ".join(fields[8:11])})')  # fmt: skip
     return KittiObject(
         type=fields[0],
         truncated=v[0],
@@ -286,9 +306,13 @@ def read_label(path: str | Path) -> list[KittiObject]:
         DataError: the file is missing or a line is malformed (naming file and line).
     """
     path = Path(path)
-    text = _read_text(path, 'label')
+    return parse_label(read_text_file(path, 'label'), str(path))
+
+
+def parse_label(text: str, where: str = '<label>') -> list[KittiObject]:
+    """A label or result file's text -> its objects (errors name ``where:line``)."""
     return [
-        parse_label_line(line, f'{path}:{lineno}')
+        parse_label_line(line, f'{where}:{lineno}')
         for lineno, line in enumerate(text.splitlines(), start=1)
         if line.strip()
     ]
@@ -332,13 +356,15 @@ def read_velodyne(path: str | Path) -> np.ndarray:
     """
     path = Path(path)
     try:
+        size = path.stat().st_size
+        # In bytes, before reading: np.fromfile drops a part float at the end unseen.
+        if size % 16:
+            raise DataError(f'{path}: {size} bytes is not a whole number of 16-byte points')
         raw = np.fromfile(path, dtype='<f4')
     except FileNotFoundError:
         raise DataError(f'{path}: velodyne scan not found') from None
     except OSError as err:
         raise DataError(f'{path}: cannot read velodyne scan: {err}') from None
-    if raw.size % 4:
-        raise DataError(f'{path}: {raw.size * 4} bytes is not a whole number of 16-byte points')
     return raw.reshape(-1, 4).astype(np.float32, copy=False)
 
 
@@ -519,16 +545,21 @@ def list_frames(split_dir: str | Path, imageset: str | Path | None = None) -> li
         candidates = [split_dir.parent / 'ImageSets' / f'{name}.txt',
                       split_dir / 'ImageSets' / f'{name}.txt']  # fmt: skip
         set_file = next((c for c in candidates if c.is_file()), candidates[0])
-    text = _read_text(set_file, 'image set')
+    text = read_text_file(set_file, 'image set')
     frames = [line.strip() for line in text.splitlines() if line.strip()]
     if not frames:
         raise DataError(f'{set_file}: image set names no frames')
     return frames
 
 
-def _read_text(path: Path, what: str) -> str:
+def read_text_file(path: Path, what: str) -> str:
+    """The text of a KITTI text file (label, result, calib, image set, timestamps).
+
+    Raises:
+        DataError: the file is missing, unreadable, or not UTF-8 text (naming the byte).
+    """
     try:
-        return path.read_text()
+        return path.read_text(encoding='utf-8')
     except FileNotFoundError:
         raise DataError(f'{path}: {what} file not found') from None
     except (OSError, UnicodeDecodeError) as err:
