@@ -113,3 +113,44 @@ def test_render_errors_name_the_problem(tmp_path: Path, capsys: pytest.CaptureFi
         (tmp_path / 'velodyne').mkdir()
         (tmp_path / 'velodyne' / 'x.bin').write_bytes(b'\0' * 16)
         load_velodyne_file(tmp_path / 'velodyne' / 'x.bin', 'camera')
+
+
+def test_render_of_a_singular_calibration_or_corrupt_cloud_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture
+) -> None:
+    pytest.importorskip('rosbags')
+    from test_replay import kitti_like_messages, write_bag
+
+    from topnet_ros.data.kitti import default_calibration, format_calib, write_velodyne
+
+    split = tmp_path / 'kitti' / 'training'
+    write_velodyne(split / 'velodyne' / '000000.bin', np.zeros((10, 4), np.float32))
+    (split / 'calib').mkdir()
+    calib = format_calib(default_calibration()).splitlines()
+    (split / 'calib' / '000000.txt').write_text('\n'.join(
+        'Tr_velo_to_cam:' + ' 0' * 12 if line.startswith('Tr_velo_to_cam') else line
+        for line in calib) + '\n')  # fmt: skip
+    (split / 'label_2').mkdir()
+    (split / 'label_2' / '000000.txt').write_text(
+        'Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59\n'
+    )
+    assert main(['render', str(split.parent), '-o', str(tmp_path / 'a.png')]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith('topnet render: error: ') and err.count('\n') == 1
+    assert '000000.txt: Tr_velo_to_cam (its rotation) is singular' in err
+
+    msgs = kitti_like_messages(3)
+    msgs[0][3].row_step *= 2  # decodes, but claims twice the data it has
+    msgs[1] = (*msgs[1][:3], b'\x00\x01\x00\x00' + b'\xff' * 40)  # a cloud of garbage
+    bag = tmp_path / 'corrupt.bag'
+    write_bag(bag, msgs, 'mcap')
+    for index, message in (
+        (0, 'PointCloud2 data has 48000 bytes, fewer than row_step'),
+        (1, 'corrupt.bag: not a valid sensor_msgs/msg/PointCloud2 message'),
+    ):
+        out = tmp_path / f'{index}.png'
+        assert main(['render', str(bag), '--index', str(index), '-o', str(out)]) == 1
+        err = capsys.readouterr().err
+        assert err.startswith('topnet render: error: ') and err.count('\n') == 1, err
+        assert message in err
+    assert main(['render', str(bag), '--index', '2', '-o', str(tmp_path / '2.png')]) == 0

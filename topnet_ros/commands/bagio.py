@@ -403,12 +403,12 @@ class BagReader:
                 of it and it is not a Jazzy type.
         """
         if msgtype not in self.typestore.fielddefs:
-            raise DataError(f'{msgtype} has no definition in the bag and is not a ROS 2 Jazzy '
-                            'type')  # fmt: skip
+            raise DataError(f'{self.path}: {msgtype} has no definition in the bag and is not '
+                            'a ROS 2 Jazzy type')  # fmt: skip
         try:
             return self.typestore.deserialize_cdr(raw, msgtype)
         except Exception as err:  # a corrupt message: rosbags and struct raise several types
-            raise DataError(f'not a valid {msgtype} message: {err}') from None
+            raise DataError(f'{self.path}: not a valid {msgtype} message: {err}') from None
 
     def close(self) -> None:
         """Close the bag."""
@@ -607,10 +607,8 @@ def read_messages(path: str | Path, topics: Iterable[str]) -> Iterator[tuple[str
         for conn, log_ns, raw in reader.messages(connections=conns):
             try:
                 msg = reader.deserialize(raw, conn.msgtype)
-            except Exception as err:
-                raise DataError(
-                    f'{path}: message on {conn.topic} at {log_ns} ns cannot be decoded: {err}'
-                ) from None
+            except DataError as err:
+                raise DataError(f'{err} (on {conn.topic} at {log_ns} ns)') from None
             yield conn.topic, log_ns, msg
     finally:
         reader.close()

@@ -12,6 +12,7 @@ import importlib
 import importlib.util
 import sys
 
+from msg_adapters.errors import MessageError
 from topnet_ros import __version__
 from topnet_ros.errors import TopnetError
 
@@ -70,7 +71,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     try:
         return int(args._run(args) or 0)
-    except TopnetError as err:
+    except (TopnetError, MessageError) as err:  # the errors of this project's own making
         print(f'topnet {args.command}: error: {err}', file=sys.stderr)
         return 1
     except KeyboardInterrupt:
