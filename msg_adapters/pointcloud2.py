@@ -179,9 +179,10 @@ def to_xyzi(
         modifying. stats is a :class:`CloudStats`.
 
     Raises:
-        MessageError: data shorter than row_step * height, row_step shorter than a row of
-            points, a field past point_step, an unknown datatype, a missing x/y/z field, a
-            named intensity field that is absent, or a bad intensity_scale.
+        MessageError: data shorter or longer than row_step * height (longer: the header
+            does not describe the data, whose points would be read wrong), row_step shorter
+            than a row of points, a field past point_step, an unknown datatype, a missing
+            x/y/z field, a named intensity field that is absent, or a bad intensity_scale.
     """
     scale = _check_scale(intensity_scale)
     height, width = _as_int(msg, 'height'), _as_int(msg, 'width')
@@ -196,9 +197,6 @@ def to_xyzi(
     intensity = _intensity_field(fields, intensity_field)
     used = [fields[name] for name in XYZ] + ([intensity] if intensity is not None else [])
     source = None if intensity is None else intensity.name
-    if n == 0:
-        return np.zeros((0, 4), np.float32), CloudStats(0, 0, source, False)
-
     if row_step < width * point_step:
         raise MessageError(
             f'PointCloud2 row_step {row_step} is shorter than width {width} x point_step '
@@ -206,6 +204,15 @@ def to_xyzi(
         )
     buf = _buffer(msg.data)
     nbytes = _nbytes(buf)
+    if nbytes > row_step * height:
+        # Not padding a reader may skip: width, height or row_step disagree with the data,
+        # so the points read would not be the cloud's. Refused like a short cloud.
+        raise MessageError(
+            f'PointCloud2 data has {nbytes} bytes, more than row_step {row_step} x height '
+            f'{height} = {row_step * height}'
+        )
+    if n == 0:
+        return np.zeros((0, 4), np.float32), CloudStats(0, 0, source, False)
     if nbytes < row_step * height:
         raise MessageError(
             f'PointCloud2 data has {nbytes} bytes, fewer than row_step {row_step} x height '

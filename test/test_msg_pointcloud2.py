@@ -334,6 +334,8 @@ def _broken(family, layout: Layout, **changes):
     ('change', 'match'),
     [
         ('short_data', 'fewer than row_step'),
+        ('long_data', r'has 112 bytes, more than row_step 48 x height 2 = 96'),
+        ('data_of_no_points', r'has 16 bytes, more than row_step 0 x height 2 = 0'),
         ('field_past_step', "field 'intensity'.*past point_step 16"),
         ('unknown_datatype', "field 'x' has unknown datatype 9"),
         ('missing_z', r"no field \['z'\]"),
@@ -347,6 +349,12 @@ def test_malformed_clouds_raise_message_error(family, change: str, match: str) -
     pf = 'sensor_msgs/msg/PointField'
     if change == 'short_data':
         msg.data = family.sequence(np.frombuffer(bytes(msg.data)[:-1], np.uint8), np.uint8)
+    elif change == 'long_data':  # a cloud whose width, height or row_step is too small
+        more = bytes(msg.data) + bytes(16)
+        msg.data = family.sequence(np.frombuffer(more, np.uint8), np.uint8)
+    elif change == 'data_of_no_points':
+        msg.width, msg.row_step = 0, 0
+        msg.data = family.sequence(np.zeros(16, np.uint8), np.uint8)
     elif change == 'field_past_step':
         msg.fields = msg.fields[:3] + [
             family.new(pf, name='intensity', offset=13, datatype=F32, count=1)
