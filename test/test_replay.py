@@ -503,6 +503,29 @@ def test_bad_cloud_is_rejected_and_the_replay_goes_on(tmp_path: Path) -> None:
     assert (values['clouds_processed'], values['bad_clouds']) == ('2', '2')
 
 
+def test_every_cloud_rejected_is_an_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    """A replay that produced nothing (every cloud refused, as with a driver's bad layout)
+    must not exit 0."""
+    msgs = kitti_like_messages(3)
+    for _, _, _, cloud in msgs:
+        cloud.row_step *= 2
+    in_bag = tmp_path / 'bad.bag'
+    write_bag(in_bag, msgs, 'mcap')
+    monkeypatch.setattr(replay, 'load_pipeline', lambda config: StandInPipeline())
+    out_bag = tmp_path / 'out.bag'
+    assert topnet_main(['replay', str(in_bag), str(out_bag), '--no-progress']) == 1
+    captured = capsys.readouterr()
+    assert '0/3 clouds of /kitti/velo/pointcloud replayed' in captured.out
+    assert captured.err == (
+        'topnet replay: error: all 3 clouds of /kitti/velo/pointcloud were rejected (cloud 1: '
+        'bad cloud: PointCloud2 data has 48000 bytes, fewer than row_step 96000 x height 1 = '
+        '96000); the output bag holds only /diagnostics\n'
+    )
+    assert list(outputs(out_bag)) == [replay.DIAGNOSTICS_TOPIC]
+
+
 def test_diagnostics_every_period_of_bag_time(tmp_path: Path) -> None:
     in_bag = five_frame_bag(tmp_path)  # clouds at 1.0, 1.1, ... 1.4 s
     out_bag = tmp_path / 'out.bag'

@@ -460,7 +460,8 @@ def add_output_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``topnet replay``: 0 when the whole bag was replayed, 128 + the signal's number when
-    one stopped it (130 for Ctrl-C, 143 for SIGTERM), 1 on corrupt input or a full disk."""
+    one stopped it (130 for Ctrl-C, 143 for SIGTERM), 1 on corrupt input, a full disk, or
+    when not one cloud could be replayed (all rejected, or none there)."""
     config = load_node_config(args.params, args.model)
     if config.target_frame:
         raise ConfigError(f'parameter target_frame: replay works in the cloud frame (a bag has '
@@ -476,6 +477,12 @@ def run(args: argparse.Namespace) -> int:
         )  # fmt: skip
     print(summary.report())
     sys.stdout.flush()
-    if summary.stopped is None:
-        return 0
-    return summary.exit_code or 1
+    if summary.stopped is not None:
+        return summary.exit_code or 1
+    if summary.processed == 0:  # nothing replayed is a failure, not a success
+        if summary.rejected == 0:
+            raise DataError(f'{args.in_bag}: {summary.topic} holds no cloud')
+        raise DataError(f'all {summary.rejected} clouds of {summary.topic} were rejected '
+                        f'({summary.errors[0]}); the output bag holds only '
+                        f'{DIAGNOSTICS_TOPIC}')  # fmt: skip
+    return 0
