@@ -250,3 +250,31 @@ def test_description_alone_is_checked_the_same(good_content: dict) -> None:
     assert got.config == tiny_config() and got.metadata == {'note': 'good'}
     with pytest.raises(ModelError, match=r'model.json: .*cell_size must be a number'):
         parse_description(_set(description, 'model_config.grid.cell_size', 'x'), 'model.json')
+
+
+def test_unwritable_model_file_is_one_line(
+    tmp_path: Path, good_content: dict, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:  # fmt: skip
+    """topnet export and average: a missing folder, a file as parent, a full disk."""
+    import io
+    import os
+
+    from test_bagio import FullDisk
+
+    src = save_checkpoint(tmp_path / 'src.pt', good_content)
+    (tmp_path / 'file').write_text('')
+    for out, reason in (('/proc/topnet/m.pt', 'No such file or directory (ENOENT)'),
+                        (str(tmp_path / 'file' / 'm.pt'), 'File exists (EEXIST)')):  # fmt: skip
+        for argv in (['export', str(src), out], ['average', out, str(src), str(src)]):
+            assert cli.main(argv) == 1
+            said = f'topnet {argv[0]}: error: {out}: cannot write the model file: {reason}\n'
+            assert capsys.readouterr().err == said
+    fdopen = os.fdopen
+    monkeypatch.setattr(os, 'fdopen', lambda fd, mode: io.BufferedWriter(
+        FullDisk(fdopen(fd, mode, buffering=0), 20_000)))  # fmt: skip
+    out = tmp_path / 'full' / 'm.pt'
+    assert cli.main(['export', str(src), str(out)]) == 1
+    said = f'{out}: cannot write the model file: No space left on device (ENOSPC)\n'
+    assert capsys.readouterr().err == f'topnet export: error: {said}'
+    assert list(out.parent.iterdir()) == []  # no part of a file left behind

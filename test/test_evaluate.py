@@ -540,6 +540,20 @@ def test_cli_result_file_that_is_not_utf8(
     assert "000001.txt: cannot read result file: 'utf-8' codec can't decode byte 0xff" in err
 
 
+@pytest.mark.parametrize('flag', ['--json', '--curve'])
+def test_cli_unwritable_output_is_one_line(
+    tmp_path: Path, flag: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    labels, results = _write_dataset(tmp_path, n=3)
+    a_file = labels / '000000.txt'
+    for out, reason in (('/proc/topnet/out', 'ENOENT'), (str(a_file / 'x'), 'EEXIST')):
+        argv = ['eval', '--gt', str(labels), '--results', str(results), flag, out]
+        assert cli.main(argv) == 1
+        err = capsys.readouterr().err
+        assert err.startswith(f'topnet eval: error: {out}: cannot write the '), err
+        assert err.endswith(f'({reason})\n') and err.count('\n') == 1, err
+
+
 def test_sample_labels_scored_against_themselves(kitti_samples: Path) -> None:
     label_dir = kitti_samples / 'training' / 'label_2'
     gt = [read_label(p) for p in sorted(label_dir.glob('*.txt'))]

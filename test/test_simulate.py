@@ -307,6 +307,17 @@ def test_command_line_writes_a_data_set(tmp_path: Path, capsys) -> None:
     assert cli.main(['simulate', str(tmp_path / 'bad'), '--frames', '0']) == 1
 
 
+def test_unwritable_data_set_is_one_line(tmp_path: Path, capsys) -> None:
+    out = tmp_path / 'out'
+    (out / 'training').mkdir(parents=True)
+    (out / 'training' / 'velodyne').write_text('a file where the scans go')
+    argv = ['simulate', str(out), '--frames', '1', '--seed', '5', '--no-progress']
+    assert cli.main(argv) == 1
+    err = capsys.readouterr().err
+    assert err == (f'topnet simulate: error: {out / "training" / "velodyne"}: cannot write the '
+                   'data set: File exists (EEXIST)\n')  # fmt: skip
+
+
 def test_boxes_convert_back_to_the_scene_geometry(frames) -> None:
     # The label, read back, is the box the geometry was built in (to float precision; a
     # tilted sensor leaves a residue of the tilt squared, < 1e-4).

@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import errno
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
 
 class TopnetError(Exception):
     """Base of every error topnet_ros raises on purpose."""
@@ -22,3 +27,20 @@ class ModelError(TopnetError):
 class OutputError(TopnetError):
     """An output cannot be written (a missing folder, a read-only file system, a full disk);
     the message names it and says what of it was kept."""
+
+
+def describe(err: BaseException) -> str:
+    """An OS error as 'No space left on device (ENOSPC)'; any other error as its text."""
+    if isinstance(err, OSError) and err.errno is not None and err.errno in errno.errorcode:
+        return f'{err.strerror} ({errno.errorcode[err.errno]})'
+    return str(err)
+
+
+@contextmanager
+def writing(path: str | Path, what: str) -> Iterator[None]:
+    """Turn an OSError inside the block (a missing folder, a read-only file system, a full
+    disk) into an OutputError: 'PATH: cannot write WHAT: No space left on device (ENOSPC)'."""
+    try:
+        yield
+    except OSError as err:
+        raise OutputError(f'{path}: cannot write {what}: {describe(err)}') from None

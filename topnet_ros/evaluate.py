@@ -33,7 +33,7 @@ import torch
 
 from topnet_ros.boxes import rotated_intersection_pairs
 from topnet_ros.data.kitti import KittiObject
-from topnet_ros.errors import DataError
+from topnet_ros.errors import DataError, writing
 
 KITTI_CLASSES = ('Car', 'Pedestrian', 'Cyclist')
 DIFFICULTIES = ('easy', 'moderate', 'hard')
@@ -583,6 +583,9 @@ def plot_accuracy_vs_iou(
     ax.legend()
     fig.tight_layout()
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
-    plt.close(fig)
+    try:
+        with writing(path, 'the plot'):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            fig.savefig(path)
+    finally:
+        plt.close(fig)

@@ -8,7 +8,6 @@ With msg_adapters/typestore.py, the commands are the only code that imports rosb
 
 from __future__ import annotations
 
-import errno
 import io
 import logging
 import os
@@ -36,7 +35,7 @@ from rosbags.rosbag2 import Reader, StoragePlugin, Writer
 from rosbags.typesys import get_types_from_msg
 
 from msg_adapters.typestore import jazzy_typestore
-from topnet_ros.errors import ConfigError, DataError, OutputError
+from topnet_ros.errors import ConfigError, DataError, OutputError, describe
 
 _log = logging.getLogger(__name__)
 
@@ -331,13 +330,6 @@ def _finish_mcap(writer: Writer, path: Path) -> dict[str, int]:
         raise OutputError(f'{path} was finished, but not metadata.yaml ({describe(err)}): '
                           'rosbags reads the file alone') from None  # fmt: skip
     return {c.topic: held[c.id] for c in writer.connections}
-
-
-def describe(err: BaseException) -> str:
-    """An OS error as 'No space left on device (ENOSPC)'; others as their text."""
-    if isinstance(err, OSError) and err.errno is not None and err.errno in errno.errorcode:
-        return f'{err.strerror} ({errno.errorcode[err.errno]})'
-    return str(err)
 
 
 class _Rosbag2AnyReader(AnyReader):

@@ -18,7 +18,7 @@ from topnet_ros.data.kitti import (
     read_label,
     read_text_file,
 )
-from topnet_ros.errors import DataError, TopnetError
+from topnet_ros.errors import DataError, TopnetError, writing
 from topnet_ros.evaluate import (
     DIFFICULTIES,
     KITTI_CLASSES,
@@ -156,8 +156,9 @@ def run(args: argparse.Namespace) -> int:
                   'not scored')  # fmt: skip
     print(result.table())
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result.to_json_dict(), indent=2) + '\n')
+        with writing(args.json, 'the scores'):
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(result.to_json_dict(), indent=2) + '\n')
         print(f'wrote {args.json}')
     if args.curve is not None:
         curves = accuracy_vs_iou(gt, det)

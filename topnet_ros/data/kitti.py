@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from topnet_ros.boxes import Boxes, wrap_angle
-from topnet_ros.errors import DataError
+from topnet_ros.errors import DataError, writing
 
 KITTI_IMAGE_SIZE = (1242, 375)  # image_2 width, height in px
 
@@ -230,8 +230,9 @@ def format_calib(calib: Calibration) -> str:
 def write_calib(path: str | Path, calib: Calibration) -> None:
     """Write ``calib`` as a KITTI object calib file (parent folders are created)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(format_calib(calib))
+    with writing(path, 'the calib file'):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(format_calib(calib))
 
 
 def default_calibration() -> Calibration:
@@ -340,8 +341,9 @@ def format_label(objects: Sequence[KittiObject]) -> str:
 def write_label(path: str | Path, objects: Sequence[KittiObject]) -> None:
     """Write a label/result file (parent folders are created; no objects: an empty file)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(format_label(objects))
+    with writing(path, 'the label file'):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(format_label(objects))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -374,8 +376,9 @@ def write_velodyne(path: str | Path, points: np.ndarray) -> None:
     if pts.ndim != 2 or pts.shape[1] != 4:
         raise DataError(f'write_velodyne: points must be (N, 4), got shape {pts.shape}')
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    np.ascontiguousarray(pts, dtype='<f4').tofile(path)
+    with writing(path, 'the velodyne scan'):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.ascontiguousarray(pts, dtype='<f4').tofile(path)
 
 
 # ---------------------------------------------------------------------------------------------

@@ -39,7 +39,7 @@ from topnet_ros.data.sim.labels import (
 )
 from topnet_ros.data.sim.scene import Scene, SceneConfig, generate_scene
 from topnet_ros.data.sim.sensor import Hdl64, SensorPose
-from topnet_ros.errors import ConfigError, DataError
+from topnet_ros.errors import ConfigError, DataError, writing
 
 # Farthest distance a ray is followed (returns beyond the sensor's max range are dropped).
 _T_MAX_M = 100.0
@@ -302,7 +302,8 @@ def _replace_atomically(write: Callable[[Path], None], path: Path) -> None:
     tmp = path.with_name(f'.{path.name}.{os.getpid()}.tmp')
     try:
         write(tmp)
-        os.replace(tmp, path)
+        with writing(path, 'the data set'):
+            os.replace(tmp, path)
     finally:
         if tmp.exists():
             tmp.unlink()
@@ -312,7 +313,8 @@ def write_frame(split_dir: Path, index: int, frame: SimFrame) -> None:
     """Write one frame's calib, label and scan; the scan last, so it marks a whole frame."""
     name = frame_id(index)
     for sub in ('calib', 'label_2', 'velodyne'):
-        (split_dir / sub).mkdir(parents=True, exist_ok=True)
+        with writing(split_dir / sub, 'the data set'):
+            (split_dir / sub).mkdir(parents=True, exist_ok=True)
     _replace_atomically(lambda p: kitti.write_calib(p, frame.calib),
                         split_dir / 'calib' / f'{name}.txt')  # fmt: skip
     _replace_atomically(lambda p: kitti.write_label(p, frame.labels.objects),
@@ -417,12 +419,14 @@ def simulate_dataset(
     # Every whole frame in the folder, so a data set grown with --start lists all of them.
     train, val = split_frames(_whole_frames(split_dir), seed, val_fraction)
     sets = root / 'ImageSets'
-    sets.mkdir(parents=True, exist_ok=True)
+    with writing(sets, 'the image sets'):
+        sets.mkdir(parents=True, exist_ok=True)
     for name, ids in (('train', train), ('val', val)):
         text = ''.join(f'{i}\n' for i in ids)
 
         def write(p: Path, text: str = text) -> None:
-            p.write_text(text)
+            with writing(p, 'the image set'):
+                p.write_text(text)
 
         _replace_atomically(write, sets / f'{name}.txt')
     return split_dir

@@ -26,13 +26,13 @@ import typing
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import torch
 
 from topnet_ros.config import FeatureSet, ModelConfig
 from topnet_ros.detector.model import TopNetDetector
-from topnet_ros.errors import ConfigError, ModelError
+from topnet_ros.errors import ConfigError, ModelError, writing
 
 FORMAT = 'topnet_ros.model'
 VERSION = 1
@@ -73,18 +73,48 @@ def model_file_dict(
 
 
 def save_checkpoint(path: str | Path, content: Mapping[str, Any]) -> Path:
-    """Write a checkpoint dict atomically (a temporary file renamed into place)."""
+    """Write a checkpoint dict atomically (a temporary file renamed into place).
+
+    Raises:
+        OutputError: the file cannot be written (a missing folder, a read-only file system,
+            a full disk); nothing is left behind.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
-    try:
-        with os.fdopen(fd, 'wb') as f:
-            torch.save(dict(content), f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with writing(path, 'the model file'):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
+        try:
+            with os.fdopen(fd, 'wb') as f:
+                _save(dict(content), f)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
     return path
+
+
+def _save(content: dict[str, Any], file: BinaryIO) -> None:
+    """torch.save, with the OSError of a failed write raised as itself: torch reports one
+    as a RuntimeError ('unexpected pos ...') that does not say what happened."""
+    failed: list[OSError] = []
+
+    class Recorded:
+        def write(self, data: Any) -> int:
+            try:
+                return file.write(data)
+            except OSError as err:
+                failed.append(err)
+                raise
+
+        def flush(self) -> None:
+            file.flush()
+
+    try:
+        torch.save(content, typing.cast(BinaryIO, Recorded()))  # torch needs write and flush
+    except RuntimeError:
+        if failed:
+            raise failed[0] from None
+        raise
 
 
 def save_model(
