@@ -175,6 +175,43 @@ def test_cut_mcap_is_read_up_to_its_cut(
         assert sum(c.msgcount for c in reader.connections) == expected
 
 
+def damage_chunk(mcap: Path, index: int) -> None:
+    """Overwrite the start of the records of the ``index``-th chunk of an uncompressed mcap
+    (its summary still whole: the bag opens, and reading stops in that chunk)."""
+    data = bytearray(mcap.read_bytes())
+    pos, chunks = 8, []
+    while pos + 9 <= len(data) and data[pos] != 0x0F:  # up to Data End
+        if data[pos] == 0x06:
+            chunks.append(pos)
+        pos += 9 + int.from_bytes(data[pos + 1 : pos + 9], 'little')
+    at = chunks[index] + 9 + 8 + 8 + 8 + 4  # start and end time, size, CRC
+    compression = int.from_bytes(data[at : at + 4], 'little')
+    records = at + 4 + compression + 8
+    data[records : records + 64] = b'\xff' * 64
+    mcap.write_bytes(bytes(data))
+
+
+def test_damaged_chunk_is_a_data_error_after_the_messages_before_it(tmp_path: Path) -> None:
+    from test_replay import rosbags_core
+
+    from topnet_ros.commands.replay import replay_bag
+
+    bag = write_bag(tmp_path / 'rec', big_clouds(12))  # three chunks of four clouds
+    (mcap,) = bag.glob('*.mcap')
+    damage_chunk(mcap, 2)
+    got = []
+    with pytest.raises(DataError, match=r'rec: unreadable after message 8: '):
+        for _, log_ns, _ in bagio.read_messages(bag, ['/cloud']):
+            got.append(log_ns)
+    assert got == [t for _, _, t, _ in big_clouds(8, points=1)]
+    summary = replay_bag(bag, tmp_path / 'out', rosbags_core(), progress=False)
+    assert summary.stopped is not None and 'rec: unreadable after message 8' in summary.stopped
+    assert summary.processed == 8
+    with bagio.open_reader(tmp_path / 'out') as reader:  # a whole bag of the eight
+        out = [c for c in reader.connections if c.msgtype == 'vision_msgs/msg/Detection3DArray']
+        assert sum(c.msgcount for c in out) == 8
+
+
 def test_not_an_mcap_is_not_recovered(tmp_path: Path) -> None:
     bag = write_bag(tmp_path / 'b', clouds_and_notes(2))
     (mcap,) = bag.glob('*.mcap')

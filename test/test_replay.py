@@ -594,6 +594,25 @@ def test_params_file_sets_the_node_config(tmp_path: Path) -> None:
         replay.load_node_config(tmp_path / 'bad.yaml')
 
 
+@pytest.mark.parametrize(
+    ('text', 'reason'),
+    [
+        (b'/**:\n  ros__parameters: [\n', 'while parsing a flow node expected the node content'),
+        (b'/**:\n  ros__parameters:\n    fov: \xff\n', "'utf-8' codec can't decode byte 0xff"),
+    ],
+)
+def test_unreadable_params_file_is_one_line(
+    tmp_path: Path, text: bytes, reason: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    params = tmp_path / 'params.yaml'
+    params.write_bytes(text)
+    argv = ['replay', str(tmp_path / 'in.bag'), str(tmp_path / 'out.bag'), '--params', str(params)]
+    assert topnet_main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f'topnet replay: error: {params}: cannot read the parameter file: ')
+    assert reason in err and err.count('\n') == 1, err
+
+
 # ---------------------------------------------------------------------------------------------
 # topnet eval --bag
 

@@ -30,10 +30,11 @@ class OutputError(TopnetError):
 
 
 def describe(err: BaseException) -> str:
-    """An OS error as 'No space left on device (ENOSPC)'; any other error as its text."""
+    """An OS error as 'No space left on device (ENOSPC)'; any other error as its text on one
+    line (a YAML or torch error spans several, which a one-line message cannot show)."""
     if isinstance(err, OSError) and err.errno is not None and err.errno in errno.errorcode:
         return f'{err.strerror} ({errno.errorcode[err.errno]})'
-    return str(err)
+    return ' '.join(str(err).split())
 
 
 @contextmanager

@@ -143,7 +143,7 @@ def prepare_output(path: str | Path, force: bool) -> Path:
         try:
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as err:
-            raise DataError(f'{path}: cannot create its parent folder: {err}') from None
+            raise DataError(f'{path}: cannot create its parent folder: {describe(err)}') from None
         return path
     if not force:
         raise DataError(f'{path} exists; pass --force to overwrite it')
@@ -370,22 +370,34 @@ class BagReader:
         try:
             self._reader = _open_any([self.path], jazzy)
         except Exception as err:  # rosbags raises several error types for unreadable bags
-            reason = f'{self.path}: cannot open as a rosbag2 bag: {err}'
-            self._reader, self.recovered = _recover(self.path, jazzy, str(err), reason)
+            reason = f'{self.path}: cannot open as a rosbag2 bag: {describe(err)}'
+            self._reader, self.recovered = _recover(self.path, jazzy, describe(err), reason)
             _log.warning('%s', self.recovered)
         self.connections: list[Connection] = list(self._reader.connections)
         try:
             _add_jazzy_definitions(self._reader.typestore, self.connections, jazzy)
         except Exception as err:
             self._reader.close()
-            raise DataError(f'{self.path}: bad message definitions: {err}') from None
+            raise DataError(f'{self.path}: bad message definitions: {describe(err)}') from None
         self.typestore = self._reader.typestore
 
     def messages(
         self, connections: Iterable[Connection] = ()
     ) -> Iterator[tuple[Connection, int, Any]]:
-        """(connection, log time ns, raw CDR bytes) in log-time order."""
-        return self._reader.messages(connections=list(connections))
+        """(connection, log time ns, raw CDR bytes) in log-time order.
+
+        Raises:
+            DataError: the bag is unreadable past some message (a damaged file), after the
+                messages before it.
+        """
+        count = 0
+        try:
+            for item in self._reader.messages(connections=list(connections)):
+                yield item
+                count += 1
+        except Exception as err:  # rosbags and the storages raise many types for damage
+            reason = describe(err)
+            raise DataError(f'{self.path}: unreadable after message {count}: {reason}') from None
 
     def deserialize(self, raw: bytes | memoryview, msgtype: str) -> Any:
         """Decode CDR bytes with the bag's definition of ``msgtype``.
@@ -400,7 +412,8 @@ class BagReader:
         try:
             return self.typestore.deserialize_cdr(raw, msgtype)
         except Exception as err:  # a corrupt message: rosbags and struct raise several types
-            raise DataError(f'{self.path}: not a valid {msgtype} message: {err}') from None
+            reason = describe(err)
+            raise DataError(f'{self.path}: not a valid {msgtype} message: {reason}') from None
 
     def close(self) -> None:
         """Close the bag."""

@@ -35,7 +35,7 @@ from topnet_ros.commands.bagio import (
     prepare_output,
     qos_profile,
 )
-from topnet_ros.errors import ConfigError, DataError, OutputError
+from topnet_ros.errors import ConfigError, DataError, OutputError, describe
 
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
 DETECTIONS_TOPIC = '/detections'
@@ -257,7 +257,6 @@ def _replay_loop(
     copy_input: bool,
 ) -> None:
     messages = reader.messages(connections=conns)
-    index = 0
     while True:
         if interrupt.requested:
             summary.stopped, summary.exit_code = interrupt.reason(), interrupt.exit_code()
@@ -267,13 +266,12 @@ def _replay_loop(
         except KeyboardInterrupt:
             summary.stopped, summary.exit_code = interrupt.reason(), interrupt.exit_code()
             return
-        except Exception as err:  # a damaged file: rosbags and the storages raise many types
-            summary.stopped = f'the input bag is unreadable after message {index}: {err}'
+        except DataError as err:  # a damaged file (BagReader.messages says where)
+            summary.stopped = str(err)
             return
         if item is None:
             return
         conn, log_ns, raw = item
-        index += 1
         if conn.topic != cloud_topic_name:
             _copy(writer, conn, log_ns, raw)
             summary.copied += 1
@@ -406,8 +404,8 @@ def load_node_config(params: str | Path | None = None, model: str | Path | None 
         path = Path(params)
         try:
             doc = yaml.safe_load(path.read_text())
-        except (OSError, yaml.YAMLError) as err:
-            raise ConfigError(f'{path}: cannot read the parameter file: {err}') from None
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+            raise ConfigError(f'{path}: cannot read the parameter file: {describe(err)}') from None
         block = None
         if isinstance(doc, Mapping):
             block = next((v['ros__parameters'] for v in doc.values()
