@@ -125,8 +125,16 @@ def test_pickled_code_is_refused(tmp_path: Path) -> None:
     path = tmp_path / 'evil.pt'
     with path.open('wb') as f:
         torch.save(content, f)
-    with pytest.raises(ModelError, match='evil.pt'):
+    with pytest.raises(ModelError, match='evil.pt') as err:
         load_model(path)
+    # One line with torch's reason, not its advice to load the file with code allowed.
+    said = str(err.value)
+    reason = 'UnpicklingError: Unsupported global: GLOBAL print was not an allowed global'
+    assert said.endswith(f'{reason} by default.'), said
+    path.write_bytes(bytes(range(256)) * 8)
+    with pytest.raises(ModelError) as err:
+        load_model(path)
+    assert str(err.value).endswith('UnpicklingError: Unsupported operand 0'), str(err.value)
 
 
 def test_foreign_and_mismatched_files(tmp_path: Path) -> None:
@@ -201,6 +209,14 @@ BAD_FILES: dict[str, tuple[Callable[[dict], dict], str]] = {
                                                 'cell_size': 0.15}),
         r'400000 x 400000 cells'),
     'a weight of the wrong shape': (_bad_shape, r'weights do not fit .*shape'),
+    # Refused while the layers are made, before gigabytes are allocated or a billion built.
+    'layers wider than the weights': (
+        lambda c: _set(c, 'model_config.detector.rpn_channels', 100_000),
+        r"configuration of 'tiny' asks for more than the \d+ weight values the file holds"),
+    'a size past 32 bits': (lambda c: _set(c, 'model_config.detector.light_head_hidden', 2**70),
+                            r'light_head_hidden must be an integer of magnitude below 2\*\*31'),
+    'a billion blocks': (lambda c: _set(c, 'model_config.detector.light_blocks', [0, 1, 2, 10**9]),
+                         r'asks for more than the \d+ weight values'),
 }  # fmt: skip
 
 

@@ -19,11 +19,12 @@ checkpoint down to a model file for shipping.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import tempfile
 import typing
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, BinaryIO
@@ -124,6 +125,25 @@ def save_model(
     return save_checkpoint(path, model_file_dict(model, metadata))
 
 
+# torch's weights-only refusal: paragraphs of advice around the reason, which is kept (the
+# advice is to load the file with code execution allowed, which is not wanted here).
+_WEIGHTS_ONLY_REASON = 'WeightsUnpickler error:'
+_ADVICE = ('Check the documentation', 'Please use `torch.serialization')
+
+
+def _load_failure(err: Exception) -> str:
+    """Why torch.load failed, in one line: its reason without the advice around it."""
+    text = str(err)
+    if _WEIGHTS_ONLY_REASON in text:
+        text = text.split(_WEIGHTS_ONLY_REASON, 1)[1]
+    for advice in _ADVICE:
+        text = text.split(advice, 1)[0]
+    text = ' '.join(text.split())
+    if len(text) > 300:
+        text = text[:300] + '...'
+    return f'{type(err).__name__}: {text}'
+
+
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
     """The dict of a model file or training checkpoint, tensors on the CPU, checked.
 
@@ -141,7 +161,7 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
         content = torch.load(path, map_location='cpu', weights_only=True)
     except Exception as err:  # torch raises many kinds for a corrupt or foreign file
         raise ModelError(f'model file {path} cannot be read as a weights-only torch file: '
-                         f'{type(err).__name__}: {err}') from None  # fmt: skip
+                         f'{_load_failure(err)}') from None  # fmt: skip
     parse_description(content, str(path))
     weights_of(content, str(path))
     return content
@@ -251,6 +271,11 @@ def _check_value(hint: Any, value: Any, where: str) -> None:
     what, types = kinds[hint]
     if not isinstance(value, types) or (hint is not bool and isinstance(value, bool)):
         raise _Entry(f'{where} must be {what}, got {_short(value)}')
+    if hint is int and not -_INT_LIMIT < value < _INT_LIMIT:  # sizes and counts: torch's int
+        raise _Entry(f'{where} must be an integer of magnitude below 2**31, got {_short(value)}')
+
+
+_INT_LIMIT = 2**31
 
 
 def _check_metadata(metadata: Any) -> None:
@@ -312,12 +337,15 @@ def model_from_checkpoint(
     state = weights_of(content, source)
     config = description.config
     try:
-        model = TopNetDetector(config, feature_set=description.feature_set)
+        with _weights_at_most(sum(v.numel() for v in state.values()), source, config.name):
+            model = TopNetDetector(config, feature_set=description.feature_set)
     except ConfigError as err:
         raise ModelError(f'model file {source}: {err}') from None
-    except (MemoryError, RuntimeError) as err:  # layers too large to allocate
+    except (MemoryError, RuntimeError, OverflowError, TypeError) as err:
+        # Layer sizes too large to allocate or past what torch takes (types are checked).
+        reason = ' '.join(str(err).split())[:200]  # torch's texts run over several lines
         raise ModelError(f'model file {source}: the {config.name!r} model cannot be built: '
-                         f'{type(err).__name__}: {str(err)[:200]}') from None  # fmt: skip
+                         f'{type(err).__name__}: {reason}') from None  # fmt: skip
     expected = model.state_dict()
     missing = [k for k in expected if k not in state]
     unexpected = [k for k in state if k not in expected]
@@ -333,6 +361,33 @@ def model_from_checkpoint(
     model.to(device).eval()
     return LoadedModel(model, config, description.feature_set, description.metadata,
                        Path(source))  # fmt: skip
+
+
+@contextlib.contextmanager
+def _weights_at_most(limit: int, source: str, name: str) -> Iterator[None]:
+    """Stop building a model as soon as its parameters hold more values than ``limit``.
+
+    The file's weights bound the model that may be built from its configuration: a
+    configuration asking for wider or more layers than the file holds weights for is refused
+    while its layers are made (each parameter is counted as it is registered, before its
+    values are initialised), not after gigabytes or a loop of a billion blocks.
+    """
+    total = 0
+
+    def count(module: torch.nn.Module, param_name: str, param: Any) -> None:
+        nonlocal total
+        total += 0 if param is None else param.numel()
+        if total > limit:
+            raise ModelError(
+                f'model file {source}: the configuration of {name!r} asks for more than the '
+                f'{limit} weight values the file holds'
+            )
+
+    handle = torch.nn.modules.module.register_module_parameter_registration_hook(count)
+    try:
+        yield
+    finally:
+        handle.remove()
 
 
 def load_model(path: str | Path, device: torch.device | str = 'cpu') -> LoadedModel:
