@@ -1,0 +1,439 @@
+"""Generated bad inputs: model files, clouds, cut and damaged bags, KITTI text.
+
+Each case is drawn with a fixed seed, so a failure names a case that runs again the same way.
+Every case must end in a clear error of the project's own type (TopnetError, MessageError) or
+be read, skipped or counted as it should; never in another exception. Every bag a tool leaves
+behind must open with rosbags' plain reader.
+"""
+
+from __future__ import annotations
+
+import copy
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import pytest
+import torch
+
+pytest.importorskip('rosbags')
+
+from rosbags.rosbag2 import Reader
+from test_detector_checkpoint import tiny_config
+from test_kitti2bag import make_object_layout
+from test_replay import StandInPipeline, kitti_like_messages, rosbags_core, write_bag
+
+from msg_adapters.errors import MessageError
+from msg_adapters.families import RosbagsFamily, make_header
+from msg_adapters.pointcloud2 import FLOAT32, FLOAT64, UINT8, from_xyzi, to_xyzi
+from msg_adapters.typestore import jazzy_typestore
+from topnet_ros.boxes import Boxes
+from topnet_ros.commands import bagio, cli, kitti2bag, replay
+from topnet_ros.data.kitti import (
+    default_calibration,
+    format_calib,
+    objects_to_boxes,
+    read_calib,
+    read_label,
+    read_velodyne,
+)
+from topnet_ros.detector.checkpoint import load_model, model_file_dict, save_checkpoint
+from topnet_ros.detector.model import TopNetDetector
+from topnet_ros.errors import ModelError, TopnetError
+from topnet_ros.grid import build_grid
+from topnet_ros.node_core import NodeConfig
+from topnet_ros.pipeline import Pipeline
+
+SEED = 20
+OWN_ERRORS = (TopnetError, MessageError)
+# Values of every kind where another kind belongs, and numbers at and past their ends.
+BAD_VALUES: list[Any] = ['x', '', None, True, [], [1, 'a'], {}, {'a': 1}, -1, 0, 2**70]
+BAD_VALUES += [10**15, float('nan'), float('inf'), -1e300, 1e-300, b'\xff']
+
+
+def ends_well(
+    case: str, action: Callable[..., Any], *args: Any, names: str = '', **kwargs: Any
+) -> str:
+    """'ok', or 'refused' where ``action(*args, **kwargs)`` raised one of the project's errors
+    with a one-line message that contains ``names`` (what the command-line tools print after
+    'topnet CMD: error: '). Any other exception, or a message of several lines or not naming
+    what it should, fails the test, naming the case."""
+    try:
+        action(*args, **kwargs)
+    except OWN_ERRORS as err:
+        message = str(err)
+        assert message and '\n' not in message, f'{case}: not one line: {message!r}'
+        assert names in message, f'{case}: {message!r} does not name {names!r}'
+        return 'refused'
+    except Exception as err:  # the point of the suite: name the case that escaped
+        pytest.fail(f'{case}: {type(err).__name__}: {err}')
+    return 'ok'
+
+
+def opens_with_rosbags(bag: Path) -> int:
+    """The number of messages of a bag folder, read by rosbags' plain reader to the end."""
+    with Reader(bag) as reader:
+        return sum(1 for _ in reader.messages())
+
+
+# ---------------------------------------------------------------------------------------------
+# Model files
+
+
+def _paths(tree: Any, prefix: tuple[Any, ...] = ()) -> Iterator[tuple[Any, ...]]:
+    """Every key path into nested dicts and lists."""
+    items = tree.items() if isinstance(tree, dict) else enumerate(tree)
+    for key, value in items:
+        yield (*prefix, key)
+        if isinstance(value, dict | list) and value:
+            yield from _paths(value, (*prefix, key))
+
+
+def _at(tree: Any, path: tuple[Any, ...]) -> Any:
+    for key in path:
+        tree = tree[key]
+    return tree
+
+
+def model_file_cases(good: dict[str, Any]) -> Iterator[tuple[str, Any]]:
+    """(what was done, the dict or bytes to save) for a file that may be bad in any part."""
+    rng = np.random.default_rng(SEED)
+    description = {k: good[k] for k in ('model_config', 'feature_set', 'metadata')}
+    described = list(_paths(description))
+    weights = sorted(good['state_dict'])
+    for k in range(70):
+        content = copy.deepcopy(good)
+        kind = k % 7
+        if kind in (0, 1):  # a described entry takes a value of another kind
+            path = described[rng.integers(len(described))]
+            value = BAD_VALUES[rng.integers(len(BAD_VALUES))]
+            _at(content, path[:-1])[path[-1]] = value
+            yield f'{".".join(map(str, path))} = {value!r}', content
+        elif kind == 2:  # an entry dropped, or one of no field added
+            path = described[rng.integers(len(described))]
+            parent = _at(content, path[:-1])
+            if isinstance(parent, dict) and rng.random() < 0.5:
+                del parent[path[-1]]
+                yield f'{".".join(map(str, path))} removed', content
+            elif isinstance(parent, dict):
+                parent['no_such_field'] = 1.0
+                yield f'{".".join(map(str, path[:-1]))}.no_such_field added', content
+            else:
+                parent.append(parent[0] if parent else 1)
+                yield f'{".".join(map(str, path[:-1]))} one value longer', content
+        elif kind == 3:  # a weight of another shape, kind, or missing
+            name = weights[rng.integers(len(weights))]
+            tensor = content['state_dict'][name]
+            choice = rng.integers(4)
+            if choice == 0:
+                content['state_dict'][name] = torch.zeros(tensor.numel() + 1)
+            elif choice == 1:
+                content['state_dict'][name] = BAD_VALUES[rng.integers(len(BAD_VALUES))]
+            elif choice == 2:
+                del content['state_dict'][name]
+            else:
+                content['state_dict'][name + '.extra'] = tensor
+            yield f'state_dict[{name!r}] change {choice}', content
+        elif kind == 4:  # the top level
+            choice = rng.integers(5)
+            if choice == 0:
+                content['format'] = 'other'
+            elif choice == 1:
+                content['version'] = 2
+            elif choice == 2:
+                content['state_dict'] = list(content['state_dict'].values())[:3]
+            elif choice == 3:
+                content = [1, 2, 3]
+            else:
+                content['model_config'] = 'default'
+            yield f'top level change {choice}', content
+        elif kind == 5:  # NaN or huge weights
+            for name, tensor in content['state_dict'].items():
+                if tensor.is_floating_point():
+                    content['state_dict'][name] = torch.full_like(tensor, float('nan'))
+            yield 'NaN weights', content
+        else:  # bytes: random, or a real file cut or with bytes flipped (below)
+            yield 'random bytes', bytes(rng.integers(0, 256, 2000, dtype=np.uint8))
+
+
+def run_model_file(path: Path, points: np.ndarray) -> None:
+    """What the node does with a model file that loads: warm up, then detect."""
+    pipeline = Pipeline.from_checkpoint(path, tuned_thresholds=True)
+    pipeline.warm_up()
+    detections = pipeline(points).detections
+    assert np.isfinite(detections.data).all() and np.isfinite(detections.score).all()
+
+
+def test_bad_model_files(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    torch.manual_seed(0)
+    good = model_file_dict(TopNetDetector(tiny_config()), {'score_thresholds': {'Car': 0.5}})
+    real = save_checkpoint(tmp_path / 'good.pt', good).read_bytes()
+    rng = np.random.default_rng(SEED)
+    cases = list(model_file_cases(good))
+    for k in range(10):
+        cut = real[: rng.integers(1, len(real))]
+        cases.append((f'cut at byte {len(cut)}', cut))
+        flipped = bytearray(real)
+        for at in rng.integers(0, len(real), 20):
+            flipped[at] ^= 0xFF
+        cases.append((f'20 bytes flipped ({k})', bytes(flipped)))
+    points = np.random.default_rng(0).uniform(0, 12, (300, 4)).astype(np.float32)
+    outcomes = []
+    for k, (case, content) in enumerate(cases):
+        path = tmp_path / f'm{k}.pt'
+        if isinstance(content, bytes):
+            path.write_bytes(content)
+        else:
+            torch.save(content, path)
+        outcome = ends_well(case, load_model, path, names=path.name)
+        if outcome == 'ok':  # a harmless change: the file must also run
+            outcome = ends_well(case, run_model_file, path, points, names=path.name)
+        outcomes.append(outcome)
+        # topnet export reads the file through the same check
+        status = cli.main(['export', str(path), str(tmp_path / 'out.pt')])
+        err = capsys.readouterr().err
+        if outcome == 'refused':
+            assert status == 1, case
+            assert err.startswith('topnet export: error: ') and err.count('\n') == 1, (case, err)
+        else:
+            assert status == 0 and err == '', (case, err)
+    refused = outcomes.count('refused')
+    assert refused >= 0.7 * len(cases), f'only {refused} of {len(cases)} were bad files'
+    with pytest.raises(ModelError, match='missing.pt'):
+        load_model(tmp_path / 'missing.pt')
+    assert ends_well('the good file', run_model_file, tmp_path / 'good.pt', points) == 'ok'
+
+
+# ---------------------------------------------------------------------------------------------
+# Clouds
+
+
+def bad_clouds() -> Iterator[tuple[str, Any]]:
+    """(what was done, a PointCloud2) with any header field or the data damaged."""
+    family = RosbagsFamily(jazzy_typestore())
+    rng = np.random.default_rng(SEED)
+    pf = 'sensor_msgs/msg/PointField'
+    for k in range(120):
+        n = int(rng.integers(0, 200))
+        cloud = from_xyzi(rng.uniform(-50, 50, (n, 4)), make_header(family, k, 'velo'), family)
+        kind = k % 8
+        if kind == 0:
+            name = ('point_step', 'row_step', 'height', 'width')[rng.integers(4)]
+            value = int(rng.choice([0, 1, 3, 15, 17, 2**31, -1]))
+            setattr(cloud, name, value)
+            what = f'{name} = {value}'
+        elif kind == 1:
+            data = bytes(cloud.data)
+            cut = int(rng.integers(0, len(data) + 40))
+            data = data[:cut] if cut <= len(data) else data + bytes(cut - len(data))
+            cloud.data = family.sequence(np.frombuffer(data, np.uint8), np.uint8)
+            what = f'{cut} of {len(bytes(cloud.data))} bytes of data'
+        elif kind == 2:
+            fields = list(cloud.fields)
+            j = int(rng.integers(len(fields)))
+            datatype = int(rng.choice([0, UINT8, FLOAT64, 9, 255]))
+            offset = int(rng.choice([0, 13, 16, 1000]))
+            count = int(rng.choice([0, 1, 2, 10**6]))
+            fields[j] = family.new(
+                pf, name=fields[j].name, offset=offset, datatype=datatype, count=count
+            )
+            cloud.fields = fields
+            what = f'field {j}: datatype {datatype}, offset {offset}, count {count}'
+        elif kind == 3:
+            fields = list(cloud.fields)
+            del fields[int(rng.integers(len(fields)))]
+            if rng.random() < 0.5:
+                fields.append(family.new(pf, name='x', offset=0, datatype=FLOAT32, count=1))
+            cloud.fields = fields
+            what = 'a field missing or twice'
+        elif kind == 4:
+            cloud.is_bigendian = True
+            what = 'big endian'
+        elif kind == 5:
+            data = np.frombuffer(bytes(cloud.data), np.float32).copy()
+            data[rng.integers(0, max(len(data), 1), 10) % max(len(data), 1)] = np.nan
+            cloud.data = family.sequence(data.view(np.uint8), np.uint8)
+            what = 'NaN values'
+        elif kind == 6:
+            raw = rng.integers(0, 256, int(rng.integers(0, 400)), dtype=np.uint8)
+            cloud.data = family.sequence(raw, np.uint8)
+            what = f'{len(raw)} random bytes of data'
+        else:
+            cloud.height, cloud.width = 2, n // 2 + 1
+            what = 'organised into rows that do not fit'
+        yield f'cloud {k}: {what}', cloud
+
+
+class NoBoxes(StandInPipeline):
+    """Grids the scan and finds nothing: the cloud cases test decoding, not boxes."""
+
+    def __call__(self, points: np.ndarray, **kwargs: Any) -> Any:
+        self.calls += 1
+        grid = build_grid(points, self.grid_spec, self.feature_set, **kwargs)
+        return SimpleNamespace(grid=grid, detections=Boxes.empty(), timings_ms={'grid': 0.0})
+
+
+def test_bad_clouds() -> None:
+    config = NodeConfig(publish_layers=(), publish_markers=False, publish_grid_map=False)
+    core = rosbags_core(NoBoxes(), config)
+    decoded = rejected = 0
+    for case, cloud in bad_clouds():
+        if ends_well(case, to_xyzi, cloud) == 'ok':
+            points, _ = to_xyzi(cloud)
+            assert points.dtype == np.float32 and points.shape[1:] == (4,), case
+            assert np.isfinite(points).all(), case
+            decoded += 1
+        out = core.process(cloud)  # never raises: a bad cloud is an error in its output
+        rejected += out.error is not None
+    assert core.bad == rejected and rejected >= 60, (rejected, decoded)
+
+
+# ---------------------------------------------------------------------------------------------
+# Cut and damaged bags
+
+
+def damaged_bags(tmp_path: Path) -> Iterator[tuple[str, Path]]:
+    """(what was done, a bag folder or file) from one good mcap bag of 30 clouds."""
+    rng = np.random.default_rng(SEED)
+    good = write_bag_of(tmp_path / 'good', 30)
+    (mcap,) = good.glob('*.mcap')
+    data = mcap.read_bytes()
+    for k in range(16):
+        bag = tmp_path / f'bag{k}'
+        bag.mkdir()
+        kind = k % 4
+        if kind == 0:
+            keep = int(rng.integers(8, len(data)))
+            (bag / mcap.name).write_bytes(data[:keep])
+            what = f'cut after byte {keep} of {len(data)}'
+        elif kind == 1:
+            damaged = bytearray(data)
+            at = int(rng.integers(0, len(data) - 100))
+            damaged[at : at + 100] = rng.integers(0, 256, 100, dtype=np.uint8).tobytes()
+            (bag / mcap.name).write_bytes(bytes(damaged))
+            what = f'100 random bytes at {at}'
+        elif kind == 2:
+            (bag / mcap.name).write_bytes(data[: int(rng.integers(8, len(data)))])
+            (bag / 'metadata.yaml').write_text('rosbag2_bagfile_information: [')
+            what = 'cut, and a metadata.yaml that is not YAML'
+        else:
+            (bag / mcap.name).write_bytes(data)
+            meta = (good / 'metadata.yaml').read_text()
+            (bag / 'metadata.yaml').write_text(meta[: int(rng.integers(0, len(meta)))])
+            what = 'a metadata.yaml cut short'
+        if kind != 2 and kind != 3 and rng.random() < 0.5:
+            (bag / 'metadata.yaml').write_text((good / 'metadata.yaml').read_text())
+            what += ', with its metadata.yaml'
+        yield what, bag
+
+
+def write_bag_of(path: Path, n: int) -> Path:
+    write_bag(path, kitti_like_messages(n), 'mcap')
+    return path
+
+
+def read_all(bag: Path) -> None:
+    for _ in bagio.read_messages(bag, [kitti2bag.CLOUD_TOPIC, '/note']):
+        pass
+
+
+def replay_into(bag: Path, out: Path, summaries: list[replay.ReplaySummary]) -> None:
+    summaries.append(replay.replay_bag(bag, out, rosbags_core(), progress=False))
+
+
+def test_damaged_bags(tmp_path: Path) -> None:
+    replayed = 0
+    for k, (case, bag) in enumerate(damaged_bags(tmp_path)):
+        ends_well(case, read_all, bag, names=bag.name)
+        out = tmp_path / f'out{k}'
+        summaries: list[replay.ReplaySummary] = []
+        ends_well(case, replay_into, bag, out, summaries, names=bag.name)
+        if out.exists():  # whatever happened, what the replay left is a whole bag
+            assert opens_with_rosbags(out) == sum(summaries[0].counts.values()), case
+            replayed += summaries[0].processed
+    assert replayed > 0
+
+
+# ---------------------------------------------------------------------------------------------
+# KITTI text
+
+
+def bad_label_lines() -> Iterator[tuple[str, bytes]]:
+    rng = np.random.default_rng(SEED)
+    good = b'Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59'
+    tokens = [b'nan', b'inf', b'-1e400', b'1e400', b'x', b'', b'\xff\xfe', b'-3.5', b'0']
+    for k in range(60):
+        fields = good.split()
+        kind = k % 4
+        if kind == 0:
+            fields[int(rng.integers(1, len(fields)))] = tokens[rng.integers(len(tokens))]
+        elif kind == 1:
+            del fields[int(rng.integers(len(fields)))]
+        elif kind == 2:
+            fields.insert(int(rng.integers(len(fields))), tokens[rng.integers(len(tokens))])
+        else:
+            fields[8 + int(rng.integers(3))] = b'-%d' % rng.integers(1, 5)  # a negative size
+        yield f'label {k}', b' '.join(fields) + b'\n'
+
+
+def bad_calib_texts() -> Iterator[tuple[str, bytes]]:
+    rng = np.random.default_rng(SEED)
+    lines = format_calib(default_calibration()).encode().splitlines()
+    for k in range(30):
+        damaged = list(lines)
+        j = int(rng.integers(len(damaged)))
+        key, _, values = damaged[j].partition(b':')
+        numbers = values.split()
+        kind = k % 5
+        if kind == 0:
+            damaged[j] = key + b': ' + b' '.join([b'0'] * len(numbers))  # singular or not
+        elif kind == 1:
+            del damaged[j]
+        elif kind == 2:
+            damaged[j] = key + b': ' + b' '.join(numbers[:-1])
+        elif kind == 3:
+            numbers[int(rng.integers(len(numbers)))] = b'nan'
+            damaged[j] = key + b': ' + b' '.join(numbers)
+        else:
+            damaged[j] = damaged[j][: int(rng.integers(len(damaged[j])))] + b'\xe9'
+        yield f'calib {k}: line {j} change {kind}', b'\n'.join(damaged) + b'\n'
+
+
+def boxes_of_label(path: Path, calib: Any) -> None:
+    objects_to_boxes(read_label(path), calib, ('Car',))
+
+
+def test_bad_kitti_text(tmp_path: Path) -> None:
+    """Through the readers every tool uses, from files of those bytes."""
+    calib = default_calibration()
+    path = tmp_path / 'f.txt'
+    for case, text in bad_label_lines():
+        path.write_bytes(text)
+        ends_well(case, boxes_of_label, path, calib, names=path.name)
+    for case, text in bad_calib_texts():
+        path.write_bytes(text)
+        ends_well(case, read_calib, path, names=path.name)
+    rng = np.random.default_rng(SEED)
+    for size in rng.integers(0, 200, 20):
+        scan = tmp_path / f'{size}.bin'
+        scan.write_bytes(bytes(int(size)))
+        outcome = ends_well(f'.bin of {size} bytes', read_velodyne, scan, names=scan.name)
+        assert (outcome == 'ok') == (size % 16 == 0), size
+
+
+def test_bad_kitti_files_through_kitti2bag(tmp_path: Path) -> None:
+    """A few of the bad labels and calibrations in a real layout: kitti2bag refuses it with one
+    error or converts it, and a bag it leaves opens."""
+    labels = list(bad_label_lines())[:8]
+    calibs = list(bad_calib_texts())[:8]
+    for k, ((case_l, label), (case_c, calib)) in enumerate(zip(labels, calibs)):
+        root = make_object_layout(tmp_path / f'kitti{k}')
+        target = ('label_2', label) if k % 2 else ('calib', calib)
+        (root / 'training' / target[0] / '000001.txt').write_bytes(target[1])
+        bag = tmp_path / f'bag{k}'
+        case = case_l if k % 2 else case_c
+        ends_well(case, kitti2bag.convert, root, bag, progress=False, names='000001.txt')
+        if bag.exists():
+            assert opens_with_rosbags(bag) > 0, case
