@@ -208,6 +208,35 @@ def test_invalid_parameter_fails_at_start(context, model_file) -> None:
                      qos_reliability='sometimes'))  # fmt: skip
 
 
+def test_nan_weights_start_and_find_nothing(context, tmp_path: Path) -> None:
+    """A diverged model (NaN weights): the warm-up at start and every cloud give no box and no
+    error, instead of NMS over zero proposals failing."""
+    import torch
+
+    from topnet_ros.detector.checkpoint import read_checkpoint, save_checkpoint
+
+    content = read_checkpoint(random_model_file(tmp_path / 'm.pt'))
+    for name, tensor in content['state_dict'].items():
+        if tensor.is_floating_point():
+            content['state_dict'][name] = torch.full_like(tensor, float('nan'))
+    path = save_checkpoint(tmp_path / 'nan.pt', content)
+    node = DetectorNode(context=context, parameter_overrides=overrides(path))
+    out = node.core.process(cloud_msg(0, 10**18))
+    assert out.error is None and out.n_detections == 0
+    node.destroy_node()
+
+
+def test_model_file_of_wrong_types_fails_at_start(context, tmp_path: Path) -> None:
+    from topnet_ros.detector.checkpoint import read_checkpoint, save_checkpoint
+    from topnet_ros.errors import ModelError
+
+    content = read_checkpoint(random_model_file(tmp_path / 'm.pt'))
+    content['model_config']['grid']['cell_size'] = '0.15'
+    path = save_checkpoint(tmp_path / 'bad.pt', content)
+    with pytest.raises(ModelError, match=r'bad.pt: model_config\.grid\.cell_size must be a num'):
+        DetectorNode(context=context, parameter_overrides=overrides(path))
+
+
 def _env() -> dict[str, str]:
     return dict(os.environ, PYTHONUNBUFFERED='1')
 
