@@ -39,39 +39,26 @@ import numpy as np
 from topnet_ros.config import FEATURE_SETS, GridSpec, feature_set
 from topnet_ros.errors import ConfigError, DataError
 from topnet_ros.grid import AngleFov, FovCrop, GridMap, ImageFov, build_grid
+from topnet_ros.kitti_constants import (
+    CLASS_ALIASES,
+    KITTI_CLASSES,
+    KITTI_SENSOR_HEIGHT_M,
+    KITTI_TYPES,
+    class_colour,
+)
 
-# KITTI label classes drawn, with their colours; other classes are drawn grey.
-CLASS_NAMES = ('Car', 'Van', 'Truck', 'Pedestrian', 'Person_sitting', 'Cyclist', 'Tram', 'Misc')
-CLASS_COLOURS = {
+# The label boxes of the grid picture in a colour per KITTI type; other types are drawn grey.
+LABEL_TYPE_COLOURS = {
     'Car': '#1f77b4', 'Van': '#17becf', 'Truck': '#9467bd', 'Pedestrian': '#d62728',
     'Person_sitting': '#e377c2', 'Cyclist': '#2ca02c', 'Tram': '#8c564b', 'Misc': '#7f7f7f',
 }  # fmt: skip
 HEIGHT_DIFF_MAX_M = 2.5  # colour scale of the height-difference panel (m)
 
-# Detections in the paper's colours (Figure 1: cars green, cyclists aquamarine, pedestrians
-# cyan): the RGB of msg_adapters.detections.CLASS_COLOURS, copied so that the core does not
-# import the message layer (a test keeps the two equal).
-DETECTION_COLOURS: dict[str, tuple[float, float, float]] = {
-    'Car': (0.0, 1.0, 0.0),
-    'Pedestrian': (0.0, 1.0, 1.0),
-    'Cyclist': (127 / 255, 1.0, 212 / 255),
-}
-OTHER_DETECTION_COLOUR = (1.0, 0.5, 0.0)  # msg_adapters.detections.OTHER_COLOUR
-# Label boxes beside detections: neutral and dashed, so the two cannot be confused.
+# Detections are drawn in kitti_constants.class_colour, as the node's markers are; label
+# boxes beside them neutral and dashed, so the two cannot be confused.
 LABEL_COLOUR_BEV = '0.3'
 LABEL_COLOUR_IMAGE = '0.85'
-# Label types that count as a model class when matching (KITTI's neighbouring classes).
-LABEL_ALIASES = {'Van': 'Car', 'Person_sitting': 'Pedestrian'}
 MATCH_IOU = 0.5  # BEV IoU at which a detection finds a label box of its class
-NEAR_PLANE_M = 0.1  # camera depth below which projected box edges are cut
-# Edges of the 8 corners of kitti.box_corners_cam (bottom 0-3, top 4-7; corners 0, 1, 4, 5
-# are at the front): bottom ring, top ring, verticals.
-BOX_EDGES = (
-    (0, 1), (1, 2), (2, 3), (3, 0),
-    (4, 5), (5, 6), (6, 7), (7, 4),
-    (0, 4), (1, 5), (2, 6), (3, 7),
-)  # fmt: skip
-FRONT_EDGES = (0, 4, 8, 9)  # indices into BOX_EDGES of the front face, drawn thicker
 TEXT_PX = (48.0, 9.0)  # about the size of a 'Car 0.93' score in the photo, image px
 
 
@@ -93,7 +80,7 @@ class Scan:
     points: np.ndarray
     fov: FovCrop | None
     boxes: Any = None
-    class_names: tuple[str, ...] = CLASS_NAMES
+    class_names: tuple[str, ...] = KITTI_TYPES
     calib: Any = None
     image_path: Path | None = None
 
@@ -115,6 +102,11 @@ def box_corners_xy(data: np.ndarray) -> np.ndarray:
     x = data[:, None, 0] + c * local[..., 0] - s * local[..., 1]
     y = data[:, None, 1] + s * local[..., 0] + c * local[..., 1]
     return np.stack([x, y], axis=-1)
+
+
+def _box_name(names: tuple[str, ...], label: int) -> str:
+    """The class name of a box's label, 'other' where it is not an index into ``names``."""
+    return names[label] if 0 <= label < len(names) else 'other'
 
 
 # ---------------------------------------------------------------------------------------------
@@ -270,7 +262,7 @@ def match_report(
     """
     import torch
 
-    from topnet_ros.boxes import rotated_iou
+    from topnet_ros.detector.box_ops import rotated_iou
 
     class_names = tuple(class_names)
     label_names = class_names if label_names is None else tuple(label_names)
@@ -279,9 +271,8 @@ def match_report(
         raise DataError(f'match_report: detection labels {sorted(set(det_label.tolist()))} are '
                         f'not all indices into the classes {list(class_names)}')  # fmt: skip
     det_class = [class_names[k] for k in det_label]
-    label_type = [label_names[k] if 0 <= k < len(label_names) else 'other'
-                  for k in np.asarray(labels.label)]  # fmt: skip
-    label_class = [LABEL_ALIASES.get(t, t) for t in label_type]
+    label_type = [_box_name(label_names, k) for k in np.asarray(labels.label)]
+    label_class = [CLASS_ALIASES.get(t, t) for t in label_type]
     iou = rotated_iou(torch.from_numpy(detections.bev()), torch.from_numpy(labels.bev())).numpy()
     same = (np.array(det_class, dtype=object)[:, None]
             == np.array(label_class, dtype=object)[None, :]).astype(bool)  # fmt: skip
@@ -326,44 +317,27 @@ def match_report(
 
 
 def project_box_edges(
-    boxes: Any, calib: Any, image_size: tuple[int, int], near_m: float = NEAR_PLANE_M
+    boxes: Any, calib: Any, image_size: tuple[int, int]
 ) -> tuple[np.ndarray, np.ndarray]:
     """The 12 edges of each 3D box projected into image_2, cut to what can be drawn.
 
-    An edge is cut where it passes behind the camera (depth ``near_m``) and then clipped to
-    the image ``[0, width - 1] x [0, height - 1]``, the range kitti.project_boxes_to_image
-    clips its 2D boxes to; a box wholly behind the camera or outside the image has no
-    visible edge.
+    The edges of kitti.project_box_edges (cut where they pass behind the camera's near
+    plane), clipped to the image ``[0, width - 1] x [0, height - 1]``, the range
+    kitti.project_boxes_to_image clips its 2D boxes to; a box wholly behind the camera or
+    outside the image has no visible edge.
 
     Args:
         boxes: Boxes in the velodyne frame.
         calib: the frame's KITTI Calibration.
         image_size: (width, height) px.
-        near_m: depth below which an edge is cut, m.
 
     Returns:
         (segments (N, 12, 2, 2) float64 [end][u, v] px, visible (N, 12) bool); the edges are
-        those of BOX_EDGES, segments of invisible edges are NaN.
+        those of boxes.BOX_EDGES, segments of invisible edges are NaN.
     """
-    from topnet_ros.data.kitti import box_corners_cam
+    from topnet_ros.data import kitti
 
-    n = len(boxes)
-    if n == 0:
-        return np.zeros((0, 12, 2, 2)), np.zeros((0, 12), dtype=bool)
-    corners = box_corners_cam(boxes, calib)  # (N, 8, 3) rectified camera, z forward
-    edges = np.array(BOX_EDGES)
-    p0, p1 = corners[:, edges[:, 0]], corners[:, edges[:, 1]]  # (N, 12, 3) each
-    z0, z1 = p0[..., 2:3], p1[..., 2:3]
-    visible = ((z0 >= near_m) | (z1 >= near_m))[..., 0]
-    with np.errstate(divide='ignore', invalid='ignore'):
-        t = (near_m - z0) / (z1 - z0)  # where the edge crosses the near plane
-    cut = p0 + t * (p1 - p0)
-    p0 = np.where(z0 < near_m, cut, p0)
-    p1 = np.where(z1 < near_m, cut, p1)
-    ends = np.stack([p0, p1], axis=2).reshape(-1, 3)  # (N * 12 * 2, 3)
-    hom = ends @ calib.P2[:, :3].T + calib.P2[:, 3]
-    with np.errstate(divide='ignore', invalid='ignore'):
-        uv = (hom[:, :2] / hom[:, 2:3]).reshape(n, 12, 2, 2)
+    uv, visible = kitti.project_box_edges(boxes, calib)
     width, height = image_size
     segments, inside = _clip_segments(uv, (0.0, float(width - 1)), (0.0, float(height - 1)))
     visible &= inside
@@ -401,7 +375,7 @@ def render_grid(
     path: str | Path,
     *,
     boxes: Any = None,
-    class_names: tuple[str, ...] = CLASS_NAMES,
+    class_names: tuple[str, ...] = KITTI_TYPES,
     title: str | None = None,
     dpi: int = 150,
 ) -> Path:
@@ -455,7 +429,7 @@ def grid_figure(
     grid: GridMap,
     *,
     boxes: Any = None,
-    class_names: tuple[str, ...] = CLASS_NAMES,
+    class_names: tuple[str, ...] = KITTI_TYPES,
     title: str | None = None,
 ) -> Any:
     """The matplotlib Figure of :func:`render_grid` (2 x 3 panels; the caller closes it).
@@ -525,8 +499,8 @@ def _draw_boxes(ax: Any, boxes: Any, class_names: tuple[str, ...]) -> int:
     corners = box_corners_xy(boxes.data)
     seen: set[str] = set()
     for box_corners, label in zip(corners, boxes.label):
-        name = class_names[label] if 0 <= label < len(class_names) else 'other'
-        colour = CLASS_COLOURS.get(name, '#555555')
+        name = _box_name(class_names, label)
+        colour = LABEL_TYPE_COLOURS.get(name, '#555555')
         ring = np.vstack([box_corners, box_corners[:1]])
         ax.plot(ring[:, 1], ring[:, 0], color=colour, linewidth=1.4,
                 label=None if name in seen else name)  # fmt: skip
@@ -539,11 +513,6 @@ def _draw_boxes(ax: Any, boxes: Any, class_names: tuple[str, ...]) -> int:
     if seen:
         ax.legend(loc='upper right', fontsize='small')
     return len(corners)
-
-
-def detection_colour(name: str) -> tuple[float, float, float]:
-    """The RGB (each in [0, 1]) detections of class ``name`` are drawn in."""
-    return DETECTION_COLOURS.get(name, OTHER_DETECTION_COLOUR)
 
 
 @dataclass(frozen=True)
@@ -589,9 +558,9 @@ def detection_figure(
     grid: GridMap,
     *,
     detections: Any = None,
-    class_names: tuple[str, ...] | list[str] = ('Car', 'Pedestrian', 'Cyclist'),
+    class_names: tuple[str, ...] | list[str] = KITTI_CLASSES,
     labels: Any = None,
-    label_names: tuple[str, ...] = CLASS_NAMES,
+    label_names: tuple[str, ...] = KITTI_TYPES,
     image: np.ndarray | None = None,
     calib: Any = None,
     title: str | None = None,
@@ -619,14 +588,45 @@ def detection_figure(
     Raises:
         DataError: an image without calib, or not an (H, W, 3|4) array.
     """
-    plt = _pyplot()
-    if image is not None:
-        image = np.asarray(image)
-        if image.ndim != 3 or image.shape[2] not in (3, 4):
-            raise DataError(f'detection_figure: image must be (H, W, 3 or 4), got {image.shape}')
-        if calib is None:
-            raise DataError('detection_figure: an image needs the calibration of its frame')
+    image = _checked_photo(image, calib)
     class_names = tuple(class_names)
+    fig, grid_spec = _figure_grid(image)
+    first = 0 if image is None else 1  # the photo's row comes first
+    axes = [fig.add_subplot(grid_spec[first + r, c]) for r in range(2) for c in range(3)]
+    _draw_layers(fig, axes, grid)
+    image_ax = fig.add_subplot(grid_spec[0, :]) if image is not None else None
+    dets = detections if detections is not None and len(detections) else None
+    labs = labels if labels is not None and len(labels) else None
+    drawn_bev = _draw_top_view_boxes(axes, dets, class_names, labs, label_names)
+    n_lab = 0 if labs is None else len(labs)
+    if detections is None:
+        axes[5].set_title(f'label boxes ({n_lab}, dashed) over occupied cells')
+    else:
+        axes[5].set_title(f'detections ({0 if dets is None else len(dets)}), label boxes '
+                          f'({n_lab}, dashed)')  # fmt: skip
+    _legend(axes[5], dets, class_names, labs is not None)
+    drawn_image: list[DrawnBox] = []
+    if image_ax is not None and image is not None:
+        drawn_image = _draw_photo(image_ax, image, calib, dets, class_names, labs, label_names)
+    fig.suptitle(title or _default_title(grid))
+    return DetectionFigure(fig, axes, image_ax, drawn_bev, drawn_image)
+
+
+def _checked_photo(image: np.ndarray | None, calib: Any) -> np.ndarray | None:
+    """The photo as an array, refused unless (H, W, 3 or 4) and with a calibration."""
+    if image is None:
+        return None
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] not in (3, 4):
+        raise DataError(f'detection_figure: image must be (H, W, 3 or 4), got {image.shape}')
+    if calib is None:
+        raise DataError('detection_figure: an image needs the calibration of its frame')
+    return image
+
+
+def _figure_grid(image: np.ndarray | None) -> tuple[Any, Any]:
+    """The figure and its grid of panels: two rows of three layers, below the photo if any."""
+    plt = _pyplot()
     height_in = 11.5
     rows, ratios = 2, [1.0, 1.0]
     if image is not None:
@@ -637,42 +637,32 @@ def detection_figure(
         rows, ratios = 3, [photo_in / (height_in / 2), 1.0, 1.0]
         height_in += photo_in
     fig = plt.figure(figsize=(16.5, height_in), constrained_layout=True)
-    gs = fig.add_gridspec(rows, 3, height_ratios=ratios)
-    first = rows - 2
-    axes = [fig.add_subplot(gs[first + r, c]) for r in range(2) for c in range(3)]
-    _draw_layers(fig, axes, grid)
-    image_ax = fig.add_subplot(gs[0, :]) if image is not None else None
-    dets = detections if detections is not None and len(detections) else None
-    labs = labels if labels is not None and len(labels) else None
-    drawn_bev: list[DrawnBox] = []
+    return fig, fig.add_gridspec(rows, 3, height_ratios=ratios)
+
+
+def _draw_top_view_boxes(
+    axes: list[Any],
+    dets: Any,
+    class_names: tuple[str, ...],
+    labs: Any,
+    label_names: tuple[str, ...],
+) -> list[DrawnBox]:
+    """The label boxes, then the detections, on every top view; what was drawn."""
+    drawn: list[DrawnBox] = []
     if labs is not None:
-        names = [label_names[k] if 0 <= k < len(label_names) else 'other' for k in labs.label]
         corners = box_corners_xy(labs.data)
-        for k, name in enumerate(names):
-            drawn_bev.append(DrawnBox('label', k, name, 1.0, corners[k]))
+        for k, label in enumerate(labs.label):
+            drawn.append(DrawnBox('label', k, _box_name(label_names, label), 1.0, corners[k]))
         for ax in axes:
             _draw_label_outlines(ax, corners)
     if dets is not None:
         corners = box_corners_xy(dets.data)
         for k, label in enumerate(dets.label):
-            name = class_names[label] if 0 <= label < len(class_names) else 'other'
-            drawn_bev.append(DrawnBox('detection', k, name, float(dets.score[k]), corners[k]))
+            name = _box_name(class_names, label)
+            drawn.append(DrawnBox('detection', k, name, float(dets.score[k]), corners[k]))
         for ax in axes:
             _draw_detections_bev(ax, dets, corners, class_names)
-    n_det = 0 if dets is None else len(dets)
-    n_lab = 0 if labs is None else len(labs)
-    if detections is None:
-        axes[5].set_title(f'label boxes ({n_lab}, dashed) over occupied cells')
-    else:
-        axes[5].set_title(f'detections ({n_det}), label boxes ({n_lab}, dashed)')
-    _legend(axes[5], dets, class_names, labs is not None)
-    drawn_image: list[DrawnBox] = []
-    if image_ax is not None:
-        assert image is not None
-        drawn_image = _draw_photo(image_ax, image, calib, dets, class_names, labs, label_names)
-        _legend(image_ax, dets, class_names, labs is not None)
-    fig.suptitle(title or _default_title(grid))
-    return DetectionFigure(fig, axes, image_ax, drawn_bev, drawn_image)
+    return drawn
 
 
 def _stroke(width: float) -> list[Any]:
@@ -695,7 +685,7 @@ def _draw_detections_bev(
 ) -> None:
     for k, box in enumerate(corners):
         label = int(dets.label[k])
-        colour = detection_colour(class_names[label] if 0 <= label < len(class_names) else '')
+        colour = class_colour(_box_name(class_names, label))
         ring = np.vstack([box, box[:1]])
         ax.plot(ring[:, 1], ring[:, 0], color=colour, linewidth=1.2, path_effects=_stroke(1.2),
                 gid='detection')  # fmt: skip
@@ -712,7 +702,7 @@ def _draw_detections_bev(
 def _legend(ax: Any, dets: Any, class_names: tuple[str, ...], with_labels: bool) -> None:
     from matplotlib.lines import Line2D
 
-    handles = [Line2D([], [], color=detection_colour(name), linewidth=1.6,
+    handles = [Line2D([], [], color=class_colour(name), linewidth=1.6,
                       path_effects=_stroke(1.6), label=f'{name} detection')
                for name in class_names]  # fmt: skip
     if with_labels:
@@ -720,6 +710,13 @@ def _legend(ax: Any, dets: Any, class_names: tuple[str, ...], with_labels: bool)
                               label='label box'))  # fmt: skip
     if dets is not None or with_labels:
         ax.legend(handles=handles, loc='upper right', fontsize='small', framealpha=0.85)
+
+
+def _front_face() -> np.ndarray:
+    """(12,) bool: the edges of boxes.BOX_EDGES on a box's front face, drawn thicker."""
+    from topnet_ros.boxes import BOX_CORNER_SIGNS, BOX_EDGES
+
+    return np.array([BOX_CORNER_SIGNS[a][0] > 0 < BOX_CORNER_SIGNS[b][0] for a, b in BOX_EDGES])
 
 
 def _draw_photo(
@@ -731,8 +728,7 @@ def _draw_photo(
     labs: Any,
     label_names: tuple[str, ...],
 ) -> list[DrawnBox]:
-    from matplotlib.collections import LineCollection
-
+    """The photo with the label boxes and detections projected into it; what was drawn."""
     height, width = image.shape[:2]
     ax.imshow(image)
     ax.set_xlim(-0.5, width - 0.5)
@@ -741,51 +737,66 @@ def _draw_photo(
     drawn: list[DrawnBox] = []
     if labs is not None:
         segments, visible = project_box_edges(labs, calib, (width, height))
-        for k in range(len(labs)):
-            if not visible[k].any():
-                continue
-            lab = int(labs.label[k])
-            name = label_names[lab] if 0 <= lab < len(label_names) else 'other'
-            drawn.append(DrawnBox('label', k, name, 1.0, segments[k][visible[k]]))
-            lines = LineCollection(
-                segments[k][visible[k]],
-                colors=LABEL_COLOUR_IMAGE,
-                linewidths=0.8,
-                linestyles='--',
-                zorder=3,
-            )
-            lines.set_gid('label')
-            ax.add_collection(lines)
+        drawn += _draw_photo_labels(ax, labs, label_names, segments, visible)
     if dets is not None:
         segments, visible = project_box_edges(dets, calib, (width, height))
-        front = np.zeros(12, dtype=bool)
-        front[list(FRONT_EDGES)] = True
-        placed: list[tuple[float, float]] = []
-        # Far boxes first, so that near ones are drawn over them.
-        depth = np.hypot(dets.data[:, 0], dets.data[:, 1])
-        for k in np.argsort(-depth, kind='stable'):
-            if not visible[k].any():
-                continue
-            label = int(dets.label[k])
-            name = class_names[label] if 0 <= label < len(class_names) else 'other'
-            colour = detection_colour(name)
-            drawn.append(DrawnBox('detection', int(k), name, float(dets.score[k]),
-                                  segments[k][visible[k]]))  # fmt: skip
-            widths = np.where(front, 2.2, 1.2)[visible[k]]
-            ax.add_collection(LineCollection(segments[k][visible[k]], colors=[colour],
-                                             linewidths=widths, gid='detection'))  # fmt: skip
-            corner = np.nanmin(segments[k][visible[k]].reshape(-1, 2), axis=0)
-            u, v = float(corner[0]), max(float(corner[1]) - 2.0, 0.0)
-            # Boxes side by side far away would print their scores over each other: lift a
-            # score above any placed within a text's size of it.
-            while any(abs(u - pu) < TEXT_PX[0] and abs(v - pv) < TEXT_PX[1] for pu, pv in placed):
-                v -= TEXT_PX[1]
-            placed.append((u, v))
-            ax.text(u, v, f'{name[:3]} {dets.score[k]:.2f}', fontsize=6, color=colour,
-                    ha='left', va='bottom', clip_on=True, path_effects=_stroke(0.2),
-                    gid='score')  # fmt: skip
+        drawn += _draw_photo_detections(ax, dets, class_names, segments, visible)
     ax.set_title('image_2 with the boxes projected (detections solid, front face thick; '
                  'label boxes dashed)')  # fmt: skip
+    _legend(ax, dets, class_names, labs is not None)
+    return drawn
+
+
+def _draw_photo_labels(
+    ax: Any, labs: Any, label_names: tuple[str, ...], segments: np.ndarray, visible: np.ndarray
+) -> list[DrawnBox]:
+    """Label boxes dashed, from their projected edges (:func:`project_box_edges`)."""
+    from matplotlib.collections import LineCollection
+
+    drawn = []
+    for k in range(len(labs)):
+        if visible[k].any():
+            edges = segments[k][visible[k]]
+            drawn.append(DrawnBox('label', k, _box_name(label_names, int(labs.label[k])), 1.0,
+                                  edges))  # fmt: skip
+            lines = LineCollection(edges, colors=LABEL_COLOUR_IMAGE, linewidths=0.8,
+                                   linestyles='--', zorder=3)  # fmt: skip
+            lines.set_gid('label')
+            ax.add_collection(lines)
+    return drawn
+
+
+def _draw_photo_detections(
+    ax: Any, dets: Any, class_names: tuple[str, ...], segments: np.ndarray, visible: np.ndarray
+) -> list[DrawnBox]:
+    """Detections in their class colours, front face thick, each with its score; far boxes
+    first, so that near ones are drawn over them."""
+    from matplotlib.collections import LineCollection
+
+    front = _front_face()
+    drawn = []
+    placed: list[tuple[float, float]] = []
+    depth = np.hypot(dets.data[:, 0], dets.data[:, 1])
+    for k in np.argsort(-depth, kind='stable'):
+        if not visible[k].any():
+            continue
+        edges = segments[k][visible[k]]
+        name = _box_name(class_names, int(dets.label[k]))
+        colour = class_colour(name)
+        drawn.append(DrawnBox('detection', int(k), name, float(dets.score[k]), edges))
+        ax.add_collection(LineCollection(edges, colors=[colour],
+                                         linewidths=np.where(front, 2.2, 1.2)[visible[k]],
+                                         gid='detection'))  # fmt: skip
+        corner = np.nanmin(edges.reshape(-1, 2), axis=0)
+        u, v = float(corner[0]), max(float(corner[1]) - 2.0, 0.0)
+        # Boxes side by side far away would print their scores over each other: lift a
+        # score above any placed within a text's size of it.
+        while any(abs(u - pu) < TEXT_PX[0] and abs(v - pv) < TEXT_PX[1] for pu, pv in placed):
+            v -= TEXT_PX[1]
+        placed.append((u, v))
+        ax.text(u, v, f'{name[:3]} {dets.score[k]:.2f}', fontsize=6, color=colour,
+                ha='left', va='bottom', clip_on=True, path_effects=_stroke(0.2),
+                gid='score')  # fmt: skip
     return drawn
 
 
@@ -820,7 +831,7 @@ def _kitti_scan(points: np.ndarray, split_dir: Path, frame: str, fov: str, name:
     boxes = None
     if calib is not None and label_path.is_file():
         objects = [o for o in read_label(label_path) if o.type != 'DontCare']
-        boxes = objects_to_boxes(objects, calib, CLASS_NAMES)
+        boxes = objects_to_boxes(objects, calib, KITTI_TYPES)
     crop = _fov(fov, calib)
     return Scan(name, points, crop, boxes, calib=calib,
                 image_path=image_path if image_path.is_file() else None)  # fmt: skip
@@ -905,7 +916,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--fov', choices=('auto', 'camera', 'angle', 'off'), default='auto',
                         help='crop: camera (KITTI calib; the default for KITTI), angle '
                         '(-40..41 degrees; the default for bags), off')  # fmt: skip
-    parser.add_argument('--sensor-height', type=float, default=1.73, help='m above ground')
+    parser.add_argument('--sensor-height', type=float, default=KITTI_SENSOR_HEIGHT_M,
+                        help='m above ground')  # fmt: skip
     parser.add_argument('--no-boxes', action='store_true', help='do not draw label boxes')
     parser.add_argument('--model', metavar='PATH|default',
                         help="run this detector on the scan (with the picture's crop) and draw "

@@ -9,8 +9,8 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from topnet_ros import boxes as box_ops
 from topnet_ros.config import GridSpec
+from topnet_ros.detector import box_ops
 from topnet_ros.detector.anchors import AnchorGenerator
 from topnet_ros.detector.box_coder import AxisAlignedCoder
 from topnet_ros.detector.matcher import BELOW_NEGATIVE, Matcher
@@ -44,8 +44,8 @@ class RPNLosses:
 def greedy_nms_top(boxes: Tensor, iou_threshold: float, max_kept: int) -> Tensor:
     """Greedy NMS of axis-aligned boxes sorted by decreasing score, stopping at ``max_kept``.
 
-    The same result as ``topnet_ros.boxes.nms`` truncated to ``max_kept`` (a box is dropped
-    when its IoU with a kept one exceeds the threshold), without the N x N IoU matrix: the
+    The same result as ``box_ops.nms`` truncated to ``max_kept`` (a box is dropped when
+    its IoU with a kept one exceeds the threshold), without the N x N IoU matrix: the
     RPN keeps 100-300 of 600-2000 candidates, so one IoU row per kept box is far cheaper.
 
     Args:
@@ -209,7 +209,10 @@ class RegionProposalNetwork(nn.Module):
                                           targets):  # fmt: skip
             hulls = target.hulls.to(anchors.device)
             matches = self.match(box_ops.box_iou(hulls, anchors), target.boxes)  # (N,)
-            pos, neg = self.sampler(matches >= 0, matches == BELOW_NEGATIVE)
+            negative = matches == BELOW_NEGATIVE
+            if target.ignore.shape[0]:
+                negative &= ~target.ignored(anchors, self.matcher.negative_iou)
+            pos, neg = self.sampler(matches >= 0, negative)
             sampled = torch.cat([pos, neg])
             labels = torch.cat([torch.ones_like(pos), torch.zeros_like(neg)]).float()
             count = max(sampled.numel(), 1)
