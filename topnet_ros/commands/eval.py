@@ -11,8 +11,14 @@ import json
 import sys
 from pathlib import Path
 
-from topnet_ros.data.kitti import KittiObject, list_frames, parse_label_line, read_label
-from topnet_ros.errors import DataError, TopnetError
+from topnet_ros.data.kitti import (
+    KittiObject,
+    list_frames,
+    parse_label_line,
+    read_label,
+    read_text_file,
+)
+from topnet_ros.errors import DataError, TopnetError, writing
 from topnet_ros.evaluate import (
     DIFFICULTIES,
     KITTI_CLASSES,
@@ -38,10 +44,7 @@ def _lowest_scores(det: list[list[KittiObject]]) -> dict[str, float]:
 
 def read_result_file(path: Path) -> list[KittiObject]:
     """A result file: label lines with a 16th field, the score (the devkit reads no other)."""
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise DataError(f'{path}: cannot read result file: {err}') from None
+    text = read_text_file(path, 'result')
     objects = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -183,8 +186,9 @@ def run(args: argparse.Namespace) -> int:
     if counts:
         print(counts_table(counts, counts_what))
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result.to_json_dict(), indent=2) + '\n')
+        with writing(args.json, 'the scores'):
+            args.json.parent.mkdir(parents=True, exist_ok=True)
+            args.json.write_text(json.dumps(result.to_json_dict(), indent=2) + '\n')
         print(f'wrote {args.json}')
     if args.curve is not None:
         curves = accuracy_vs_iou(gt, det)

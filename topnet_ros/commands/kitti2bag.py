@@ -45,7 +45,13 @@ from msg_adapters.families import MessageFamily, RosbagsFamily, make_header
 from msg_adapters.pointcloud2 import from_xyzi
 from msg_adapters.typestore import jazzy_typestore
 from topnet_ros.boxes import Boxes
-from topnet_ros.commands.bagio import STORAGES, BagWriter, prepare_output, qos_profile
+from topnet_ros.commands.bagio import (
+    STORAGES,
+    BagWriter,
+    StopSignals,
+    prepare_output,
+    qos_profile,
+)
 from topnet_ros.commands.replay import add_output_arguments
 from topnet_ros.data.kitti import (
     KITTI_IMAGE_SIZE,
@@ -58,12 +64,13 @@ from topnet_ros.data.kitti import (
     format_label,
     list_frames,
     objects_to_boxes,
-    read_calib,
-    read_label,
+    parse_calib,
+    parse_label,
+    read_text_file,
     read_velodyne,
     resolve_split_dir,
 )
-from topnet_ros.errors import DataError
+from topnet_ros.errors import DataError, OutputError
 from topnet_ros.kitti_constants import KITTI_TYPES
 
 CLOUD_TOPIC = '/kitti/velo/pointcloud'
@@ -175,16 +182,18 @@ def object_frames(
     for k, name in enumerate(names):
         calib_path = split_dir / 'calib' / f'{name}.txt'
         if calib_path.is_file():
-            calib = read_calib(calib_path)
-            calib_text = calib_path.read_text()
+            calib_text = read_text_file(calib_path, 'calib')
+            calib = parse_calib(calib_text, str(calib_path))
         else:
             calib = default_calibration()
             calib_text = format_calib(calib)
         label_path = split_dir / 'label_2' / f'{name}.txt'
         label_text = ground_truth = None
         if label_path.is_file():
-            label_text = label_path.read_text()
-            ground_truth = _known(objects_to_boxes(read_label(label_path), calib, KITTI_TYPES))
+            # Read once: the text goes into the bag verbatim, its objects into the boxes.
+            label_text = read_text_file(label_path, 'label')
+            objects = parse_label(label_text, str(label_path))
+            ground_truth = _known(objects_to_boxes(objects, calib, KITTI_TYPES))
         image = split_dir / 'image_2' / f'{name}.png'
         stamp = OBJECT_START_NS + k * OBJECT_PERIOD_NS
         frames.append(Frame(
@@ -210,10 +219,7 @@ def parse_timestamps(path: Path) -> list[int]:
 
     The stamps are read as UTC, digit by digit, so no precision is lost to floats.
     """
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise DataError(f'{path}: cannot read timestamps: {err}') from None
+    text = read_text_file(path, 'timestamps')
     stamps = []
     for lineno, line in enumerate(text.splitlines(), start=1):
         if not line.strip():
@@ -233,10 +239,7 @@ def parse_timestamps(path: Path) -> list[int]:
 
 def _read_key_values(path: Path) -> dict[str, np.ndarray]:
     """A raw calib file: 'KEY: numbers' lines (non-numeric ones such as calib_time skipped)."""
-    try:
-        text = path.read_text()
-    except OSError as err:
-        raise DataError(f'{path}: cannot read calibration: {err}') from None
+    text = read_text_file(path, 'calibration')
     values = {}
     for line in text.splitlines():
         key, sep, rest = line.partition(':')
@@ -283,12 +286,16 @@ def read_raw_calibration(drive_dir: str | Path) -> Calibration:
         return np.hstack([rotation, translation])
 
     p_rect = {k: _matrix(cam, f'P_rect_0{k}', 12, paths['cam_to_cam']) for k in range(4)}
-    return Calibration(
-        P0=p_rect[0], P1=p_rect[1], P2=p_rect[2], P3=p_rect[3],
-        R0_rect=_matrix(cam, 'R_rect_00', 9, paths['cam_to_cam']),
-        Tr_velo_to_cam=rigid(velo, paths['velo_to_cam']),
-        Tr_imu_to_velo=rigid(imu, paths['imu_to_velo']),
-    )  # fmt: skip
+    try:
+        return Calibration(
+            P0=p_rect[0], P1=p_rect[1], P2=p_rect[2], P3=p_rect[3],
+            R0_rect=_matrix(cam, 'R_rect_00', 9, paths['cam_to_cam']),
+            Tr_velo_to_cam=rigid(velo, paths['velo_to_cam']),
+            Tr_imu_to_velo=rigid(imu, paths['imu_to_velo']),
+        )  # fmt: skip
+    except DataError as err:
+        files = ', '.join(p.name for p in paths.values())
+        raise DataError(f'{drive_dir} ({files}): {err}') from None
 
 
 @dataclass(frozen=True)
@@ -559,16 +566,30 @@ def _string(family: MessageFamily, text: str) -> Any:
 
 @dataclass
 class ConversionSummary:
-    """What one conversion wrote."""
+    """What one conversion wrote.
+
+    Attributes:
+        out_bag: the bag.
+        source: 'object' or 'raw'.
+        frames: frames written.
+        counts: messages written per topic.
+        stopped: None, or why it stopped before the last frame (a signal).
+        exit_code: 128 + the number of the signal that stopped it, else 0.
+    """
 
     out_bag: Path
-    source: str  # 'object' or 'raw'
+    source: str
     frames: int
     counts: dict[str, int]
+    stopped: str | None = None
+    exit_code: int = 0
 
     def report(self) -> str:
         """A few lines for the terminal."""
         lines = [f'{self.frames} {self.source} frames -> {self.out_bag}']
+        if self.stopped is not None:
+            lines.append(f'  {self.stopped}: stopped after {self.frames} frames; '
+                         f'{self.out_bag} is a complete bag of them')  # fmt: skip
         lines += [f'  {topic}: {n}' for topic, n in self.counts.items()]
         return '\n'.join(lines)
 
@@ -584,8 +605,11 @@ def write_frames(
 ) -> ConversionSummary:
     """Write ``frames`` as a rosbag2 bag (topics in the module docstring).
 
-    A Ctrl-C or a bad input file still closes the bag before the error goes on: the bag is
-    readable and holds the frames before it (the one interrupted possibly in part).
+    A Ctrl-C, SIGTERM or SIGHUP (bagio.StopSignals) ends the conversion after the frame
+    being written, with the bag closed (``stopped`` says so). A second one, or a bad input
+    file, still closes the bag before the error goes on: the bag is readable and holds the
+    frames before it (the one interrupted possibly in part). A full disk closes it on what
+    reached the disk (bagio.BagWriter).
     """
     from topnet_ros.commands.progress import Progress
 
@@ -599,9 +623,12 @@ def write_frames(
     with (
         BagWriter(out_bag, storage, typestore) as bag,
         Progress(len(frames), 'frames', desc='kitti2bag', enabled=progress) as bar,
+        StopSignals() as stop,
     ):
         try:
             for frame in frames:
+                if stop.requested:
+                    break
                 t = frame.stamp_ns
                 if written_calib is None or not _same_calib(written_calib, frame.calib):
                     bag.write(TF_STATIC_TOPIC, 'tf2_msgs/msg/TFMessage', t,
@@ -625,6 +652,7 @@ def write_frames(
                     _write_image(bag, family, frame, frame.image, sensor)
                 done += 1
                 bar.update(1)
+            bag.close()  # within reach of the handlers: finishing it writes to the disk too
         except KeyboardInterrupt:
             print(f'kitti2bag: interrupted after {done} of {len(frames)} frames; '
                   f'{out_bag} holds them', file=sys.stderr)  # fmt: skip
@@ -632,8 +660,13 @@ def write_frames(
         except DataError as err:
             raise DataError(f'{err}; stopped after {done} of {len(frames)} frames, which '
                             f'{out_bag} holds') from None  # fmt: skip
+        except OutputError as err:  # the bag is closed with what reached the disk
+            raise OutputError(f'{err}; {done} of {len(frames)} frames had been sent to '
+                              'it') from None  # fmt: skip
         finally:
             counts = dict(bag.counts)
+    if stop.requested:
+        return ConversionSummary(out_bag, source, done, counts, stop.reason(), stop.exit_code())
     return ConversionSummary(out_bag, source, done, counts)
 
 
@@ -701,4 +734,4 @@ def run(args: argparse.Namespace) -> int:
                       storage=args.storage, force=args.force,
                       progress=not args.no_progress)  # fmt: skip
     print(summary.report())
-    return 0
+    return summary.exit_code
