@@ -271,7 +271,8 @@ def _check_value(hint: Any, value: Any, where: str) -> None:
     what, types = kinds[hint]
     if not isinstance(value, types) or (hint is not bool and isinstance(value, bool)):
         raise _Entry(f'{where} must be {what}, got {_short(value)}')
-    if hint is int and not -_INT_LIMIT < value < _INT_LIMIT:  # sizes and counts: torch's int
+    if hint is int and isinstance(value, int) and not -_INT_LIMIT < value < _INT_LIMIT:
+        # sizes and counts: torch's int
         raise _Entry(f'{where} must be an integer of magnitude below 2**31, got {_short(value)}')
 
 
