@@ -63,7 +63,9 @@ def quaternion_to_yaw(x: float, y: float, z: float, w: float) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
-def _check_boxes(boxes: Boxes, class_names: Sequence[str]) -> list[str]:
+def check_boxes(boxes: Boxes, class_names: Sequence[str]) -> list[str]:
+    """The class names as str, after checking that ``boxes`` are Boxes whose labels index
+    them and whose values are finite (raises MessageError otherwise)."""
     if not isinstance(boxes, Boxes):
         raise MessageError(f'boxes must be topnet_ros.boxes.Boxes, got {type(boxes).__name__}')
     names = [str(n) for n in class_names]
@@ -82,7 +84,8 @@ def _point(family: MessageFamily, x: float, y: float, z: float) -> Any:
     return family.new('geometry_msgs/msg/Point', x=float(x), y=float(y), z=float(z))
 
 
-def _box_pose(family: MessageFamily, box: np.ndarray) -> Any:
+def box_pose(family: MessageFamily, box: np.ndarray) -> Any:
+    """The geometry_msgs/Pose of a (7,) box: its centre, its yaw as a quaternion about +z."""
     qx, qy, qz, qw = yaw_to_quaternion(float(box[6]))
     return family.new(
         'geometry_msgs/msg/Pose',
@@ -92,34 +95,42 @@ def _box_pose(family: MessageFamily, box: np.ndarray) -> Any:
 
 
 def to_detection3d_array(
-    boxes: Boxes, class_names: Sequence[str], header: Any, family: MessageFamily
+    boxes: Boxes,
+    class_names: Sequence[str],
+    header: Any,
+    family: MessageFamily,
+    *,
+    class_ids: bool = False,
 ) -> Any:
     """Boxes as a vision_msgs/Detection3DArray (one Detection3D per box, in order).
 
-    Each detection has the array's header, one hypothesis (class_id = the class name,
-    score) whose pose is the box pose with zero covariance, and a bbox with centre (x, y, z),
-    orientation yaw about +z and size (length, width, height) in metres; id is ''.
+    Each detection has the array's header, one hypothesis (class_id, score) whose pose is the
+    box pose with zero covariance, and a bbox with centre (x, y, z), orientation yaw about +z
+    and size (length, width, height) in metres; id is ''.
 
     Args:
         boxes: detections in the frame of ``header``; every label indexes ``class_names``.
         class_names: class name by label index.
         header: std_msgs/Header of ``family``, normally the cloud's.
         family: the message family to build with.
+        class_ids: class_id is the label index in decimal, the class's id in the LabelInfo
+            of :func:`to_label_info` (as vision_msgs means it); False: the class name.
     """
-    names = _check_boxes(boxes, class_names)
+    names = check_boxes(boxes, class_names)
     detections = []
     for box, label, score in zip(boxes.data, boxes.label, boxes.score):
+        class_id = str(int(label)) if class_ids else names[int(label)]
         hypothesis = family.new(
-            'vision_msgs/msg/ObjectHypothesis', class_id=names[int(label)], score=float(score)
+            'vision_msgs/msg/ObjectHypothesis', class_id=class_id, score=float(score)
         )
         pose_cov = family.new(
             'geometry_msgs/msg/PoseWithCovariance',
-            pose=_box_pose(family, box),
+            pose=box_pose(family, box),
             covariance=family.fixed(np.zeros(36), np.float64),
         )
         bbox = family.new(
             'vision_msgs/msg/BoundingBox3D',
-            center=_box_pose(family, box),
+            center=box_pose(family, box),
             size=family.new(
                 'geometry_msgs/msg/Vector3', x=float(box[3]), y=float(box[4]), z=float(box[5])
             ),
@@ -139,12 +150,15 @@ def from_detection3d_array(msg: Any, class_names: Sequence[str]) -> Boxes:
     """A Detection3DArray of either family back to Boxes (in the message's frame).
 
     Each detection's best-scoring hypothesis gives label and score; centre, size and the
-    heading (yaw of the bbox orientation) come from the bbox.
+    heading (yaw of the bbox orientation) come from the bbox. A class_id is a class name, or
+    a label index in decimal (the LabelInfo id, see :func:`to_detection3d_array`).
 
     Raises:
-        MessageError: a detection without hypotheses, or a class_id not in class_names.
+        MessageError: a detection without hypotheses, or a class_id neither in class_names
+            nor an index into them.
     """
     index = {str(name): k for k, name in enumerate(class_names)}
+    index.update({str(k): k for k in range(len(class_names)) if str(k) not in index})
     n = len(msg.detections)
     data = np.zeros((n, 7), np.float64)
     label = np.zeros(n, np.int64)
@@ -252,7 +266,7 @@ def to_marker_array(
         text_size: label height, metres.
         lifetime_s: marker lifetime in seconds, 0 for until deleted.
     """
-    names = _check_boxes(boxes, class_names)
+    names = check_boxes(boxes, class_names)
     if not (line_width > 0 and text_size > 0 and lifetime_s >= 0):
         raise MessageError(
             f'need line_width > 0, text_size > 0, lifetime_s >= 0; got {line_width}, '
@@ -276,7 +290,7 @@ def to_marker_array(
                 ns=ns,
                 id=2 * k,
                 type=LINE_LIST,
-                pose=_box_pose(family, box),
+                pose=box_pose(family, box),
                 scale=family.new('geometry_msgs/msg/Vector3', x=float(line_width), y=0.0, z=0.0),
                 color=_colour(family, rgb),
                 lifetime=lifetime(),

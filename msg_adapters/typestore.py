@@ -1,4 +1,4 @@
-"""The rosbags typestore for ROS 2 Jazzy, with vision_msgs and grid_map_msgs registered.
+"""The rosbags typestore for ROS 2 Jazzy, with the message packages of msg/ registered.
 
 The extra message types are registered from the .msg text in ``msg_adapters/msg/`` (the very
 files the venv's rclpy classes are generated from), so both families serialise the same
@@ -18,8 +18,10 @@ if TYPE_CHECKING:
     from rosbags.typesys.store import Typestore
 
 MSG_DIR = Path(__file__).resolve().parent / 'msg'
-# The packages kept as .msg text beside this module (vision_msgs 4.x, grid_map_msgs 2.x).
-EXTRA_PACKAGES = ('vision_msgs', 'grid_map_msgs')
+# The packages kept as .msg text beside this module: vision_msgs 4.x, grid_map_msgs 2.x and,
+# of autoware_perception_msgs 1.x (autoware_msgs, as released for Jazzy), DetectedObjects and
+# the four types it is made of.
+EXTRA_PACKAGES = ('vision_msgs', 'grid_map_msgs', 'autoware_perception_msgs')
 
 
 def extra_msg_files() -> dict[str, Path]:
@@ -35,7 +37,7 @@ def extra_msg_files() -> dict[str, Path]:
 
 @functools.lru_cache(maxsize=1)
 def jazzy_typestore() -> Typestore:
-    """A rosbags Typestore of ROS 2 Jazzy plus vision_msgs and grid_map_msgs (cached).
+    """A rosbags Typestore of ROS 2 Jazzy plus EXTRA_PACKAGES (cached).
 
     Pinned to ``Stores.ROS2_JAZZY``: ``Stores.LATEST`` moves between rosbags releases.
     """

@@ -188,3 +188,20 @@ def test_label_info(family) -> None:
     assert msg.threshold == 0.25 and msg.header.frame_id == 'velodyne'
     with pytest.raises(MessageError, match=r'threshold must be in \[0, 1\]'):
         to_label_info(CLASSES, make_header(family, 3, 'velodyne'), family, threshold=1.5)
+
+
+def test_class_ids_are_label_info_ids_and_both_forms_read_back(family) -> None:
+    boxes = three_boxes()
+    header = make_header(family, 0, 'velo')
+    by_id = to_detection3d_array(boxes, CLASSES, header, family, class_ids=True)
+    info = to_label_info(CLASSES, header, family, 0.3)
+    names = {str(c.class_id): str(c.class_name) for c in info.class_map}
+    ids = [d.results[0].hypothesis.class_id for d in by_id.detections]
+    assert ids == ['0', '1', '2'] and [names[i] for i in ids] == list(CLASSES)
+    # A bag written before class_id became the id (names) and one after read the same.
+    by_name = to_detection3d_array(boxes, CLASSES, header, family)
+    for msg in (by_id, by_name):
+        np.testing.assert_array_equal(from_detection3d_array(msg, CLASSES).label, [0, 1, 2])
+    with pytest.raises(MessageError, match="class_id '3'"):
+        by_id.detections[0].results[0].hypothesis.class_id = '3'
+        from_detection3d_array(by_id, CLASSES)
