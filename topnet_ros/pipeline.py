@@ -183,6 +183,11 @@ class Pipeline:
         self.score_thresholds = class_thresholds(
             score_thresholds, model_config.class_names, det.score_threshold
         )
+        # What a class without a threshold of its own takes (from_checkpoint: the file's
+        # tuned ones); retune() falls back to these.
+        self.model_score_thresholds = class_thresholds(
+            None, model_config.class_names, det.score_threshold
+        )
         self.nms_iou = det.nms_iou if nms_iou is None else float(nms_iou)
         if not 0.0 <= self.nms_iou <= 1.0:
             raise ConfigError(f'nms_iou must be in [0, 1], got {self.nms_iou}')
@@ -236,12 +241,17 @@ class Pipeline:
                 raise ModelError(f'model file {path} was trained with features '
                                  f'{loaded.feature_set.name} ({loaded.feature_set}), but '
                                  f'{wanted.name} ({wanted}) was requested')  # fmt: skip
+        tuned = _with_tuned(None, loaded.metadata, config) if tuned_thresholds else None
         if tuned_thresholds:
             options['score_thresholds'] = _with_tuned(
                 options.get('score_thresholds'), loaded.metadata, config
             )
-        return cls(loaded.model, config, dev, feature_set=loaded.feature_set,
-                   source=str(path), **options)  # fmt: skip
+        pipeline = cls(loaded.model, config, dev, feature_set=loaded.feature_set,
+                       source=str(path), **options)  # fmt: skip
+        pipeline.model_score_thresholds = class_thresholds(
+            tuned, config.class_names, config.detector.score_threshold
+        )
+        return pipeline
 
     @property
     def class_names(self) -> tuple[str, ...]:
@@ -257,6 +267,34 @@ class Pipeline:
     def feature_set(self) -> FeatureSet:
         """The feature set (and normalisation) the model was trained with."""
         return self._feature_set
+
+    def retune(
+        self,
+        *,
+        score_thresholds: Mapping[str, float],
+        nms_iou: float | None,
+        height_gate: bool,
+    ) -> None:
+        """Change the score thresholds, the NMS IoU and the height check between scans.
+
+        All three are checked before any is changed, so a refused call changes nothing.
+
+        Args:
+            score_thresholds: class name -> threshold in [0, 1]; classes it leaves out take
+                ``model_score_thresholds`` (the model file's tuned ones, where it has them).
+            nms_iou: in [0, 1]; None for the model configuration's own.
+            height_gate: see the class.
+
+        Raises:
+            ConfigError: a threshold or the IoU out of range, or an unknown class name.
+        """
+        names = self.class_names
+        base = dict(zip(names, self.model_score_thresholds))
+        thresholds = class_thresholds({**base, **score_thresholds}, names, 0.0)
+        iou = self.model_config.detector.nms_iou if nms_iou is None else float(nms_iou)
+        if not 0.0 <= iou <= 1.0:
+            raise ConfigError(f'nms_iou must be in [0, 1], got {iou}')
+        self.score_thresholds, self.nms_iou, self.height_gate = thresholds, iou, bool(height_gate)
 
     def warm_up(self) -> None:
         """Run one empty scan, so that the first real one does not pay for kernel loading
