@@ -119,7 +119,10 @@ def test_node_publishes_every_output_with_the_cloud_stamp(context, model_file) -
     assert len(markers) == 1 + 2 * len(probe.got['detections'][-1].detections) > 1
     info = probe.got['label_info'][0]
     assert [c.class_name for c in info.class_map] == list(node.pipeline.class_names)
-    values = {kv.key: kv.value for kv in probe.got['/diagnostics'][-1].status[0].values}
+    assert all(m.lifetime.sec == 1 for m in markers[1:])  # marker_lifetime_s
+    status = probe.got['/diagnostics'][-1].status[0]
+    assert status.name == 'topnet_detector: pipeline' and status.hardware_id == 'velo_link'
+    values = {kv.key: kv.value for kv in status.values}
     assert int(values['clouds_processed']) >= 1 and values['bad_clouds'] == '0'
     assert 'latency_network_ms_p95' in values
     # Names, types and QoS as in the table of the outputs (no namespace here).
@@ -222,12 +225,15 @@ def test_invalid_parameter_fails_at_start(context, model_file) -> None:
     from topnet_ros.errors import ConfigError
 
     with pytest.raises(ConfigError, match='qos_reliability'):
-        DetectorNode(context=context, parameter_overrides=overrides(model_file,
-                     qos_reliability='sometimes'))  # fmt: skip
+        DetectorNode(
+            context=context, parameter_overrides=overrides(model_file, qos_reliability='sometimes')
+        )
 
 
 def _env() -> dict[str, str]:
-    return dict(os.environ, PYTHONUNBUFFERED='1')
+    # This checkout's code, also where the venv's editable install points elsewhere.
+    path = os.pathsep.join(p for p in (str(ROOT), os.environ.get('PYTHONPATH')) if p)
+    return dict(os.environ, PYTHONUNBUFFERED='1', PYTHONPATH=path)
 
 
 def test_console_script_detects_and_stops_on_sigint(context, model_file) -> None:
@@ -289,6 +295,129 @@ def test_declared_parameters_are_the_config_fields(context, model_file) -> None:
     node = DetectorNode(context=context, parameter_overrides=overrides(model_file))
     declared = {name: node.get_parameter(name).value for name in NodeConfig().parameters()}
     assert declared == node.config.parameters()
-    descriptor = node.describe_parameter('score_threshold.car')
-    assert 'Car' in descriptor.description and descriptor.read_only
+    live = node.describe_parameter('score_threshold.car')
+    assert 'Car' in live.description and not live.read_only
+    assert [(r.from_value, r.to_value) for r in live.floating_point_range] == [(-1.0, 1.0)]
+    fixed = node.describe_parameter('qos_depth')
+    assert fixed.read_only and 'read-only: ' in fixed.additional_constraints
+    assert [(r.from_value, r.to_value) for r in fixed.integer_range] == [(1, 1000)]
+    assert 'one of auto, cpu, cuda' in node.describe_parameter('device').additional_constraints
     node.destroy_node()
+
+
+def test_live_parameters_apply_on_the_next_cloud_and_bad_ones_are_refused(
+    context, model_file
+) -> None:
+    from rclpy.parameter_client import AsyncParameterClient
+
+    node = DetectorNode(
+        context=context, parameter_overrides=overrides(model_file, qos_reliability='reliable')
+    )
+    probe = Probe(context)
+    executor = spin_up(context, node, probe)
+    client = AsyncParameterClient(probe.node, node.get_fully_qualified_name())
+    assert probe.wait(executor, lambda: client.services_are_ready(), timeout=10.0)
+
+    def set_params(**values: object) -> list:
+        future = client.set_parameters([Parameter(k, value=v) for k, v in values.items()])
+        assert probe.wait(executor, future.done)
+        return future.result().results
+
+    def detections_of(stamp: int) -> Detection3DArray:
+        n = len(probe.got['detections'])
+        probe.pub.publish(cloud_msg(0, stamp))
+        assert probe.wait(executor, lambda: len(probe.got['detections']) > n)
+        return probe.got['detections'][-1]
+
+    def class_ids(msg: Detection3DArray) -> set[str]:
+        return {r.hypothesis.class_id for d in msg.detections for r in d.results}
+
+    assert '0' in class_ids(detections_of(10**18))  # cars at a threshold of 0
+    assert [r.successful for r in set_params(**{'score_threshold.car': 1.0})] == [True]
+    assert node.get_parameter('score_threshold.car').value == 1.0
+    assert '0' not in class_ids(detections_of(10**18 + 10**8))
+    # Out of range, of the wrong type, refused by NodeConfig, read-only: each refused with a
+    # reason, and nothing changes.
+    for name, value, reason in (
+        ('score_threshold.car', 1.5, 'range'),
+        ('score_threshold.car', 'high', 'type'),
+        ('nms_iou', 0.0, 'nms_iou'),
+        ('model_path', '/elsewhere.pt', 'read-only'),
+    ):
+        (result,) = set_params(**{name: value})
+        assert not result.successful and reason in result.reason.lower(), (name, result.reason)
+    assert node.get_parameter('score_threshold.car').value == 1.0
+    assert node.config.score_threshold_car == 1.0 and node.config.nms_iou == -1.0
+    # The publish switches make and remove publishers.
+    set_params(publish_markers=False)
+    assert node.pub_markers is None and not node.count_publishers('detections/markers')
+    set_params(publish_markers=True, **{'score_threshold.car': -1.0})
+    assert node.pub_markers is not None
+    assert node.pipeline.score_thresholds[0] == node.pipeline.model_score_thresholds[0]
+    executor.shutdown()
+    node.destroy_node()
+
+
+def test_objects_for_autoware(context, model_file) -> None:
+    aw = pytest.importorskip('autoware_perception_msgs.msg')
+    node = DetectorNode(
+        context=context,
+        parameter_overrides=overrides(
+            model_file, qos_reliability='reliable', publish_objects=True
+        ),
+    )
+    probe = Probe(context)
+    probe.got['objects'] = []
+    probe.node.create_subscription(aw.DetectedObjects, 'objects', probe.got['objects'].append, 10)
+    executor = spin_up(context, node, probe)
+    assert probe.wait(executor, lambda: node.pub_objects.get_subscription_count() > 0)
+    probe.pub.publish(cloud_msg(1, 10**18))
+    assert probe.wait(executor, lambda: probe.got['objects'] and probe.got['detections'])
+    objects, detections = probe.got['objects'][0], probe.got['detections'][0]
+    assert objects.header == detections.header and objects.header.frame_id == 'velo_link'
+    assert len(objects.objects) == len(detections.detections) > 0
+    names = node.pipeline.class_names
+    want = {'Car': 1, 'Pedestrian': 7, 'Cyclist': 6}  # ObjectClassification labels
+    for obj, det in zip(objects.objects, detections.detections):
+        hyp = det.results[0].hypothesis
+        assert [c.label for c in obj.classification] == [want[names[int(hyp.class_id)]]]
+        assert obj.classification[0].probability == pytest.approx(hyp.score)
+        assert obj.existence_probability == pytest.approx(hyp.score)
+        assert obj.shape.type == 0  # BOUNDING_BOX
+        assert obj.shape.dimensions.x == pytest.approx(det.bbox.size.x)
+        assert obj.kinematics.pose_with_covariance.pose.position.x == pytest.approx(
+            det.bbox.center.position.x
+        )
+    executor.shutdown()
+    node.destroy_node()
+
+
+def test_a_parameter_of_the_wrong_type_is_one_line(context, model_file) -> None:
+    from topnet_ros.errors import ConfigError
+
+    with pytest.raises(ConfigError) as err:
+        DetectorNode(context=context, parameter_overrides=overrides(model_file, qos_depth=0.5))
+    assert str(err.value).startswith('parameter qos_depth: ') and '\n' not in str(err.value)
+    with pytest.raises(ConfigError, match=r'parameter fov_min_deg: .*-200'):
+        DetectorNode(
+            context=context, parameter_overrides=overrides(model_file, fov_min_deg=-200.0)
+        )
+
+
+@pytest.mark.parametrize(
+    'args, said',
+    [
+        (['-p', 'num_threads:=abc'], 'parameter num_threads'),
+        (['-p', 'fov_min_deg:=-50'], '(write -50.0)'),
+        (['--params-file', '/nonexistent/detector.yaml'], '/nonexistent/detector.yaml'),
+    ],
+)
+def test_console_script_says_what_is_wrong_in_one_line(args, said) -> None:
+    script = Path(sys.executable).parent / 'detector'
+    result = subprocess.run(
+        [str(script), '--ros-args', *args], env=_env(), capture_output=True, text=True, timeout=60
+    )
+    assert result.returncode == 1, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and 'cannot start' in lines[0] and said in lines[0], result.stderr
+    assert 'Traceback' not in result.stdout + result.stderr

@@ -13,7 +13,15 @@ from msg_adapters.families import RosbagsFamily, make_header, stamp_to_ns
 from msg_adapters.grid import occupancy_grid_to_array
 from msg_adapters.pointcloud2 import from_xyzi
 from topnet_ros.errors import ConfigError
-from topnet_ros.node_core import InputMonitor, NodeConfig, NodeCore, load_pipeline
+from topnet_ros.node_core import (
+    OK,
+    WARN,
+    InputMonitor,
+    NodeConfig,
+    NodeCore,
+    Wanted,
+    load_pipeline,
+)
 
 rosbags = pytest.importorskip('rosbags')
 
@@ -105,20 +113,21 @@ def test_bad_clouds_are_counted_not_raised(typestore, model_file) -> None:
     assert 'row_step' in core.last_error or 'x' in core.last_error
     assert core.process(good).error is None
     assert (core.bad, core.processed, core.received) == (2, 1, 3)
-    status = core.status()
+    level, message, status = core.status()
     assert status['bad_clouds'] == '2' and status['clouds_processed'] == '1'
+    assert level == WARN and '2 bad clouds' in message
 
 
 def test_unwanted_outputs_are_not_built(typestore, model_file) -> None:
-    from topnet_ros.node_core import Wanted
-
     family = RosbagsFamily(typestore)
     config = zero_threshold_config(model_file)
     core = NodeCore(load_pipeline(config), config, family)
     msg = from_xyzi(street_cloud(2), make_header(family, 5, 'velo'), family)
-    out = core.process(msg, Wanted(detections=True, markers=False, layers=(), grid_map=False))
+    want = Wanted(detections=True, markers=False, layers=(), grid_map=False, objects=False)
+    out = core.process(msg, want)
     assert out.detections is not None
     assert out.markers is None and out.grids == {} and out.grid_map is None
+    assert out.objects is None
 
 
 def test_input_monitor_counts_gaps_in_stamps() -> None:
@@ -155,3 +164,137 @@ def test_parameter_types_are_checked() -> None:
     with pytest.raises(ConfigError, match=r'score_threshold\.cyclist'):
         NodeConfig.from_parameters({'score_threshold.cyclist': float('nan')})
     assert NodeConfig.from_parameters(config.parameters()) == config
+
+
+@pytest.fixture(scope='module')
+def core_parts(typestore, model_file):
+    """One pipeline for the NodeCore tests below (each builds its own core around it)."""
+    config = zero_threshold_config(model_file)
+    return load_pipeline(config), config, RosbagsFamily(typestore)
+
+
+def cloud(family, seed: int, stamp_ns: int):
+    return from_xyzi(street_cloud(seed), make_header(family, stamp_ns, 'velo'), family)
+
+
+def test_counts_add_up_and_the_level_recovers(core_parts) -> None:
+    pipeline, config, family = core_parts
+    core = NodeCore(pipeline, config, family)
+    level, message, _ = core.status()
+    assert (level, message) == (OK, 'waiting for clouds')
+    assert core.diagnostics(0).status[0].hardware_id == 'none'
+    period = 100_000_000
+    t0 = 1000.0
+    # Stamps 0..9 with 4 and 7 lost before the node; the node drops 2 and 5 itself (busy),
+    # 8 is bad, the rest are processed.
+    for k in (0, 1, 2, 3, 5, 6, 8, 9):
+        msg = cloud(family, k, 10**18 + k * period)
+        core.receive(msg, t0 + k * 0.1)
+        if k in (2, 5):
+            core.drop('busy', t0 + k * 0.1)
+        elif k == 8:
+            msg.data = msg.data[:64]
+            assert core.process(msg, received=True).error is not None
+        else:
+            assert core.process(msg, received=True).error is None
+    _, message, values = core.status(t0 + 1.0)
+    got = {
+        k: int(values[k])
+        for k in (
+            'clouds_received',
+            'clouds_processed',
+            'bad_clouds',
+            'clouds_dropped',
+            'clouds_pending',
+        )
+    }
+    assert got == {
+        'clouds_received': 8,
+        'clouds_processed': 5,
+        'bad_clouds': 1,
+        'clouds_dropped': 2,
+        'clouds_pending': 0,
+    }
+    assert values['clouds_dropped_busy'] == '2' and values['clouds_missing_in_input'] == '2'
+    assert '2 missing in the input' in message and 'qos_reliability:=reliable' in message
+    assert '2 dropped while busy' in message
+    # Ten seconds later nothing new went wrong: OK again, the counts stay.
+    level, message, values = core.status(t0 + 12.0)
+    assert level == OK and message.startswith('running') and values['clouds_received'] == '8'
+    diag = core.diagnostics(5, 'topnet_detector')
+    status = diag.status[0]
+    assert status.name == 'topnet_detector: pipeline' and status.hardware_id == 'velo'
+
+
+def test_missing_clouds_on_reliable_input_do_not_ask_for_reliable(core_parts) -> None:
+    pipeline, config, family = core_parts
+    core = NodeCore(
+        pipeline,
+        NodeConfig.from_parameters({**config.parameters(), 'qos_reliability': 'reliable'}),
+        family,
+    )
+    for k in (0, 1, 2, 3, 6):
+        core.receive(cloud(family, 0, 10**18 + k * 10**8), 50.0 + k * 0.1)
+    level, message, _ = core.status(51.0)
+    assert level == WARN and '2 missing' in message
+    assert 'qos_reliability' not in message and 'lost before they reached the node' in message
+
+
+def test_reconfigure_changes_thresholds_and_refuses_read_only(core_parts) -> None:
+    pipeline, config, family = core_parts
+    core = NodeCore(pipeline, config, family)
+    msg = cloud(family, 3, 10**18)
+    before = len(core.process(msg).detections.detections)
+    assert before > 0
+    strict = NodeConfig.from_parameters(
+        {
+            **config.parameters(),
+            'score_threshold.car': 1.0,
+            'score_threshold.pedestrian': 1.0,
+            'score_threshold.cyclist': 1.0,
+        }
+    )
+    try:
+        core.reconfigure(strict)
+        assert pipeline.score_thresholds == (1.0, 1.0, 1.0)
+        assert len(core.process(msg).detections.detections) < before
+        moved = NodeConfig.from_parameters({**strict.parameters(), 'fov_min_deg': -30.0})
+        with pytest.raises(ConfigError, match='fov_min_deg'):
+            core.reconfigure(moved)
+        assert core.config == strict  # nothing half-applied
+        # Negative: back to the model file's own threshold.
+        core.reconfigure(
+            NodeConfig.from_parameters({**strict.parameters(), 'score_threshold.car': -1.0})
+        )
+        assert pipeline.score_thresholds[0] == pipeline.model_score_thresholds[0]
+    finally:
+        core.reconfigure(config)
+    assert pipeline.score_thresholds == (0.0, 0.0, 0.0)
+
+
+def test_class_id_is_the_label_info_id_unless_names_are_asked(core_parts) -> None:
+    pipeline, config, family = core_parts
+    msg = cloud(family, 3, 10**18)
+    ids = NodeCore(pipeline, config, family).process(msg).detections
+    info = NodeCore(pipeline, config, family).label_info(0)
+    by_id = {str(c.class_id): str(c.class_name) for c in info.class_map}
+    got = [r.hypothesis.class_id for d in ids.detections for r in d.results]
+    assert got and set(got) <= set(by_id)
+    named = NodeConfig.from_parameters({**config.parameters(), 'class_id_names': True})
+    names = NodeCore(pipeline, named, family).process(msg).detections
+    assert [r.hypothesis.class_id for d in names.detections for r in d.results] == [
+        by_id[i] for i in got
+    ]
+    back_ids = from_detection3d_array(ids, pipeline.class_names)
+    back_names = from_detection3d_array(names, pipeline.class_names)
+    np.testing.assert_array_equal(back_ids.label, back_names.label)
+
+
+def test_warm_up_counts_nothing_and_keeps_the_thresholds(core_parts) -> None:
+    pipeline, config, family = core_parts
+    core = NodeCore(pipeline, config, family)
+    thresholds = pipeline.score_thresholds
+    seconds = core.warm_up()
+    assert seconds > 0 and pipeline.score_thresholds == thresholds
+    assert (core.received, core.processed, core.bad, core.dropped) == (0, 0, 0, 0)
+    assert core.latency_ms == {}

@@ -11,7 +11,7 @@ import json
 import re
 from pathlib import Path
 
-from topnet_ros.node_core import NodeConfig, parameter_descriptions
+from topnet_ros.node_core import NodeConfig, parameter_descriptions, parameter_specs
 
 ROOT = Path(__file__).resolve().parent.parent
 BEGIN, END = '<!-- parameters:begin -->', '<!-- parameters:end -->'
@@ -54,17 +54,36 @@ def yaml_text() -> str:
             lines.append(f'    {prefix}:')
         group = prefix
         indent = '      ' if prefix else '    '
-        lines.append(f'{indent}# {descriptions[name]}')
+        lines.append(f'{indent}# {descriptions[name]} [{_tags(name)}]')
         lines.append(f'{indent}{leaf}: {_yaml_value(value)}')
     return '\n'.join(lines) + '\n'
 
 
+def _limits(name: str) -> str:
+    spec = parameter_specs()[name]
+    if spec.bounds is not None:
+        return f'{spec.bounds[0]:g} .. {spec.bounds[1]:g}'
+    if spec.choices is not None:
+        return ', '.join(spec.choices)
+    return ''
+
+
+def _tags(name: str) -> str:
+    limits = _limits(name)
+    live = 'live' if parameter_specs()[name].read_only is None else 'read-only'
+    return f'{limits}; {live}' if limits else live
+
+
 def markdown_table() -> str:
-    """The README's parameter table."""
-    rows = ['| parameter | default | description |', '|---|---|---|']
-    descriptions = parameter_descriptions()
+    """The README's parameter table: 'live' marks those that can be set while running."""
+    rows = ['| parameter | default | range | live | description |', '|---|---|---|---|---|']
+    specs = parameter_specs()
     for name, value in NodeConfig().parameters().items():
-        rows.append(f'| `{name}` | {_md_value(value)} | {descriptions[name]} |')
+        live = 'yes' if specs[name].read_only is None else ''
+        rows.append(
+            f'| `{name}` | {_md_value(value)} | {_limits(name)} | {live} | '
+            f'{specs[name].description} |'
+        )
     return '\n'.join(rows)
 
 

@@ -3,15 +3,19 @@
 Subscribes to ``points`` (sensor_msgs/PointCloud2) and publishes, with the cloud's stamp:
 ``detections`` (vision_msgs/Detection3DArray), ``detections/markers``
 (visualization_msgs/MarkerArray), ``grid/<layer>`` (nav_msgs/OccupancyGrid), ``grid_map``
-(grid_map_msgs/GridMap, where that package is importable), ``label_info``
-(vision_msgs/LabelInfo, transient local) and ``/diagnostics``: names, types and QoS as in
-node_core.OUTPUT_TOPICS. The work itself is NodeCore's; this shell handles parameters, QoS,
-threading (only the newest cloud waits while one is processed) and tf2.
+(grid_map_msgs/GridMap, where that package is importable), ``objects``
+(autoware_perception_msgs/DetectedObjects, with publish_objects, where importable),
+``label_info`` (vision_msgs/LabelInfo, transient local) and ``/diagnostics``: names, types and
+QoS as in node_core.OUTPUT_TOPICS. The work itself is NodeCore's; this shell handles
+parameters (the live ones through a set-parameters callback), QoS, threading (only the newest
+cloud waits while one is processed) and tf2.
 """
 
 from __future__ import annotations
 
 import importlib
+import os
+import re
 import sys
 import threading
 import time
@@ -19,10 +23,15 @@ from typing import Any
 
 import numpy as np
 import rclpy
-from diagnostic_msgs.msg import KeyValue
-from rcl_interfaces.msg import ParameterDescriptor
+from rcl_interfaces.msg import (
+    FloatingPointRange,
+    IntegerRange,
+    ParameterDescriptor,
+    SetParametersResult,
+)
 from rclpy.duration import Duration
 from rclpy.event_handler import SubscriptionEventCallbacks
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -36,27 +45,67 @@ from rclpy.qos import (
 from rclpy.time import Time
 from sensor_msgs.msg import PointCloud2
 
-from msg_adapters.families import RclpyFamily, stamp_to_ns
+from msg_adapters.families import RclpyFamily
 from topnet_ros.errors import ConfigError, ModelError
 from topnet_ros.node_core import (
     OUTPUT_TOPICS,
     NodeConfig,
     NodeCore,
     OutputTopic,
+    ParameterSpec,
     Wanted,
     load_pipeline,
-    parameter_descriptions,
+    model_file,
+    parameter_specs,
 )
 
 NODE_NAME = 'topnet_detector'
 
 
-def _grid_map_available() -> bool:
+def _importable(module: str) -> bool:
     try:
-        importlib.import_module('grid_map_msgs.msg')
+        importlib.import_module(module)
     except ImportError:
         return False
     return True
+
+
+def descriptor(spec: ParameterSpec) -> ParameterDescriptor:
+    """The ROS parameter descriptor of a NodeConfig parameter: description, range, why
+    read-only."""
+    out = ParameterDescriptor(
+        description=spec.description,
+        additional_constraints=spec.constraints(),
+        read_only=spec.read_only is not None,
+    )
+    if isinstance(spec.default, list):
+        # Typed explicitly: an empty list would not tell rclpy its element type.
+        out.type = Parameter.Type.STRING_ARRAY.value
+    if spec.bounds is not None:
+        lo, hi = spec.bounds
+        if isinstance(spec.default, float):
+            out.floating_point_range = [FloatingPointRange(from_value=lo, to_value=hi, step=0.0)]
+        else:
+            out.integer_range = [IntegerRange(from_value=int(lo), to_value=int(hi), step=1)]
+    return out
+
+
+def _parameter_error(name: str, err: ParameterException) -> ConfigError:
+    """rclpy's refusal of a parameter override as one line naming the parameter."""
+    text = str(err)
+    wrong = re.match(
+        r"Trying to set parameter '[^']*' to '(.*)' of type '(\w+)', expecting "
+        r"type '(?:Type\.)?(\w+)'",
+        text,
+    )
+    if wrong:
+        value, got, want = wrong.groups()
+        hint = f' (write {value}.0)' if (got, want) == ('INTEGER', 'DOUBLE') else ''
+        return ConfigError(
+            f'parameter {name}: {value!r} is {got.lower()}, it must be {want.lower()}{hint}'
+        )
+    reason = text.split('Reason: ', 1)[-1]
+    return ConfigError(f'parameter {name}: {reason}')
 
 
 class DetectorNode(Node):
@@ -71,17 +120,27 @@ class DetectorNode(Node):
     ) -> None:
         super().__init__(NODE_NAME, parameter_overrides=parameter_overrides, context=context)
         self.config = self._read_parameters()
+        self._check_before_loading()
         self.pipeline = pipeline if pipeline is not None else load_pipeline(self.config)
-        self.pipeline.warm_up()  # compile kernels now, not on the first cloud
         self.family = RclpyFamily()
         self.core = NodeCore(self.pipeline, self.config, self.family)
         self._report_model()
-        self._make_publishers()
+        self._processing = threading.Lock()  # one cloud, or one parameter change, at a time
+        self.pub_markers: Any = None
+        self.pub_grid_map: Any = None
+        self.pub_objects: Any = None
+        self.pub_layers: dict[str, Any] = {}
+        self.pub_detections = self._publisher(OUTPUT_TOPICS.detections)
+        self.pub_label_info = self._publisher(OUTPUT_TOPICS.label_info)
+        self.pub_diagnostics = self._publisher(OUTPUT_TOPICS.diagnostics)
+        self._update_publishers()
         self._tf_buffer = None
         if self.config.target_frame:
             self._start_tf()
-        self.tf_failures = 0
+        seconds = self.core.warm_up(self._enabled())
+        self.get_logger().info(f'warmed up on a synthetic scan in {seconds:.1f} s')
         self.qos_incompatible = 0
+        self._warned_missing = False
         self._slot: Any = None
         self._cv = threading.Condition()
         self._stop = False
@@ -90,19 +149,27 @@ class DetectorNode(Node):
         self._make_subscription()
         self._diag_timer = self.create_timer(self.config.diagnostics_period_s, self._diagnose)
         self._publish_label_info()
+        self.add_on_set_parameters_callback(self._check_parameters)
+        self.add_post_set_parameters_callback(self._apply_parameters)
 
     # --- set-up -------------------------------------------------------------------------
     def _read_parameters(self) -> NodeConfig:
-        defaults = NodeConfig().parameters()
-        descriptions = parameter_descriptions()
         values = {}
-        for name, default in defaults.items():
-            descriptor = ParameterDescriptor(description=descriptions[name], read_only=True)
-            if isinstance(default, list):
-                # Typed explicitly: an empty list would not tell rclpy its element type.
-                descriptor.type = Parameter.Type.STRING_ARRAY.value
-            values[name] = self.declare_parameter(name, default, descriptor).value
+        for name, spec in parameter_specs().items():
+            try:
+                values[name] = self.declare_parameter(name, spec.default, descriptor(spec)).value
+            except ParameterException as err:
+                raise _parameter_error(name, err) from None
         return NodeConfig.from_parameters(values)
+
+    def _check_before_loading(self) -> None:
+        """Refuse what cannot work before the model is loaded (which takes seconds)."""
+        model_file(self.config)
+        if self.config.target_frame and not _importable('tf2_ros'):
+            raise ConfigError(
+                f'parameter target_frame: {self.config.target_frame!r} needs tf2_ros, which is '
+                'not importable here; leave target_frame empty to work in the cloud frame'
+            )
 
     def _report_model(self) -> None:
         spec = self.pipeline.grid_spec
@@ -128,20 +195,45 @@ class DetectorNode(Node):
         msg_class = self.family.message_class(output.msgtype)
         return self.create_publisher(msg_class, output.topic(layer), qos)
 
-    def _make_publishers(self) -> None:
-        out = OUTPUT_TOPICS
-        self.pub_detections = self._publisher(out.detections)
-        self.pub_markers = None
-        if self.config.publish_markers:
-            self.pub_markers = self._publisher(out.markers)
-        self.pub_layers = {
-            name: self._publisher(out.grid, name) for name in self.config.publish_layers
-        }
-        self.pub_grid_map = None
-        if self.config.publish_grid_map and _grid_map_available():
-            self.pub_grid_map = self._publisher(out.grid_map)
-        self.pub_label_info = self._publisher(out.label_info)
-        self.pub_diagnostics = self._publisher(out.diagnostics)
+    def _toggle(self, pub: Any, wanted: bool, output: OutputTopic, package: str = '') -> Any:
+        """``pub`` made or destroyed so that it exists exactly when wanted (and importable)."""
+        if wanted and package and not _importable(f'{package}.msg'):
+            self.get_logger().warning(
+                f'{output.name}: {package} is not importable here, so it is not published'
+            )
+            wanted = False
+        if wanted and pub is None:
+            return self._publisher(output)
+        if not wanted and pub is not None:
+            self.destroy_publisher(pub)
+            return None
+        return pub
+
+    def _update_publishers(self) -> None:
+        """The output publishers as the publish_* parameters say."""
+        out, config = OUTPUT_TOPICS, self.config
+        self.pub_markers = self._toggle(self.pub_markers, config.publish_markers, out.markers)
+        self.pub_grid_map = self._toggle(
+            self.pub_grid_map, config.publish_grid_map, out.grid_map, 'grid_map_msgs'
+        )
+        self.pub_objects = self._toggle(
+            self.pub_objects, config.publish_objects, out.objects, 'autoware_perception_msgs'
+        )
+        for name in [n for n in self.pub_layers if n not in config.publish_layers]:
+            self.destroy_publisher(self.pub_layers.pop(name))
+        for name in config.publish_layers:
+            if name not in self.pub_layers:
+                self.pub_layers[name] = self._publisher(out.grid, name)
+
+    def _enabled(self) -> Wanted:
+        """Every output that has a publisher."""
+        return Wanted(
+            detections=True,
+            markers=self.pub_markers is not None,
+            layers=tuple(self.pub_layers),
+            grid_map=self.pub_grid_map is not None,
+            objects=self.pub_objects is not None,
+        )
 
     def _make_subscription(self) -> None:
         reliability = (
@@ -161,15 +253,38 @@ class DetectorNode(Node):
         )
 
     def _start_tf(self) -> None:
-        try:
-            import tf2_ros
-        except ImportError as err:
-            raise ConfigError(
-                f'parameter target_frame: {self.config.target_frame!r} needs tf2_ros, which is '
-                f'not importable here ({err}); leave target_frame empty to work in the cloud frame'
-            ) from None
+        import tf2_ros
+
         self._tf_buffer = tf2_ros.Buffer()
         self._tf_listener = tf2_ros.TransformListener(self._tf_buffer, self)
+
+    # --- parameters at run time ----------------------------------------------------------
+    def _merged(self, params: list[Parameter]) -> NodeConfig:
+        values = self.config.parameters()
+        values.update({p.name: p.value for p in params if p.name in values})
+        return NodeConfig.from_parameters(values)
+
+    def _check_parameters(self, params: list[Parameter]) -> SetParametersResult:
+        """Refuse a change that NodeConfig refuses, with its reason (e.g. nms_iou 0).
+
+        rclpy has checked types, ranges and read-only flags before this is called; the
+        change is applied, all of it, by _apply_parameters once every check has passed.
+        """
+        try:
+            self._merged(params)
+        except ConfigError as err:
+            return SetParametersResult(successful=False, reason=str(err))
+        return SetParametersResult(successful=True)
+
+    def _apply_parameters(self, params: list[Parameter]) -> None:
+        config = self._merged(params)
+        with self._processing:  # between two clouds
+            self.core.reconfigure(config)
+            self.config = config
+            self._update_publishers()
+        self._publish_label_info()
+        changed = ', '.join(f'{p.name}={p.value!r}' for p in params)
+        self.get_logger().info(f'parameters set: {changed}')
 
     # --- callbacks ----------------------------------------------------------------------
     def _on_incompatible_qos(self, event: Any) -> None:
@@ -182,10 +297,18 @@ class DetectorNode(Node):
         )
 
     def _on_cloud(self, msg: Any) -> None:
+        arrival = time.monotonic()
+        missing = self.core.receive(msg, arrival)
+        if missing and not self._warned_missing:
+            self._warned_missing = True
+            self.get_logger().warning(
+                f'input clouds are going missing ({missing} before this one); '
+                + self.core.status(arrival)[1]
+            )
         with self._cv:
             if self._slot is not None:
-                self.core.dropped += 1
-            self._slot = (msg, time.monotonic())
+                self.core.drop('busy', arrival)
+            self._slot = (msg, arrival)
             self._cv.notify()
 
     def _work(self) -> None:
@@ -198,10 +321,10 @@ class DetectorNode(Node):
                 msg, arrival = self._slot
                 self._slot = None
             try:
-                self._process(msg, arrival)
+                with self._processing:
+                    self._process(msg, arrival)
             except Exception as err:  # the node never dies on one message
-                self.core.bad += 1
-                self.core.last_error = f'internal error: {err!r}'
+                self.core.count_bad(f'internal error: {err!r}')
                 self.get_logger().error(
                     f'processing a cloud failed: {err!r}', throttle_duration_sec=5.0
                 )
@@ -215,21 +338,23 @@ class DetectorNode(Node):
             markers=listened(self.pub_markers),
             layers=tuple(n for n, p in self.pub_layers.items() if listened(p)),
             grid_map=listened(self.pub_grid_map),
+            objects=listened(self.pub_objects),
         )
 
     def _process(self, msg: Any, arrival: float) -> None:
         want = self._wanted()
-        if not (want.detections or want.markers or want.layers or want.grid_map):
-            self.core.monitor.observe(stamp_to_ns(msg.header), arrival)
+        if not want.any():
+            self.core.drop('unsubscribed', arrival)
             return
         transform, frame_id = None, None
         if self._tf_buffer is not None:
             transform = self._lookup(msg)
             if transform is None:
+                self.core.drop('no_transform', arrival)
                 return
             frame_id = self.config.target_frame
         out = self.core.process(
-            msg, want, transform=transform, frame_id=frame_id, arrival_s=arrival
+            msg, want, transform=transform, frame_id=frame_id, arrival_s=arrival, received=True
         )
         if out.error is not None:
             self.get_logger().warning(out.error, throttle_duration_sec=5.0)
@@ -242,6 +367,8 @@ class DetectorNode(Node):
             self.pub_layers[name].publish(grid)
         if want.grid_map and out.grid_map is not None:
             self.pub_grid_map.publish(out.grid_map)
+        if want.objects and out.objects is not None:
+            self.pub_objects.publish(out.objects)
 
     def _lookup(self, msg: Any) -> np.ndarray | None:
         try:
@@ -252,7 +379,6 @@ class DetectorNode(Node):
                 timeout=Duration(seconds=self.config.tf_timeout_s),
             )
         except Exception as err:  # tf2 raises several unrelated exception types
-            self.tf_failures += 1
             self.core.last_error = f'no transform {msg.header.frame_id} -> target_frame: {err}'
             self.get_logger().warning(self.core.last_error, throttle_duration_sec=5.0)
             return None
@@ -270,10 +396,11 @@ class DetectorNode(Node):
 
     def _diagnose(self) -> None:
         stamp_ns = self.get_clock().now().nanoseconds
-        diag = self.core.diagnostics(stamp_ns, name=self.get_fully_qualified_name())
-        if self._tf_buffer is not None:
-            diag.status[0].values.append(KeyValue(key='tf_failures', value=str(self.tf_failures)))
-        self.pub_diagnostics.publish(diag)
+        extra = {
+            'qos_reliability': self.config.qos_reliability,
+            'qos_incompatible_publishers': str(self.qos_incompatible),
+        }
+        self.pub_diagnostics.publish(self.core.diagnostics(stamp_ns, self.get_name(), extra))
 
     def _publish_label_info(self) -> None:
         stamp_ns = self.get_clock().now().nanoseconds
@@ -287,9 +414,34 @@ class DetectorNode(Node):
         super().destroy_node()
 
 
+def _init_error(err: Exception) -> str:
+    """rclpy.init's error (bad --ros-args, a params file that cannot be read) in one line."""
+    text = re.sub(r', at \S+:\d+', '', str(err))
+    return text.removeprefix('failed to initialize rcl: ')
+
+
+def unreadable_params_files(args: list[str]) -> list[str]:
+    """The ``--params-file`` arguments of a command line that name no readable file."""
+    return [
+        path
+        for flag, path in zip(args, args[1:])
+        if flag == '--params-file' and not os.access(path, os.R_OK)
+    ]
+
+
 def main(args: list[str] | None = None) -> int:
-    """Entry point of ``ros2 run topnet_ros detector``."""
-    rclpy.init(args=args)
+    """Entry point of ``ros2 run topnet_ros detector``: 0 on a clean stop, 1 when the node
+    cannot start (the reason logged in one line)."""
+    logger = rclpy.logging.get_logger(NODE_NAME)
+    missing = unreadable_params_files(sys.argv if args is None else args)
+    if missing:  # rcl would log a parse error of its own and then raise
+        logger.fatal(f'cannot start: --params-file {missing[0]}: no such readable file')
+        return 1
+    try:
+        rclpy.init(args=args)
+    except RuntimeError as err:  # rclpy's RCLError
+        logger.fatal(f'cannot start: {_init_error(err)}')
+        return 1
     node = None
     try:
         node = DetectorNode()
@@ -297,7 +449,7 @@ def main(args: list[str] | None = None) -> int:
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ConfigError, ModelError) as err:
-        print(f'{NODE_NAME}: {err}', file=sys.stderr)
+        logger.fatal(f'cannot start: {err}')
         return 1
     finally:
         if node is not None:

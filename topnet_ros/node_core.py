@@ -8,29 +8,29 @@ parameters, config/detector.yaml and the README's parameter table (a test checks
 
 from __future__ import annotations
 
-import logging
-import math
+import threading
 import time
 from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
+from pathlib import Path
 from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 
 from msg_adapters import MessageError
+from msg_adapters.autoware import to_detected_objects
 from msg_adapters.detections import to_detection3d_array, to_label_info, to_marker_array
 from msg_adapters.families import MessageFamily, copy_header, make_header, stamp_to_ns
 from msg_adapters.grid import to_grid_map, to_occupancy_grids
-from msg_adapters.pointcloud2 import to_xyzi
+from msg_adapters.pointcloud2 import from_xyzi, to_xyzi
 from topnet_ros.config import GRID_LAYERS
 from topnet_ros.errors import ConfigError
 from topnet_ros.grid.fov import AngleFov
+from topnet_ros.synthetic import street_scan
 
 if TYPE_CHECKING:
     from topnet_ros.pipeline import PipelineResult
-
-_log = logging.getLogger(__name__)
 
 # Classes with their own score threshold parameter (score_threshold.<lower-case name>).
 THRESHOLD_CLASSES = ('Car', 'Pedestrian', 'Cyclist', 'Truck', 'Misc', 'Tram')
@@ -85,6 +85,7 @@ class OutputTopics(NamedTuple):
     grid_map: OutputTopic
     label_info: OutputTopic
     diagnostics: OutputTopic
+    objects: OutputTopic
 
 
 # The one table of the outputs: the node's publishers, the topics and QoS of `topnet replay`,
@@ -97,118 +98,194 @@ OUTPUT_TOPICS = OutputTopics(
     grid_map=OutputTopic('grid_map', 'grid_map_msgs/msg/GridMap', 5),
     label_info=OutputTopic('label_info', 'vision_msgs/msg/LabelInfo', 1, transient_local=True),
     diagnostics=OutputTopic('/diagnostics', 'diagnostic_msgs/msg/DiagnosticArray', 10),
+    objects=OutputTopic('objects', 'autoware_perception_msgs/msg/DetectedObjects', 10),
 )
 
 
-def _param(default: Any, description: str, ros_name: str | None = None) -> Any:
-    metadata = {'description': description}
-    if ros_name is not None:
-        metadata['ros_name'] = ros_name
+# Why the read-only parameters are: each is read once, at start.
+_MODEL = 'the model is loaded once, at start'
+_GRID = 'it shapes the grid the model was trained on; read once, at start'
+_QOS = "a subscription's QoS is fixed when it is created, at start"
+_START = 'read once, at start'
+
+
+def _live(default: Any, description: str, ros_name: str | None = None, **limits: Any) -> Any:
+    """A NodeConfig field whose ROS parameter can be set while the node runs."""
+    return _field(default, description, ros_name, None, **limits)
+
+
+def _fixed(
+    default: Any, description: str, why: str, ros_name: str | None = None, **limits: Any
+) -> Any:
+    """A NodeConfig field whose ROS parameter is read-only, ``why`` saying why."""
+    return _field(default, description, ros_name, why, **limits)
+
+
+def _field(
+    default: Any,
+    description: str,
+    ros_name: str | None,
+    read_only: str | None,
+    bounds: tuple[float, float] | None = None,
+    choices: tuple[str, ...] | None = None,
+) -> Any:
+    metadata = {
+        'description': description,
+        'ros_name': ros_name,
+        'read_only': read_only,
+        'bounds': bounds,
+        'choices': choices,
+    }
     return field(default=default, metadata=metadata)
+
+
+def _threshold(cls: str) -> Any:
+    return _live(
+        -1.0,
+        f"minimum score of a {cls}; negative: the model file's tuned one, else 0.3",
+        f'score_threshold.{cls.lower()}',
+        bounds=(-1.0, 1.0),
+    )
 
 
 @dataclass(frozen=True)
 class NodeConfig:
-    """The detector node's parameters, with their defaults (one field per ROS parameter)."""
+    """The detector node's parameters, with their defaults (one field per ROS parameter).
 
-    model_path: str = _param('', 'model file (.pt, weights and config); empty: the built-in model')
-    device: str = _param('auto', 'where the network runs: auto (cuda if present), cpu or cuda')
-    num_threads: int = _param(
-        1, "CPU threads of the network (torch); 0: torch's default (all cores)"
+    Each field's metadata says what the node's parameter descriptor says: a description,
+    numeric bounds or string choices (both also checked here), and for a read-only parameter
+    why it is read-only (the others can be set while the node runs).
+    """
+
+    model_path: str = _fixed(
+        '', 'model file (.pt, weights and config); empty: the built-in model', _MODEL
     )
-    intensity_field: str = _param(
-        '', 'PointCloud2 field read as intensity; empty: the first of intensity, i, reflectance'
+    device: str = _fixed(
+        'auto',
+        'where the network runs: auto (cuda if present), cpu or cuda',
+        _MODEL,
+        choices=('auto', 'cpu', 'cuda'),
     )
-    intensity_scale: float = _param(
-        1.0, 'factor taking the intensity to [0, 1] (1/255 for a 0-255 driver)'
+    num_threads: int = _fixed(
+        1,
+        "CPU threads of the network (torch); 0: torch's default (all cores)",
+        _MODEL,
+        bounds=(0, 1024),
     )
-    fov: str = _param('angle', 'field-of-view crop: angle (fov_min_deg..fov_max_deg) or off')
-    fov_min_deg: float = _param(-40.0, 'right edge of the crop, degrees about +x (KITTI camera)')
-    fov_max_deg: float = _param(41.0, 'left edge of the crop, degrees about +x (KITTI camera)')
-    sensor_origin_x: float = _param(0.0, 'ray origin x in the cloud frame, m')
-    sensor_origin_y: float = _param(0.0, 'ray origin y in the cloud frame, m')
-    sensor_height: float = _param(1.73, 'sensor height above the ground, m (KITTI: 1.73)')
-    score_threshold_car: float = _param(
+    intensity_field: str = _fixed(
+        '',
+        'PointCloud2 field read as intensity; empty: the first of intensity, i, reflectance',
+        _GRID,
+    )
+    intensity_scale: float = _fixed(
+        1.0,
+        'factor taking the intensity to [0, 1] (1/255 for a 0-255 driver)',
+        _GRID,
+        bounds=(0.0, 1000.0),
+    )
+    fov: str = _fixed(
+        'angle',
+        'field-of-view crop: angle (fov_min_deg..fov_max_deg) or off',
+        _GRID,
+        choices=('angle', 'off'),
+    )
+    fov_min_deg: float = _fixed(
+        -40.0,
+        'right edge of the crop, degrees about +x (KITTI camera)',
+        _GRID,
+        bounds=(-180.0, 180.0),
+    )
+    fov_max_deg: float = _fixed(
+        41.0,
+        'left edge of the crop, degrees about +x (KITTI camera)',
+        _GRID,
+        bounds=(-180.0, 180.0),
+    )
+    sensor_origin_x: float = _fixed(
+        0.0, 'ray origin x in the cloud frame, m', _GRID, bounds=(-50.0, 50.0)
+    )
+    sensor_origin_y: float = _fixed(
+        0.0, 'ray origin y in the cloud frame, m', _GRID, bounds=(-50.0, 50.0)
+    )
+    sensor_height: float = _fixed(
+        1.73, 'sensor height above the ground, m (KITTI: 1.73)', _GRID, bounds=(0.0, 10.0)
+    )
+    score_threshold_car: float = _threshold('Car')
+    score_threshold_pedestrian: float = _threshold('Pedestrian')
+    score_threshold_cyclist: float = _threshold('Cyclist')
+    score_threshold_truck: float = _threshold('Truck')
+    score_threshold_misc: float = _threshold('Misc')
+    score_threshold_tram: float = _threshold('Tram')
+    nms_iou: float = _live(
         -1.0,
-        "minimum score of a Car; negative: the model file's tuned one, else 0.3",
-        'score_threshold.car',
+        'NMS IoU above which the lower-scored box is dropped, in (0, 1]; negative: the '
+        "model's own",
+        bounds=(-1.0, 1.0),
     )
-    score_threshold_pedestrian: float = _param(
-        -1.0,
-        "minimum score of a Pedestrian; negative: the model file's tuned one, else 0.3",
-        'score_threshold.pedestrian',
-    )
-    score_threshold_cyclist: float = _param(
-        -1.0,
-        "minimum score of a Cyclist; negative: the model file's tuned one, else 0.3",
-        'score_threshold.cyclist',
-    )
-    score_threshold_truck: float = _param(
-        -1.0,
-        "minimum score of a Truck; negative: the model file's tuned one, else 0.3",
-        'score_threshold.truck',
-    )
-    score_threshold_misc: float = _param(
-        -1.0,
-        "minimum score of a Misc; negative: the model file's tuned one, else 0.3",
-        'score_threshold.misc',
-    )
-    score_threshold_tram: float = _param(
-        -1.0,
-        "minimum score of a Tram; negative: the model file's tuned one, else 0.3",
-        'score_threshold.tram',
-    )
-    nms_iou: float = _param(
-        -1.0, "NMS IoU above which the lower-scored box is dropped; negative: the model's own"
-    )
-    height_gate: bool = _param(
+    height_gate: bool = _live(
         True,
         'drop pedestrians and cyclists over 2.2 m tall or spanning under 0.9 m, cars '
         'spanning under 0.3 m',
     )
-    publish_layers: tuple[str, ...] = _param(
+    publish_layers: tuple[str, ...] = _live(
         DEFAULT_LAYERS, 'grid layers published as nav_msgs/OccupancyGrid on grid/<layer>'
     )
-    publish_markers: bool = _param(True, 'publish RViz markers on detections/markers')
-    publish_grid_map: bool = _param(True, 'publish grid_map_msgs/GridMap on grid_map')
-    qos_reliability: str = _param(
-        'best_effort', 'reliability of the points subscription: best_effort or reliable'
+    publish_markers: bool = _live(True, 'publish RViz markers on detections/markers')
+    publish_grid_map: bool = _live(True, 'publish grid_map_msgs/GridMap on grid_map')
+    publish_objects: bool = _live(
+        False, 'also publish autoware_perception_msgs/DetectedObjects on objects'
     )
-    qos_depth: int = _param(5, 'queue depth of the points subscription')
-    target_frame: str = _param('', 'frame to work and publish in (tf2); empty: the cloud frame')
-    tf_timeout_s: float = _param(0.05, 'how long to wait for the target_frame transform, s')
-    diagnostics_period_s: float = _param(1.0, 'period of /diagnostics, s')
+    marker_lifetime_s: float = _live(
+        1.0,
+        'how long RViz keeps a marker that is not renewed, s; 0: until deleted',
+        bounds=(0.0, 3600.0),
+    )
+    class_id_names: bool = _fixed(
+        False,
+        "false: a hypothesis's class_id is the class's id in label_info ('0', '1', ...); "
+        'true: the class name',
+        'subscribers read class_id one way; ' + _START,
+    )
+    qos_reliability: str = _fixed(
+        'best_effort',
+        'reliability of the points subscription: best_effort or reliable',
+        _QOS,
+        choices=('best_effort', 'reliable'),
+    )
+    qos_depth: int = _fixed(5, 'queue depth of the points subscription', _QOS, bounds=(1, 1000))
+    target_frame: str = _fixed(
+        '',
+        'frame to work and publish in (tf2); empty: the cloud frame',
+        'the tf2 listener is set up at start',
+    )
+    tf_timeout_s: float = _fixed(
+        0.05, 'how long to wait for the target_frame transform, s', _START, bounds=(0.0, 10.0)
+    )
+    diagnostics_period_s: float = _fixed(
+        1.0,
+        'period of /diagnostics, s',
+        "the diagnostics timer's; " + _START,
+        bounds=(0.01, 3600.0),
+    )
 
     def __post_init__(self) -> None:
         object.__setattr__(self, 'publish_layers', tuple(self.publish_layers))
-        checks: list[tuple[str, bool, str]] = [
-            ('device', self.device in ('auto', 'cpu', 'cuda'), 'auto, cpu or cuda'),
-            ('intensity_scale', math.isfinite(self.intensity_scale) and self.intensity_scale > 0,
-             'a finite number > 0'),
-            ('fov', self.fov in ('angle', 'off'), 'angle or off'),
-            ('fov_min_deg', -180.0 <= self.fov_min_deg < self.fov_max_deg <= 180.0,
-             'in [-180, fov_max_deg)'),
-            ('sensor_height', math.isfinite(self.sensor_height), 'finite'),
-            ('nms_iou', self.nms_iou < 0 or 0.0 < self.nms_iou <= 1.0, 'in (0, 1] or < 0'),
-            ('qos_reliability', self.qos_reliability in ('best_effort', 'reliable'),
-             'best_effort or reliable'),
-            ('qos_depth', isinstance(self.qos_depth, int) and self.qos_depth >= 1, 'an int >= 1'),
-            ('num_threads', isinstance(self.num_threads, int) and self.num_threads >= 0,
-             'an int >= 0'),
-            ('tf_timeout_s', self.tf_timeout_s >= 0, '>= 0'),
-            ('diagnostics_period_s', self.diagnostics_period_s > 0, '> 0'),
-        ]  # fmt: skip
-        for name in ('sensor_origin_x', 'sensor_origin_y'):
-            checks.append((name, math.isfinite(getattr(self, name)), 'finite'))
-        for cls in THRESHOLD_CLASSES:
-            value = getattr(self, f'score_threshold_{cls.lower()}')
-            checks.append(
-                (
-                    f'score_threshold.{cls.lower()}',
-                    value <= 1.0 and not math.isnan(value),
-                    "in [0, 1], or negative for the model's",
-                )
-            )
+        checks: list[tuple[str, bool, str]] = []
+        for spec in parameter_specs().values():
+            value = self._value(spec.name)
+            if spec.bounds is not None:
+                lo, hi = spec.bounds
+                checks.append((spec.name, bool(lo <= value <= hi), f'in [{lo:g}, {hi:g}]'))
+            if spec.choices is not None:
+                checks.append((spec.name, value in spec.choices, ' or '.join(spec.choices)))
+            if type(spec.default) is int:
+                whole = isinstance(value, int) and not isinstance(value, bool)
+                checks.append((spec.name, whole, 'an integer'))
+        checks += [
+            ('intensity_scale', self.intensity_scale > 0, '> 0'),
+            ('fov_min_deg', self.fov_min_deg < self.fov_max_deg, 'below fov_max_deg'),
+            ('nms_iou', self.nms_iou < 0 or self.nms_iou > 0, 'in (0, 1] or < 0'),
+        ]
         unknown = [v for v in self.publish_layers if v not in GRID_LAYERS]
         checks.append(('publish_layers', not unknown, f'layers of {list(GRID_LAYERS)}'))
         for name, ok, want in checks:
@@ -271,6 +348,57 @@ class NodeConfig:
         values = {c: getattr(self, f'score_threshold_{c.lower()}') for c in THRESHOLD_CLASSES}
         return {c: v for c, v in values.items() if v >= 0}
 
+    def changed(self, other: NodeConfig) -> list[str]:
+        """ROS names of the parameters whose value differs in ``other``."""
+        mine, theirs = self.parameters(), other.parameters()
+        return [name for name in mine if mine[name] != theirs[name]]
+
+
+@dataclass(frozen=True)
+class ParameterSpec:
+    """What a ROS parameter's descriptor says (NodeConfig's field metadata).
+
+    Attributes:
+        name: the ROS name.
+        default: the default value.
+        description: what it does.
+        bounds: (low, high) for a number, both allowed; None for others.
+        choices: the values a string may take; None for free strings and non-strings.
+        read_only: why it cannot be set while the node runs; None where it can.
+    """
+
+    name: str
+    default: Any
+    description: str
+    bounds: tuple[float, float] | None
+    choices: tuple[str, ...] | None
+    read_only: str | None
+
+    def constraints(self) -> str:
+        """The descriptor's additional_constraints: allowed values, and why read-only."""
+        parts = []
+        if self.bounds is not None:
+            parts.append(f'in [{self.bounds[0]:g}, {self.bounds[1]:g}]')
+        if self.choices is not None:
+            parts.append('one of ' + ', '.join(self.choices))
+        parts.append(
+            f'read-only: {self.read_only}' if self.read_only else 'can be set at run time'
+        )
+        return '; '.join(parts)
+
+
+def parameter_specs() -> dict[str, ParameterSpec]:
+    """ROS parameter name -> ParameterSpec, in declaration order."""
+    specs = {}
+    for f in fields(NodeConfig):
+        name = ros_parameter_name(f)
+        default = list(f.default) if isinstance(f.default, tuple) else f.default
+        m = f.metadata
+        specs[name] = ParameterSpec(
+            name, default, m['description'], m['bounds'], m['choices'], m['read_only']
+        )
+    return specs
+
 
 def load_pipeline(config: NodeConfig) -> Any:
     """The Pipeline of ``config.model_path`` (the built-in model when empty), as the node runs it.
@@ -279,11 +407,11 @@ def load_pipeline(config: NodeConfig) -> Any:
     """
     import torch
 
-    from topnet_ros.pipeline import Pipeline, default_model_path
+    from topnet_ros.pipeline import Pipeline
 
     if config.num_threads > 0:
         torch.set_num_threads(config.num_threads)
-    path = config.model_path or str(default_model_path())
+    path = model_file(config)
     return Pipeline.from_checkpoint(
         path,
         device=config.device,
@@ -295,9 +423,24 @@ def load_pipeline(config: NodeConfig) -> Any:
     )
 
 
+def model_file(config: NodeConfig) -> Path:
+    """The model file ``config`` names, or the built-in one.
+
+    Raises:
+        ConfigError: the file does not exist (checked before anything is loaded).
+    """
+    from topnet_ros.pipeline import default_model_path
+
+    path = Path(config.model_path) if config.model_path else default_model_path()
+    if not path.is_file():
+        what = 'parameter model_path' if config.model_path else 'the built-in model'
+        raise ConfigError(f'{what}: {path} does not exist')
+    return path
+
+
 def ros_parameter_name(f: Any) -> str:
     """The ROS parameter name of a NodeConfig field."""
-    return f.metadata.get('ros_name', f.name)
+    return f.metadata.get('ros_name') or f.name
 
 
 def parameter_descriptions() -> dict[str, str]:
@@ -313,6 +456,13 @@ class Wanted:
     markers: bool = True
     layers: tuple[str, ...] = DEFAULT_LAYERS
     grid_map: bool = True
+    objects: bool = True
+
+    def any(self) -> bool:
+        """Whether any output is wanted at all."""
+        return (
+            self.detections or self.markers or bool(self.layers) or self.grid_map or self.objects
+        )
 
 
 @dataclass(frozen=True)
@@ -324,6 +474,7 @@ class NodeOutput:
     markers: Any = None
     grids: dict[str, Any] = field(default_factory=dict)
     grid_map: Any = None
+    objects: Any = None
     timings_ms: dict[str, float] = field(default_factory=dict)
     n_points: int = 0
     n_detections: int = 0
@@ -386,14 +537,28 @@ class _Messages(NamedTuple):
     markers: Any
     grids: dict[str, Any]
     grid_map: Any
+    objects: Any
+
+
+# Why the node may pass a received cloud by (NodeCore.drop): a newer one replaced it while
+# one was processed; nobody subscribed to any output; no transform into target_frame.
+DROP_REASONS = ('busy', 'unsubscribed', 'no_transform')
+# /diagnostics judge the level on what happened in this many recent seconds, so it recovers.
+DIAGNOSTICS_WINDOW_S = 10.0
+OK, WARN = 0, 1  # diagnostic_msgs/DiagnosticStatus levels
+WARM_UP_FRAME = 'topnet_warm_up'
 
 
 class NodeCore:
     """A Pipeline plus msg_adapters: PointCloud2 in, output messages out.
 
+    Every cloud it is given is counted once as received and ends as processed, bad (it could
+    not be read) or dropped (by the caller, :meth:`drop`, with a reason); the rest are
+    pending, so received = processed + bad + dropped + pending at any time.
+
     Args:
         pipeline: a topnet_ros.pipeline.Pipeline (or anything with the same call and
-            ``class_names``, ``grid_spec``, ``score_thresholds``).
+            ``class_names``, ``grid_spec``, ``score_thresholds``, ``retune``).
         config: the node's parameters.
         family: the message family (RclpyFamily in the node, RosbagsFamily in replay).
     """
@@ -410,9 +575,18 @@ class NodeCore:
         self.received = 0
         self.processed = 0
         self.bad = 0
-        self.dropped = 0
+        self.dropped_by: dict[str, int] = dict.fromkeys(DROP_REASONS, 0)
         self.last_error: str | None = None
+        self.frame_id = ''
         self.latency_ms: dict[str, deque[float]] = {}
+        # (monotonic s, what, how many) of the recent losses: the diagnostics window.
+        self._events: deque[tuple[float, str, int]] = deque()
+        self._lock = threading.Lock()
+
+    @property
+    def dropped(self) -> int:
+        """Clouds the caller dropped, for every reason."""
+        return sum(self.dropped_by.values())
 
     def wanted(self) -> Wanted:
         """Every output the configuration enables."""
@@ -421,7 +595,90 @@ class NodeCore:
             markers=self.config.publish_markers,
             layers=self.config.publish_layers,
             grid_map=self.config.publish_grid_map,
+            objects=self.config.publish_objects,
         )
+
+    def reconfigure(self, config: NodeConfig) -> None:
+        """Take the parameters that can change while running (thresholds, NMS, the height
+        check, what is published, marker lifetime) from ``config``.
+
+        Raises:
+            ConfigError: ``config`` changes a read-only parameter, or the pipeline refuses
+                a value; nothing is changed then.
+        """
+        specs = parameter_specs()
+        fixed = [name for name in self.config.changed(config) if specs[name].read_only]
+        if fixed:
+            raise ConfigError(f'parameters {fixed} are read-only while the node runs')
+        self.pipeline.retune(
+            score_thresholds=config.score_thresholds(),
+            nms_iou=None if config.nms_iou < 0 else config.nms_iou,
+            height_gate=config.height_gate,
+        )
+        self.config = config
+
+    def warm_up(self, want: Wanted | None = None, points: np.ndarray | None = None) -> float:
+        """Run one realistic scan through every step a cloud takes; counts nothing.
+
+        The first real cloud then compiles nothing: numba compiles a kernel per array type
+        (a read-only view of a message buffer is a type of its own), torch plans its
+        convolutions on first use, and only a scan with boxes reaches NMS, the height check
+        and the box messages (every box is kept for the warm-up, whatever the thresholds).
+
+        Args:
+            want: the outputs to build (default: every one the configuration enables).
+            points: (N, 4) float32 scan (default: topnet_ros.synthetic.street_scan()).
+
+        Returns:
+            The time it took, s.
+        """
+        start = time.perf_counter()
+        header = make_header(self.family, 0, WARM_UP_FRAME)
+        msg = from_xyzi(street_scan() if points is None else points, header, self.family)
+        thresholds = self.pipeline.score_thresholds
+        self.pipeline.score_thresholds = (0.0,) * len(thresholds)
+        try:
+            _, cloud = self._decode(msg)
+            result = self._detect(0, cloud, None)
+            self._to_messages(result, header, want or self.wanted())
+        finally:
+            self.pipeline.score_thresholds = thresholds
+        return time.perf_counter() - start
+
+    def receive(self, msg: Any, arrival_s: float | None = None) -> int:
+        """Count one cloud as received and feed its stamp to the input monitor.
+
+        The node calls this for every cloud its subscription delivers, also those it then
+        drops, so that gaps in the stamps are clouds lost before the node, not by it.
+
+        Returns:
+            How many clouds seem missing in the input right before this one.
+        """
+        now = time.monotonic() if arrival_s is None else arrival_s
+        with self._lock:
+            self.received += 1
+            try:
+                stamp_ns = stamp_to_ns(msg.header)
+                self.frame_id = str(msg.header.frame_id)
+            except (AttributeError, TypeError, ValueError):
+                return 0  # process() rejects it
+            missing = self.monitor.observe(stamp_ns, now)
+            if missing:
+                self._events.append((now, 'missing', missing))
+        return missing
+
+    def drop(self, reason: str, now_s: float | None = None) -> None:
+        """Count a received cloud the caller will not process (one of DROP_REASONS)."""
+        with self._lock:
+            self.dropped_by[reason] += 1
+            self._events.append((time.monotonic() if now_s is None else now_s, reason, 1))
+
+    def count_bad(self, error: str, now_s: float | None = None) -> None:
+        """Count a received cloud that failed, with why."""
+        with self._lock:
+            self.bad += 1
+            self.last_error = error
+            self._events.append((time.monotonic() if now_s is None else now_s, 'bad', 1))
 
     def process(
         self,
@@ -431,6 +688,7 @@ class NodeCore:
         transform: np.ndarray | None = None,
         frame_id: str | None = None,
         arrival_s: float | None = None,
+        received: bool = False,
     ) -> NodeOutput:
         """Run one cloud through the pipeline; never raises for a bad cloud.
 
@@ -443,16 +701,20 @@ class NodeCore:
             transform: optional (4, 4) transform from the cloud frame into ``frame_id``.
             frame_id: the frame the outputs are in when ``transform`` is given.
             arrival_s: when the cloud arrived (monotonic s), for the input rate.
+            received: the caller has counted it with :meth:`receive` already (the node does,
+                on arrival); otherwise this does.
         """
         want = want or self.wanted()
         start = time.perf_counter()
-        self.received += 1
+        if not received:
+            self.receive(msg, arrival_s)
         try:
-            stamp_ns, points = self._decode(msg, arrival_s)
+            stamp_ns, points = self._decode(msg)
             decode_ms = (time.perf_counter() - start) * 1e3
             result = self._detect(stamp_ns, points, transform)
         except _RejectedCloud as rejected:
-            return self._bad(rejected.stamp_ns, rejected.reason)
+            self.count_bad(rejected.reason, arrival_s)
+            return NodeOutput(stamp_ns=rejected.stamp_ns, error=rejected.reason)
         header = copy_header(self.family, msg.header)
         if frame_id is not None:
             header = make_header(self.family, stamp_ns, frame_id)
@@ -461,24 +723,24 @@ class NodeCore:
         timings = {'decode': decode_ms, **result.timings_ms}
         timings['messages'] = (time.perf_counter() - t0) * 1e3
         timings['total'] = (time.perf_counter() - start) * 1e3
-        for stage, ms in timings.items():
-            self.latency_ms.setdefault(stage, deque(maxlen=100)).append(ms)
-        self.processed += 1
+        with self._lock:
+            for stage, ms in timings.items():
+                self.latency_ms.setdefault(stage, deque(maxlen=100)).append(ms)
+            self.processed += 1
         return NodeOutput(
             stamp_ns=stamp_ns,
             detections=messages.detections,
             markers=messages.markers,
             grids=messages.grids,
             grid_map=messages.grid_map,
+            objects=messages.objects,
             timings_ms=timings,
             n_points=len(points),
             n_detections=len(result.detections),
         )
 
-    def _decode(self, msg: Any, arrival_s: float | None) -> tuple[int, np.ndarray]:
+    def _decode(self, msg: Any) -> tuple[int, np.ndarray]:
         """The cloud's stamp (ns) and its (N, 4) float32 [x y z intensity] points, in its frame.
-
-        Also feeds the input monitor, which warns once when clouds go missing.
 
         Raises:
             _RejectedCloud: the header or the cloud cannot be read.
@@ -487,16 +749,6 @@ class NodeCore:
             stamp_ns = stamp_to_ns(msg.header)
         except (AttributeError, TypeError, ValueError) as err:
             raise _RejectedCloud(0, f'cloud header unreadable: {err}') from None
-        missing = self.monitor.observe(
-            stamp_ns, time.monotonic() if arrival_s is None else arrival_s
-        )
-        if missing and self.monitor.missing == missing:
-            _log.warning(
-                'input clouds are going missing (%d before stamp %d); with a best-effort '
-                'subscription large clouds are often lost: set qos_reliability:=reliable',
-                missing,
-                stamp_ns,
-            )
         try:
             points, _stats = to_xyzi(
                 msg,
@@ -532,10 +784,15 @@ class NodeCore:
     def _to_messages(self, result: PipelineResult, header: Any, want: Wanted) -> _Messages:
         """The wanted output messages of one pipeline result, all with ``header``."""
         boxes = result.detections
-        detections = to_detection3d_array(boxes, self.class_names, header, self.family)
+        names = self.class_names
+        detections = to_detection3d_array(
+            boxes, names, header, self.family, class_ids=not self.config.class_id_names
+        )
         markers = None
         if want.markers:
-            markers = to_marker_array(boxes, self.class_names, header, self.family)
+            markers = to_marker_array(
+                boxes, names, header, self.family, lifetime_s=self.config.marker_lifetime_s
+            )
         grid = result.grid
         grids: dict[str, Any] = {}
         if want.layers:
@@ -547,12 +804,10 @@ class NodeCore:
         grid_map = None
         if want.grid_map:
             grid_map = to_grid_map(grid.layers, grid.observed, grid.spec, header, self.family)
-        return _Messages(detections, markers, grids, grid_map)
-
-    def _bad(self, stamp_ns: int, error: str) -> NodeOutput:
-        self.bad += 1
-        self.last_error = error
-        return NodeOutput(stamp_ns=stamp_ns, error=error)
+        objects = None
+        if want.objects:
+            objects = to_detected_objects(boxes, names, header, self.family)
+        return _Messages(detections, markers, grids, grid_map, objects)
 
     def label_info(self, stamp_ns: int, frame_id: str = '') -> Any:
         """The class map (vision_msgs/LabelInfo) with the lowest score threshold in use."""
@@ -560,44 +815,94 @@ class NodeCore:
         header = make_header(self.family, stamp_ns, frame_id)
         return to_label_info(self.class_names, header, self.family, min(used))
 
-    def status(self) -> dict[str, str]:
-        """Figures for /diagnostics: rates, counts, latency per stage (mean and p95, ms)."""
+    def status(self, now_s: float | None = None) -> tuple[int, str, dict[str, str]]:
+        """The level, message and figures of /diagnostics.
+
+        The level is WARN while clouds went bad, missing or dropped (other than for want of
+        subscribers) in the last DIAGNOSTICS_WINDOW_S seconds, OK otherwise; the figures are
+        counts since start (received = processed + bad + dropped + pending), rates and the
+        latency per stage (mean and p95, ms).
+
+        Args:
+            now_s: the monotonic time to judge the window at (default: now).
+        """
+        now = time.monotonic() if now_s is None else now_s
+        with self._lock:
+            while self._events and self._events[0][0] < now - DIAGNOSTICS_WINDOW_S:
+                self._events.popleft()
+            recent = dict.fromkeys(('bad', 'missing', *DROP_REASONS), 0)
+            for _, what, count in self._events:
+                recent[what] += count
+            latency = {stage: np.asarray(v) for stage, v in self.latency_ms.items()}
+            processed, bad, dropped_by = self.processed, self.bad, dict(self.dropped_by)
+            received = self.received
+        dropped = sum(dropped_by.values())
         values = {
-            'input_rate_hz': f'{self.monitor.rate_hz():.2f}',
-            'clouds_received': str(self.received),
-            'clouds_processed': str(self.processed),
-            'clouds_dropped': str(self.dropped),
+            'clouds_received': str(received),
+            'clouds_processed': str(processed),
+            'bad_clouds': str(bad),
+            'clouds_dropped': str(dropped),
+            'clouds_pending': str(received - processed - bad - dropped),
+            **{f'clouds_dropped_{k}': str(v) for k, v in dropped_by.items()},
             'clouds_missing_in_input': str(self.monitor.missing),
-            'bad_clouds': str(self.bad),
+            'input_rate_hz': f'{self.monitor.rate_hz():.2f}',
+            'window_s': f'{DIAGNOSTICS_WINDOW_S:g}',
             'last_error': self.last_error or '',
             'classes': ','.join(self.class_names),
         }
-        for stage, samples in self.latency_ms.items():
-            arr = np.asarray(samples)
+        for stage, arr in latency.items():
             values[f'latency_{stage}_ms_mean'] = f'{arr.mean():.2f}'
             values[f'latency_{stage}_ms_p95'] = f'{np.percentile(arr, 95):.2f}'
-        return values
+        problems = self._problems(recent)
+        if problems:
+            return WARN, f'last {DIAGNOSTICS_WINDOW_S:g} s: ' + '; '.join(problems), values
+        if not received:
+            return OK, 'waiting for clouds', values
+        return OK, f'running, {values["input_rate_hz"]} clouds/s in', values
 
-    def diagnostics(self, stamp_ns: int, name: str = 'topnet_detector') -> Any:
-        """A diagnostic_msgs/DiagnosticArray with this core's status."""
-        values = self.status()
-        ok, warn = 0, 1
-        level, message = ok, 'running'
-        if self.bad or self.monitor.missing or self.dropped:
-            level = warn
-            message = (
-                f'{self.bad} bad clouds, {self.dropped} dropped, '
-                f'{self.monitor.missing} missing in input'
+    def _problems(self, recent: Mapping[str, int]) -> list[str]:
+        """What went wrong in the window, each with what to do about it."""
+        out = []
+        if recent['bad']:
+            out.append(f'{recent["bad"]} bad clouds (last_error says why)')
+        if recent['busy']:
+            out.append(f'{recent["busy"]} dropped while busy: the input is faster than the node')
+        if recent['no_transform']:
+            out.append(f'{recent["no_transform"]} dropped without a transform to target_frame')
+        if recent['missing']:
+            hint = (
+                'best-effort delivery loses large clouds: set qos_reliability:=reliable'
+                if self.config.qos_reliability == 'best_effort'
+                else 'lost before they reached the node (publisher, network or recording)'
             )
+            out.append(f'{recent["missing"]} missing in the input stamps, {hint}')
+        return out
+
+    def diagnostics(
+        self,
+        stamp_ns: int,
+        node_name: str = 'topnet_detector',
+        values: Mapping[str, str] | None = None,
+    ) -> Any:
+        """A diagnostic_msgs/DiagnosticArray with this core's status, as diagnostic_updater
+        names it ('<node name>: pipeline'; hardware_id: the frame of the clouds).
+
+        Args:
+            stamp_ns: the header stamp.
+            node_name: the node's name (without namespace).
+            values: more key-values to add.
+        """
+        level, message, status_values = self.status()
+        status_values.update(values or {})
         status = self.family.new(
             'diagnostic_msgs/msg/DiagnosticStatus',
             level=level,
-            name=name,
+            name=f'{node_name}: pipeline',
             message=message,
-            hardware_id='',
+            hardware_id=self.frame_id or 'none',
             values=[
                 self.family.new('diagnostic_msgs/msg/KeyValue', key=k, value=v)
-                for k, v in values.items()
+                for k, v in status_values.items()
             ],
         )
         return self.family.new(
