@@ -24,16 +24,17 @@ from msg_adapters.detections import to_detection3d_array, to_label_info, to_mark
 from msg_adapters.families import MessageFamily, copy_header, make_header, stamp_to_ns
 from msg_adapters.grid import to_grid_map, to_occupancy_grids
 from msg_adapters.pointcloud2 import from_xyzi, to_xyzi
-from topnet_ros.config import GRID_LAYERS
+from topnet_ros.config import GRID_LAYERS, PAPER_CLASSES
 from topnet_ros.errors import ConfigError
 from topnet_ros.grid.fov import AngleFov
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 from topnet_ros.synthetic import street_scan
 
 if TYPE_CHECKING:
     from topnet_ros.pipeline import PipelineResult
 
 # Classes with their own score threshold parameter (score_threshold.<lower-case name>).
-THRESHOLD_CLASSES = ('Car', 'Pedestrian', 'Cyclist', 'Truck', 'Misc', 'Tram')
+THRESHOLD_CLASSES = PAPER_CLASSES
 DEFAULT_LAYERS = ('intensity', 'z_min', 'z_max', 'detections', 'observations', 'decay_rate')
 # Fixed OccupancyGrid scaling per layer, so a colour means the same in every frame.
 OCCUPANCY_SCALING: dict[str, tuple[float, float]] = {
@@ -208,7 +209,10 @@ class NodeConfig:
         0.0, 'ray origin y in the cloud frame, m', _GRID, bounds=(-50.0, 50.0)
     )
     sensor_height: float = _fixed(
-        1.73, 'sensor height above the ground, m (KITTI: 1.73)', _GRID, bounds=(0.0, 10.0)
+        KITTI_SENSOR_HEIGHT_M,
+        f'sensor height above the ground, m (KITTI: {KITTI_SENSOR_HEIGHT_M:g})',
+        _GRID,
+        bounds=(0.0, 10.0),
     )
     score_threshold_car: float = _threshold('Car')
     score_threshold_pedestrian: float = _threshold('Pedestrian')

@@ -4,19 +4,21 @@ The node warms up on it: a scan of the size and structure of a real one (about 1
 64 rings, a ground plane, walls, parked cars and pedestrians) takes every path a real cloud
 takes, where an empty scan skips the boxes and most of the gridding.
 
-Frame: the sensor's (x forward, y left, z up, metres), the sensor 1.73 m above the ground as
-in KITTI; intensity in [0, 1].
+Frame: the sensor's (x forward, y left, z up, metres), the sensor at KITTI's height above
+the ground (kitti_constants); intensity in [0, 1].
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
+
 # The HDL-64E: 64 beams from +2 to -24.9 degrees, about 2000 firings a turn at 10 Hz.
 ELEVATIONS_DEG = np.linspace(2.0, -24.9, 64)
 AZIMUTH_STEPS = 2000
 MAX_RANGE_M = 120.0
-SENSOR_HEIGHT_M = 1.73
+SENSOR_HEIGHT_M = KITTI_SENSOR_HEIGHT_M
 
 # Boxes standing on the ground: (x, y, length, width, height, yaw_rad) in metres.
 _OBJECTS = (

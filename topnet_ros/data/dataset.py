@@ -47,9 +47,8 @@ from topnet_ros.detector.targets import IGNORE
 from topnet_ros.errors import DataError
 from topnet_ros.grid import GridMap, build_grid
 from topnet_ros.grid.fov import ImageFov
+from topnet_ros.kitti_constants import CLASS_ALIASES, KITTI_SENSOR_HEIGHT_M
 
-# The paper merges these into the class they resemble (section 4.D).
-CLASS_MERGE: dict[str, str] = {'Van': 'Car', 'Person_sitting': 'Pedestrian'}
 # Layers besides the network's that detection needs (box heights, see Pipeline).
 HEIGHT_LAYERS = ('z_min', 'z_max', 'detections')
 _CACHE_VERSION = 1
@@ -99,7 +98,7 @@ def load_frame(split_dir: str | Path, frame_id: str, *, labels: bool = True) -> 
 
 def merge_classes(objects: Sequence[KittiObject]) -> list[KittiObject]:
     """Objects with the paper's class merges applied (Van is a Car, ...)."""
-    return [replace(o, type=CLASS_MERGE.get(o.type, o.type)) for o in objects]
+    return [replace(o, type=CLASS_ALIASES.get(o.type, o.type)) for o in objects]
 
 
 def inside_grid(boxes: Boxes, spec: GridSpec) -> np.ndarray:
@@ -241,7 +240,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         augment: draw a flip and a rotation per sample (training).
         seed: the augmentation seed.
         cache_dir: where non-augmented grids are kept between runs (ignored with augment).
-        sensor_height: velodyne height above ground, m (KITTI: 1.73).
+        sensor_height: velodyne height above ground, m (KITTI: KITTI_SENSOR_HEIGHT_M).
         max_rotation_deg: the rotation range of the augmentation.
         scale_range: the global scaling range of the augmentation ((1, 1): none).
         paste: objects of a bank pasted into each augmented sample (ground-truth sampling,
@@ -261,7 +260,7 @@ class DetectionDataset(torch.utils.data.Dataset):
         augment: bool = False,
         seed: int = 0,
         cache_dir: str | Path | None = None,
-        sensor_height: float = 1.73,
+        sensor_height: float = KITTI_SENSOR_HEIGHT_M,
         max_rotation_deg: float = 15.0,
         scale_range: tuple[float, float] = (1.0, 1.0),
         paste: tuple[ObjectBank, PasteConfig] | None = None,
@@ -398,7 +397,7 @@ class GridFrameDataset(torch.utils.data.Dataset):
         features: str | FeatureSet,
         labels: bool = True,
         cache_dir: str | Path | None = None,
-        sensor_height: float = 1.73,
+        sensor_height: float = KITTI_SENSOR_HEIGHT_M,
     ) -> None:
         self.split_dir = Path(split_dir)
         _check_split(self.split_dir)
