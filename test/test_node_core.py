@@ -194,9 +194,9 @@ def test_counts_add_up_and_the_level_recovers(core_parts) -> None:
             core.drop('busy', t0 + k * 0.1)
         elif k == 8:
             msg.data = msg.data[:64]
-            assert core.process(msg, received=True).error is not None
+            assert core.process(msg, received=True, arrival_s=t0 + k * 0.1).error is not None
         else:
-            assert core.process(msg, received=True).error is None
+            assert core.process(msg, received=True, arrival_s=t0 + k * 0.1).error is None
     _, message, values = core.status(t0 + 1.0)
     got = {
         k: int(values[k])
