@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import ast
 import configparser
+import re
 import runpy
 import subprocess
 import sys
@@ -61,11 +63,61 @@ def test_package_xml() -> None:
     assert root.get('format') == '3'
     assert root.findtext('name') == 'topnet_ros'
     assert root.find('export').findtext('build_type') == 'ament_python'
-    deps = {e.text for e in root.findall('exec_depend')}
-    assert {'rclpy', 'sensor_msgs', 'nav_msgs', 'std_msgs', 'geometry_msgs',
-            'visualization_msgs', 'diagnostic_msgs', 'vision_msgs', 'python3-numpy',
-            'python3-yaml'} <= deps  # fmt: skip
     assert (ROOT / 'resource' / 'topnet_ros').is_file()
+
+
+# The rosdep key of each module the installed code imports, where it is not the module's name
+# (rosdep resolves a key only with its online index, so this table stands in for it).
+ROSDEP_KEYS = {
+    'numpy': 'python3-numpy',
+    'yaml': 'python3-yaml',
+    'torch': 'python3-torch',
+    'numba': 'python3-numba',
+    'rosbags': 'python3-rosbags-pip',
+    'matplotlib': 'python3-matplotlib',
+    'tf2_ros': 'tf2_ros_py',
+}
+ROS_PACKAGES = {'rclpy', 'rcl_interfaces', 'launch', 'launch_ros', 'ament_index_python'}
+OWN = {'topnet_ros', 'msg_adapters'}
+
+
+def _imported_modules(paths: list[Path]) -> set[str]:
+    """Top-level names of every import statement (lazy ones included) in ``paths``."""
+    names = set()
+    for path in paths:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names |= {a.name.split('.')[0] for a in node.names}
+            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+                names.add(node.module.split('.')[0])
+    return {n for n in names if n not in sys.stdlib_module_names and n not in OWN}
+
+
+def _message_packages(paths: list[Path]) -> set[str]:
+    """Packages of the message types built by name ('vision_msgs/msg/Detection3D')."""
+    found = set()
+    for path in paths:
+        found |= set(re.findall(r"['\"]([a-z][a-z0-9_]*)/msg/[A-Z]\w*['\"]", path.read_text()))
+    return found
+
+
+def test_package_xml_declares_what_the_code_imports() -> None:
+    code = [p for p in (ROOT / 'topnet_ros').rglob('*.py')]
+    code += list((ROOT / 'msg_adapters').rglob('*.py')) + list((ROOT / 'launch').glob('*.py'))
+    imported = _imported_modules(code)
+    messages = {m for m in imported if m.endswith('_msgs')}
+    unknown = imported - set(ROSDEP_KEYS) - ROS_PACKAGES - messages
+    assert not unknown, f'add the rosdep keys of {unknown} to package.xml and ROSDEP_KEYS'
+    # Message classes the node builds by name (the offline commands use rosbags' own).
+    online = [p for p in code if 'commands' not in p.parts]
+    wanted = {ROSDEP_KEYS.get(m, m) for m in imported} | _message_packages(online)
+    wanted.discard('pkg')  # the docstrings' 'pkg/msg/Name'
+    root = ET.parse(ROOT / 'package.xml').getroot()
+    declared = {e.text for e in root.findall('exec_depend')}
+    assert wanted - declared == set(), 'imported but not declared'
+    assert declared - wanted == set(), 'declared but not imported'
+    test_deps = {e.text for e in root.findall('test_depend')}
+    assert test_deps == {'python3-pytest'}  # ruff and mypy are the lint, not ament's tests
 
 
 def test_pyproject_has_no_project_table() -> None:
