@@ -24,6 +24,10 @@ def generate_launch_description() -> LaunchDescription:
                               description='namespace of the node and its topics'),
         DeclareLaunchArgument('use_sim_time', default_value='false',
                               description='use /clock (set true with `ros2 bag play --clock`)'),
+        DeclareLaunchArgument('qos_reliability', default_value='best_effort',
+                              description='reliability of the points subscription: reliable '
+                                          'for large clouds from a reliable publisher (ros2 '
+                                          'bag play, most drivers); wins over params_file'),
     ]  # fmt: skip
     node = Node(
         package='topnet_ros',
@@ -32,7 +36,8 @@ def generate_launch_description() -> LaunchDescription:
         namespace=LaunchConfiguration('namespace'),
         output='screen',
         parameters=[LaunchConfiguration('params_file'),
-                    {'use_sim_time': LaunchConfiguration('use_sim_time')}],
+                    {'use_sim_time': LaunchConfiguration('use_sim_time'),
+                     'qos_reliability': LaunchConfiguration('qos_reliability')}],
         remappings=[('points', LaunchConfiguration('points'))],
     )  # fmt: skip
     return LaunchDescription([*args, node])

@@ -68,10 +68,17 @@ def test_every_parameter_is_described() -> None:
 def test_rviz_config_shows_the_node_topics() -> None:
     view = yaml.safe_load((ROOT / 'config' / 'detector.rviz').read_text())
     displays = {d['Class']: d for d in view['Visualization Manager']['Displays']}
-    assert displays['rviz_default_plugins/PointCloud2']['Topic']['Value'] == '/points'
-    assert displays['rviz_default_plugins/MarkerArray']['Topic']['Value'] == '/detections/markers'
+    # The walkthrough: the node in the root namespace, its input remapped.
+    walkthrough = (ROOT / 'README.md').read_text().split('### Walkthrough', 1)[1]
+    launch_line = next(line for line in walkthrough.splitlines() if 'ros2 launch' in line)
+    remapped = re.search(r'\bpoints:=(\S+)', launch_line).group(1)
+    assert 'qos_reliability:=reliable' in launch_line  # bag play publishes reliably
+    assert displays['rviz_default_plugins/PointCloud2']['Topic']['Value'] == remapped
+    markers = displays['rviz_default_plugins/MarkerArray']['Topic']['Value']
+    assert markers == OUTPUT_TOPICS.markers.bag_topic()
     layer = displays['rviz_default_plugins/Map']['Topic']['Value']
     assert layer.removeprefix('/grid/') in NodeConfig().publish_layers
+    assert layer.startswith(OUTPUT_TOPICS.grid.bag_topic('x').removesuffix('x'))
     assert view['Visualization Manager']['Global Options']['Fixed Frame'] == 'velo_link'
 
 
@@ -87,7 +94,7 @@ def test_launch_file_declares_its_arguments_and_runs_the_detector() -> None:
         for c in calls
         if getattr(c.func, 'id', None) == 'DeclareLaunchArgument' and c.args
     }
-    assert declared == {'params_file', 'points', 'namespace', 'use_sim_time'}
+    assert declared == {'params_file', 'points', 'namespace', 'use_sim_time', 'qos_reliability'}
     node = next(c for c in calls if getattr(c.func, 'id', None) == 'Node')
     keywords = {k.arg: k.value for k in node.keywords}
     assert ast.literal_eval(keywords['package']) == 'topnet_ros'
@@ -95,3 +102,6 @@ def test_launch_file_declares_its_arguments_and_runs_the_detector() -> None:
     assert ast.literal_eval(keywords['name']) == 'topnet_detector'
     assert "('points', LaunchConfiguration('points'))" in ast.unparse(keywords['remappings'])
     assert "'config'" in source and "'detector.yaml'" in source
+    parameters = ast.unparse(keywords['parameters'])
+    assert "'qos_reliability': LaunchConfiguration('qos_reliability')" in parameters
+    assert 'qos_reliability' in NodeConfig().parameters()
