@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import signal
 import subprocess
@@ -36,6 +37,9 @@ ROOT = Path(__file__).resolve().parent.parent
 CLASSES = ('car', 'pedestrian', 'cyclist')
 RELIABLE = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
 BEST_EFFORT = QoSProfile(depth=10, reliability=ReliabilityPolicy.BEST_EFFORT)
+# How long a console script may take to start (import torch, load, warm up): generous, as the
+# test machines are shared with training runs.
+START_TIMEOUT_S = 240
 LATCHED = QoSProfile(
     depth=1, reliability=ReliabilityPolicy.RELIABLE, durability=DurabilityPolicy.TRANSIENT_LOCAL
 )
@@ -251,7 +255,10 @@ def test_console_script_detects_and_stops_on_sigint(context, model_file) -> None
         executor = SingleThreadedExecutor(context=context)
         executor.add_node(probe.node)
         got = False
-        for k in range(60):
+        deadline = time.monotonic() + START_TIMEOUT_S
+        for k in range(10**6):
+            if time.monotonic() > deadline:
+                break
             probe.pub.publish(cloud_msg(k, 10**18 + k * 10**8))
             if probe.wait(executor, lambda: bool(probe.got['detections']), timeout=0.5):
                 got = True
@@ -261,7 +268,7 @@ def test_console_script_detects_and_stops_on_sigint(context, model_file) -> None
         executor.shutdown()
     finally:
         proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=30)
+        out, _ = proc.communicate(timeout=START_TIMEOUT_S)
     assert proc.returncode == 0, out
     assert 'classes' in out and 'features F1' in out
 
@@ -271,7 +278,7 @@ def test_console_script_refuses_a_missing_model(tmp_path: Path) -> None:
     missing = tmp_path / 'nope.pt'
     result = subprocess.run(
         [str(script), '--ros-args', '-p', f'model_path:={missing}'],
-        env=_env(), capture_output=True, text=True, timeout=60,
+        env=_env(), capture_output=True, text=True, timeout=START_TIMEOUT_S,
     )  # fmt: skip
     assert result.returncode == 1
     assert str(missing) in result.stderr and 'does not exist' in result.stderr
@@ -372,7 +379,10 @@ def test_objects_for_autoware(context, model_file) -> None:
     executor = spin_up(context, node, probe)
     assert probe.wait(executor, lambda: node.pub_objects.get_subscription_count() > 0)
     probe.pub.publish(cloud_msg(1, 10**18))
-    assert probe.wait(executor, lambda: probe.got['objects'] and probe.got['detections'])
+    got_both = probe.wait(
+        executor, lambda: probe.got['objects'] and probe.got['detections'], timeout=60.0
+    )
+    assert got_both
     objects, detections = probe.got['objects'][0], probe.got['detections'][0]
     assert objects.header == detections.header and objects.header.frame_id == 'velo_link'
     assert len(objects.objects) == len(detections.detections) > 0
@@ -410,14 +420,26 @@ def test_a_parameter_of_the_wrong_type_is_one_line(context, model_file) -> None:
         (['-p', 'num_threads:=abc'], 'parameter num_threads'),
         (['-p', 'fov_min_deg:=-50'], '(write -50.0)'),
         (['--params-file', '/nonexistent/detector.yaml'], '/nonexistent/detector.yaml'),
+        pytest.param(
+            ['-p', 'target_frame:=map'],
+            'needs tf2_ros',
+            marks=pytest.mark.skipif(
+                importlib.util.find_spec('tf2_ros') is not None, reason='tf2_ros is installed'
+            ),
+        ),
     ],
 )
 def test_console_script_says_what_is_wrong_in_one_line(args, said) -> None:
     script = Path(sys.executable).parent / 'detector'
     result = subprocess.run(
-        [str(script), '--ros-args', *args], env=_env(), capture_output=True, text=True, timeout=60
+        [str(script), '--ros-args', *args],
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=START_TIMEOUT_S,
     )
     assert result.returncode == 1, result.stderr
     lines = [line for line in result.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and 'cannot start' in lines[0] and said in lines[0], result.stderr
     assert 'Traceback' not in result.stdout + result.stderr
+    assert 'model:' not in result.stdout + result.stderr  # refused before the model loads

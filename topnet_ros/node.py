@@ -121,11 +121,15 @@ class DetectorNode(Node):
         super().__init__(NODE_NAME, parameter_overrides=parameter_overrides, context=context)
         self.config = self._read_parameters()
         self._check_before_loading()
-        self.pipeline = pipeline if pipeline is not None else load_pipeline(self.config)
         self.family = RclpyFamily()
-        self.core = NodeCore(self.pipeline, self.config, self.family)
-        self._report_model()
         self._processing = threading.Lock()  # one cloud, or one parameter change, at a time
+        self.qos_incompatible = 0
+        self._warned_missing = False
+        self._slot: Any = None
+        self._cv = threading.Condition()
+        self._stop = False
+        # Publishers and the subscription first, so that discovery runs while the model loads
+        # and warms up; nothing is delivered before the node spins, after this returns.
         self.pub_markers: Any = None
         self.pub_grid_map: Any = None
         self.pub_objects: Any = None
@@ -134,19 +138,17 @@ class DetectorNode(Node):
         self.pub_label_info = self._publisher(OUTPUT_TOPICS.label_info)
         self.pub_diagnostics = self._publisher(OUTPUT_TOPICS.diagnostics)
         self._update_publishers()
+        self._make_subscription()
         self._tf_buffer = None
         if self.config.target_frame:
             self._start_tf()
+        self.pipeline = pipeline if pipeline is not None else load_pipeline(self.config)
+        self.core = NodeCore(self.pipeline, self.config, self.family)
+        self._report_model()
         seconds = self.core.warm_up(self._enabled())
         self.get_logger().info(f'warmed up on a synthetic scan in {seconds:.1f} s')
-        self.qos_incompatible = 0
-        self._warned_missing = False
-        self._slot: Any = None
-        self._cv = threading.Condition()
-        self._stop = False
         self._worker = threading.Thread(target=self._work, name='topnet_worker', daemon=True)
         self._worker.start()
-        self._make_subscription()
         self._diag_timer = self.create_timer(self.config.diagnostics_period_s, self._diagnose)
         self._publish_label_info()
         self.add_on_set_parameters_callback(self._check_parameters)
