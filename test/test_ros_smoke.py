@@ -39,9 +39,12 @@ def test_two_nodes_exchange_a_message() -> None:
 
 
 def test_generated_interfaces_import() -> None:
+    import autoware_perception_msgs.msg
     import grid_map_msgs.msg
     import vision_msgs.msg
 
     det = vision_msgs.msg.Detection3DArray()
     assert det.detections == []
     assert grid_map_msgs.msg.GridMap().outer_start_index == 0
+    # Every package kept as .msg text is built (tools/build_interfaces.py, `make install`).
+    assert autoware_perception_msgs.msg.ObjectClassification.PEDESTRIAN == 7
