@@ -1,11 +1,16 @@
 """The detector node at sensor rate: KITTI-sized clouds at 10 Hz for a minute.
 
-Starts the `detector` console script (one thread: OMP_NUM_THREADS=1), publishes real-sized
-clouds (a KITTI sample scan, ~120k points, 1.9 MB) with reliable QoS at --rate Hz and prints
-latency percentiles (publish -> /detections received), clouds dropped, and the node's
-resident memory after warm-up and at the end.
+Starts the `detector` console script (one thread: OMP_NUM_THREADS=1) and prints the time from
+its start until it subscribes to `points` and until it is ready (its latched label_info
+arrives), the latency of the first cloud after that against the steady p50, then publishes
+real-sized clouds (a KITTI sample scan, ~120k points, 1.9 MB) with reliable QoS at --rate Hz
+and prints latency percentiles (publish -> /detections received), clouds dropped, the node's
+resident memory after warm-up and at the end, and its last /diagnostics counts, checked to
+add up (received = processed + dropped + bad + pending, received = sent).
 
-    .venv/bin/python bench/bench_node.py [--seconds 60] [--rate 10] [--model PATH]
+    .venv/bin/python bench/bench_node.py [--seconds 60] [--rate 10] [--model PATH] [--cold-cache]
+
+--cold-cache gives the node an empty numba cache (NUMBA_CACHE_DIR), as on a first start.
 """
 
 from __future__ import annotations
@@ -48,13 +53,15 @@ def main() -> None:
     parser.add_argument('--seconds', type=float, default=60.0)
     parser.add_argument('--rate', type=float, default=10.0)
     parser.add_argument('--model', default='', help='model file (default: the built-in one)')
+    parser.add_argument('--cold-cache', action='store_true', help='start with no numba cache')
     args = parser.parse_args()
 
     import rclpy
+    from diagnostic_msgs.msg import DiagnosticArray
     from rclpy.executors import SingleThreadedExecutor
-    from rclpy.qos import QoSProfile, ReliabilityPolicy
+    from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
     from sensor_msgs.msg import PointCloud2
-    from vision_msgs.msg import Detection3DArray
+    from vision_msgs.msg import Detection3DArray, LabelInfo
 
     from msg_adapters.families import RclpyFamily, make_header, stamp_to_ns
     from msg_adapters.pointcloud2 import from_xyzi
@@ -72,15 +79,36 @@ def main() -> None:
             model = str(random_model_file(Path(tmp.name) / 'random.pt'))
             print('no built-in model yet: the `default` preset with random weights')
     env = dict(os.environ, OMP_NUM_THREADS='1', OMP_WAIT_POLICY='PASSIVE', PYTHONUNBUFFERED='1')
+    env['PYTHONPATH'] = os.pathsep.join(p for p in (str(ROOT), env.get('PYTHONPATH')) if p)
+    cache = None
+    if args.cold_cache:
+        cache = tempfile.TemporaryDirectory()
+        env['NUMBA_CACHE_DIR'] = cache.name
     cmd = [str(Path(sys.executable).parent / 'detector'), '--ros-args',
            '-p', 'qos_reliability:=reliable']  # fmt: skip
     if model:
         cmd += ['-p', f'model_path:={model}']
-    node = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     rclpy.init()
     probe = rclpy.create_node('bench_node_probe')
     reliable = QoSProfile(depth=10, reliability=ReliabilityPolicy.RELIABLE)
+    latched = QoSProfile(
+        depth=1,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL,
+    )
     pub = probe.create_publisher(PointCloud2, 'points', reliable)
+    ready: list[float] = []
+    probe.create_subscription(
+        LabelInfo, 'label_info', lambda m: ready.append(time.monotonic()), latched
+    )
+    diagnostics: list[dict[str, str]] = []
+
+    def on_diagnostics(msg: DiagnosticArray) -> None:
+        diagnostics.append({kv.key: kv.value for kv in msg.status[0].values})
+
+    probe.create_subscription(DiagnosticArray, '/diagnostics', on_diagnostics, reliable)
+    started = time.monotonic()
+    node = subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     sent: dict[int, float] = {}
     latency_ms: list[float] = []
     probe.create_subscription(
@@ -93,17 +121,22 @@ def main() -> None:
     family = RclpyFamily()
     points = cloud_points()
     template = from_xyzi(points, make_header(family, 0, 'velo_link'), family)
-    # Wait for the node and warm it up (first scans compile kernels).
-    deadline = time.monotonic() + 120
+    # Start-up: subscribed (discovery), then ready (label_info comes after the warm-up).
+    deadline = time.monotonic() + 300
     while pub.get_subscription_count() == 0 and time.monotonic() < deadline:
-        executor.spin_once(timeout_sec=0.1)
-    for k in range(5):
-        template.header.stamp.sec, template.header.stamp.nanosec = 1, k
-        sent[stamp_to_ns(template.header)] = time.monotonic()
-        pub.publish(template)
-        end = time.monotonic() + 1.0
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.05)
+        executor.spin_once(timeout_sec=0.01)
+    subscribed_s = time.monotonic() - started
+    while not ready and time.monotonic() < deadline:
+        executor.spin_once(timeout_sec=0.01)
+    ready_s = ready[0] - started if ready else float('nan')
+    # The first real cloud: what a cold start leaves it to compile shows here.
+    template.header.stamp.sec, template.header.stamp.nanosec = 1, 0
+    sent[stamp_to_ns(template.header)] = time.monotonic()
+    pub.publish(template)
+    end = time.monotonic() + 60.0
+    while not latency_ms and time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.01)
+    first_ms = latency_ms[0] if latency_ms else float('nan')
     latency_ms.clear()
     rss_start = rss_mb(node.pid)
     n = int(args.seconds * args.rate)
@@ -120,10 +153,16 @@ def main() -> None:
     end = time.monotonic() + 2.0
     while time.monotonic() < end:
         executor.spin_once(timeout_sec=0.05)
+    seen = len(diagnostics)  # then one more /diagnostics, with every cloud counted
+    end = time.monotonic() + 5.0
+    while len(diagnostics) <= seen and time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.05)
     rss_end = rss_mb(node.pid)
-    node.send_signal(signal.SIGINT)
-    node.wait(timeout=30)
     lat = np.array(latency_ms)
+    print(
+        f'start-up: subscribed to points {subscribed_s:.1f} s after start, ready (warmed up) '
+        f'after {ready_s:.1f} s' + (' (empty numba cache)' if args.cold_cache else '')
+    )
     print(f'node at {args.rate:g} Hz for {args.seconds:g} s, {len(points)}-point clouds '
           f'({len(template.data) / 1e6:.1f} MB), one thread')  # fmt: skip
     print(f'published {n}, detections received {len(lat)}, dropped {n - len(lat)} '
@@ -132,13 +171,38 @@ def main() -> None:
         p = np.percentile(lat, [50, 90, 99])
         print(f'latency publish -> detections: p50 {p[0]:.1f} ms, p90 {p[1]:.1f} ms, '
               f'p99 {p[2]:.1f} ms, max {lat.max():.1f} ms')  # fmt: skip
+        print(
+            f'first cloud after start: {first_ms:.1f} ms, {first_ms / p[0]:.2f} x the steady p50'
+        )
     print(f'node memory (RSS): {rss_start:.0f} MB after warm-up, {rss_end:.0f} MB at the end '
           f'({rss_end - rss_start:+.0f} MB)')  # fmt: skip
+    if diagnostics:
+        d = {
+            k: int(v)
+            for k, v in diagnostics[-1].items()
+            if k.startswith('clouds_') or k == 'bad_clouds'
+        }
+        parts = d['clouds_processed'] + d['clouds_dropped'] + d['bad_clouds'] + d['clouds_pending']
+        print(
+            f'/diagnostics: received {d["clouds_received"]} (sent {n + 1}) = processed '
+            f'{d["clouds_processed"]} + dropped {d["clouds_dropped"]} (busy '
+            f'{d["clouds_dropped_busy"]}) + bad {d["bad_clouds"]} + pending '
+            f'{d["clouds_pending"]}; missing in the input {d["clouds_missing_in_input"]}: '
+            + ('adds up' if parts == d['clouds_received'] == n + 1 else 'DOES NOT ADD UP')
+        )
+    node.send_signal(signal.SIGINT)
+    try:
+        node.wait(timeout=120)
+    except subprocess.TimeoutExpired:
+        print('the node did not stop within 120 s of SIGINT: killed')
+        node.kill()
+        node.wait()
     executor.shutdown()
     probe.destroy_node()
     rclpy.try_shutdown()
-    if tmp is not None:
-        tmp.cleanup()
+    for folder in (tmp, cache):
+        if folder is not None:
+            folder.cleanup()
 
 
 if __name__ == '__main__':
