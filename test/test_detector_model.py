@@ -288,3 +288,27 @@ def test_ignore_regions_are_neither_objects_nor_background() -> None:
     assert torch.equal(plain & ~ignoring, plain & near)
     plain_roi, ignoring_roi = seen['roi']
     assert int(ignoring_roi.sum()) <= int(plain_roi.sum())
+
+
+def test_zero_proposals_give_zero_detections() -> None:
+    """NaN weights (a diverged run) decode to no proposal at all: the first stage's NMS, the
+    second stage and the pipeline (the node's warm-up among them) give no box, no error."""
+    import numpy as np
+
+    from topnet_ros.detector.rpn import greedy_nms_top
+    from topnet_ros.pipeline import Pipeline
+
+    assert greedy_nms_top(torch.zeros((0, 4)), 0.7, 100).tolist() == []
+    torch.manual_seed(0)
+    model = TopNetDetector(small_config()).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.fill_(float('nan'))
+    image, _ = frame()
+    with torch.no_grad():
+        out = model(image)
+    assert [len(p) for p in out.proposals] == [0]
+    pipeline = Pipeline(model, model.config)
+    pipeline.warm_up()
+    points = np.random.default_rng(0).uniform(0, 20, (500, 4)).astype(np.float32)
+    assert len(pipeline(points).detections) == 0

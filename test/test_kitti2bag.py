@@ -29,7 +29,7 @@ from topnet_ros.data.kitti import (
     write_calib,
     write_velodyne,
 )
-from topnet_ros.errors import DataError
+from topnet_ros.errors import DataError, OutputError
 
 LABELS = [
     'Car 0.00 0 1.85 387.63 181.54 423.81 203.12 1.67 1.87 3.69 -16.53 2.39 58.49 1.57\n'
@@ -536,3 +536,83 @@ def test_interrupted_or_failed_conversion_leaves_a_readable_bag(
         kitti2bag.convert(root, bag, progress=False)
     got = decode_all(bag)
     assert len(got[kitti2bag.CLOUD_TOPIC]) == 1 and len(got[kitti2bag.LABEL_TOPIC]) == 1
+
+
+def test_full_disk_leaves_a_valid_bag_of_the_frames_that_reached_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from test_bagio import fill_disk_after, raw_messages
+
+    frames = tuple(f'{k:06d}' for k in range(60))
+    root = make_object_layout(tmp_path / 'kitti', frames)  # 48 kB scans: 21 to a 1 MiB chunk
+    fill_disk_after(monkeypatch, 1_500_000)
+    bag = tmp_path / 'full.bag'
+    with pytest.raises(OutputError, match=r'No space .* 4\d of 60 frames had been sent'):
+        kitti2bag.convert(root, bag, progress=False)
+    ids = [m.data for _, m in decode_all(bag)[kitti2bag.FRAME_ID_TOPIC]]
+    assert ids == list(frames[: len(ids)]) and len(ids) in (20, 21)
+    assert raw_messages(bag)  # a bag folder that rosbags opens, metadata.yaml and all
+
+
+def test_sigterm_closes_the_bag_after_the_frame_being_written(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    import os
+    import signal
+
+    root = make_object_layout(tmp_path / 'kitti', ('000000', '000001', '000002', '000003'))
+    calls = []
+
+    def terminated(path: Path) -> np.ndarray:
+        calls.append(path)
+        if len(calls) == 2:  # a real SIGTERM, while the second frame is being written
+            os.kill(os.getpid(), signal.SIGTERM)
+        return scan(len(calls))
+
+    monkeypatch.setattr(kitti2bag, 'read_velodyne', terminated)
+    bag = tmp_path / 'terminated.bag'
+    argv = ['kitti2bag', str(root), str(bag), '--no-progress']
+    assert topnet_main(argv) == 128 + signal.SIGTERM
+    assert 'interrupted (SIGTERM): stopped after 2 frames' in capsys.readouterr().out
+    got = decode_all(bag)
+    assert [m.data for _, m in got[kitti2bag.FRAME_ID_TOPIC]] == ['000000', '000001']
+    assert len(got[kitti2bag.CLOUD_TOPIC]) == len(got[kitti2bag.CALIB_TOPIC]) == 2
+
+
+BAD_KITTI_FILES = {
+    'a label file that is not UTF-8': ('label_2/000001.txt', b'Car 0.00 0 \xff\xfe\n',
+                                       "000001.txt: cannot read label file: 'utf-8' codec"),
+    'a calib file that is not UTF-8': ('calib/000001.txt', b'P0: \xe9\n',
+                                       "000001.txt: cannot read calib file: 'utf-8' codec"),
+    'a singular calibration': ('calib/000001.txt', None, '000001.txt: R0_rect .* is singular'),
+    'a negative label size': (
+        'label_2/000001.txt',
+        b'Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 -3.64 -0.65 1.71 46.70 -1.59\n',
+        r'000001.txt:1: Car has a negative size \(h w l = 1.65 1.67 -3.64\)'),
+    'a scan of 18 bytes': ('velodyne/000001.bin', bytes(18),
+                           '000001.bin: 18 bytes is not a whole number of 16-byte points'),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize('case', list(BAD_KITTI_FILES))
+def test_bad_kitti_files_are_one_line_errors(
+    tmp_path: Path, case: str, capsys: pytest.CaptureFixture
+) -> None:
+    import re
+
+    name, data, message = BAD_KITTI_FILES[case]
+    root = make_object_layout(tmp_path / 'kitti')
+    path = root / 'training' / name
+    if data is None:  # R0_rect all zeros
+        lines = path.read_text().splitlines()
+        path.write_text('\n'.join('R0_rect:' + ' 0' * 9 if line.startswith('R0_rect:') else line
+                                  for line in lines) + '\n')  # fmt: skip
+    else:
+        path.write_bytes(data)
+    bag = tmp_path / 'out.bag'
+    assert topnet_main(['kitti2bag', str(root), str(bag), '--no-progress']) == 1
+    err = capsys.readouterr().err
+    assert err.startswith('topnet kitti2bag: error: ') and err.count('\n') == 1, err
+    assert re.search(message, err), err
+    if bag.exists():  # the scan is read while writing: the bag holds the frame before it
+        assert [m.data for _, m in decode_all(bag)[kitti2bag.FRAME_ID_TOPIC]] == ['000000']

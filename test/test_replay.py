@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import os
+import re
 import signal
 from pathlib import Path
 from types import SimpleNamespace
@@ -336,6 +337,46 @@ def test_ctrl_c_leaves_a_valid_bag_of_what_was_done(tmp_path: Path) -> None:
     assert signal.getsignal(signal.SIGINT) is handler_before
 
 
+@pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGHUP])
+def test_sigterm_and_sighup_leave_a_valid_bag_of_what_was_done(
+    tmp_path: Path, signum: int, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture,
+) -> None:  # fmt: skip
+    """timeout, systemd and docker stop with SIGTERM, a closed terminal sends SIGHUP: the
+    replay ends as on Ctrl-C, with the shell's exit code of the signal."""
+    in_bag = five_frame_bag(tmp_path)
+    handler_before = signal.getsignal(signum)
+
+    def stop(call: int) -> None:
+        if call == 3:  # a real signal to this process, mid-way through the third scan
+            os.kill(os.getpid(), signum)
+
+    monkeypatch.setattr(replay, 'load_pipeline', lambda config: StandInPipeline(stop))
+    out_bag = tmp_path / 'out.bag'
+    assert topnet_main(['replay', str(in_bag), str(out_bag), '--no-progress']) == 128 + signum
+    name = signal.Signals(signum).name
+    assert f'stopped early after 3 of 5 clouds: interrupted ({name})' in capsys.readouterr().out
+    assert_valid_partial(out_bag, 3)
+    assert signal.getsignal(signum) is handler_before
+
+
+def test_ignored_sighup_stays_ignored(tmp_path: Path) -> None:
+    """Started under nohup, a replay goes on when its terminal closes."""
+    in_bag = five_frame_bag(tmp_path)
+
+    def hang_up(call: int) -> None:
+        if call == 2:
+            os.kill(os.getpid(), signal.SIGHUP)
+
+    before = signal.signal(signal.SIGHUP, signal.SIG_IGN)
+    try:
+        core = rosbags_core(StandInPipeline(hang_up))
+        summary = replay.replay_bag(in_bag, tmp_path / 'out.bag', core, progress=False)
+    finally:
+        signal.signal(signal.SIGHUP, before)
+    assert (summary.processed, summary.stopped) == (5, None)
+
+
 def test_keyboard_interrupt_inside_the_pipeline(tmp_path: Path) -> None:
     """Where no handler can be installed (not the main thread), KeyboardInterrupt stops it."""
     in_bag = five_frame_bag(tmp_path)
@@ -375,6 +416,31 @@ def test_corrupt_cloud_stops_with_a_valid_bag(tmp_path: Path) -> None:
     assert_valid_partial(out_bag, 2)
 
 
+@pytest.mark.parametrize('cut_bytes', [200, 300_000])
+def test_cut_input_mcap_is_replayed_up_to_its_cut(
+    tmp_path: Path, cut_bytes: int, monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture,
+) -> None:  # fmt: skip
+    """A recorder that crashed leaves an mcap without its end (and no metadata.yaml): replay
+    reads the clouds of its whole records and says so."""
+    msgs = kitti_like_messages(30)
+    in_bag = tmp_path / 'crashed'
+    write_bag(in_bag, msgs, 'mcap')
+    (mcap_file,) = in_bag.glob('*.mcap')
+    data = mcap_file.read_bytes()
+    mcap_file.write_bytes(data[:-cut_bytes])
+    (in_bag / 'metadata.yaml').unlink()
+    monkeypatch.setattr(replay, 'load_pipeline', lambda config: StandInPipeline())
+    out_bag = tmp_path / 'out.bag'
+    assert topnet_main(['replay', str(in_bag), str(out_bag), '--no-progress']) == 0
+    text = capsys.readouterr().out
+    kept = 30 if cut_bytes == 200 else 22  # 22 clouds fill the first 1 MiB chunk
+    assert f'{kept}/{kept} clouds of /kitti/velo/pointcloud replayed' in text
+    assert 'read up to its last whole record instead' in text
+    dets = outputs(out_bag)[DETECTIONS]
+    assert [t for t, _ in dets] == [m[2] for m in msgs[:kept]]
+
+
 def test_cli_reports_how_far_it_got(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
                                     capsys: pytest.CaptureFixture) -> None:  # fmt: skip
     msgs = kitti_like_messages(4)
@@ -388,6 +454,40 @@ def test_cli_reports_how_far_it_got(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     assert '3/4 clouds of /kitti/velo/pointcloud replayed' in text
     assert 'stopped early after 3 of 4 clouds: cloud 4' in text
     assert_valid_partial(out_bag, 3)
+
+
+def test_full_disk_leaves_a_valid_bag_of_what_reached_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:  # fmt: skip
+    from test_bagio import fill_disk_after, raw_messages
+
+    in_bag = tmp_path / 'in.bag'
+    write_bag(in_bag, kitti_like_messages(30), 'mcap')
+    monkeypatch.setattr(replay, 'load_pipeline', lambda config: StandInPipeline())
+    whole = tmp_path / 'whole.bag'
+    assert topnet_main(['replay', str(in_bag), str(whole), '--no-progress', '--copy-input']) == 0
+    capsys.readouterr()
+    fill_disk_after(monkeypatch, 3_000_000)  # the input copy and outputs of about 12 clouds
+    out_bag = tmp_path / 'out.bag'
+    argv = ['replay', str(in_bag), str(out_bag), '--no-progress', '--copy-input']
+    assert topnet_main(argv) == 1
+    text = capsys.readouterr().out
+    assert 'No space left on device (ENOSPC); closed as a valid bag of the' in text
+    kept = {}
+    for topic, log_ns, data in raw_messages(out_bag):  # rosbags opens it, metadata.yaml too
+        kept.setdefault(topic, []).append((log_ns, data))
+    reference = {}
+    for topic, log_ns, data in raw_messages(whole):
+        reference.setdefault(topic, []).append((log_ns, data))
+    clouds = len(kept[kitti2bag.CLOUD_TOPIC])
+    processed = int(re.search(r'stopped early after (\d+) of 30 clouds', text)[1])
+    # Lost: the chunk in the making when the disk filled (1 MiB, four clouds' outputs here).
+    assert 5 <= processed - 5 <= clouds < processed
+    assert len(kept[DETECTIONS]) in (clouds - 1, clouds)
+    for topic, messages in kept.items():  # every message before the lost chunk, byte for byte
+        if topic != DIAGNOSTICS:  # (they hold timings)
+            assert messages == reference[topic][: len(messages)], topic
+    assert f'{kitti2bag.CLOUD_TOPIC} {clouds}' in text
 
 
 def test_bad_cloud_is_rejected_and_the_replay_goes_on(tmp_path: Path) -> None:
@@ -417,6 +517,29 @@ def test_bad_cloud_is_rejected_and_the_replay_goes_on(tmp_path: Path) -> None:
     values = {kv.key: kv.value for kv in status.values}
     assert log_ns == msgs[3][2] and status.level == 1 and '2 bad clouds' in status.message
     assert (values['clouds_processed'], values['bad_clouds']) == ('2', '2')
+
+
+def test_every_cloud_rejected_is_an_error(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
+    """A replay that produced nothing (every cloud refused, as with a driver's bad layout)
+    must not exit 0."""
+    msgs = kitti_like_messages(3)
+    for _, _, _, cloud in msgs:
+        cloud.row_step *= 2
+    in_bag = tmp_path / 'bad.bag'
+    write_bag(in_bag, msgs, 'mcap')
+    monkeypatch.setattr(replay, 'load_pipeline', lambda config: StandInPipeline())
+    out_bag = tmp_path / 'out.bag'
+    assert topnet_main(['replay', str(in_bag), str(out_bag), '--no-progress']) == 1
+    captured = capsys.readouterr()
+    assert '0/3 clouds of /kitti/velo/pointcloud replayed' in captured.out
+    assert captured.err == (
+        'topnet replay: error: all 3 clouds of /kitti/velo/pointcloud were rejected (cloud 1: '
+        'bad cloud: PointCloud2 data has 48000 bytes, fewer than row_step 96000 x height 1 = '
+        '96000); the output bag holds only /diagnostics\n'
+    )
+    assert list(outputs(out_bag)) == [DIAGNOSTICS]
 
 
 def test_diagnostics_every_period_of_bag_time(tmp_path: Path) -> None:
@@ -485,6 +608,25 @@ def test_params_file_sets_the_node_config(tmp_path: Path) -> None:
 
     with pytest.raises(ConfigError, match='ros__parameters'):
         replay.load_node_config(tmp_path / 'bad.yaml')
+
+
+@pytest.mark.parametrize(
+    ('text', 'reason'),
+    [
+        (b'/**:\n  ros__parameters: [\n', 'while parsing a flow node expected the node content'),
+        (b'/**:\n  ros__parameters:\n    fov: \xff\n', "'utf-8' codec can't decode byte 0xff"),
+    ],
+)
+def test_unreadable_params_file_is_one_line(
+    tmp_path: Path, text: bytes, reason: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    params = tmp_path / 'params.yaml'
+    params.write_bytes(text)
+    argv = ['replay', str(tmp_path / 'in.bag'), str(tmp_path / 'out.bag'), '--params', str(params)]
+    assert topnet_main(argv) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(f'topnet replay: error: {params}: cannot read the parameter file: ')
+    assert reason in err and err.count('\n') == 1, err
 
 
 # ---------------------------------------------------------------------------------------------
