@@ -10,6 +10,7 @@ import torch
 from topnet_ros.boxes import Boxes
 from topnet_ros.config import (
     MODEL_PRESETS,
+    ROTATED_CODE_WEIGHTS,
     DetectorConfig,
     GridSpec,
     ModelConfig,
@@ -119,6 +120,10 @@ def test_settings_vary_features_and_cell_size_like_table_2() -> None:
     # The preset's 60 x 60 m extent at 0.10 m: 600 x 600 cells instead of 400 x 400.
     assert (got.grid.rows, got.grid.cols) == (600, 600)
     assert got.grid.x_range == base.grid.x_range and got.detector == base.detector
+    # Another box encoding takes that encoding's code weights (B2 and B3 have 5 codes, B1 6).
+    for encoding in ('B2', 'B3'):
+        other = with_detector_settings(base, [f'box_encoding={encoding}'])
+        assert other.detector.rotated_code_weights == ROTATED_CODE_WEIGHTS[encoding]
     with pytest.raises(ConfigError, match='features'):
         with_detector_settings(base, ['features=F9'])
     with pytest.raises(ConfigError, match='cell_size'):

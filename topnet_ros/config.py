@@ -634,6 +634,14 @@ def with_detector_settings(config: ModelConfig, items: Sequence[str]) -> ModelCo
         return config
     features = changes.pop('features', config.features)
     cell_size = changes.pop('cell_size', config.grid.cell_size)
+    old = config.detector
+    if (
+        'box_encoding' in changes
+        and 'rotated_code_weights' not in changes
+        and old.rotated_code_weights == ROTATED_CODE_WEIGHTS.get(old.box_encoding)
+    ):
+        # The preset's code weights were its encoding's defaults: take the new encoding's.
+        changes['rotated_code_weights'] = ()
     try:
         grid = replace(config.grid, cell_size=float(cell_size))
         detector = replace(config.detector, **changes)
