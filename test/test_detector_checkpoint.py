@@ -50,6 +50,30 @@ def test_model_file_round_trip(tmp_path: Path) -> None:
     torch.testing.assert_close(outputs(loaded.model), outputs(model), rtol=0, atol=0)
 
 
+# The paper's other meta-architecture and extractors, small (an 80 x 80 grid: 5 x 5 at stride 16).
+PAPER_PARTS: dict[str, dict[str, object]] = {
+    'rfcn': dict(meta_architecture='rfcn', backbone='resnet18', feature_stride=16,
+                 box_head='resnet_conv5', crop_size=18, rfcn_depth=16),
+}  # fmt: skip
+
+
+@pytest.mark.parametrize('architecture', sorted(PAPER_PARTS))
+def test_paper_architectures_round_trip(tmp_path: Path, architecture: str) -> None:
+    torch.manual_seed(0)
+    base = tiny_config()
+    config = dataclasses.replace(
+        base, name=architecture,
+        detector=dataclasses.replace(base.detector, **PAPER_PARTS[architecture]),
+    )  # fmt: skip
+    model = TopNetDetector(config)
+    path = save_model(tmp_path / 'm.pt', model, {'iterations': 1})
+    loaded = load_model(path)
+    assert loaded.config == config and type(loaded.model.roi_heads) is type(model.roi_heads)
+    torch.testing.assert_close(outputs(loaded.model), outputs(model), rtol=0, atol=0)
+    dets = loaded.model.postprocess(loaded.model(torch.rand(1, 5, 80, 80)), (0.0, 0.0, 0.0))
+    assert len(dets[0]) > 0
+
+
 def test_file_normalisation_is_the_authority(tmp_path: Path) -> None:
     model = TopNetDetector(tiny_config())
     content = model_file_dict(model)

@@ -20,6 +20,7 @@ from topnet_ros.detector.roi_heads import (
     RoICrop,
     RoIHeadOutput,
     RoIHeads,
+    RoITraining,
     heading_choice,
 )
 from topnet_ros.detector.sampler import BalancedSampler
@@ -64,12 +65,11 @@ def heads(encoding: str, heading: bool, add_gt: bool = True) -> RoIHeads:
         RoICrop(SPEC, 8, 14),
         LightBoxHead(8, 7, 4, 16),
         BoxPredictor(16, 3, coder.code_size, heading),
-        Matcher(0.5, 0.5, force_match=False),
-        BalancedSampler(64, 0.25),
-        AxisAlignedCoder(),
-        coder,
-        add_gt,
-    )
+        RoITraining(
+            Matcher(0.5, 0.5, force_match=False), BalancedSampler(64, 0.25), AxisAlignedCoder(),
+            coder, add_gt,
+        ),
+    )  # fmt: skip
 
 
 GT = FrameTargets(

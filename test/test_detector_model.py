@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 
 import pytest
 import torch
@@ -17,6 +18,7 @@ from topnet_ros.config import (
     with_detector_settings,
 )
 from topnet_ros.detector.model import DetectorOutput, TopNetDetector
+from topnet_ros.detector.rfcn import RFCNHeads
 from topnet_ros.detector.targets import FrameTargets
 from topnet_ros.errors import ConfigError, DataError
 
@@ -31,6 +33,15 @@ def small_config(**changes: object) -> ModelConfig:
     )  # fmt: skip
     det = dataclasses.replace(det, **changes)
     return ModelConfig('small', SMALL_GRID, 'F1', det, ('Car', 'Pedestrian', 'Cyclist'))
+
+
+# Small versions of the paper's other meta-architecture and extractors (fast tests).
+ARCHITECTURES: dict[str, dict[str, object]] = {
+    'resnet18': dict(backbone='resnet18', feature_stride=16, box_head='resnet_conv5',
+                     rpn_channels=32),
+    'rfcn': dict(meta_architecture='rfcn', backbone='resnet18', feature_stride=16,
+                 box_head='resnet_conv5', rpn_channels=32, crop_size=18, rfcn_depth=32),
+}  # fmt: skip
 
 
 def frame() -> tuple[torch.Tensor, FrameTargets]:
@@ -61,10 +72,50 @@ def test_every_preset_exists_and_round_trips() -> None:
     assert not any(model_preset(f'net{i}').detector.heading_classifier for i in range(1, 9))
 
 
-@pytest.mark.parametrize(('name', 'what'), [('net2', 'rfcn'), ('net3', 'Inception')])
+@pytest.mark.parametrize(('name', 'what'), [('net3', 'Inception')])
 def test_unimplemented_presets_fail_clearly(name: str, what: str) -> None:
     with pytest.raises(ConfigError, match=what):
         TopNetDetector(model_preset(name))
+
+
+def test_net2_and_net3_presets_follow_the_tf_api_configs() -> None:
+    net2, net3 = model_preset('net2').detector, model_preset('net3').detector
+    assert net2.meta_architecture == 'rfcn' and net2.backbone == 'resnet101'
+    # rfcn_resnet101's sample config: 18 x 18 samples in 3 x 3 bins, maps from 1024 channels.
+    assert (net2.crop_size, net2.rfcn_spatial_bins, net2.rfcn_depth) == (18, 3, 1024)
+    assert net3.meta_architecture == 'faster_rcnn' and net3.backbone == 'inception_v2'
+    assert net3.box_head == 'inception_v2_mixed5' and net3.crop_size == 14
+    for net in (net2, net3):
+        assert net.box_encoding == 'B1' and not net.heading_classifier
+
+
+@pytest.mark.parametrize(
+    ('changes', 'match'),
+    [
+        (dict(meta_architecture='rfcn', backbone='light', feature_stride=8, box_head='light'),
+         'rfcn .* needs a resnet18/50/101 backbone'),
+        (dict(meta_architecture='rfcn', box_head='light'), 'box_head resnet_conv5'),
+        (dict(meta_architecture='rfcn', backbone='inception_v2',
+              box_head='inception_v2_mixed5'), 'rfcn'),
+        (dict(meta_architecture='rfcn', crop_size=14), 'divisible by rfcn_spatial_bins'),
+        (dict(meta_architecture='rfcn', rfcn_depth=0), 'rfcn_depth must be >= 1'),
+        (dict(meta_architecture='rfcn', rfcn_spatial_bins=0), 'rfcn_spatial_bins must be >= 1'),
+        (dict(crop_size=15), 'even'),
+        (dict(backbone='inception_v2', box_head='inception_v2_mixed5', feature_stride=8),
+         'feature_stride 16'),
+        (dict(backbone='inception_v2'), 'box_head resnet_conv5 needs a ResNet'),
+        (dict(inception_depth_multiplier=0.0), 'inception_depth_multiplier'),
+        (dict(box_head='inception_v3'), 'box_head must be one of'),
+    ],
+)  # fmt: skip
+def test_rfcn_and_inception_settings_are_checked(changes: dict, match: str) -> None:
+    with pytest.raises(ConfigError, match=match):
+        DetectorConfig(**changes)
+
+
+def test_rfcn_crops_need_not_be_even() -> None:
+    # No 2 x 2 max-pool in R-FCN: 15 samples in 3 x 3 bins of 5 x 5 are fine.
+    assert DetectorConfig(meta_architecture='rfcn', crop_size=15).crop_size == 15
 
 
 def test_unknown_preset_and_bad_fields_are_refused() -> None:
@@ -126,6 +177,21 @@ def test_net1_builds_resnet101_with_its_conv5_head() -> None:
     assert model.roi_heads.predictor.cls.out_features == 7
 
 
+def test_net2_builds_rfcn_on_resnet101() -> None:
+    model = TopNetDetector(model_preset('net2'))
+    heads = model.roi_heads
+    assert isinstance(heads, RFCNHeads) and model.backbone.out_channels == 1024
+    # conv5 (2048) on the whole map, reduced to 1024, then 3 x 3 groups of maps: 7 class
+    # logits, 6 x 4 axis-aligned and 6 x 6 B1 codes (6 classes).
+    assert heads.conv5[-1].conv3.out_channels == 2048
+    assert heads.predictor.reduce.out_channels == 1024
+    assert heads.predictor.cls.out_channels == 9 * 7
+    assert heads.predictor.axis.out_channels == 9 * 6 * 4
+    assert heads.predictor.rotated.out_channels == 9 * 6 * 6
+    assert heads.predictor.heading is None
+    assert (heads.pool.crop_size, heads.pool.bins) == (18, 3)
+
+
 def test_forward_shapes_and_one_return_type() -> None:
     torch.manual_seed(0)
     model = TopNetDetector(small_config())
@@ -146,6 +212,28 @@ def test_forward_shapes_and_one_return_type() -> None:
     assert out_train.rois.labels is not None and out_train.rois.rois.shape[0] == 64
     dets = model.eval().postprocess(out, score_thresholds=(0.0, 0.0, 0.0))
     assert isinstance(dets[0], Boxes) and len(dets[0]) <= 100
+
+
+@pytest.mark.parametrize('architecture', ['rfcn'])
+def test_other_architectures_forward_loss_and_postprocess(architecture: str) -> None:
+    torch.manual_seed(0)
+    model = TopNetDetector(small_config(**ARCHITECTURES[architecture])).eval()
+    image, target = frame()
+    with torch.no_grad():
+        out = model(image)
+    assert out.rpn.objectness.shape == (1, 10 * 10 * 12)  # stride 16 on 160 x 160 cells
+    r = out.rois.rois.shape[0]
+    assert 0 < r <= 50
+    assert out.roi.cls_logits.shape == (r, 4) and out.roi.axis_deltas.shape == (r, 3, 4)
+    assert out.roi.rotated_deltas.shape == (r, 3, 6) and out.roi.heading_logits.shape == (r, 3, 2)
+    dets = model.postprocess(out, score_thresholds=(0.0, 0.0, 0.0))
+    assert isinstance(dets[0], Boxes) and 0 < len(dets[0]) <= 100
+    model.train()
+    out = model(image, [target])
+    assert out.rois.rois.shape[0] == 64
+    losses = model.loss(out, [target])
+    assert all(math.isfinite(v) for v in losses.as_floats().values())
+    assert losses.rotated_box.item() > 0 and losses.heading.item() > 0
 
 
 def test_wrong_input_is_refused() -> None:
@@ -185,14 +273,10 @@ def test_empty_and_full_frames_in_one_batch() -> None:
     assert all(v == v for v in losses.as_floats().values())  # no NaN
 
 
-@pytest.mark.parametrize(('backbone', 'steps'), [('light', 6), ('resnet18', 2)])
-def test_gradient_steps_lower_the_loss_on_one_frame(backbone: str, steps: int) -> None:
+@pytest.mark.parametrize(('architecture', 'steps'), [('light', 6), ('resnet18', 2), ('rfcn', 6)])
+def test_gradient_steps_lower_the_loss_on_one_frame(architecture: str, steps: int) -> None:
     torch.manual_seed(0)
-    changes = (
-        {}
-        if backbone == 'light'
-        else dict(backbone='resnet18', feature_stride=16, box_head='resnet_conv5', rpn_channels=32)
-    )
+    changes = ARCHITECTURES.get(architecture, {})
     model = TopNetDetector(small_config(**changes)).train()
     image, target = frame()
     optimiser = torch.optim.SGD(model.parameters(), lr=0.01, momentum=0.9)

@@ -227,7 +227,7 @@ def dataclass_to_dict(obj: Any) -> dict[str, Any]:
 
 META_ARCHITECTURES = ('faster_rcnn', 'rfcn')
 BACKBONES = ('resnet18', 'resnet50', 'resnet101', 'light', 'inception_v2')
-BOX_HEADS = ('resnet_conv5', 'light')
+BOX_HEADS = ('resnet_conv5', 'light', 'inception_v2_mixed5')
 BOX_ENCODINGS = ('B1', 'B2', 'B3')
 NMS_KINDS = ('rotated', 'axis_aligned')
 NORM_KINDS = ('batch', 'frozen', 'group')
@@ -283,8 +283,10 @@ class DetectorConfig:
     """The two-stage detector: extractor, anchors, RPN, second stage, losses, postprocess.
 
     Defaults are the paper's Net 1 (Faster R-CNN, ResNet-101, B1). Distances are metres,
-    strides in grid cells. ``light_*`` fields apply to the 'light' backbone and box head only.
-    ``rotated_code_weights`` left empty take the encoding's ROTATED_CODE_WEIGHTS.
+    strides in grid cells. ``light_*`` fields apply to the 'light' backbone and box head only,
+    ``rfcn_*`` to the R-FCN second stage, ``inception_depth_multiplier`` to the Inception v2
+    extractor and its Mixed_5 box head. ``rotated_code_weights`` left empty take the
+    encoding's ROTATED_CODE_WEIGHTS.
     """
 
     meta_architecture: str = 'faster_rcnn'
@@ -294,6 +296,9 @@ class DetectorConfig:
     light_widths: tuple[int, ...] = (24, 32, 64, 128)
     light_blocks: tuple[int, ...] = (0, 1, 2, 2)
     light_channels: int = 96
+    # Inception v2: every layer's depth times this, at least 16 (the TF API's depth_multiplier
+    # and min_depth); 1.0 is the published network.
+    inception_depth_multiplier: float = 1.0
     # Anchors (size = sqrt(area); ratio = extent along x / extent along y), axis-aligned.
     anchor_sizes_m: tuple[float, ...] = (1.75, 2.5, 9.0, 22.0)
     anchor_ratios: tuple[float, ...] = (1.0, 2.0, 0.5)
@@ -317,8 +322,13 @@ class DetectorConfig:
     rpn_post_nms_train: int = 300
     rpn_post_nms_test: int = 300
     rpn_min_size_m: float = 0.05
-    # Second stage.
+    # Second stage. Faster R-CNN crops crop_size x crop_size samples and max-pools them 2 x 2
+    # (14 -> 7); R-FCN splits the crop_size x crop_size samples of an RoI into
+    # rfcn_spatial_bins x rfcn_spatial_bins position-sensitive bins (the TF API's sample
+    # config: 18 samples, 3 x 3 bins of 6 x 6) on maps from rfcn_depth channels.
     crop_size: int = 14
+    rfcn_spatial_bins: int = 3
+    rfcn_depth: int = 1024
     # Crop each RoI over at least this extent per axis (m), centred on it; 0: the RoI itself
     # (the paper). A pedestrian's 0.8 m RoI spans under one stride-8 feature cell (1.2 m), so
     # its tight crop is one interpolated feature vector; a wider one shows the head what is
@@ -369,14 +379,23 @@ class DetectorConfig:
         _choice(owner, 'box_encoding', self.box_encoding, BOX_ENCODINGS)
         _choice(owner, 'nms', self.nms, NMS_KINDS)
         if self.backbone != 'light' and self.feature_stride != 16:
-            raise ConfigError(f'{owner}: the ResNets end at feature_stride 16, got '
-                              f'{self.feature_stride}')  # fmt: skip
+            raise ConfigError(f'{owner}: the ResNets and Inception v2 end at feature_stride 16, '
+                              f'got {self.feature_stride}')  # fmt: skip
         if self.feature_stride not in (8, 16):
             raise ConfigError(f'{owner}: feature_stride must be 8 or 16, got '
                               f'{self.feature_stride}')  # fmt: skip
-        if self.box_head == 'resnet_conv5' and not self.backbone.startswith('resnet'):
+        resnet = self.backbone.startswith('resnet')
+        if self.meta_architecture == 'rfcn' and (self.box_head != 'resnet_conv5' or not resnet):
+            raise ConfigError(f'{owner}: rfcn runs ResNet conv5 once on the whole feature map: '
+                              f'it needs a resnet18/50/101 backbone and box_head resnet_conv5, '
+                              f'got {self.backbone!r} and {self.box_head!r}')  # fmt: skip
+        if self.box_head == 'resnet_conv5' and not resnet:
             raise ConfigError(f'{owner}: box_head resnet_conv5 needs a ResNet backbone, got '
                               f'{self.backbone!r}')  # fmt: skip
+        if not (math.isfinite(self.inception_depth_multiplier)
+                and self.inception_depth_multiplier > 0):  # fmt: skip
+            raise ConfigError(f'{owner}: inception_depth_multiplier must be > 0, got '
+                              f'{self.inception_depth_multiplier}')  # fmt: skip
         if len(self.light_widths) != 4 or len(self.light_blocks) != 4:
             raise ConfigError(f'{owner}: light_widths and light_blocks need 4 values each')
         if not self.anchor_sizes_m or not self.anchor_ratios:
@@ -395,13 +414,17 @@ class DetectorConfig:
         counts = ('light_channels', 'rpn_channels', 'rpn_batch_size', 'rpn_pre_nms_train',
                   'rpn_pre_nms_test', 'rpn_post_nms_train', 'rpn_post_nms_test', 'crop_size',
                   'light_head_channels', 'light_head_hidden', 'roi_batch_size',
-                  'max_detections', 'rpn_force_match_top_k')  # fmt: skip
+                  'max_detections', 'rpn_force_match_top_k', 'rfcn_spatial_bins',
+                  'rfcn_depth')  # fmt: skip
         for name in counts:
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f'{owner}: {name} must be >= 1, got {getattr(self, name)}')
-        if self.crop_size % 2:
+        if self.meta_architecture == 'faster_rcnn' and self.crop_size % 2:
             raise ConfigError(f'{owner}: crop_size must be even (2 x 2 max-pool), got '
                               f'{self.crop_size}')  # fmt: skip
+        if self.meta_architecture == 'rfcn' and self.crop_size % self.rfcn_spatial_bins:
+            raise ConfigError(f'{owner}: rfcn needs crop_size divisible by rfcn_spatial_bins, '
+                              f'got {self.crop_size} and {self.rfcn_spatial_bins}')  # fmt: skip
         unit = ('rpn_positive_iou', 'rpn_negative_iou', 'rpn_force_match_min_iou',
                 'rpn_small_box_negative_iou',
                 'rpn_positive_fraction', 'rpn_nms_iou',
@@ -432,7 +455,7 @@ class DetectorConfig:
     @property
     def implemented(self) -> bool:
         """False for the configurations whose preset exists but whose code does not yet."""
-        return self.meta_architecture == 'faster_rcnn' and self.backbone != 'inception_v2'
+        return self.backbone != 'inception_v2'
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types, for checkpoints and YAML."""
@@ -543,8 +566,8 @@ def _paper_net(name: str, **changes: Any) -> ModelConfig:
 # for one CPU thread (F1 at 0.15 m, B1 with the heading classifier, stride 8, rotated NMS).
 MODEL_PRESETS: dict[str, ModelConfig] = {
     'net1': _paper_net('net1'),
-    'net2': _paper_net('net2', meta_architecture='rfcn'),
-    'net3': _paper_net('net3', backbone='inception_v2', box_head='light'),
+    'net2': _paper_net('net2', meta_architecture='rfcn', crop_size=18),
+    'net3': _paper_net('net3', backbone='inception_v2', box_head='inception_v2_mixed5'),
     'net4': _paper_net('net4', features='F2'),
     'net5': _paper_net('net5', cell_size=0.10),
     'net6': _paper_net('net6', box_encoding='B2'),

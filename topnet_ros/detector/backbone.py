@@ -4,7 +4,8 @@ Every extractor takes a (B, C, rows, cols) grid tensor with any number of input 
 returns one feature map; its ``stride`` says how many grid cells one feature cell spans. The
 ResNets are the paper's (conv1-conv4, as the TF Object Detection API cuts them); their conv5
 stage is the second-stage box head (``ResNetConv5Head``), applied to each 7 x 7 crop with
-stride 1 and followed by average pooling, as the TF API's Faster R-CNN ResNet does.
+stride 1 and followed by average pooling, as the TF API's Faster R-CNN ResNet does (R-FCN runs
+the same stage, ``resnet_conv5``, once on the whole feature map).
 
 Normalisation (``norm``): 'batch' is ordinary batch norm (statistics over B x H x W, which is
 plenty with B = 1 on a 400 x 400 map); 'frozen' keeps fixed statistics and affine parameters
@@ -176,6 +177,20 @@ class ResNetTrunk(nn.Module):
         return self.conv4(self.conv3(self.conv2(self.stem(x))))  # (B, C, H/16, W/16)
 
 
+def resnet_conv5(depth: str, in_channels: int, norm: str = 'batch') -> tuple[nn.Sequential, int]:
+    """The conv5 stage of ResNet ``depth`` at stride 1 (as the TF API runs it), He-initialised.
+
+    Returns:
+        The stage, (N, C_in, H, W) -> (N, 512 or 2048, H, W), and its output channels.
+    """
+    if depth not in RESNETS:
+        raise ConfigError(f'unknown ResNet {depth!r}; known: {sorted(RESNETS)}')
+    block, units = RESNETS[depth]
+    stage = _stage(block, in_channels, 512, units[3], 1, norm)
+    init_conv_weights(stage)
+    return stage, 512 * block.expansion
+
+
 class ResNetConv5Head(nn.Module):
     """ResNet conv5 on each crop (stride 1, as in the TF API), then average pooling.
 
@@ -184,12 +199,7 @@ class ResNetConv5Head(nn.Module):
 
     def __init__(self, depth: str, in_channels: int, norm: str = 'batch') -> None:
         super().__init__()
-        if depth not in RESNETS:
-            raise ConfigError(f'unknown ResNet {depth!r}; known: {sorted(RESNETS)}')
-        block, units = RESNETS[depth]
-        self.conv5 = _stage(block, in_channels, 512, units[3], 1, norm)
-        self.out_channels = 512 * block.expansion
-        init_conv_weights(self)
+        self.conv5, self.out_channels = resnet_conv5(depth, in_channels, norm)
 
     def forward(self, crops: Tensor) -> Tensor:
         return self.conv5(crops).mean(dim=(2, 3))  # (R, C)

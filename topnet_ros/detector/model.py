@@ -1,4 +1,4 @@
-"""The paper's two-stage detector (Faster R-CNN on grid maps), built from a ModelConfig.
+"""The paper's two-stage detectors (Faster R-CNN and R-FCN on grid maps), from a ModelConfig.
 
 Three separate methods, each with one return type whatever the mode:
 
@@ -28,10 +28,12 @@ from topnet_ros.detector.backbone import (
     LightBoxHead,
     ResNetConv5Head,
     ResNetTrunk,
+    resnet_conv5,
 )
 from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
 from topnet_ros.detector.matcher import Matcher
 from topnet_ros.detector.postprocess import Postprocessor
+from topnet_ros.detector.rfcn import PSPredictor, PSRoIPool, RFCNHeads
 from topnet_ros.detector.roi_heads import (
     BoxPredictor,
     RoIBatch,
@@ -39,6 +41,7 @@ from topnet_ros.detector.roi_heads import (
     RoIHeadOutput,
     RoIHeads,
     RoILosses,
+    RoITraining,
 )
 from topnet_ros.detector.rpn import RegionProposalNetwork, RPNHead, RPNLosses, RPNOutput
 from topnet_ros.detector.sampler import BalancedSampler
@@ -84,38 +87,69 @@ class DetectorLosses:
 
 def _check_implemented(config: ModelConfig) -> None:
     det = config.detector
-    if det.meta_architecture != 'faster_rcnn':
-        raise ConfigError(f'model {config.name!r}: the {det.meta_architecture} meta-architecture '
-                          f'is not implemented yet (only faster_rcnn)')  # fmt: skip
     if det.backbone == 'inception_v2':
         raise ConfigError(f'model {config.name!r}: the Inception v2 extractor is not '
                           f'implemented yet (resnet18/50/101 and light are)')  # fmt: skip
 
 
-def _build_extractor(
-    det: DetectorConfig, in_channels: int
-) -> tuple[LightBackbone | ResNetTrunk, ResNetConv5Head | LightBoxHead]:
-    """The backbone and the box head for ``det`` (explicit, one branch per kind)."""
-    backbone: LightBackbone | ResNetTrunk
-    head: ResNetConv5Head | LightBoxHead
+def _build_backbone(det: DetectorConfig, in_channels: int) -> LightBackbone | ResNetTrunk:
+    """The feature extractor for ``det`` (explicit, one branch per kind)."""
     if det.backbone == 'light':
-        backbone = LightBackbone(
+        return LightBackbone(
             in_channels, det.light_widths, det.light_blocks,  # type: ignore[arg-type]
             det.light_channels, det.feature_stride, det.norm,
         )  # fmt: skip
-    else:
-        backbone = ResNetTrunk(det.backbone, in_channels, det.norm)
-    channels = int(backbone.out_channels)
+    return ResNetTrunk(det.backbone, in_channels, det.norm)
+
+
+def _build_head(det: DetectorConfig, channels: int) -> tuple[nn.Module, int]:
+    """The second stage's network on (B, channels, H, W) features, and its output channels.
+
+    Faster R-CNN's box head runs on (R, channels, 7, 7) crops; R-FCN's conv5 on the whole map.
+    """
+    if det.meta_architecture == 'rfcn':
+        return resnet_conv5(det.backbone, channels, det.norm)
+    head: ResNetConv5Head | LightBoxHead
     if det.box_head == 'resnet_conv5':
         head = ResNetConv5Head(det.backbone, channels, det.norm)
     else:
         head = LightBoxHead(channels, det.crop_size // 2, det.light_head_channels,
                             det.light_head_hidden)  # fmt: skip
-    return backbone, head
+    return head, int(head.out_channels)
+
+
+def _build_second_stage(
+    config: ModelConfig,
+    head: nn.Module,
+    head_channels: int,
+    axis_coder: AxisAlignedCoder,
+    rotated_coder: RotatedCoder,
+) -> RoIHeads | RFCNHeads:
+    """The second stage of ``config`` around ``head`` (from _build_head)."""
+    det = config.detector
+    training = RoITraining(
+        Matcher(det.roi_positive_iou, det.roi_positive_iou, force_match=False),
+        BalancedSampler(det.roi_batch_size, det.roi_positive_fraction, det.roi_balance_objects),
+        axis_coder,
+        rotated_coder,
+        det.add_gt_proposals,
+    )
+    k, code_size, heading = config.num_classes, rotated_coder.code_size, det.heading_classifier
+    if det.meta_architecture == 'rfcn':
+        bins = det.rfcn_spatial_bins
+        maps = PSPredictor(head_channels, det.rfcn_depth, bins, k, code_size, heading)
+        pool = PSRoIPool(config.grid, det.feature_stride, det.crop_size, bins, det.roi_min_crop_m)
+        return RFCNHeads(head, maps, pool, training)
+    crop = RoICrop(config.grid, det.feature_stride, det.crop_size, det.roi_min_crop_m)
+    predictor = BoxPredictor(head_channels, k, code_size, heading)
+    return RoIHeads(crop, head, predictor, training)
 
 
 class TopNetDetector(nn.Module):
-    """Faster R-CNN on grid maps with the paper's second stage (v and u per class).
+    """Two-stage detector on grid maps with the paper's second stage (v and u per class).
+
+    Faster R-CNN (``RoIHeads``: crops and a box head per RoI) or R-FCN (``RFCNHeads``:
+    position-sensitive maps), on the same backbone and RPN.
 
     Args:
         config: the model configuration (grid, features, detector, classes).
@@ -123,7 +157,7 @@ class TopNetDetector(nn.Module):
             by default the one ``config.features`` names.
 
     Raises:
-        ConfigError: a preset whose parts are not implemented yet (R-FCN, Inception v2), or
+        ConfigError: a preset whose parts are not implemented yet (Inception v2), or
             a feature set that is not the one the config names.
     """
 
@@ -137,7 +171,10 @@ class TopNetDetector(nn.Module):
                               f'not the configured {config.features!r}')  # fmt: skip
         det = config.detector
         self.in_channels = self.feature_set.channels
-        self.backbone, box_head = _build_extractor(det, self.in_channels)
+        self.backbone = _build_backbone(det, self.in_channels)
+        # The second stage's network is initialised right after the backbone, before the RPN
+        # head, as Faster R-CNN's box head always was: the order fixes what a seed gives.
+        head, head_channels = _build_head(det, int(self.backbone.out_channels))
         anchors = AnchorGenerator(det.anchor_sizes_m, det.anchor_ratios, det.feature_stride,
                                   config.grid)  # fmt: skip
         axis_coder = AxisAlignedCoder(det.axis_code_weights)  # type: ignore[arg-type]
@@ -161,23 +198,8 @@ class TopNetDetector(nn.Module):
             det.rpn_min_size_m,
             (det.rpn_small_box_m2, det.rpn_small_box_negative_iou),
         )
-        self.roi_heads = RoIHeads(
-            RoICrop(config.grid, det.feature_stride, det.crop_size, det.roi_min_crop_m),
-            box_head,
-            BoxPredictor(
-                int(box_head.out_channels),
-                config.num_classes,
-                rotated_coder.code_size,
-                det.heading_classifier,
-            ),  # fmt: skip
-            Matcher(det.roi_positive_iou, det.roi_positive_iou, force_match=False),
-            BalancedSampler(
-                det.roi_batch_size, det.roi_positive_fraction, det.roi_balance_objects
-            ),
-            axis_coder,
-            rotated_coder,
-            det.add_gt_proposals,
-        )
+        self.roi_heads = _build_second_stage(config, head, head_channels, axis_coder,
+                                             rotated_coder)  # fmt: skip
         self.postprocessor = Postprocessor(
             axis_coder, rotated_coder, [det.score_threshold] * config.num_classes, det.nms,
             det.nms_iou, det.max_detections, config.class_heights_m,

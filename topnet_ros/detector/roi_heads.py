@@ -1,5 +1,10 @@
 """The second stage: crops of the proposals, the box head, class scores and box codes, losses.
 
+``SecondStage`` samples RoIs and computes the losses; ``RoIHeads`` is Faster R-CNN's (crop
+each RoI, run the box head on the crop, linear predictor), ``detector.rfcn.RFCNHeads`` is
+R-FCN's (position-sensitive maps of the whole feature map, pooled per RoI). Both give the same
+``RoIHeadOutput``, so sampling, losses and postprocessing are shared.
+
 Per RoI the predictor gives K + 1 class logits (0 is background, class ``c`` is ``c + 1``),
 per class an axis-aligned code v (Faster R-CNN, target: the hull of the rotated box) and a
 rotated code u (B1, B2 or B3 against the RoI), and optionally per class two heading logits.
@@ -100,9 +105,18 @@ class RoICrop(nn.Module):
         self.crop_size = crop_size
         self.min_extent_m = float(min_extent_m)
 
-    def forward(self, features: Tensor, rois: Tensor, per_image: tuple[int, ...]) -> Tensor:
-        """(B, C, H, W) features, (R, 4) RoIs -> (R, C, crop / 2, crop / 2) float32."""
-        _, channels, rows, cols = features.shape
+    def lattice(self, rois: Tensor, rows: int, cols: int) -> Tensor:
+        """``grid_sample`` positions of the crop_size x crop_size samples over each RoI.
+
+        Args:
+            rois: (R, 4) [x1, y1, x2, y2] metres.
+            rows, cols: the feature map's size.
+
+        Returns:
+            (R, n, n, 2) float32 in [-1, 1] (map corners); [r, i, j] is the sample at the
+            centre of the i-th of n parts of the RoI along x (rows) and the j-th along y
+            (columns), ``[..., 0]`` along W (y) as grid_sample wants.
+        """
         n = self.crop_size
         step = self.stride * self.spec.cell_size
         t = (torch.arange(n, device=rois.device, dtype=torch.float32) + 0.5) / n  # (n,)
@@ -115,9 +129,15 @@ class RoICrop(nn.Module):
         v = (rois[:, 1:2] + t * (rois[:, 3:4] - rois[:, 1:2]) - self.spec.y_range[0]) / step
         gu = (2 / rows) * u - 1  # (R, n) along H
         gv = (2 / cols) * v - 1  # (R, n) along W
-        grid = torch.stack(
+        return torch.stack(
             [gv[:, None, :].expand(-1, n, n), gu[:, :, None].expand(-1, n, n)], dim=-1
-        )  # (R, n, n, 2), [..., 0] along W
+        )  # (R, n, n, 2)
+
+    def forward(self, features: Tensor, rois: Tensor, per_image: tuple[int, ...]) -> Tensor:
+        """(B, C, H, W) features, (R, 4) RoIs -> (R, C, crop / 2, crop / 2) float32."""
+        _, channels, rows, cols = features.shape
+        n = self.crop_size
+        grid = self.lattice(rois, rows, cols)  # (R, n, n, 2)
         crops = []
         start = 0
         for b, count in enumerate(per_image):
@@ -172,13 +192,11 @@ class BoxPredictor(nn.Module):
         )
 
 
-class RoIHeads(nn.Module):
-    """Sampling of RoIs for training, crops, box head, predictor and losses.
+@dataclass(frozen=True)
+class RoITraining:
+    """What a second stage trains with: RoI assignment, sampling and the box coders.
 
-    Args:
-        crop: the crop-and-resize module.
-        head: (R, C, 7, 7) -> (R, F) box head (ResNet conv5 or the light head).
-        predictor: the box predictor.
+    Attributes:
         matcher: RoI-to-box assignment on hull IoU (0.5, no forced match).
         sampler: 64 RoIs per image, a quarter positives.
         axis_coder: codes of v.
@@ -186,26 +204,26 @@ class RoIHeads(nn.Module):
         add_gt_proposals: in training, also use the ground-truth hulls as RoIs.
     """
 
-    def __init__(
-        self,
-        crop: RoICrop,
-        head: nn.Module,
-        predictor: BoxPredictor,
-        matcher: Matcher,
-        sampler: BalancedSampler,
-        axis_coder: AxisAlignedCoder,
-        rotated_coder: RotatedCoder,
-        add_gt_proposals: bool,
-    ) -> None:
+    matcher: Matcher
+    sampler: BalancedSampler
+    axis_coder: AxisAlignedCoder
+    rotated_coder: RotatedCoder
+    add_gt_proposals: bool
+
+
+class SecondStage(nn.Module):
+    """What every second stage shares: sampling of RoIs for training, and the losses.
+
+    A subclass adds ``forward(features, batch) -> RoIHeadOutput``.
+    """
+
+    def __init__(self, training: RoITraining) -> None:
         super().__init__()
-        self.crop = crop
-        self.head = head
-        self.predictor = predictor
-        self.matcher = matcher
-        self.sampler = sampler
-        self.axis_coder = axis_coder
-        self.rotated_coder = rotated_coder
-        self.add_gt_proposals = add_gt_proposals
+        self.matcher = training.matcher
+        self.sampler = training.sampler
+        self.axis_coder = training.axis_coder
+        self.rotated_coder = training.rotated_coder
+        self.add_gt_proposals = training.add_gt_proposals
 
     @torch.no_grad()
     def select(self, proposals: list[Tensor], targets: list[FrameTargets] | None) -> RoIBatch:
@@ -230,11 +248,6 @@ class RoIHeads(nn.Module):
             boxes.append(torch.cat([target.boxes[gt], target.boxes.new_zeros((neg.numel(), 5))]))
             counts.append(picked.numel())
         return RoIBatch(torch.cat(frame_rois), tuple(counts), torch.cat(labels), torch.cat(boxes))
-
-    def forward(self, features: Tensor, batch: RoIBatch) -> RoIHeadOutput:
-        """Predictions for every RoI of ``batch`` from (B, C, H, W) features."""
-        crops = self.crop(features, batch.rois, batch.per_image)  # (R, C, 7, 7)
-        return self.predictor(self.head(crops))
 
     def loss(self, output: RoIHeadOutput, batch: RoIBatch) -> RoILosses:
         """Softmax cross entropy, smooth L1 on v and u of the true class, heading BCE."""
@@ -263,6 +276,30 @@ class RoIHeads(nn.Module):
                 / count
             )
         return RoILosses(cls, axis, rot, heading)
+
+
+class RoIHeads(SecondStage):
+    """Faster R-CNN's second stage: crops, box head, predictor (sampling and losses shared).
+
+    Args:
+        crop: the crop-and-resize module.
+        head: (R, C, 7, 7) -> (R, F) box head (ResNet conv5, Inception Mixed_5 or light).
+        predictor: the box predictor.
+        training: assignment, sampling and coders (see SecondStage).
+    """
+
+    def __init__(
+        self, crop: RoICrop, head: nn.Module, predictor: BoxPredictor, training: RoITraining
+    ) -> None:
+        super().__init__(training)
+        self.crop = crop
+        self.head = head
+        self.predictor = predictor
+
+    def forward(self, features: Tensor, batch: RoIBatch) -> RoIHeadOutput:
+        """Predictions for every RoI of ``batch`` from (B, C, H, W) features."""
+        crops = self.crop(features, batch.rois, batch.per_image)  # (R, C, 7, 7)
+        return self.predictor(self.head(crops))
 
 
 def heading_choice(folded_yaw: Tensor, heading_logits: Tensor) -> Tensor:
