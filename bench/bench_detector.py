@@ -106,7 +106,7 @@ def main() -> int:
             else:
                 model = TopNetDetector(config)
         except ConfigError as err:
-            print(f'{name:8} not implemented: {err}')
+            print(f'{name:8} skipped: {err}')
             continue
         light = config.detector.backbone == 'light'
         repeats = args.repeats if light else args.paper_repeats

@@ -100,13 +100,6 @@ def main() -> int:
         config = model_preset(name)
         det = config.detector
         grid = f'{config.grid.rows}x{config.grid.cols}'
-        if not det.implemented:
-            part = (
-                det.meta_architecture if det.meta_architecture != 'faster_rcnn' else det.backbone
-            )
-            print(f'{name:<8} {det.backbone:<12} {grid:>7} {config.features:>8} '
-                  f'{"-":>9}   {part} not implemented yet')  # fmt: skip
-            continue
         for bf16 in precisions:
             try:
                 times = _step_times(name, device, bf16, args.warmup, args.iters, points, calib,

@@ -54,6 +54,8 @@ def test_model_file_round_trip(tmp_path: Path) -> None:
 PAPER_PARTS: dict[str, dict[str, object]] = {
     'rfcn': dict(meta_architecture='rfcn', backbone='resnet18', feature_stride=16,
                  box_head='resnet_conv5', crop_size=18, rfcn_depth=16),
+    'inception_v2': dict(backbone='inception_v2', feature_stride=16,
+                         box_head='inception_v2_mixed5', inception_depth_multiplier=0.25),
 }  # fmt: skip
 
 

@@ -17,6 +17,7 @@ from topnet_ros.config import (
     model_preset,
     with_detector_settings,
 )
+from topnet_ros.detector.inception import InceptionV2Mixed5Head, InceptionV2Trunk
 from topnet_ros.detector.model import DetectorOutput, TopNetDetector
 from topnet_ros.detector.rfcn import RFCNHeads
 from topnet_ros.detector.targets import FrameTargets
@@ -41,6 +42,9 @@ ARCHITECTURES: dict[str, dict[str, object]] = {
                      rpn_channels=32),
     'rfcn': dict(meta_architecture='rfcn', backbone='resnet18', feature_stride=16,
                  box_head='resnet_conv5', rpn_channels=32, crop_size=18, rfcn_depth=32),
+    'inception_v2': dict(backbone='inception_v2', feature_stride=16,
+                         box_head='inception_v2_mixed5', inception_depth_multiplier=0.25,
+                         rpn_channels=32),
 }  # fmt: skip
 
 
@@ -70,12 +74,6 @@ def test_every_preset_exists_and_round_trips() -> None:
     assert default.detector.heading_classifier and default.detector.box_encoding == 'B1'
     assert default.grid.cell_size == 0.15 and default.features == 'F1'
     assert not any(model_preset(f'net{i}').detector.heading_classifier for i in range(1, 9))
-
-
-@pytest.mark.parametrize(('name', 'what'), [('net3', 'Inception')])
-def test_unimplemented_presets_fail_clearly(name: str, what: str) -> None:
-    with pytest.raises(ConfigError, match=what):
-        TopNetDetector(model_preset(name))
 
 
 def test_net2_and_net3_presets_follow_the_tf_api_configs() -> None:
@@ -192,6 +190,15 @@ def test_net2_builds_rfcn_on_resnet101() -> None:
     assert (heads.pool.crop_size, heads.pool.bins) == (18, 3)
 
 
+def test_net3_builds_inception_v2_with_its_mixed5_head() -> None:
+    model = TopNetDetector(model_preset('net3'))
+    # Mixed_4e ends in 576 channels at stride 16; Mixed_5a-5c on the 7 x 7 crops in 1024.
+    assert isinstance(model.backbone, InceptionV2Trunk) and model.backbone.out_channels == 576
+    assert isinstance(model.roi_heads.head, InceptionV2Mixed5Head)
+    assert model.roi_heads.head.out_channels == 1024
+    assert model.roi_heads.predictor.cls.out_features == 7
+
+
 def test_forward_shapes_and_one_return_type() -> None:
     torch.manual_seed(0)
     model = TopNetDetector(small_config())
@@ -214,7 +221,7 @@ def test_forward_shapes_and_one_return_type() -> None:
     assert isinstance(dets[0], Boxes) and len(dets[0]) <= 100
 
 
-@pytest.mark.parametrize('architecture', ['rfcn'])
+@pytest.mark.parametrize('architecture', ['rfcn', 'inception_v2'])
 def test_other_architectures_forward_loss_and_postprocess(architecture: str) -> None:
     torch.manual_seed(0)
     model = TopNetDetector(small_config(**ARCHITECTURES[architecture])).eval()
@@ -273,7 +280,9 @@ def test_empty_and_full_frames_in_one_batch() -> None:
     assert all(v == v for v in losses.as_floats().values())  # no NaN
 
 
-@pytest.mark.parametrize(('architecture', 'steps'), [('light', 6), ('resnet18', 2), ('rfcn', 6)])
+@pytest.mark.parametrize(
+    ('architecture', 'steps'), [('light', 6), ('resnet18', 2), ('rfcn', 6), ('inception_v2', 3)]
+)
 def test_gradient_steps_lower_the_loss_on_one_frame(architecture: str, steps: int) -> None:
     torch.manual_seed(0)
     changes = ARCHITECTURES.get(architecture, {})

@@ -452,11 +452,6 @@ class DetectorConfig:
         if not (math.isfinite(self.rpn_min_size_m) and self.rpn_min_size_m >= 0):
             raise ConfigError(f'{owner}: rpn_min_size_m must be >= 0 m')
 
-    @property
-    def implemented(self) -> bool:
-        """False for the configurations whose preset exists but whose code does not yet."""
-        return self.backbone != 'inception_v2'
-
     def to_dict(self) -> dict[str, Any]:
         """Plain types, for checkpoints and YAML."""
         return dataclass_to_dict(self)

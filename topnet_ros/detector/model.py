@@ -31,6 +31,7 @@ from topnet_ros.detector.backbone import (
     resnet_conv5,
 )
 from topnet_ros.detector.box_coder import AxisAlignedCoder, RotatedCoder
+from topnet_ros.detector.inception import InceptionV2Mixed5Head, InceptionV2Trunk
 from topnet_ros.detector.matcher import Matcher
 from topnet_ros.detector.postprocess import Postprocessor
 from topnet_ros.detector.rfcn import PSPredictor, PSRoIPool, RFCNHeads
@@ -85,20 +86,17 @@ class DetectorLosses:
         return {name: float(getattr(self, name).detach()) for name in names}
 
 
-def _check_implemented(config: ModelConfig) -> None:
-    det = config.detector
-    if det.backbone == 'inception_v2':
-        raise ConfigError(f'model {config.name!r}: the Inception v2 extractor is not '
-                          f'implemented yet (resnet18/50/101 and light are)')  # fmt: skip
-
-
-def _build_backbone(det: DetectorConfig, in_channels: int) -> LightBackbone | ResNetTrunk:
+def _build_backbone(
+    det: DetectorConfig, in_channels: int
+) -> LightBackbone | ResNetTrunk | InceptionV2Trunk:
     """The feature extractor for ``det`` (explicit, one branch per kind)."""
     if det.backbone == 'light':
         return LightBackbone(
             in_channels, det.light_widths, det.light_blocks,  # type: ignore[arg-type]
             det.light_channels, det.feature_stride, det.norm,
         )  # fmt: skip
+    if det.backbone == 'inception_v2':
+        return InceptionV2Trunk(in_channels, det.norm, det.inception_depth_multiplier)
     return ResNetTrunk(det.backbone, in_channels, det.norm)
 
 
@@ -109,9 +107,11 @@ def _build_head(det: DetectorConfig, channels: int) -> tuple[nn.Module, int]:
     """
     if det.meta_architecture == 'rfcn':
         return resnet_conv5(det.backbone, channels, det.norm)
-    head: ResNetConv5Head | LightBoxHead
+    head: ResNetConv5Head | InceptionV2Mixed5Head | LightBoxHead
     if det.box_head == 'resnet_conv5':
         head = ResNetConv5Head(det.backbone, channels, det.norm)
+    elif det.box_head == 'inception_v2_mixed5':
+        head = InceptionV2Mixed5Head(channels, det.norm, det.inception_depth_multiplier)
     else:
         head = LightBoxHead(channels, det.crop_size // 2, det.light_head_channels,
                             det.light_head_hidden)  # fmt: skip
@@ -149,7 +149,7 @@ class TopNetDetector(nn.Module):
     """Two-stage detector on grid maps with the paper's second stage (v and u per class).
 
     Faster R-CNN (``RoIHeads``: crops and a box head per RoI) or R-FCN (``RFCNHeads``:
-    position-sensitive maps), on the same backbone and RPN.
+    position-sensitive maps), on a ResNet, Inception v2 or light backbone and the same RPN.
 
     Args:
         config: the model configuration (grid, features, detector, classes).
@@ -157,13 +157,11 @@ class TopNetDetector(nn.Module):
             by default the one ``config.features`` names.
 
     Raises:
-        ConfigError: a preset whose parts are not implemented yet (Inception v2), or
-            a feature set that is not the one the config names.
+        ConfigError: a feature set that is not the one the config names.
     """
 
     def __init__(self, config: ModelConfig, feature_set: FeatureSet | None = None) -> None:
         super().__init__()
-        _check_implemented(config)
         self.config = config
         self.feature_set = config.feature_set if feature_set is None else feature_set
         if self.feature_set.name != config.features:
