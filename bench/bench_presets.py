@@ -1,0 +1,137 @@
+"""Every preset at its KITTI grid: inference time on one CPU thread and a short loss curve.
+
+For each preset (net1..net8, default) on one simulated KITTI-like scan gridded at the
+preset's own resolution (0.15 m: 400 x 400 cells, net5's 0.10 m: 600 x 600) and features:
+
+- inference: the network (backbone, RPN, proposals, second stage) and the postprocess
+  (decode, thresholds, NMS) on random weights, fp32, one warm-up and then --forwards timed
+  passes, milliseconds. Gridding is left out (bench/bench_detector.py times the whole
+  pipeline, bench/bench_grid.py the grid).
+- loss: the total training loss (the weighted sum `topnet train` logs) at each of --steps
+  optimiser steps of topnet train's own step (SGD, momentum 0.9, rate --lr, batch 1) on
+  that one frame without augmentation. The loss of a step is computed before its update,
+  so the row shows how far a few steps from random weights bring it; it is no measure of
+  what a full run reaches (the paper trains 350k-550k iterations).
+
+    python bench/bench_presets.py [--presets net1,net2] [--forwards 2] [--steps 5]
+
+The ResNet-101 presets take seconds per pass on one CPU thread: the defaults keep the whole
+table to tens of minutes on a slow machine.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault('NUMBA_NUM_THREADS', '1')
+os.environ.setdefault('OMP_NUM_THREADS', '1')
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from topnet_ros.commands.train import DistContext, StepSchedule, TrainConfig, Trainer
+from topnet_ros.config import MODEL_PRESETS, model_preset
+from topnet_ros.data.dataset import target_boxes
+from topnet_ros.data.kitti import KITTI_IMAGE_SIZE
+from topnet_ros.data.simulate import simulate_frame
+from topnet_ros.detector.model import TopNetDetector
+from topnet_ros.grid import build_grid
+from topnet_ros.grid.fov import ImageFov
+from topnet_ros.pipeline import cpu_has_fast_bf16
+
+
+def cpu_label() -> str:
+    """'model name, N cores, AVX2 / AVX-512, native bf16 or not' of this machine."""
+    name, flags = 'unknown CPU', set()
+    cpuinfo = Path('/proc/cpuinfo')
+    if cpuinfo.is_file():
+        for line in cpuinfo.read_text().splitlines():
+            key, _, value = line.partition(':')
+            if key.strip() == 'model name' and name == 'unknown CPU':
+                name = value.strip()
+            elif key.strip() == 'flags' and not flags:
+                flags = set(value.split())
+    vector = 'AVX-512' if 'avx512f' in flags else 'AVX2' if 'avx2' in flags else 'no AVX2'
+    bf16 = 'native bf16' if cpu_has_fast_bf16() else 'no native bf16'
+    return f'{name}, {os.cpu_count()} cores, {vector}, {bf16}'
+
+
+def inference_ms(model: TopNetDetector, images: torch.Tensor, forwards: int) -> list[float]:
+    """Milliseconds of forward + postprocess, after one warm-up pass."""
+    model.eval()
+    times = []
+    with torch.no_grad():
+        for i in range(forwards + 1):
+            start = time.perf_counter()
+            model.postprocess(model(images))
+            if i:
+                times.append((time.perf_counter() - start) * 1e3)
+    return times
+
+
+def loss_curve(
+    name: str, images: torch.Tensor, boxes: object, steps: int, lr: float
+) -> list[float]:
+    """The total loss at each of ``steps`` training steps on one frame (fresh weights)."""
+    config = model_preset(name)
+    torch.manual_seed(0)
+    model = TopNetDetector(config).train()
+    train = TrainConfig(iters=10 * steps, lr=lr, workers=0, precision='fp32')
+    optimizer = torch.optim.SGD(model.parameters(), lr=lr, momentum=train.momentum)
+    trainer = Trainer(DistContext(device=torch.device('cpu')), model, model, optimizer,
+                      StepSchedule(lr, train.iters), train, None, config,
+                      sys.stdout)  # fmt: skip
+    return [float(trainer.step(i, images, [boxes])[-1]) for i in range(steps)]
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument('--presets', default=','.join(MODEL_PRESETS), help='comma-separated')
+    parser.add_argument('--forwards', type=int, default=2, help='timed inference passes (2)')
+    parser.add_argument('--steps', type=int, default=5, help='training steps per curve (5)')
+    parser.add_argument('--lr', type=float, default=1e-3, help='learning rate (1e-3)')
+    parser.add_argument('--threads', type=int, default=1, help='torch threads (1)')
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    frame = simulate_frame(0, 0)
+    fov = ImageFov.from_calibration(frame.calib, KITTI_IMAGE_SIZE)
+    print(f'CPU: {cpu_label()}; torch {torch.__version__}, {args.threads} thread(s), fp32; '
+          f'simulated scan of {len(frame.points)} points, {len(frame.labels.objects)} objects; '
+          f'random weights; {args.forwards} timed passes after 1 warm-up; loss at each of '
+          f'{args.steps} steps (lr {args.lr:g}) on that frame')  # fmt: skip
+    steps = ' '.join(f'{"step " + str(i):>7}' for i in range(args.steps))
+    print(f'{"preset":<8} {"extractor":<12} {"grid":>7} {"feat":>4} {"best ms":>9} '
+          f'{"median":>9}  {steps}')  # fmt: skip
+    for name in args.presets.split(','):
+        config = model_preset(name)
+        grid = build_grid(frame.points, config.grid, config.feature_set, fov=fov)
+        images = torch.from_numpy(grid.to_tensor())[None]
+        boxes = target_boxes(list(frame.labels.objects), frame.calib, config.class_names)
+        torch.manual_seed(0)
+        times = inference_ms(TopNetDetector(config), images, args.forwards)
+        losses = loss_curve(name, images, boxes, args.steps, args.lr)
+        det = config.detector
+        extractor = det.backbone if det.meta_architecture == 'faster_rcnn' else 'rfcn-' + (
+            det.backbone.removeprefix('resnet')
+        )  # fmt: skip
+        curve = ' '.join(f'{v:7.3f}' for v in losses)
+        print(f'{name:<8} {extractor:<12} {config.grid.rows}x{config.grid.cols:<3} '
+              f'{config.features:>4} {min(times):9.0f} {statistics.median(times):9.0f}  '
+              f'{curve}', flush=True)  # fmt: skip
+        if not all(np.isfinite(losses)):
+            print(f'{name}: non-finite loss', file=sys.stderr)
+    print('(ms: network + postprocess per scan; loss: the total training loss per step)')
+    return 0
+
+
+if __name__ == '__main__':
+    start = time.perf_counter()
+    code = main()
+    print(f'(bench took {time.perf_counter() - start:.0f} s)')
+    raise SystemExit(code)
