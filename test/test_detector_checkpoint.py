@@ -52,11 +52,21 @@ def test_model_file_round_trip(tmp_path: Path) -> None:
 
 # The paper's other meta-architecture and extractors, small (an 80 x 80 grid: 5 x 5 at stride 16).
 PAPER_PARTS: dict[str, dict[str, object]] = {
-    'rfcn': dict(meta_architecture='rfcn', backbone='resnet18', feature_stride=16,
-                 box_head='resnet_conv5', crop_size=18, rfcn_depth=16),
-    'inception_v2': dict(backbone='inception_v2', feature_stride=16,
-                         box_head='inception_v2_mixed5', inception_depth_multiplier=0.25),
-}  # fmt: skip
+    'rfcn': dict(
+        meta_architecture='rfcn',
+        backbone='resnet18',
+        feature_stride=16,
+        box_head='resnet_conv5',
+        crop_size=18,
+        rfcn_depth=16,
+    ),
+    'inception_v2': dict(
+        backbone='inception_v2',
+        feature_stride=16,
+        box_head='inception_v2_mixed5',
+        inception_depth_multiplier=0.25,
+    ),
+}
 
 
 @pytest.mark.parametrize('architecture', sorted(PAPER_PARTS))
@@ -64,9 +74,10 @@ def test_paper_architectures_round_trip(tmp_path: Path, architecture: str) -> No
     torch.manual_seed(0)
     base = tiny_config()
     config = dataclasses.replace(
-        base, name=architecture,
+        base,
+        name=architecture,
         detector=dataclasses.replace(base.detector, **PAPER_PARTS[architecture]),
-    )  # fmt: skip
+    )
     model = TopNetDetector(config)
     path = save_model(tmp_path / 'm.pt', model, {'iterations': 1})
     loaded = load_model(path)

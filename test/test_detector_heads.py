@@ -66,10 +66,13 @@ def heads(encoding: str, heading: bool, add_gt: bool = True) -> RoIHeads:
         LightBoxHead(8, 7, 4, 16),
         BoxPredictor(16, 3, coder.code_size, heading),
         RoITraining(
-            Matcher(0.5, 0.5, force_match=False), BalancedSampler(64, 0.25), AxisAlignedCoder(),
-            coder, add_gt,
+            Matcher(0.5, 0.5, force_match=False),
+            BalancedSampler(64, 0.25),
+            AxisAlignedCoder(),
+            coder,
+            add_gt,
         ),
-    )  # fmt: skip
+    )
 
 
 GT = FrameTargets(

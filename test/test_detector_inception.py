@@ -16,9 +16,18 @@ from topnet_ros.detector.inception import (
 )
 
 # The published depths: every block's output channels (BN-Inception, its Table 1).
-PUBLISHED = {'Mixed_3b': 256, 'Mixed_3c': 320, 'Mixed_4a': 576, 'Mixed_4b': 576,
-             'Mixed_4c': 576, 'Mixed_4d': 576, 'Mixed_4e': 576, 'Mixed_5a': 1024,
-             'Mixed_5b': 1024, 'Mixed_5c': 1024}  # fmt: skip
+PUBLISHED = {
+    'Mixed_3b': 256,
+    'Mixed_3c': 320,
+    'Mixed_4a': 576,
+    'Mixed_4b': 576,
+    'Mixed_4c': 576,
+    'Mixed_4d': 576,
+    'Mixed_4e': 576,
+    'Mixed_5a': 1024,
+    'Mixed_5b': 1024,
+    'Mixed_5c': 1024,
+}
 
 
 def test_blocks_have_the_published_depths() -> None:

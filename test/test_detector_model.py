@@ -38,14 +38,26 @@ def small_config(**changes: object) -> ModelConfig:
 
 # Small versions of the paper's other meta-architecture and extractors (fast tests).
 ARCHITECTURES: dict[str, dict[str, object]] = {
-    'resnet18': dict(backbone='resnet18', feature_stride=16, box_head='resnet_conv5',
-                     rpn_channels=32),
-    'rfcn': dict(meta_architecture='rfcn', backbone='resnet18', feature_stride=16,
-                 box_head='resnet_conv5', rpn_channels=32, crop_size=18, rfcn_depth=32),
-    'inception_v2': dict(backbone='inception_v2', feature_stride=16,
-                         box_head='inception_v2_mixed5', inception_depth_multiplier=0.25,
-                         rpn_channels=32),
-}  # fmt: skip
+    'resnet18': dict(
+        backbone='resnet18', feature_stride=16, box_head='resnet_conv5', rpn_channels=32
+    ),
+    'rfcn': dict(
+        meta_architecture='rfcn',
+        backbone='resnet18',
+        feature_stride=16,
+        box_head='resnet_conv5',
+        rpn_channels=32,
+        crop_size=18,
+        rfcn_depth=32,
+    ),
+    'inception_v2': dict(
+        backbone='inception_v2',
+        feature_stride=16,
+        box_head='inception_v2_mixed5',
+        inception_depth_multiplier=0.25,
+        rpn_channels=32,
+    ),
+}
 
 
 def frame() -> tuple[torch.Tensor, FrameTargets]:
@@ -90,22 +102,30 @@ def test_net2_and_net3_presets_follow_the_tf_api_configs() -> None:
 @pytest.mark.parametrize(
     ('changes', 'match'),
     [
-        (dict(meta_architecture='rfcn', backbone='light', feature_stride=8, box_head='light'),
-         'rfcn .* needs a resnet18/50/101 backbone'),
+        (
+            dict(meta_architecture='rfcn', backbone='light', feature_stride=8, box_head='light'),
+            'rfcn .* needs a resnet18/50/101 backbone',
+        ),
         (dict(meta_architecture='rfcn', box_head='light'), 'box_head resnet_conv5'),
-        (dict(meta_architecture='rfcn', backbone='inception_v2',
-              box_head='inception_v2_mixed5'), 'rfcn'),
+        (
+            dict(
+                meta_architecture='rfcn', backbone='inception_v2', box_head='inception_v2_mixed5'
+            ),
+            'rfcn',
+        ),
         (dict(meta_architecture='rfcn', crop_size=14), 'divisible by rfcn_spatial_bins'),
         (dict(meta_architecture='rfcn', rfcn_depth=0), 'rfcn_depth must be >= 1'),
         (dict(meta_architecture='rfcn', rfcn_spatial_bins=0), 'rfcn_spatial_bins must be >= 1'),
         (dict(crop_size=15), 'even'),
-        (dict(backbone='inception_v2', box_head='inception_v2_mixed5', feature_stride=8),
-         'feature_stride 16'),
+        (
+            dict(backbone='inception_v2', box_head='inception_v2_mixed5', feature_stride=8),
+            'feature_stride 16',
+        ),
         (dict(backbone='inception_v2'), 'box_head resnet_conv5 needs a ResNet'),
         (dict(inception_depth_multiplier=0.0), 'inception_depth_multiplier'),
         (dict(box_head='inception_v3'), 'box_head must be one of'),
     ],
-)  # fmt: skip
+)
 def test_rfcn_and_inception_settings_are_checked(changes: dict, match: str) -> None:
     with pytest.raises(ConfigError, match=match):
         DetectorConfig(**changes)

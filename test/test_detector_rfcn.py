@@ -24,8 +24,14 @@ SPEC = GridSpec((0.0, 24.0), (-12.0, 12.0), 0.15)  # 160 x 160 cells; 10 x 10 at
 STEP_M = 16 * 0.15  # a feature cell, metres
 B1_WEIGHTS = (10.0, 10.0, 5.0, 5.0, 5.0, 5.0)
 # Inside the map, across its edge (partly outside: zeros there), long and thin, tiny.
-ROIS = torch.tensor([[4.0, -6.0, 10.0, 1.0], [-1.0, 8.0, 3.0, 13.5], [15.0, -3.0, 22.5, -2.0],
-                     [12.1, 0.3, 12.9, 0.9]])  # fmt: skip
+ROIS = torch.tensor(
+    [
+        [4.0, -6.0, 10.0, 1.0],
+        [-1.0, 8.0, 3.0, 13.5],
+        [15.0, -3.0, 22.5, -2.0],
+        [12.1, 0.3, 12.9, 0.9],
+    ]
+)
 PER_IMAGE = (3, 1)
 
 
@@ -122,10 +128,13 @@ def rfcn_heads(heading: bool, crop: int = 18, bins: int = 3) -> RFCNHeads:
         PSPredictor(12, 16, bins, 3, coder.code_size, heading),
         PSRoIPool(SPEC, 16, crop, bins),
         RoITraining(
-            Matcher(0.5, 0.5, force_match=False), BalancedSampler(64, 0.25), AxisAlignedCoder(),
-            coder, True,
+            Matcher(0.5, 0.5, force_match=False),
+            BalancedSampler(64, 0.25),
+            AxisAlignedCoder(),
+            coder,
+            True,
         ),
-    )  # fmt: skip
+    )
 
 
 @pytest.mark.parametrize('heading', [True, False])
@@ -145,14 +154,17 @@ def test_heads_pool_every_output_per_bin_rotated_codes_included(heading: bool) -
     # Per bin: 4 class logits, then v (3 x 4), u (3 x 6, B1) and the heading logits (3 x 2).
     assert out.cls_logits.shape == (4, 4)
     np.testing.assert_allclose(out.cls_logits.numpy(), want[:, :4], rtol=1e-5, atol=1e-5)
-    np.testing.assert_allclose(out.axis_deltas.numpy(), want[:, 4:16].reshape(4, 3, 4),
-                               rtol=1e-5, atol=1e-5)  # fmt: skip
-    np.testing.assert_allclose(out.rotated_deltas.numpy(), want[:, 16:34].reshape(4, 3, 6),
-                               rtol=1e-5, atol=1e-5)  # fmt: skip
+    np.testing.assert_allclose(
+        out.axis_deltas.numpy(), want[:, 4:16].reshape(4, 3, 4), rtol=1e-5, atol=1e-5
+    )
+    np.testing.assert_allclose(
+        out.rotated_deltas.numpy(), want[:, 16:34].reshape(4, 3, 6), rtol=1e-5, atol=1e-5
+    )
     if heading:
         assert out.heading_logits is not None
-        np.testing.assert_allclose(out.heading_logits.numpy(), want[:, 34:].reshape(4, 3, 2),
-                                   rtol=1e-5, atol=1e-5)  # fmt: skip
+        np.testing.assert_allclose(
+            out.heading_logits.numpy(), want[:, 34:].reshape(4, 3, 2), rtol=1e-5, atol=1e-5
+        )
     else:
         assert out.heading_logits is None
 
@@ -160,8 +172,10 @@ def test_heads_pool_every_output_per_bin_rotated_codes_included(heading: bool) -
 def test_rotated_codes_through_the_maps_decode_to_the_boxes() -> None:
     # Maps that are constant over the map hold the same code in every bin, so the pooled code
     # is that code: set u (B1) of each class to the code of its box against its RoI.
-    gt = FrameTargets(torch.tensor([[6.0, 2.0, 3.9, 1.6, 0.6], [15.0, -4.0, 0.8, 0.6, -1.2]]),
-                      torch.tensor([0, 1]))  # fmt: skip
+    gt = FrameTargets(
+        torch.tensor([[6.0, 2.0, 3.9, 1.6, 0.6], [15.0, -4.0, 0.8, 0.6, -1.2]]),
+        torch.tensor([0, 1]),
+    )
     heads = rfcn_heads(heading=False, crop=6, bins=3).eval()
     rois = gt.hulls + torch.tensor([[0.2, -0.1, 0.3, 0.1], [-0.05, 0.0, 0.1, -0.05]])
     codes = heads.rotated_coder.encode(gt.boxes, rois)  # (2, 6)
@@ -181,8 +195,15 @@ def test_rotated_codes_through_the_maps_decode_to_the_boxes() -> None:
         out = heads(torch.randn(1, 8, 10, 10), RoIBatch(rois, (2,)))
     torch.testing.assert_close(out.rotated_deltas[0, 0], codes[0], atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(out.rotated_deltas[1, 1], codes[1], atol=1e-5, rtol=1e-5)
-    post = Postprocessor(heads.axis_coder, heads.rotated_coder, (0.3, 0.3, 0.3), 'rotated', 0.5,
-                         100, (1.5, 1.7, 1.7))  # fmt: skip
+    post = Postprocessor(
+        heads.axis_coder,
+        heads.rotated_coder,
+        (0.3, 0.3, 0.3),
+        'rotated',
+        0.5,
+        100,
+        (1.5, 1.7, 1.7),
+    )
     dets = post(out, RoIBatch(rois, (2,)))[0]
     bev = dets.bev()
     for k in range(2):
@@ -198,15 +219,22 @@ def test_rotated_codes_through_the_maps_decode_to_the_boxes() -> None:
 def test_loss_trains_the_position_sensitive_maps() -> None:
     torch.manual_seed(0)
     heads = rfcn_heads(heading=True).train()
-    gt = FrameTargets(torch.tensor([[6.0, 2.0, 3.9, 1.6, 2.6], [15.0, -4.0, 0.8, 0.6, -1.2]]),
-                      torch.tensor([0, 1]))  # fmt: skip
+    gt = FrameTargets(
+        torch.tensor([[6.0, 2.0, 3.9, 1.6, 2.6], [15.0, -4.0, 0.8, 0.6, -1.2]]),
+        torch.tensor([0, 1]),
+    )
     proposals = torch.cat([gt.hulls + 0.1 * torch.randn(2, 4) for _ in range(4)])
     batch = heads.select([proposals], [gt])
     losses = heads.loss(heads(torch.randn(1, 8, 10, 10), batch), batch)
     total = losses.classification + losses.axis_box + losses.rotated_box + losses.heading
     assert bool(torch.isfinite(total)) and losses.rotated_box.item() > 0
     total.backward()
-    for layer in (heads.conv5, heads.predictor.reduce, heads.predictor.cls,
-                  heads.predictor.rotated, heads.predictor.heading):  # fmt: skip
+    for layer in (
+        heads.conv5,
+        heads.predictor.reduce,
+        heads.predictor.cls,
+        heads.predictor.rotated,
+        heads.predictor.heading,
+    ):
         assert layer is not None and layer.weight.grad is not None
         assert layer.weight.grad.abs().sum() > 0

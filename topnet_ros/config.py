@@ -379,23 +379,30 @@ class DetectorConfig:
         _choice(owner, 'box_encoding', self.box_encoding, BOX_ENCODINGS)
         _choice(owner, 'nms', self.nms, NMS_KINDS)
         if self.backbone != 'light' and self.feature_stride != 16:
-            raise ConfigError(f'{owner}: the ResNets and Inception v2 end at feature_stride 16, '
-                              f'got {self.feature_stride}')  # fmt: skip
+            raise ConfigError(
+                f'{owner}: the ResNets and Inception v2 end at feature_stride 16, '
+                f'got {self.feature_stride}'
+            )
         if self.feature_stride not in (8, 16):
             raise ConfigError(f'{owner}: feature_stride must be 8 or 16, got '
                               f'{self.feature_stride}')  # fmt: skip
         resnet = self.backbone.startswith('resnet')
         if self.meta_architecture == 'rfcn' and (self.box_head != 'resnet_conv5' or not resnet):
-            raise ConfigError(f'{owner}: rfcn runs ResNet conv5 once on the whole feature map: '
-                              f'it needs a resnet18/50/101 backbone and box_head resnet_conv5, '
-                              f'got {self.backbone!r} and {self.box_head!r}')  # fmt: skip
+            raise ConfigError(
+                f'{owner}: rfcn runs ResNet conv5 once on the whole feature map: '
+                f'it needs a resnet18/50/101 backbone and box_head resnet_conv5, '
+                f'got {self.backbone!r} and {self.box_head!r}'
+            )
         if self.box_head == 'resnet_conv5' and not resnet:
             raise ConfigError(f'{owner}: box_head resnet_conv5 needs a ResNet backbone, got '
                               f'{self.backbone!r}')  # fmt: skip
-        if not (math.isfinite(self.inception_depth_multiplier)
-                and self.inception_depth_multiplier > 0):  # fmt: skip
-            raise ConfigError(f'{owner}: inception_depth_multiplier must be > 0, got '
-                              f'{self.inception_depth_multiplier}')  # fmt: skip
+        if not (
+            math.isfinite(self.inception_depth_multiplier) and self.inception_depth_multiplier > 0
+        ):
+            raise ConfigError(
+                f'{owner}: inception_depth_multiplier must be > 0, got '
+                f'{self.inception_depth_multiplier}'
+            )
         if len(self.light_widths) != 4 or len(self.light_blocks) != 4:
             raise ConfigError(f'{owner}: light_widths and light_blocks need 4 values each')
         if not self.anchor_sizes_m or not self.anchor_ratios:
@@ -411,11 +418,23 @@ class DetectorConfig:
                               f'{self.box_encoding}, got {got}')  # fmt: skip
         if any(not (w > 0) for w in (*self.axis_code_weights, *self.rotated_code_weights)):
             raise ConfigError(f'{owner}: code weights must be > 0')
-        counts = ('light_channels', 'rpn_channels', 'rpn_batch_size', 'rpn_pre_nms_train',
-                  'rpn_pre_nms_test', 'rpn_post_nms_train', 'rpn_post_nms_test', 'crop_size',
-                  'light_head_channels', 'light_head_hidden', 'roi_batch_size',
-                  'max_detections', 'rpn_force_match_top_k', 'rfcn_spatial_bins',
-                  'rfcn_depth')  # fmt: skip
+        counts = (
+            'light_channels',
+            'rpn_channels',
+            'rpn_batch_size',
+            'rpn_pre_nms_train',
+            'rpn_pre_nms_test',
+            'rpn_post_nms_train',
+            'rpn_post_nms_test',
+            'crop_size',
+            'light_head_channels',
+            'light_head_hidden',
+            'roi_batch_size',
+            'max_detections',
+            'rpn_force_match_top_k',
+            'rfcn_spatial_bins',
+            'rfcn_depth',
+        )
         for name in counts:
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f'{owner}: {name} must be >= 1, got {getattr(self, name)}')
@@ -423,8 +442,10 @@ class DetectorConfig:
             raise ConfigError(f'{owner}: crop_size must be even (2 x 2 max-pool), got '
                               f'{self.crop_size}')  # fmt: skip
         if self.meta_architecture == 'rfcn' and self.crop_size % self.rfcn_spatial_bins:
-            raise ConfigError(f'{owner}: rfcn needs crop_size divisible by rfcn_spatial_bins, '
-                              f'got {self.crop_size} and {self.rfcn_spatial_bins}')  # fmt: skip
+            raise ConfigError(
+                f'{owner}: rfcn needs crop_size divisible by rfcn_spatial_bins, '
+                f'got {self.crop_size} and {self.rfcn_spatial_bins}'
+            )
         unit = ('rpn_positive_iou', 'rpn_negative_iou', 'rpn_force_match_min_iou',
                 'rpn_small_box_negative_iou',
                 'rpn_positive_fraction', 'rpn_nms_iou',

@@ -65,8 +65,15 @@ MIXED_BLOCKS: dict[str, MixedSpec] = {
     'Mixed_5b': MixedSpec(352, 192, 320, 160, 224, 'avg', 128, 1),
     'Mixed_5c': MixedSpec(352, 192, 320, 192, 224, 'max', 128, 1),
 }
-FIRST_STAGE_BLOCKS = ('Mixed_3b', 'Mixed_3c', 'Mixed_4a', 'Mixed_4b', 'Mixed_4c', 'Mixed_4d',
-                      'Mixed_4e')  # fmt: skip
+FIRST_STAGE_BLOCKS = (
+    'Mixed_3b',
+    'Mixed_3c',
+    'Mixed_4a',
+    'Mixed_4b',
+    'Mixed_4c',
+    'Mixed_4d',
+    'Mixed_4e',
+)
 BOX_HEAD_BLOCKS = ('Mixed_5a', 'Mixed_5b', 'Mixed_5c')
 
 
@@ -106,16 +113,19 @@ class Mixed(nn.Module):
         )
         # TF's 'SAME' average pooling divides by the cells inside the map only.
         self.pool: nn.Module = (
-            nn.MaxPool2d(3, s, 1) if spec.pool == 'max'
+            nn.MaxPool2d(3, s, 1)
+            if spec.pool == 'max'
             else nn.AvgPool2d(3, s, 1, count_include_pad=False)
-        )  # fmt: skip
+        )
         self.pool_proj = (
             conv_norm_relu(cin, depth(spec.pool_proj), 1, 1, norm) if spec.pool_proj else None
         )
         self.out_channels = (
-            (depth(spec.conv1) if spec.conv1 else 0) + depth(spec.conv3) + depth(spec.conv33)
+            (depth(spec.conv1) if spec.conv1 else 0)
+            + depth(spec.conv3)
+            + depth(spec.conv33)
             + (depth(spec.pool_proj) if spec.pool_proj else cin)
-        )  # fmt: skip
+        )
 
     def forward(self, x: Tensor) -> Tensor:
         pooled = self.pool(x)

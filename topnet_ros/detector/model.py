@@ -196,8 +196,9 @@ class TopNetDetector(nn.Module):
             det.rpn_min_size_m,
             (det.rpn_small_box_m2, det.rpn_small_box_negative_iou),
         )
-        self.roi_heads = _build_second_stage(config, head, head_channels, axis_coder,
-                                             rotated_coder)  # fmt: skip
+        self.roi_heads = _build_second_stage(
+            config, head, head_channels, axis_coder, rotated_coder
+        )
         self.postprocessor = Postprocessor(
             axis_coder, rotated_coder, [det.score_threshold] * config.num_classes, det.nms,
             det.nms_iou, det.max_detections, config.class_heights_m,

@@ -64,8 +64,10 @@ class PSRoIPool(RoICrop):
     ) -> None:
         super().__init__(spec, stride, crop_size, min_extent_m)
         if bins < 1 or crop_size % bins:
-            raise ConfigError(f'position-sensitive pooling: crop_size {crop_size} must be a '
-                              f'multiple of the bins ({bins})')  # fmt: skip
+            raise ConfigError(
+                f'position-sensitive pooling: crop_size {crop_size} must be a '
+                f'multiple of the bins ({bins})'
+            )
         self.bins = bins
 
     def forward(self, features: Tensor, rois: Tensor, per_image: tuple[int, ...]) -> Tensor:
@@ -73,8 +75,9 @@ class PSRoIPool(RoICrop):
         _, depth, rows, cols = features.shape
         k, m = self.bins, self.crop_size // self.bins
         if depth % (k * k):
-            raise ValueError(f'position-sensitive pooling: {depth} channels are not '
-                             f'{k * k} groups')  # fmt: skip
+            raise ValueError(
+                f'position-sensitive pooling: {depth} channels are not {k * k} groups'
+            )
         channels = depth // (k * k)
         grid = self.lattice(rois, rows, cols)  # (R, n, n, 2), n = k m
         # (R, k, m, k, m, 2) -> (k, k, R, m, m, 2): the bins become grid_sample's batch, each
@@ -89,8 +92,9 @@ class PSRoIPool(RoICrop):
             start += count
             groups = features[b].float().view(k * k, channels, rows, cols)
             # (k^2, C, count m, m)
-            out = F.grid_sample(groups, part, mode='bilinear', padding_mode='zeros',
-                                align_corners=False)  # fmt: skip
+            out = F.grid_sample(
+                groups, part, mode='bilinear', padding_mode='zeros', align_corners=False
+            )
             # The mean of all k^2 m^2 samples is the mean of the bin means (equal bins): the
             # average pooling and the vote at once.
             pooled.append(out.view(k * k, channels, count, m * m).mean(dim=(0, 3)).t())
@@ -133,8 +137,12 @@ class PSPredictor(nn.Module):
         nn.init.kaiming_normal_(self.reduce.weight, mode='fan_out', nonlinearity='relu')
         nn.init.zeros_(self.reduce.bias)  # type: ignore[arg-type]
         # BoxPredictor's initialisation: a pooled output is a mean of these layers' outputs.
-        for layer, std in ((self.cls, 0.01), (self.axis, 0.001), (self.rotated, 0.001),
-                           (self.heading, 0.01)):  # fmt: skip
+        for layer, std in (
+            (self.cls, 0.01),
+            (self.axis, 0.001),
+            (self.rotated, 0.001),
+            (self.heading, 0.01),
+        ):
             if layer is not None:
                 nn.init.normal_(layer.weight, std=std)
                 nn.init.zeros_(layer.bias)  # type: ignore[arg-type]
