@@ -19,6 +19,7 @@ from topnet_ros.commands.train import (
     TrainConfig,
     epoch_order,
     milestones,
+    paper_lr,
     train,
 )
 from topnet_ros.config import DetectorConfig, ModelConfig, model_preset
@@ -51,6 +52,15 @@ def test_schedule_is_the_papers_scaled_to_the_run() -> None:
     assert sched.lr(599) == pytest.approx(1e-4)
     assert sched.lr(600) == pytest.approx(1e-5)
     assert StepSchedule(0.01, 7).milestones == (4, 6)
+
+
+def test_default_rates_are_the_papers_per_extractor() -> None:
+    # Section IV: pretraining at 1e-3 (ResNet) and 6e-4 (Inception), then the rate "lowered
+    # by a factor of 2" for the runs that start from trained weights.
+    for name, scratch in (('net1', 1e-3), ('net2', 1e-3), ('net3', 6e-4), ('default', 1e-3)):
+        backbone = model_preset(name).detector.backbone
+        assert paper_lr(backbone, fine_tune=False) == pytest.approx(scratch), name
+        assert paper_lr(backbone, fine_tune=True) == pytest.approx(scratch / 2), name
 
 
 def test_step_sampler_walks_permuted_epochs_and_resumes_mid_epoch() -> None:

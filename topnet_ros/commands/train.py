@@ -82,7 +82,7 @@ from topnet_ros.pipeline import cpu_has_fast_bf16, resolve_device
 PAPER_ITERATIONS = 350_000
 PAPER_MILESTONES = (200_000, 300_000)
 PAPER_LR_FROM_SCRATCH = 1e-3  # the ResNet pretraining rate
-PAPER_LR_FINE_TUNE = 5e-4  # "lowered by a factor of 2" when starting from trained weights
+PAPER_LR_INCEPTION = 6e-4  # the paper's pretraining rate of its Inception extractor
 PRECISIONS = ('auto', 'fp32', 'bf16')
 LOSS_TERMS = (
     'rpn_objectness',
@@ -131,8 +131,8 @@ class TrainConfig:
         default=None,
         metadata=_flag(
             '--lr',
-            f'base learning rate ({PAPER_LR_FROM_SCRATCH:g}; {PAPER_LR_FINE_TUNE:g} with '
-            f'--init-from)',
+            f'base learning rate ({PAPER_LR_FROM_SCRATCH:g}, Inception v2 '
+            f'{PAPER_LR_INCEPTION:g}; half that with --init-from)',
             float,
         ),
     )
@@ -217,6 +217,14 @@ class TrainConfig:
         if unknown:
             raise ConfigError(f'train config: unknown fields {unknown}')
         return cls(**dict(data))
+
+
+def paper_lr(backbone: str, fine_tune: bool) -> float:
+    """The paper's base learning rate for ``backbone``: 1e-3 (ResNets, and here the light
+    net), 6e-4 (Inception v2), "lowered by a factor of 2" when starting from trained
+    weights."""
+    rate = PAPER_LR_INCEPTION if backbone == 'inception_v2' else PAPER_LR_FROM_SCRATCH
+    return rate / 2 if fine_tune else rate
 
 
 def milestones(iters: int) -> tuple[int, int]:
@@ -742,7 +750,7 @@ def train(
     mconf = model.config
     if config.lr is None:
         # Stored resolved, so a resumed run keeps the rate it started with.
-        lr = PAPER_LR_FINE_TUNE if init_from is not None else PAPER_LR_FROM_SCRATCH
+        lr = paper_lr(mconf.detector.backbone, fine_tune=init_from is not None)
         config = replace(config, lr=lr)
     schedule = StepSchedule(float(config.lr), config.iters, config.warmup_iters)  # type: ignore[arg-type]
 
