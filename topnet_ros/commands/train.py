@@ -76,14 +76,14 @@ from topnet_ros.detector.checkpoint import (
 from topnet_ros.detector.model import DetectorLosses, TopNetDetector
 from topnet_ros.detector.targets import FrameTargets
 from topnet_ros.errors import ConfigError, DataError, ModelError, TopnetError
-from topnet_ros.pipeline import cpu_has_fast_bf16, resolve_device
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
+from topnet_ros.pipeline import PRECISIONS, cpu_has_fast_bf16, resolve_device
 
 # The paper's schedule: 350k iterations, x0.1 after 200k and after 300k.
 PAPER_ITERATIONS = 350_000
 PAPER_MILESTONES = (200_000, 300_000)
 PAPER_LR_FROM_SCRATCH = 1e-3  # the ResNet pretraining rate
 PAPER_LR_INCEPTION = 6e-4  # the paper's pretraining rate of its Inception extractor
-PRECISIONS = ('auto', 'fp32', 'bf16')
 LOSS_TERMS = (
     'rpn_objectness',
     'rpn_box',
@@ -176,7 +176,7 @@ class TrainConfig:
         ),
     )
     sensor_height: float = field(
-        default=1.73,
+        default=KITTI_SENSOR_HEIGHT_M,
         metadata=_flag('--sensor-height', 'velodyne height above the ground, m', float),
     )
 
@@ -1251,8 +1251,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action='append',
         default=[],
         metavar='FIELD=VALUE',
-        help='a DetectorConfig field of the preset, e.g. roi_batch_size=128 '
-        '(repeatable; needs --preset)',
+        help='a DetectorConfig field of the preset, e.g. roi_batch_size=128, or the '
+        'features / cell_size of its grid, e.g. features=F2 (repeatable; needs --preset)',
     )
     model.add_argument(
         '--init-from',

@@ -36,6 +36,7 @@ import numpy as np
 
 from topnet_ros.boxes import Boxes
 from topnet_ros.errors import ConfigError, DataError
+from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 # The angular cells of the occlusion test: about the azimuth step (0.08-0.17 deg) and the beam
 # spacing (0.33-0.5 deg) of a Velodyne HDL-64E, a little coarser so that a surface has no holes.
@@ -296,7 +297,7 @@ def paste_objects(
     rng: np.random.Generator,
     *,
     frame_source: str = '',
-    ground_z_m: float = -1.73,
+    ground_z_m: float = -KITTI_SENSOR_HEIGHT_M,
     obstacles: np.ndarray | None = None,
     visible: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> tuple[np.ndarray, Boxes, int]:
