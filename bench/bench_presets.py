@@ -108,7 +108,9 @@ def main() -> int:
     parser.add_argument('--presets', default=','.join(MODEL_PRESETS), help='comma-separated')
     parser.add_argument('--forwards', type=int, default=2, help='timed inference passes (2)')
     parser.add_argument('--warmup', type=int, default=1, help='untimed passes before (1)')
-    parser.add_argument('--steps', type=int, default=5, help='training steps per curve (5)')
+    parser.add_argument(
+        '--steps', type=int, default=5, help='training steps per curve (5; 0: time only)'
+    )
     parser.add_argument('--lr', type=float, default=1e-3, help='learning rate (1e-3)')
     parser.add_argument('--threads', type=int, default=1, help='torch threads (1)')
     args = parser.parse_args()
@@ -133,7 +135,7 @@ def main() -> int:
         boxes = target_boxes(list(frame.labels.objects), frame.calib, config.class_names)
         torch.manual_seed(0)
         wall, cpu = inference_ms(TopNetDetector(config), images, args.forwards, args.warmup)
-        losses = loss_curve(name, images, boxes, args.steps, args.lr)
+        losses = loss_curve(name, images, boxes, args.steps, args.lr) if args.steps else []
         det = config.detector
         extractor = (
             det.backbone
