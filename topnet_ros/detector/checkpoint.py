@@ -106,12 +106,27 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     except Exception as err:  # torch raises many kinds for a corrupt or foreign file
         raise ModelError(f'model file {path} cannot be read as a weights-only torch file: '
                          f'{type(err).__name__}: {err}') from None  # fmt: skip
+    return check_content(content, path)
+
+
+def check_content(
+    content: Any,
+    path: str | Path,
+    required: tuple[str, ...] = ('model_config', 'feature_set', 'state_dict'),
+) -> dict[str, Any]:
+    """``content`` if it is a model-file dict of this code's version holding ``required``.
+
+    The one check of a file's tags, shared by .pt files and the metadata of .onnx files.
+
+    Raises:
+        ModelError: no format tag, another version, or a missing key (names the file).
+    """
     if not isinstance(content, dict) or content.get('format') != FORMAT:
         raise ModelError(f'model file {path} is not a {FORMAT} file (no format tag)')
     if content.get('version') != VERSION:
         raise ModelError(f'model file {path} has format version {content.get("version")}; '
                          f'this code reads version {VERSION}')  # fmt: skip
-    missing = [k for k in ('model_config', 'feature_set', 'state_dict') if k not in content]
+    missing = [k for k in required if k not in content]
     if missing:
         raise ModelError(f'model file {path} lacks {missing}')
     return content
@@ -127,22 +142,33 @@ def weights_of(content: Mapping[str, Any]) -> dict[str, Any]:
     return state
 
 
-def model_from_checkpoint(
-    content: Mapping[str, Any], device: torch.device | str = 'cpu', source: str = '<dict>'
-) -> LoadedModel:
-    """Build the detector of a checkpoint dict (see read_checkpoint) and load its weights."""
+def detector_of(content: Mapping[str, Any], source: str = '<dict>') -> TopNetDetector:
+    """The (untrained) detector a checkpoint dict's configuration and feature set describe.
+
+    Raises:
+        ModelError: a configuration that does not parse, a feature set that is not the
+            configuration's, or parts not implemented (names ``source``).
+    """
     try:
         config = ModelConfig.from_dict(dict(content['model_config']))
         features = FeatureSet.from_dict(dict(content['feature_set']))
-    except ConfigError as err:
+    except (ConfigError, TypeError, ValueError) as err:
         raise ModelError(f'model file {source}: bad configuration: {err}') from None
     if features.name != config.features:
         raise ModelError(f'model file {source}: feature set {features.name!r} does not match '
                          f'the configuration ({config.features!r})')  # fmt: skip
     try:
-        model = TopNetDetector(config, feature_set=features)
+        return TopNetDetector(config, feature_set=features)
     except ConfigError as err:
         raise ModelError(f'model file {source}: {err}') from None
+
+
+def model_from_checkpoint(
+    content: Mapping[str, Any], device: torch.device | str = 'cpu', source: str = '<dict>'
+) -> LoadedModel:
+    """Build the detector of a checkpoint dict (see read_checkpoint) and load its weights."""
+    model = detector_of(content, source)
+    config, features = model.config, model.feature_set
     result = model.load_state_dict(weights_of(content), strict=False)
     if result.missing_keys or result.unexpected_keys:
         raise ModelError(f'model file {source}: weights do not fit the {config.name!r} model '

@@ -100,9 +100,8 @@ class RoICrop(nn.Module):
         self.crop_size = crop_size
         self.min_extent_m = float(min_extent_m)
 
-    def forward(self, features: Tensor, rois: Tensor, per_image: tuple[int, ...]) -> Tensor:
-        """(B, C, H, W) features, (R, 4) RoIs -> (R, C, crop / 2, crop / 2) float32."""
-        _, channels, rows, cols = features.shape
+    def sample_grid(self, rois: Tensor, rows: int, cols: int) -> Tensor:
+        """(R, 4) RoIs -> (R, n, n, 2) grid_sample positions on a rows x cols feature map."""
         n = self.crop_size
         step = self.stride * self.spec.cell_size
         t = (torch.arange(n, device=rois.device, dtype=torch.float32) + 0.5) / n  # (n,)
@@ -115,27 +114,42 @@ class RoICrop(nn.Module):
         v = (rois[:, 1:2] + t * (rois[:, 3:4] - rois[:, 1:2]) - self.spec.y_range[0]) / step
         gu = (2 / rows) * u - 1  # (R, n) along H
         gv = (2 / cols) * v - 1  # (R, n) along W
-        grid = torch.stack(
+        return torch.stack(
             [gv[:, None, :].expand(-1, n, n), gu[:, :, None].expand(-1, n, n)], dim=-1
         )  # (R, n, n, 2), [..., 0] along W
+
+    def crop_image(self, features: Tensor, grid: Tensor) -> Tensor:
+        """(1, C, H, W) features of one image, (R, n, n, 2) positions -> (R, C, n/2, n/2).
+
+        Shapes are taken with -1 where they depend on R, so that an ONNX export traces one
+        graph for any number of RoIs.
+        """
+        channels = features.shape[1]
+        n = self.crop_size
+        # The RoIs stacked along H: one grid_sample call per image; float32 sampling, as
+        # bf16 positions would be off by a tenth of a feature cell.
+        out = F.grid_sample(features.float(), grid.reshape(1, -1, n, 2), mode='bilinear',
+                            padding_mode='zeros', align_corners=False)  # fmt: skip
+        # 2 x 2 max-pool as two elementwise maxima over a view: F.max_pool2d on this tall,
+        # narrow map is some 20 times slower on a CPU. Each RoI is a block of n (even) rows,
+        # so no window straddles two RoIs.
+        out = out.reshape(channels, -1, 2, n // 2, 2)
+        out = torch.maximum(out[:, :, 0], out[:, :, 1])  # (C, R n / 2, n / 2, 2)
+        out = torch.maximum(out[..., 0], out[..., 1])  # (C, R n / 2, n / 2)
+        return out.reshape(channels, -1, n // 2, n // 2).transpose(0, 1)
+
+    def forward(self, features: Tensor, rois: Tensor, per_image: tuple[int, ...]) -> Tensor:
+        """(B, C, H, W) features, (R, 4) RoIs -> (R, C, crop / 2, crop / 2) float32."""
+        _, channels, rows, cols = features.shape
+        n = self.crop_size
+        grid = self.sample_grid(rois, rows, cols)
         crops = []
         start = 0
         for b, count in enumerate(per_image):
             if count == 0:
                 continue
-            # The RoIs of an image stacked along H: one grid_sample call per image; float32
-            # sampling, as bf16 positions would be off by a tenth of a feature cell.
-            part = grid[start : start + count].reshape(1, count * n, n, 2)
+            crops.append(self.crop_image(features[b : b + 1], grid[start : start + count]))
             start += count
-            out = F.grid_sample(features[b : b + 1].float(), part, mode='bilinear',
-                                padding_mode='zeros', align_corners=False)  # fmt: skip
-            # 2 x 2 max-pool as two elementwise maxima over a view: F.max_pool2d on this tall,
-            # narrow map is some 20 times slower on a CPU. Each RoI is a block of n (even)
-            # rows, so no window straddles two RoIs.
-            out = out.view(channels, count * n // 2, 2, n // 2, 2)
-            out = torch.maximum(out[:, :, 0], out[:, :, 1])  # (C, R n / 2, n / 2, 2)
-            out = torch.maximum(out[..., 0], out[..., 1])  # (C, R n / 2, n / 2)
-            crops.append(out.view(channels, count, n // 2, n // 2).transpose(0, 1))
         if not crops:
             return features.new_zeros((0, channels, n // 2, n // 2), dtype=torch.float32)
         return torch.cat(crops).contiguous()  # (R, C, n / 2, n / 2)
