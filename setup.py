@@ -31,6 +31,9 @@ setup(
     install_requires=['numpy>=1.26', 'pyyaml', 'torch>=2.1', 'numba>=0.59', 'rosbags>=0.10'],
     extras_require={
         'render': ['matplotlib>=3.7'],
+        # ONNX export (topnet export OUT.onnx) and the ONNX Runtime backend (model_path
+        # ending in .onnx); for the CUDA / TensorRT providers install onnxruntime-gpu instead.
+        'onnx': ['onnx>=1.16', 'onnxruntime>=1.18'],
         'test': ['pytest>=7', 'ruff>=0.6', 'mypy>=1.10', 'mcap>=1.1', 'matplotlib>=3.7'],
     },
     zip_safe=True,

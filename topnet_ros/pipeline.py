@@ -23,6 +23,7 @@ from topnet_ros.boxes import Boxes
 from topnet_ros.config import CLASS_HEIGHTS_M, FeatureSet, GridSpec, ModelConfig, feature_set
 from topnet_ros.detector.checkpoint import load_model
 from topnet_ros.detector.model import TopNetDetector
+from topnet_ros.detector.onnx_model import OnnxDetector, is_onnx_path, load_onnx_model
 from topnet_ros.detector.postprocess import gate_heights, measure_heights
 from topnet_ros.errors import ConfigError, DataError, ModelError
 from topnet_ros.grid import GridMap, build_grid
@@ -63,9 +64,17 @@ def cpu_has_fast_bf16() -> bool:
         return False
 
 
-def _precision(precision: str, device: torch.device) -> torch.dtype | None:
+def _precision(precision: str, device: torch.device, onnx: bool = False) -> torch.dtype | None:
     if precision not in PRECISIONS:
         raise ConfigError(f'precision must be one of {list(PRECISIONS)}, got {precision!r}')
+    if onnx:
+        # An ONNX file runs at the precision it was exported in (float32, or int8).
+        if precision == 'bf16':
+            raise ConfigError(
+                "precision 'bf16' is for the torch backend; an ONNX model file "
+                'runs at the precision it was exported in'
+            )
+        return None
     if precision == 'fp32':
         return None
     if precision == 'bf16':
@@ -139,7 +148,8 @@ class Pipeline:
     """Points -> grid -> tensor -> detections, with per-stage timings.
 
     Args:
-        model: the detector (put in eval mode and on ``device``).
+        model: the detector (put in eval mode and on ``device``): torch's, or an ONNX model
+            file's on ONNX Runtime (topnet_ros.detector.onnx_model).
         model_config: its configuration (must be the model's).
         device: 'cpu', 'cuda' or 'auto'.
         feature_set: the feature set with the normalisation the model was trained with
@@ -157,7 +167,7 @@ class Pipeline:
 
     def __init__(
         self,
-        model: TopNetDetector,
+        model: TopNetDetector | OnnxDetector,
         model_config: ModelConfig,
         device: str | torch.device = 'cpu',
         *,
@@ -172,7 +182,9 @@ class Pipeline:
         if model.config != model_config:
             raise ModelError(f'Pipeline: the model was built for {model.config.name!r}, not '
                              f'for the given configuration {model_config.name!r}')  # fmt: skip
-        self.device = resolve_device(device)
+        onnx = isinstance(model, OnnxDetector)
+        # ONNX Runtime hands back numpy arrays: the code between its parts runs on the CPU.
+        self.device = torch.device('cpu') if onnx else resolve_device(device)
         self.model = model.to(self.device).eval()
         self.model_config = model_config
         self._feature_set = model.feature_set if feature_set is None else feature_set
@@ -186,7 +198,7 @@ class Pipeline:
         self.nms_iou = det.nms_iou if nms_iou is None else float(nms_iou)
         if not 0.0 <= self.nms_iou <= 1.0:
             raise ConfigError(f'nms_iou must be in [0, 1], got {self.nms_iou}')
-        self.autocast_dtype = _precision(precision, self.device)
+        self.autocast_dtype = _precision(precision, self.device, onnx)
         self.sensor_height = float(sensor_height)
         if not np.isfinite(self.sensor_height):
             raise ConfigError(f'sensor_height must be finite, got {sensor_height}')
@@ -204,11 +216,15 @@ class Pipeline:
         tuned_thresholds: bool = False,
         **options: Any,
     ) -> Pipeline:
-        """The pipeline of a model file (or training checkpoint).
+        """The pipeline of a model file (or training checkpoint, or ONNX export).
+
+        A path ending in .onnx runs on ONNX Runtime (``topnet export MODEL OUT.onnx``
+        writes one; needs the ``onnx`` extra), anything else on torch.
 
         Args:
             path: the file.
-            device: 'cpu', 'cuda' or 'auto'.
+            device: 'cpu', 'cuda' or 'auto' (ONNX: CUDA or TensorRT execution providers
+                where onnxruntime has them).
             grid_spec: the grid the caller expects; refused unless the model's.
             features: the feature set the caller expects; refused unless the model's.
             tuned_thresholds: classes that ``score_thresholds`` leaves out (a mapping) or all
@@ -222,8 +238,13 @@ class Pipeline:
             ModelError: an unreadable or foreign file, or a grid / feature request that the
                 model was not trained for (the message names the file and both values).
         """
-        dev = resolve_device(device)
-        loaded = load_model(path, dev)
+        loaded: Any
+        if is_onnx_path(path):
+            dev = torch.device('cpu')
+            loaded = load_onnx_model(path, str(device))
+        else:
+            dev = resolve_device(device)
+            loaded = load_model(path, dev)
         config = loaded.config
         if grid_spec is not None and grid_spec != config.grid:
             raise ModelError(f'model file {path} was trained on {config.grid}, but '
@@ -240,7 +261,8 @@ class Pipeline:
             options['score_thresholds'] = _with_tuned(
                 options.get('score_thresholds'), loaded.metadata, config
             )
-        return cls(loaded.model, config, dev, feature_set=loaded.feature_set,
+        model = loaded if isinstance(loaded, OnnxDetector) else loaded.model
+        return cls(model, config, dev, feature_set=loaded.feature_set,
                    source=str(path), **options)  # fmt: skip
 
     @property
