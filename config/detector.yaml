@@ -2,11 +2,11 @@
 # Generated from topnet_ros/node_core.py NodeConfig by tools/node_params.py.
 /**:
   ros__parameters:
-    # model file (.pt, weights and config); empty: the built-in model
+    # model file: .pt (torch) or .onnx (ONNX Runtime); empty: the built-in model
     model_path: ''
     # where the network runs: auto (cuda if present), cpu or cuda
     device: 'auto'
-    # CPU threads of the network (torch); 0: torch's default (all cores)
+    # CPU threads of the network (torch or ONNX Runtime); 0: torch's default (all cores)
     num_threads: 1
     # PointCloud2 field read as intensity; empty: the first of intensity, i, reflectance
     intensity_field: ''

@@ -112,10 +112,12 @@ def _param(default: Any, description: str, ros_name: str | None = None) -> Any:
 class NodeConfig:
     """The detector node's parameters, with their defaults (one field per ROS parameter)."""
 
-    model_path: str = _param('', 'model file (.pt, weights and config); empty: the built-in model')
+    model_path: str = _param(
+        '', 'model file: .pt (torch) or .onnx (ONNX Runtime); empty: the built-in model'
+    )
     device: str = _param('auto', 'where the network runs: auto (cuda if present), cpu or cuda')
     num_threads: int = _param(
-        1, "CPU threads of the network (torch); 0: torch's default (all cores)"
+        1, "CPU threads of the network (torch or ONNX Runtime); 0: torch's default (all cores)"
     )
     intensity_field: str = _param(
         '', 'PointCloud2 field read as intensity; empty: the first of intensity, i, reflectance'
