@@ -112,6 +112,19 @@ def test_detector_settings_from_strings() -> None:
         with_detector_settings(base, ['roi_min_crop_m=-0.5'])
 
 
+def test_settings_vary_features_and_cell_size_like_table_2() -> None:
+    base = model_preset('default')
+    got = with_detector_settings(base, ['features=F1star', 'cell_size=0.10'])
+    assert got.features == 'F1*' and got.grid.cell_size == 0.10
+    # The preset's 60 x 60 m extent at 0.10 m: 600 x 600 cells instead of 400 x 400.
+    assert (got.grid.rows, got.grid.cols) == (600, 600)
+    assert got.grid.x_range == base.grid.x_range and got.detector == base.detector
+    with pytest.raises(ConfigError, match='features'):
+        with_detector_settings(base, ['features=F9'])
+    with pytest.raises(ConfigError, match='cell_size'):
+        with_detector_settings(base, ['cell_size=0.13'])
+
+
 def test_feature_alias_is_stored_canonically() -> None:
     config = ModelConfig(features='F1star')
     assert config.features == 'F1*'
@@ -275,3 +288,27 @@ def test_ignore_regions_are_neither_objects_nor_background() -> None:
     assert torch.equal(plain & ~ignoring, plain & near)
     plain_roi, ignoring_roi = seen['roi']
     assert int(ignoring_roi.sum()) <= int(plain_roi.sum())
+
+
+def test_zero_proposals_give_zero_detections() -> None:
+    """NaN weights (a diverged run) decode to no proposal at all: the first stage's NMS, the
+    second stage and the pipeline (the node's warm-up among them) give no box, no error."""
+    import numpy as np
+
+    from topnet_ros.detector.rpn import greedy_nms_top
+    from topnet_ros.pipeline import Pipeline
+
+    assert greedy_nms_top(torch.zeros((0, 4)), 0.7, 100).tolist() == []
+    torch.manual_seed(0)
+    model = TopNetDetector(small_config()).eval()
+    with torch.no_grad():
+        for p in model.parameters():
+            p.fill_(float('nan'))
+    image, _ = frame()
+    with torch.no_grad():
+        out = model(image)
+    assert [len(p) for p in out.proposals] == [0]
+    pipeline = Pipeline(model, model.config)
+    pipeline.warm_up()
+    points = np.random.default_rng(0).uniform(0, 20, (500, 4)).astype(np.float32)
+    assert len(pipeline(points).detections) == 0

@@ -14,9 +14,7 @@ Bags are read and written through :mod:`topnet_ros.commands.bagio`.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,16 +29,18 @@ from topnet_ros.commands.bagio import (
     STORAGES,
     BagReader,
     BagWriter,
+    StopSignals,
     connection_msgdef,
     connection_qos,
     open_reader,
     prepare_output,
     qos_profile,
 )
-from topnet_ros.errors import ConfigError, DataError
+from topnet_ros.errors import ConfigError, DataError, OutputError, describe
 from topnet_ros.node_core import OUTPUT_TOPICS, OutputTopic
 
 POINTCLOUD2 = 'sensor_msgs/msg/PointCloud2'
+
 # ---------------------------------------------------------------------------------------------
 # Replay
 
@@ -64,6 +64,12 @@ class ReplaySummary:
         stopped: None when the whole bag was replayed, else why it stopped early.
         errors: the first few rejection messages.
         counts: messages written per output topic.
+        recovered: None, or what was read of an input bag that could not be opened whole
+            (a cut mcap; see bagio.BagReader).
+        output_fault: True when it stopped because ``out_bag`` could not be written (a full
+            disk); ``stopped`` then says what the bag holds.
+        exit_code: 128 + the signal's number when a signal stopped it (130 for Ctrl-C,
+            143 for SIGTERM, 129 for SIGHUP), else 0.
     """
 
     in_bag: Path
@@ -82,6 +88,9 @@ class ReplaySummary:
     stopped: str | None = None
     errors: list[str] = field(default_factory=list)
     counts: dict[str, int] = field(default_factory=dict)
+    recovered: str | None = None
+    output_fault: bool = False
+    exit_code: int = 0
 
     def report(self) -> str:
         """A few lines for the terminal: how far it got, and where the outputs are."""
@@ -89,15 +98,21 @@ class ReplaySummary:
             f'{self.processed}/{self.clouds_total} clouds of {self.topic} replayed into '
             f'{self.out_bag}' + (f' ({self.rejected} rejected)' if self.rejected else '')
         ]
+        if self.output_fault:
+            held = self.counts.get(OUTPUT_TOPICS.detections.bag_topic(), 0)
+            lines[0] += f'; it holds the outputs of {held} of them'
         if self.first_stamp_ns is not None:
             lines.append(f'  stamps {_fmt_stamp(self.first_stamp_ns)} .. '
                          f'{_fmt_stamp(self.last_stamp_ns)}')  # fmt: skip
+        if self.recovered is not None:
+            lines.append(f'  input: {self.recovered}')
         lines.extend(f'  rejected: {e}' for e in self.errors)
         if self.stopped is not None:
-            lines.append(
-                f'  stopped early after {self.clouds_read} of {self.clouds_total} clouds: '
-                f'{self.stopped}; {self.out_bag} is a complete bag of everything before it'
-            )
+            kept = '' if self.output_fault else (
+                f'; {self.out_bag} is a complete bag of everything before it'
+            )  # fmt: skip
+            lines.append(f'  stopped early after {self.clouds_read} of {self.clouds_total} '
+                         f'clouds: {self.stopped}{kept}')  # fmt: skip
         lines.append('  written: ' + ', '.join(f'{t} {n}' for t, n in self.counts.items()))
         return '\n'.join(lines)
 
@@ -147,34 +162,8 @@ def output_topics(config: Any) -> list[str]:
     return topics
 
 
-class _Interrupt:
-    """Turns the first Ctrl-C into a flag checked between clouds (so no message is cut).
-
-    A second Ctrl-C raises KeyboardInterrupt as usual. Outside the main thread signals cannot
-    be caught; KeyboardInterrupt then stops the replay the same way.
-    """
-
-    def __init__(self) -> None:
-        self.requested = False
-        self._old: Any = None
-
-    def _handler(self, signum: int, frame: Any) -> None:
-        if self.requested:
-            raise KeyboardInterrupt
-        self.requested = True
-
-    def __enter__(self) -> _Interrupt:
-        if threading.current_thread() is threading.main_thread():
-            self._old = signal.signal(signal.SIGINT, self._handler)
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-
-
 def replay_bag(
-    in_bag: str | Path,
+    in_bag: str | Path | BagReader,
     out_bag: str | Path,
     core: Any,
     *,
@@ -189,7 +178,7 @@ def replay_bag(
     """Run every cloud of ``topic`` in ``in_bag`` through ``core``, writing ``out_bag``.
 
     Args:
-        in_bag: a rosbag2 bag (mcap or sqlite3).
+        in_bag: a rosbag2 bag (mcap or sqlite3), or a BagReader of one (left open).
         out_bag: the bag to create (an existing one is replaced only with ``force``).
         core: a :class:`~topnet_ros.node_core.NodeCore` of a RosbagsFamily (its typestore
             serialises the outputs).
@@ -203,24 +192,28 @@ def replay_bag(
         on_output: called with each NodeOutput (tests, benchmarks).
 
     Returns:
-        A :class:`ReplaySummary`. A Ctrl-C or a cloud that cannot be decoded stops the
-        replay early (``summary.stopped`` says why); ``out_bag`` is then still a complete,
-        readable bag of everything processed before.
+        A :class:`ReplaySummary`. A Ctrl-C, SIGTERM or SIGHUP (see bagio.StopSignals) or a
+        cloud that cannot be decoded stops the replay early (``summary.stopped`` says why);
+        ``out_bag`` is then still a complete, readable bag of everything processed before.
+        A fault writing ``out_bag`` (a full disk) stops it too, with the bag closed on what
+        reached the disk (see BagWriter).
 
     Raises:
         DataError: the input cannot be opened, has no such topic, or ``out_bag`` exists.
     """
     from topnet_ros.commands.progress import Progress
 
-    in_bag, out_bag = Path(in_bag), Path(out_bag)
-    if out_bag.resolve() == in_bag.resolve():
+    out_bag = Path(out_bag)
+    in_path = in_bag.path if isinstance(in_bag, BagReader) else Path(in_bag)
+    if out_bag.resolve() == in_path.resolve():
         raise DataError(f'{out_bag}: the output bag cannot be the input bag')
-    reader = open_reader(in_bag)
+    reader = in_bag if isinstance(in_bag, BagReader) else open_reader(in_bag)
     writer: BagWriter | None = None
     try:
         name = cloud_topic(reader.connections, topic)
         cloud_conns = [c for c in reader.connections if c.topic == name]
-        summary = ReplaySummary(in_bag, out_bag, name, sum(c.msgcount for c in cloud_conns))
+        summary = ReplaySummary(in_path, out_bag, name, sum(c.msgcount for c in cloud_conns))
+        summary.recovered = reader.recovered
         written = set(output_topics(core.config))
         if copy_input:
             conns = [c for c in reader.connections if c.topic not in written]
@@ -230,18 +223,22 @@ def replay_bag(
         writer = BagWriter(out_bag, storage, core.family.typestore)
         bar = Progress(summary.clouds_total, 'scans', desc='replay', stream=stream,
                        enabled=progress)  # fmt: skip
-        with _Interrupt() as interrupt, bar:
-            _replay_loop(
-                reader, writer, core, conns, name, summary, interrupt, bar, on_output, copy_input
-            )
-        if summary.last_log_ns is not None and summary.diagnosed_clouds != summary.clouds_read:
-            # The final counts, however the replay ended.
-            _write_diagnostics(writer, core, summary.last_log_ns, summary)
+        try:
+            with StopSignals() as interrupt, bar:
+                _replay_loop(reader, writer, core, conns, name, summary, interrupt, bar,
+                             on_output, copy_input)  # fmt: skip
+            if summary.last_log_ns is not None and summary.diagnosed_clouds != summary.clouds_read:
+                # The final counts, however the replay ended.
+                _write_diagnostics(writer, core, summary.last_log_ns, summary)
+            writer.close()
+        except OutputError as err:  # the bag is closed with what reached the disk
+            summary.stopped, summary.output_fault = str(err), True
     finally:
         if writer is not None:
             writer.close()
             summary.counts = dict(writer.counts)
-        reader.close()
+        if reader is not in_bag:
+            reader.close()
     return summary
 
 
@@ -252,29 +249,27 @@ def _replay_loop(
     conns: list[Connection],
     cloud_topic_name: str,
     summary: ReplaySummary,
-    interrupt: _Interrupt,
+    interrupt: StopSignals,
     bar: Any,
     on_output: Callable[[Any], None] | None,
     copy_input: bool,
 ) -> None:
     messages = reader.messages(connections=conns)
-    index = 0
     while True:
         if interrupt.requested:
-            summary.stopped = 'interrupted (Ctrl-C)'
+            summary.stopped, summary.exit_code = interrupt.reason(), interrupt.exit_code()
             return
         try:
             item = next(messages, None)
         except KeyboardInterrupt:
-            summary.stopped = 'interrupted (Ctrl-C)'
+            summary.stopped, summary.exit_code = interrupt.reason(), interrupt.exit_code()
             return
-        except Exception as err:  # a damaged file: rosbags and the storages raise many types
-            summary.stopped = f'the input bag is unreadable after message {index}: {err}'
+        except DataError as err:  # a damaged file (BagReader.messages says where)
+            summary.stopped = str(err)
             return
         if item is None:
             return
         conn, log_ns, raw = item
-        index += 1
         if conn.topic != cloud_topic_name:
             _copy(writer, conn, log_ns, raw)
             summary.copied += 1
@@ -299,7 +294,7 @@ def _replay_loop(
             out = core.process(msg)
         except KeyboardInterrupt:
             summary.clouds_read -= 1
-            summary.stopped = 'interrupted (Ctrl-C)'
+            summary.stopped, summary.exit_code = interrupt.reason(), interrupt.exit_code()
             return
         except Exception as err:  # as in the node: one cloud never ends the run
             core.bad += 1
@@ -406,8 +401,8 @@ def load_node_config(params: str | Path | None = None, model: str | Path | None 
         path = Path(params)
         try:
             doc = yaml.safe_load(path.read_text())
-        except (OSError, yaml.YAMLError) as err:
-            raise ConfigError(f'{path}: cannot read the parameter file: {err}') from None
+        except (OSError, UnicodeDecodeError, yaml.YAMLError) as err:
+            raise ConfigError(f'{path}: cannot read the parameter file: {describe(err)}') from None
         block = None
         if isinstance(doc, Mapping):
             block = next((v['ros__parameters'] for v in doc.values()
@@ -459,7 +454,9 @@ def add_output_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    """``topnet replay``: 0 when the whole bag was replayed, 130 on Ctrl-C, 1 on corrupt input."""
+    """``topnet replay``: 0 when the whole bag was replayed, 128 + the signal's number when
+    one stopped it (130 for Ctrl-C, 143 for SIGTERM), 1 on corrupt input, a full disk, or
+    when not one cloud could be replayed (all rejected, or none there)."""
     config = load_node_config(args.params, args.model)
     if config.target_frame:
         raise ConfigError(f'parameter target_frame: replay works in the cloud frame (a bag has '
@@ -467,14 +464,20 @@ def run(args: argparse.Namespace) -> int:
     # Check the bags before paying for the model.
     if args.out_bag.exists() and not args.force:
         raise DataError(f'{args.out_bag} exists; pass --force to overwrite it')
-    open_reader(args.in_bag).close()
-    core = make_core(load_pipeline(config), config)
-    summary = replay_bag(
-        args.in_bag, args.out_bag, core, topic=args.topic, copy_input=args.copy_input,
-        force=args.force, storage=args.storage, progress=not args.no_progress,
-    )  # fmt: skip
+    with open_reader(args.in_bag) as reader:
+        core = make_core(load_pipeline(config), config)
+        summary = replay_bag(
+            reader, args.out_bag, core, topic=args.topic, copy_input=args.copy_input,
+            force=args.force, storage=args.storage, progress=not args.no_progress,
+        )  # fmt: skip
     print(summary.report())
     sys.stdout.flush()
-    if summary.stopped is None:
-        return 0
-    return 130 if summary.stopped.startswith('interrupted') else 1
+    if summary.stopped is not None:
+        return summary.exit_code or 1
+    if summary.processed == 0:  # nothing replayed is a failure, not a success
+        if summary.rejected == 0:
+            raise DataError(f'{args.in_bag}: {summary.topic} holds no cloud')
+        raise DataError(f'all {summary.rejected} clouds of {summary.topic} were rejected '
+                        f'({summary.errors[0]}); the output bag holds only '
+                        f'{OUTPUT_TOPICS.diagnostics.bag_topic()}')  # fmt: skip
+    return 0

@@ -19,18 +19,21 @@ checkpoint down to a model file for shipping.
 
 from __future__ import annotations
 
+import contextlib
+import dataclasses
 import os
 import tempfile
-from collections.abc import Mapping
+import typing
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import torch
 
 from topnet_ros.config import FeatureSet, ModelConfig
 from topnet_ros.detector.model import TopNetDetector
-from topnet_ros.errors import ConfigError, ModelError
+from topnet_ros.errors import ConfigError, ModelError, writing
 
 FORMAT = 'topnet_ros.model'
 VERSION = 1
@@ -71,18 +74,48 @@ def model_file_dict(
 
 
 def save_checkpoint(path: str | Path, content: Mapping[str, Any]) -> Path:
-    """Write a checkpoint dict atomically (a temporary file renamed into place)."""
+    """Write a checkpoint dict atomically (a temporary file renamed into place).
+
+    Raises:
+        OutputError: the file cannot be written (a missing folder, a read-only file system,
+            a full disk); nothing is left behind.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
-    try:
-        with os.fdopen(fd, 'wb') as f:
-            torch.save(dict(content), f)
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    with writing(path, 'the model file'):
+        path.parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(prefix=path.name + '.', suffix='.tmp', dir=path.parent)
+        try:
+            with os.fdopen(fd, 'wb') as f:
+                _save(dict(content), f)
+            os.replace(tmp, path)
+        except BaseException:
+            Path(tmp).unlink(missing_ok=True)
+            raise
     return path
+
+
+def _save(content: dict[str, Any], file: BinaryIO) -> None:
+    """torch.save, with the OSError of a failed write raised as itself: torch reports one
+    as a RuntimeError ('unexpected pos ...') that does not say what happened."""
+    failed: list[OSError] = []
+
+    class Recorded:
+        def write(self, data: Any) -> int:
+            try:
+                return file.write(data)
+            except OSError as err:
+                failed.append(err)
+                raise
+
+        def flush(self) -> None:
+            file.flush()
+
+    try:
+        torch.save(content, typing.cast(BinaryIO, Recorded()))  # torch needs write and flush
+    except RuntimeError:
+        if failed:
+            raise failed[0] from None
+        raise
 
 
 def save_model(
@@ -92,11 +125,34 @@ def save_model(
     return save_checkpoint(path, model_file_dict(model, metadata))
 
 
+# torch's weights-only refusal: paragraphs of advice around the reason, which is kept (the
+# advice is to load the file with code execution allowed, which is not wanted here).
+_WEIGHTS_ONLY_REASON = 'WeightsUnpickler error:'
+_ADVICE = ('Check the documentation', 'Please use `torch.serialization')
+
+
+def _load_failure(err: Exception) -> str:
+    """Why torch.load failed, in one line: its reason without the advice around it."""
+    text = str(err)
+    if _WEIGHTS_ONLY_REASON in text:
+        text = text.split(_WEIGHTS_ONLY_REASON, 1)[1]
+    for advice in _ADVICE:
+        text = text.split(advice, 1)[0]
+    text = ' '.join(text.split())
+    if len(text) > 300:
+        text = text[:300] + '...'
+    return f'{type(err).__name__}: {text}'
+
+
 def read_checkpoint(path: str | Path) -> dict[str, Any]:
-    """The dict of a model file or training checkpoint, tensors on the CPU.
+    """The dict of a model file or training checkpoint, tensors on the CPU, checked.
+
+    The description entries are checked by :func:`parse_description` and the weights by
+    :func:`weights_of`, so no reader meets an entry of the wrong type later.
 
     Raises:
-        ModelError: missing, unreadable or not a topnet_ros model file (names the file).
+        ModelError: missing, unreadable or not a topnet_ros model file, or an entry of the
+            wrong type (names the file and the entry).
     """
     path = Path(path)
     if not path.is_file():
@@ -105,93 +161,244 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
         content = torch.load(path, map_location='cpu', weights_only=True)
     except Exception as err:  # torch raises many kinds for a corrupt or foreign file
         raise ModelError(f'model file {path} cannot be read as a weights-only torch file: '
-                         f'{type(err).__name__}: {err}') from None  # fmt: skip
-    return check_content(content, path)
-
-
-def check_content(
-    content: Any,
-    path: str | Path,
-    required: tuple[str, ...] = ('model_config', 'feature_set', 'state_dict'),
-) -> dict[str, Any]:
-    """``content`` if it is a model-file dict of this code's version holding ``required``.
-
-    The one check of a file's tags, shared by .pt files and the metadata of .onnx files.
-
-    Raises:
-        ModelError: no format tag, another version, or a missing key (names the file).
-    """
-    if not isinstance(content, dict) or content.get('format') != FORMAT:
-        raise ModelError(f'model file {path} is not a {FORMAT} file (no format tag)')
-    if content.get('version') != VERSION:
-        raise ModelError(f'model file {path} has format version {content.get("version")}; '
-                         f'this code reads version {VERSION}')  # fmt: skip
-    missing = [k for k in required if k not in content]
-    if missing:
-        raise ModelError(f'model file {path} lacks {missing}')
+                         f'{_load_failure(err)}') from None  # fmt: skip
+    parse_description(content, str(path))
+    weights_of(content, str(path))
     return content
 
 
-def weights_of(content: Mapping[str, Any]) -> dict[str, Any]:
-    """The state dict of a checkpoint dict, without the 'module.' that DistributedDataParallel
-    puts before every name."""
-    state = dict(content['state_dict'])
-    prefix = 'module.'
-    if state and all(k.startswith(prefix) for k in state):
-        return {k[len(prefix) :]: v for k, v in state.items()}
-    return state
+# ---------------------------------------------------------------------------------------------
+# The one check of a model file's contents
 
 
-def detector_of(content: Mapping[str, Any], source: str = '<dict>') -> TopNetDetector:
-    """The (untrained) detector a checkpoint dict's configuration and feature set describe.
+@dataclass(frozen=True)
+class ModelDescription:
+    """What a model file says about its weights: what builds the detector and uses it.
+
+    A model exported in another weights format (ONNX is planned) keeps the same entries in a
+    file beside its weights, and goes through :func:`parse_description` as this one does.
+
+    Attributes:
+        config: the ModelConfig (grid, features, detector, classes).
+        feature_set: the layers and normalisation constants the weights were trained with.
+        metadata: plain values; ``score_thresholds`` (class name -> [0, 1]) is checked.
+    """
+
+    config: ModelConfig
+    feature_set: FeatureSet
+    metadata: dict[str, Any]
+
+
+class _Entry(Exception):
+    """An entry of the wrong type or shape; the message names it ('model_config.grid ...')."""
+
+
+def parse_description(content: Any, source: str) -> ModelDescription:
+    """Check every description entry of a model file and build it.
+
+    Checked, in this order: the format tag and version; ``model_config`` and
+    ``feature_set`` field by field against the fields of ModelConfig (GridSpec,
+    DetectorConfig) and FeatureSet and their annotated types (a number where a float
+    belongs, a mapping where a dataclass does, ...); then their own checks (ranges, the grid
+    size bound, a known feature set); ``metadata`` a mapping with string keys, its
+    ``score_thresholds`` a mapping of class names to numbers in [0, 1].
+
+    Args:
+        content: the file's dict (a torch model file, or the description beside other
+            weights).
+        source: the file, for messages.
 
     Raises:
-        ModelError: a configuration that does not parse, a feature set that is not the
-            configuration's, or parts not implemented (names ``source``).
+        ModelError: 'model file SOURCE: ENTRY must be ..., got ...' for the first entry
+            that is wrong.
     """
+    if not isinstance(content, Mapping) or content.get('format') != FORMAT:
+        raise ModelError(f'model file {source} is not a {FORMAT} file (no format tag)')
+    if content.get('version') != VERSION:
+        raise ModelError(f'model file {source} has format version {content.get("version")}; '
+                         f'this code reads version {VERSION}')  # fmt: skip
+    missing = [k for k in ('model_config', 'feature_set') if k not in content]
+    if missing:
+        raise ModelError(f'model file {source} lacks {missing}')
+    try:
+        _check_fields(ModelConfig, content['model_config'], 'model_config')
+        _check_fields(FeatureSet, content['feature_set'], 'feature_set')
+        metadata = content.get('metadata') or {}
+        _check_metadata(metadata)
+    except _Entry as err:
+        raise ModelError(f'model file {source}: {err}') from None
     try:
         config = ModelConfig.from_dict(dict(content['model_config']))
         features = FeatureSet.from_dict(dict(content['feature_set']))
-    except (ConfigError, TypeError, ValueError) as err:
+    except ConfigError as err:
         raise ModelError(f'model file {source}: bad configuration: {err}') from None
     if features.name != config.features:
         raise ModelError(f'model file {source}: feature set {features.name!r} does not match '
                          f'the configuration ({config.features!r})')  # fmt: skip
-    try:
-        return TopNetDetector(config, feature_set=features)
-    except ConfigError as err:
-        raise ModelError(f'model file {source}: {err}') from None
+    return ModelDescription(config, features, dict(metadata))
+
+
+def _check_fields(cls: Any, data: Any, where: str) -> None:
+    """``data`` holds only fields of the dataclass ``cls``, each of its annotated type."""
+    if not isinstance(data, Mapping):
+        raise _Entry(f'{where} must be a mapping, got {type(data).__name__}')
+    hints = typing.get_type_hints(cls)
+    for key, value in data.items():
+        if not isinstance(key, str) or key not in hints:
+            raise _Entry(f'{where} has no field {_short(key)}')
+        _check_value(hints[key], value, f'{where}.{key}')
+
+
+def _check_value(hint: Any, value: Any, where: str) -> None:
+    if dataclasses.is_dataclass(hint):
+        _check_fields(hint, value, where)
+        return
+    if typing.get_origin(hint) is tuple:
+        if not isinstance(value, list | tuple):
+            raise _Entry(f'{where} must be a list, got {_short(value)}')
+        args = typing.get_args(hint)
+        if len(args) == 2 and args[1] is Ellipsis:
+            args = (args[0],) * len(value)
+        elif len(value) != len(args):
+            raise _Entry(f'{where} must hold {len(args)} values, got {len(value)}')
+        for k, (item_hint, item) in enumerate(zip(args, value)):
+            _check_value(item_hint, item, f'{where}[{k}]')
+        return
+    kinds = {float: ('a number', (int, float)), int: ('an integer', (int,)),
+             bool: ('true or false', (bool,)), str: ('a string', (str,))}  # fmt: skip
+    if hint not in kinds:  # a config field of a kind this check does not know yet
+        raise TypeError(f'{where}: no check for fields of type {hint!r}')
+    what, types = kinds[hint]
+    if not isinstance(value, types) or (hint is not bool and isinstance(value, bool)):
+        raise _Entry(f'{where} must be {what}, got {_short(value)}')
+    if hint is int and isinstance(value, int) and not -_INT_LIMIT < value < _INT_LIMIT:
+        # sizes and counts: torch's int
+        raise _Entry(f'{where} must be an integer of magnitude below 2**31, got {_short(value)}')
+
+
+_INT_LIMIT = 2**31
+
+
+def _check_metadata(metadata: Any) -> None:
+    if not isinstance(metadata, Mapping):
+        raise _Entry(f'metadata must be a mapping, got {type(metadata).__name__}')
+    bad = [k for k in metadata if not isinstance(k, str)]
+    if bad:
+        raise _Entry(f'metadata keys must be strings, got {_short(bad[0])}')
+    tuned = metadata.get('score_thresholds')
+    if tuned is None:
+        return
+    if not isinstance(tuned, Mapping):
+        raise _Entry(f'metadata.score_thresholds must be a mapping, got {type(tuned).__name__}')
+    for name, value in tuned.items():
+        number = isinstance(value, int | float) and not isinstance(value, bool)
+        if not isinstance(name, str) or not number or not 0.0 <= value <= 1.0:
+            raise _Entry(f'metadata.score_thresholds.{name} must be a number in [0, 1], got '
+                         f'{_short(value)}')  # fmt: skip
+
+
+def _short(value: Any) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + '...'
+
+
+def weights_of(content: Mapping[str, Any], source: str = '<dict>') -> dict[str, Any]:
+    """The state dict of a checkpoint dict, without the 'module.' that DistributedDataParallel
+    puts before every name.
+
+    Raises:
+        ModelError: it is missing or not a mapping of names to tensors.
+    """
+    state = content.get('state_dict')
+    if not isinstance(state, Mapping):
+        got = 'nothing' if state is None else type(state).__name__
+        raise ModelError(f'model file {source}: state_dict must be a mapping of names to '
+                         f'tensors, got {got}')  # fmt: skip
+    for key, value in state.items():
+        if not isinstance(key, str) or not isinstance(value, torch.Tensor):
+            raise ModelError(f'model file {source}: state_dict[{_short(key)}] must be a '
+                             f'tensor, got {type(value).__name__}')  # fmt: skip
+    prefix = 'module.'
+    if state and all(k.startswith(prefix) for k in state):
+        return {k[len(prefix) :]: v for k, v in state.items()}
+    return dict(state)
 
 
 def model_from_checkpoint(
     content: Mapping[str, Any], device: torch.device | str = 'cpu', source: str = '<dict>'
 ) -> LoadedModel:
-    """Build the detector of a checkpoint dict (see read_checkpoint) and load its weights."""
-    model = detector_of(content, source)
-    config, features = model.config, model.feature_set
-    result = model.load_state_dict(weights_of(content), strict=False)
-    if result.missing_keys or result.unexpected_keys:
+    """Build the detector of a checkpoint dict (see read_checkpoint) and load its weights.
+
+    Raises:
+        ModelError: an entry of the wrong type (:func:`parse_description`), a configuration
+            that cannot be built, or weights missing, unexpected or of another shape than the
+            configuration's (naming ``source``).
+    """
+    description = parse_description(content, source)
+    state = weights_of(content, source)
+    config = description.config
+    try:
+        with _weights_at_most(sum(v.numel() for v in state.values()), source, config.name):
+            model = TopNetDetector(config, feature_set=description.feature_set)
+    except ConfigError as err:
+        raise ModelError(f'model file {source}: {err}') from None
+    except (MemoryError, RuntimeError, OverflowError, TypeError) as err:
+        # Layer sizes too large to allocate or past what torch takes (types are checked).
+        reason = ' '.join(str(err).split())[:200]  # torch's texts run over several lines
+        raise ModelError(f'model file {source}: the {config.name!r} model cannot be built: '
+                         f'{type(err).__name__}: {reason}') from None  # fmt: skip
+    expected = model.state_dict()
+    missing = [k for k in expected if k not in state]
+    unexpected = [k for k in state if k not in expected]
+    if missing or unexpected:
         raise ModelError(f'model file {source}: weights do not fit the {config.name!r} model '
-                         f'(missing {result.missing_keys[:5]}, unexpected '
-                         f'{result.unexpected_keys[:5]})')  # fmt: skip
-    metadata = dict(content.get('metadata') or {})
+                         f'(missing {missing[:5]}, unexpected {unexpected[:5]})')  # fmt: skip
+    shapes = [f'{k} has shape {tuple(v.shape)}, the model {tuple(expected[k].shape)}'
+              for k, v in state.items() if v.shape != expected[k].shape]  # fmt: skip
+    if shapes:
+        raise ModelError(f'model file {source}: weights do not fit the {config.name!r} model: '
+                         + '; '.join(shapes[:3]))  # fmt: skip
+    model.load_state_dict(state, strict=True)
     model.to(device).eval()
-    return LoadedModel(model, config, features, metadata, Path(source))
+    return LoadedModel(model, config, description.feature_set, description.metadata,
+                       Path(source))  # fmt: skip
+
+
+@contextlib.contextmanager
+def _weights_at_most(limit: int, source: str, name: str) -> Iterator[None]:
+    """Stop building a model as soon as its parameters hold more values than ``limit``.
+
+    The file's weights bound the model that may be built from its configuration: a
+    configuration asking for wider or more layers than the file holds weights for is refused
+    while its layers are made (each parameter is counted as it is registered, before its
+    values are initialised), not after gigabytes or a loop of a billion blocks.
+    """
+    total = 0
+
+    def count(module: torch.nn.Module, param_name: str, param: Any) -> None:
+        nonlocal total
+        total += 0 if param is None else param.numel()
+        if total > limit:
+            raise ModelError(
+                f'model file {source}: the configuration of {name!r} asks for more than the '
+                f'{limit} weight values the file holds'
+            )
+
+    handle = torch.nn.modules.module.register_module_parameter_registration_hook(count)
+    try:
+        yield
+    finally:
+        handle.remove()
 
 
 def load_model(path: str | Path, device: torch.device | str = 'cpu') -> LoadedModel:
     """Read a model file or training checkpoint into an eval-mode detector on ``device``.
 
     Raises:
-        ModelError: the file is missing, corrupt, foreign, or its weights do not fit its
-            configuration (the message names the file).
+        ModelError: the file is missing, corrupt, foreign, an entry has the wrong type, or
+            its weights do not fit its configuration (the message names the file).
     """
-    try:
-        return model_from_checkpoint(read_checkpoint(path), device, str(path))
-    except RuntimeError as err:  # size mismatches from load_state_dict
-        raise ModelError(
-            f'model file {path}: weights do not fit its configuration: {err}'
-        ) from None
+    return model_from_checkpoint(read_checkpoint(path), device, str(path))
 
 
 def export_checkpoint(

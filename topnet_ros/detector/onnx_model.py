@@ -20,9 +20,9 @@ Everything a .pt model file carries besides its weights rides in the graph's met
 (``metadata_props``), as JSON: ``model_config``, ``feature_set``, ``metadata`` (tuned
 thresholds, what it was trained on), with the .pt file's ``format`` and ``version`` tags and
 the layout above as ``onnx_layout``. Loading checks them through the same code as a .pt file
-(``checkpoint.check_content``, ``checkpoint.detector_of``), then the graph's inputs and
-outputs against the configuration. The ONNX files load with the optional extra
-``pip install 'topnet_ros[onnx]'`` (onnx and onnxruntime).
+(``checkpoint.parse_description``), then the graph's inputs and outputs against the
+configuration. The ONNX files load with the optional extra ``pip install 'topnet_ros[onnx]'``
+(onnx and onnxruntime).
 """
 
 from __future__ import annotations
@@ -42,9 +42,8 @@ from topnet_ros.config import FeatureSet, ModelConfig
 from topnet_ros.detector.checkpoint import (
     FORMAT,
     VERSION,
-    check_content,
-    detector_of,
     model_from_checkpoint,
+    parse_description,
     read_checkpoint,
 )
 from topnet_ros.detector.model import DetectorOutput, TopNetDetector
@@ -318,7 +317,7 @@ def read_onnx(path: str | Path) -> OnnxFile:
         raise ModelError(
             f'model file {path}: metadata is not valid JSON: {_one_line(err)}'
         ) from None
-    check_content(content, path, ('model_config', 'feature_set'))
+    description = parse_description(content, str(path))
     if props.get('onnx_layout') != ONNX_LAYOUT:
         raise ModelError(
             f'model file {path} has ONNX layout {props.get("onnx_layout")!r}; '
@@ -327,11 +326,12 @@ def read_onnx(path: str | Path) -> OnnxFile:
     quantization = props.get('quantization', 'none')
     if quantization not in QUANTIZATIONS:
         raise ModelError(f'model file {path}: unknown quantization {quantization!r}')
-    skeleton = detector_of(content, str(path)).eval()
+    try:
+        skeleton = TopNetDetector(description.config, description.feature_set).eval()
+    except ConfigError as err:
+        raise ModelError(f'model file {path}: {err}') from None
     _check_graph(proto, skeleton, path)
-    metadata = content.get('metadata') or {}
-    if not isinstance(metadata, dict):
-        raise ModelError(f'model file {path}: metadata must be a JSON object')
+    metadata = description.metadata
     return OnnxFile(proto, skeleton, dict(metadata), quantization, path)
 
 
