@@ -1,0 +1,282 @@
+"""The default model's pipeline per backend and precision, per stage, on one CPU thread.
+
+Every row runs the same scans in the same process, interleaved (one scan through every
+backend, then the next), so that a machine shared with other work slows them alike and the
+ratios hold even where the absolute times do not. Stages, median milliseconds a scan:
+
+- decode: sensor_msgs/PointCloud2 (x y z intensity float32) to points, as the node does;
+- grid: points to the grid map (numba ray casting) and the input tensor;
+- network: backbone, RPN, proposals (NMS) and second stage;
+- post: decoding, thresholds, rotated NMS, heights from the grid and the height check.
+
+Rows: torch eager fp32 (today's path, the baseline of every ratio), torch eager bf16,
+torch.compile fp32 (inductor, on the backbone), ONNX Runtime fp32, and ONNX Runtime int8
+(dynamic, and static calibrated on --calibration scans); "same" counts the scans whose
+detections equal the baseline's within test_onnx_model.py's tolerance. Then, as a second
+measure, two threads: the gridding of the next cloud overlaps the network on the current
+one (a stream of every scan, --repeats times), milliseconds a scan of wall time.
+
+    python bench/bench_backends.py [--model FILE] [--scans DIR] [--calibration DIR]
+                                   [--repeats 5] [--rows torch-fp32,onnx-fp32,...]
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault('NUMBA_NUM_THREADS', '1')
+os.environ.setdefault('OMP_NUM_THREADS', '1')
+os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
+
+import argparse
+import platform
+import statistics
+import tempfile
+import time
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from msg_adapters import RosbagsFamily, make_header
+from msg_adapters.pointcloud2 import from_xyzi, to_xyzi
+from msg_adapters.typestore import jazzy_typestore
+from topnet_ros.boxes import Boxes
+from topnet_ros.detector.checkpoint import load_model
+from topnet_ros.pipeline import Pipeline, cpu_has_fast_bf16, default_model_path
+
+ROOT = Path(__file__).resolve().parent.parent
+SAMPLES = ROOT.parent / 'shared' / 'kitti-samples' / 'training' / 'velodyne'
+CALIBRATION = ROOT.parent / 'shared' / 'kitti-real' / 'unlabeled' / 'testing' / 'velodyne'
+ROWS = ('torch-fp32', 'torch-bf16', 'compile-fp32', 'onnx-fp32', 'onnx-int8dyn', 'onnx-int8st')
+STAGES = ('decode', 'grid', 'network', 'post')
+
+
+def cpu_name() -> str:
+    """The CPU's model name and the vector extensions that matter here."""
+    name, flags = platform.processor() or platform.machine(), set()
+    try:
+        for line in Path('/proc/cpuinfo').read_text().splitlines():
+            key, _, value = line.partition(':')
+            if key.strip() == 'model name':
+                name = value.strip()
+            elif key.strip() == 'flags':
+                flags = set(value.split())
+                break
+    except OSError:
+        pass
+    wanted = ('avx2', 'fma', 'avx512f', 'avx512_vnni', 'avx_vnni', 'avx512_bf16', 'amx_bf16')
+    have = [f for f in wanted if f in flags]
+    return f'{name} [{" ".join(have) or "no AVX2"}]; native bf16: {cpu_has_fast_bf16()}'
+
+
+def load_scans(folder: Path, limit: int) -> list[np.ndarray]:
+    """(N, 4) float32 KITTI velodyne scans of ``folder``, or one synthetic scan."""
+    files = sorted(folder.glob('*.bin'))[:limit] if folder.is_dir() else []
+    if files:
+        return [np.fromfile(p, dtype=np.float32).reshape(-1, 4) for p in files]
+    print(f'(no scans at {folder}: one synthetic scan)')
+    rng = np.random.default_rng(0)
+    n = 120_000
+    points = np.column_stack(
+        [
+            rng.uniform(-60, 60, n),
+            rng.uniform(-60, 60, n),
+            rng.uniform(-1.8, 1.0, n),
+            rng.uniform(0, 1, n),
+        ]
+    )
+    return [points.astype(np.float32)]
+
+
+def same_detections(a: Boxes, b: Boxes, thresholds: tuple[float, ...]) -> bool:
+    """One to one within 1 mm, 1e-3 rad and 1e-4 in score, but for scores at a threshold."""
+    limit = np.asarray(thresholds)
+
+    def clear(boxes: Boxes) -> np.ndarray:
+        return boxes.score > limit[boxes.label] + 1e-3
+
+    used = np.zeros(len(b), dtype=bool)
+    for i in np.flatnonzero(clear(a)):
+        d = np.abs(b.data[:, [0, 1, 3, 4]] - a.data[i, [0, 1, 3, 4]]).max(axis=1)
+        yaw = np.abs(np.angle(np.exp(1j * (b.data[:, 6] - a.data[i, 6]))))
+        match = (b.label == a.label[i]) & (d < 1e-3) & (yaw < 1e-3) & ~used
+        match &= np.abs(b.score - a.score[i]) < 1e-4
+        if not match.any():
+            return False
+        used[int(np.flatnonzero(match)[0])] = True
+    return not (clear(b) & ~used).any()
+
+
+def build_rows(args: argparse.Namespace, scratch: Path) -> dict[str, Pipeline | str]:
+    """Row name -> its pipeline, or why it could not be built."""
+    rows: dict[str, Pipeline | str] = {}
+    wanted = args.rows.split(',')
+    onnx_path = scratch / 'model.onnx'
+    for name in wanted:
+        try:
+            if name == 'torch-fp32':
+                rows[name] = Pipeline.from_checkpoint(args.model, precision='fp32')
+            elif name == 'torch-bf16':
+                rows[name] = Pipeline.from_checkpoint(args.model, precision='bf16')
+            elif name == 'compile-fp32':
+                model = load_model(args.model).model
+                model.backbone = torch.compile(model.backbone)  # type: ignore[assignment]
+                rows[name] = Pipeline(model, model.config, precision='fp32')
+            elif name.startswith('onnx'):
+                from topnet_ros.detector.onnx_model import export_model, quantize_onnx
+
+                if not onnx_path.exists():
+                    export_model(load_model(args.model).model, onnx_path)
+                path = onnx_path
+                if name == 'onnx-int8dyn':
+                    path = quantize_onnx(onnx_path, scratch / 'dyn.onnx', 'int8_dynamic')
+                elif name == 'onnx-int8st':
+                    fp32 = Pipeline.from_checkpoint(onnx_path)
+                    images = [fp32(p).grid.to_tensor()[None] for p in args.calibration_scans]
+                    path = quantize_onnx(onnx_path, scratch / 'st.onnx', 'int8_static', images)
+                rows[name] = Pipeline.from_checkpoint(path)
+            else:
+                rows[name] = f'unknown row (known: {", ".join(ROWS)})'
+        except Exception as err:  # a row that does not build is reported, not fatal
+            rows[name] = f'{type(err).__name__}: {str(err).splitlines()[0][:90]}'
+    return rows
+
+
+def run_one(pipe: Pipeline, msg: Any) -> tuple[dict[str, float], Boxes]:
+    """One cloud message through decode and the pipeline: stage times (ms), detections."""
+    t0 = time.perf_counter()
+    points, _ = to_xyzi(msg)
+    decode = (time.perf_counter() - t0) * 1e3
+    result = pipe(points)
+    t = result.timings_ms
+    times = {
+        'decode': decode,
+        'grid': t['grid'] + t['tensor'],
+        'network': t['network'],
+        'post': t['postprocess'] + t['heights'],
+    }
+    times['total'] = decode + t['total']
+    return times, result.detections
+
+
+def two_threads(pipe: Pipeline, msgs: list[Any]) -> tuple[float, float]:
+    """(one thread, two threads) wall ms a cloud over the stream ``msgs``.
+
+    Two threads: while the network runs on cloud i, a second thread decodes and grids cloud
+    i + 1 (numba's kernels and ONNX Runtime / torch release the GIL).
+    """
+
+    def grid(msg: Any) -> Any:
+        return _grid(pipe, to_xyzi(msg)[0])
+
+    start = time.perf_counter()
+    for msg in msgs:
+        pipe.detect(grid(msg))
+    one = (time.perf_counter() - start) * 1e3 / len(msgs)
+    start = time.perf_counter()
+    with ThreadPoolExecutor(1) as pool:
+        future = pool.submit(grid, msgs[0])
+        for i in range(len(msgs)):
+            current = future.result()
+            if i + 1 < len(msgs):
+                future = pool.submit(grid, msgs[i + 1])
+            pipe.detect(current)
+    two = (time.perf_counter() - start) * 1e3 / len(msgs)
+    return one, two
+
+
+def _grid(pipe: Pipeline, points: np.ndarray) -> Any:
+    from topnet_ros.grid import build_grid
+
+    return build_grid(points, pipe.grid_spec, pipe.feature_set, sensor_height=pipe.sensor_height)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split('\n\n')[0])
+    parser.add_argument('--model', type=Path, default=default_model_path())
+    parser.add_argument('--scans', type=Path, default=SAMPLES, help='KITTI velodyne folder')
+    parser.add_argument('--max-scans', type=int, default=3)
+    parser.add_argument(
+        '--calibration',
+        type=Path,
+        default=CALIBRATION,
+        help='velodyne folder of scans to calibrate static int8 on',
+    )
+    parser.add_argument('--repeats', type=int, default=5, help='timed runs per scan and row')
+    parser.add_argument('--rows', default=','.join(ROWS), help='comma-separated')
+    parser.add_argument('--no-two-threads', action='store_true')
+    args = parser.parse_args()
+    torch.set_num_threads(1)
+    scans = load_scans(args.scans, args.max_scans)
+    args.calibration_scans = load_scans(args.calibration, 16)
+    family = RosbagsFamily(jazzy_typestore())
+    msgs = [from_xyzi(p, make_header(family, 0, 'velodyne'), family) for p in scans]
+    print(f'CPU: {cpu_name()}')
+    print(
+        f'torch {torch.__version__}, 1 thread; scans: {len(scans)} from {args.scans}; '
+        f'{args.repeats} runs each, interleaved across rows'
+    )
+    with tempfile.TemporaryDirectory() as tmp:
+        rows = build_rows(args, Path(tmp))
+        pipes = {k: v for k, v in rows.items() if isinstance(v, Pipeline)}
+        times: dict[str, dict[str, list[float]]] = {k: {} for k in pipes}
+        same: dict[str, list[bool]] = {k: [] for k in pipes}
+        for pipe in pipes.values():  # warm-up: numba, oneDNN plans, inductor compilation
+            for msg in msgs:
+                run_one(pipe, msg)
+        for _ in range(args.repeats):
+            for msg in msgs:
+                base: Boxes | None = None
+                for name, pipe in pipes.items():
+                    t, dets = run_one(pipe, msg)
+                    for key, value in t.items():
+                        times[name].setdefault(key, []).append(value)
+                    if base is None:
+                        base = dets
+                    same[name].append(same_detections(base, dets, pipe.score_thresholds))
+        baseline = next(iter(pipes), None)
+        print(
+            f'{"backend":14} {"decode":>7} {"grid":>7} {"network":>8} {"post":>7} '
+            f'{"total":>8} {"x base":>7} {"same":>6}'
+        )
+        base_total = statistics.median(times[baseline]['total']) if baseline else float('nan')
+        for name, row in rows.items():
+            if not isinstance(row, Pipeline):
+                print(f'{name:14} failed: {row}')
+                continue
+            med = {k: statistics.median(v) for k, v in times[name].items()}
+            print(
+                f'{name:14} {med["decode"]:7.1f} {med["grid"]:7.1f} {med["network"]:8.1f} '
+                f'{med["post"]:7.1f} {med["total"]:8.1f} {base_total / med["total"]:6.2f}x '
+                f'{sum(same[name]):>3}/{len(same[name])}'
+            )
+        if not args.no_two_threads:
+            stream = msgs * args.repeats
+            print(
+                f'two threads (gridding of the next cloud beside the network), stream of '
+                f'{len(stream)} clouds, wall ms a cloud:'
+            )
+            streams = {
+                name: two_threads(pipes[name], stream)
+                for name in ('torch-fp32', 'onnx-fp32', 'onnx-int8st')
+                if name in pipes
+            }
+            base_one = streams['torch-fp32'][0] if 'torch-fp32' in streams else float('nan')
+            for name, (one, two) in streams.items():
+                print(
+                    f'  {name:12} one thread {one:7.1f}   two threads {two:7.1f}   '
+                    f'{one / two:4.2f}x its one thread, {base_one / two:4.2f}x torch-fp32 '
+                    f'on one'
+                )
+    print('(ms per scan, medians; "x base": torch-fp32 total / row total, same run)')
+    return 0
+
+
+if __name__ == '__main__':
+    start = time.perf_counter()
+    code = main()
+    print(f'(bench took {time.perf_counter() - start:.0f} s)')
+    raise SystemExit(code)
