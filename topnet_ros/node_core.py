@@ -159,7 +159,7 @@ class NodeConfig:
     """
 
     model_path: str = _fixed(
-        '', 'model file (.pt, weights and config); empty: the built-in model', _MODEL
+        '', 'model file: .pt (torch) or .onnx (ONNX Runtime); empty: the built-in model', _MODEL
     )
     device: str = _fixed(
         'auto',
@@ -169,7 +169,7 @@ class NodeConfig:
     )
     num_threads: int = _fixed(
         1,
-        "CPU threads of the network (torch); 0: torch's default (all cores)",
+        "CPU threads of the network (torch or ONNX Runtime); 0: torch's default (all cores)",
         _MODEL,
         bounds=(0, 1024),
     )
