@@ -47,13 +47,21 @@ def load_scans() -> list[tuple[str, np.ndarray]]:
     """(name, points (N, 4) float32) of the KITTI samples, or one synthetic scan."""
     velodyne = SAMPLES / 'training' / 'velodyne'
     if velodyne.is_dir():
-        return [(p.stem, np.fromfile(p, dtype=np.float32).reshape(-1, 4))
-                for p in sorted(velodyne.glob('*.bin'))]  # fmt: skip
+        return [
+            (p.stem, np.fromfile(p, dtype=np.float32).reshape(-1, 4))
+            for p in sorted(velodyne.glob('*.bin'))
+        ]
     print(f'(no KITTI samples at {SAMPLES}: one synthetic scan)')
     rng = np.random.default_rng(0)
     n = 120_000
-    points = np.column_stack([rng.uniform(-60, 60, n), rng.uniform(-60, 60, n),
-                              rng.uniform(-1.8, 1.0, n), rng.uniform(0, 1, n)])  # fmt: skip
+    points = np.column_stack(
+        [
+            rng.uniform(-60, 60, n),
+            rng.uniform(-60, 60, n),
+            rng.uniform(-1.8, 1.0, n),
+            rng.uniform(0, 1, n),
+        ]
+    )
     return [('synthetic', points.astype(np.float32))]
 
 
@@ -79,8 +87,9 @@ def main() -> int:
     parser.add_argument('--presets', default=','.join(MODEL_PRESETS), help='comma-separated')
     parser.add_argument('--precision', default='fp32,bf16', help='fp32 and/or bf16')
     parser.add_argument('--repeats', type=int, default=5, help='timed runs per scan (default)')
-    parser.add_argument('--paper-repeats', type=int, default=1,
-                        help='timed runs per scan for the ResNet presets')  # fmt: skip
+    parser.add_argument(
+        '--paper-repeats', type=int, default=1, help='timed runs per scan for the ResNet presets'
+    )
     parser.add_argument('--model', type=Path, default=None, help='trained file for default')
     parser.add_argument('--device', default='cpu', help='cpu or cuda')
     parser.add_argument('--threads', type=int, default=1, help='torch CPU threads')
@@ -117,14 +126,15 @@ def main() -> int:
             if device.type == 'cuda' and precision == 'bf16':
                 continue
             for thr in thresholds:
-                pipe = Pipeline(model, config, device, score_thresholds=thr,
-                                precision=precision)  # fmt: skip
+                pipe = Pipeline(model, config, device, score_thresholds=thr, precision=precision)
                 best, median, stages, dets = time_pipeline(pipe, preset_scans, repeats)
                 res = f'{config.grid.cell_size * 100:.0f}cm'
-                print(f'{name:8} {res:>5} {precision:5} {thr:4.1f} {best:8.1f} {median:8.1f}  '
-                      f'{stages["grid"]:6.1f} {stages["tensor"]:6.1f} {stages["network"]:8.1f} '
-                      f'{stages["postprocess"]:6.1f} {stages["heights"]:6.1f} {dets:5.0f}',
-                      flush=True)  # fmt: skip
+                print(
+                    f'{name:8} {res:>5} {precision:5} {thr:4.1f} {best:8.1f} {median:8.1f}  '
+                    f'{stages["grid"]:6.1f} {stages["tensor"]:6.1f} {stages["network"]:8.1f} '
+                    f'{stages["postprocess"]:6.1f} {stages["heights"]:6.1f} {dets:5.0f}',
+                    flush=True,
+                )
         del model
     print('(ms per scan; "net" is backbone + RPN + proposals + second stage)')
     return 0

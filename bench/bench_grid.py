@@ -57,8 +57,7 @@ def load_scans(quick: bool) -> list[tuple[str, np.ndarray, np.ndarray | None]]:
 
         for path in sorted(velodyne.glob('*.bin'))[: 1 if quick else None]:
             calib = read_calib(SAMPLES / 'training' / 'calib' / f'{path.stem}.txt')
-            scans.append((f'kitti {path.stem}', read_velodyne(path),
-                          calib.velo_to_image_matrix()))  # fmt: skip
+            scans.append((f'kitti {path.stem}', read_velodyne(path), calib.velo_to_image_matrix()))
     else:
         print(f'(no KITTI samples at {SAMPLES})')
     return scans
@@ -100,17 +99,25 @@ def stage_times(points: np.ndarray, fov: FovCrop | None, spec: GridSpec, repeats
     observed = np.empty(spec.shape, dtype=bool)
 
     def finalise() -> None:
-        grid_features._finalise(work.detections, work.intensity_sum, work.z_min, work.z_max,
-                                work.rays, *layers, observed)  # fmt: skip
+        grid_features._finalise(
+            work.detections,
+            work.intensity_sum,
+            work.z_min,
+            work.z_max,
+            work.rays,
+            *layers,
+            observed,
+        )
 
     # The accumulators just grow across the timed runs (same cost); finalise resets them.
     crop = timed(lambda: None if fov is None else fov.mask(points), repeats).cpu
     rays = timed(lambda: cast_rays(points, mask, spec, work.rays), repeats).cpu
     reduce = timed(
-        lambda: grid_features.reduce_points(points, mask, spec, work.detections,
-                                            work.intensity_sum, work.z_min, work.z_max),
+        lambda: grid_features.reduce_points(
+            points, mask, spec, work.detections, work.intensity_sum, work.z_min, work.z_max
+        ),
         repeats,
-    ).cpu  # fmt: skip
+    ).cpu
     final = timed(finalise, repeats).cpu
     return f'crop {crop:5.2f}  rays {rays:6.2f}  points {reduce:5.2f}  finalise {final:5.2f}'
 
@@ -125,17 +132,21 @@ def main() -> int:
     if not scans:
         print('no scans to time')
         return 1
-    print(f'numba threads {os.environ.get("NUMBA_NUM_THREADS")}, {repeats} repeats; ms per '
-          'scan as "cpu wall wall-median": best thread CPU time, best and median wall '
-          'time')  # fmt: skip
+    print(
+        f'numba threads {os.environ.get("NUMBA_NUM_THREADS")}, {repeats} repeats; ms per '
+        'scan as "cpu wall wall-median": best thread CPU time, best and median wall '
+        'time'
+    )
     failures = []
     for name, points, velo_to_image in scans:
         fovs: dict[str, FovCrop | None] = {'angle': AngleFov(), 'off': None}
         if velo_to_image is not None:
             fovs = {'camera': ImageFov(velo_to_image), **fovs}
         print(f'\n== {name}: {len(points)} points')
-        print(f'  {"crop":6s} {"rays":>6s} {"cell":>6s}  ' + ''.join(
-            f'{fs:>21s}' for fs in (*FEATURE_SETS, 'F1 out=', 'to_tensor F1')))  # fmt: skip
+        print(
+            f'  {"crop":6s} {"rays":>6s} {"cell":>6s}  '
+            + ''.join(f'{fs:>21s}' for fs in (*FEATURE_SETS, 'F1 out=', 'to_tensor F1'))
+        )
         for fov_name, fov in fovs.items():
             kept = len(points) if fov is None else int(fov.mask(points).sum())
             for cell in (0.10, 0.15):
@@ -147,11 +158,14 @@ def main() -> int:
                     if fov_name == 'camera' and fs == 'F1' and timing.cpu > TARGETS_MS[cell]:
                         failures.append(f'{name} {cell} m: {timing.cpu:.2f} ms')
                 grid = build_grid(points, spec, 'F1', fov=fov)
-                row.append(timed(partial(build_grid, points, spec, 'F1', fov=fov, out=grid),
-                                 repeats))  # fmt: skip
+                row.append(
+                    timed(partial(build_grid, points, spec, 'F1', fov=fov, out=grid), repeats)
+                )
                 row.append(timed(grid.to_tensor, repeats))
-                print(f'  {fov_name:6s} {kept:6d} {cell:4.2f} m  '
-                      + ''.join(f'{str(t):>21s}' for t in row))  # fmt: skip
+                print(
+                    f'  {fov_name:6s} {kept:6d} {cell:4.2f} m  '
+                    + ''.join(f'{str(t):>21s}' for t in row)
+                )
                 print(f'  {"":22s}F1 stages (cpu): ' + stage_times(points, fov, spec, repeats))
     print()
     for cell, target in TARGETS_MS.items():

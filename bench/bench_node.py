@@ -84,8 +84,12 @@ def main() -> None:
     if args.cold_cache:
         cache = tempfile.TemporaryDirectory()
         env['NUMBA_CACHE_DIR'] = cache.name
-    cmd = [str(Path(sys.executable).parent / 'detector'), '--ros-args',
-           '-p', 'qos_reliability:=reliable']  # fmt: skip
+    cmd = [
+        str(Path(sys.executable).parent / 'detector'),
+        '--ros-args',
+        '-p',
+        'qos_reliability:=reliable',
+    ]
     if model:
         cmd += ['-p', f'model_path:={model}']
     rclpy.init()
@@ -112,10 +116,15 @@ def main() -> None:
     sent: dict[int, float] = {}
     latency_ms: list[float] = []
     probe.create_subscription(
-        Detection3DArray, 'detections',
-        lambda m: latency_ms.append((time.monotonic() - sent[stamp_to_ns(m.header)]) * 1e3)
-        if stamp_to_ns(m.header) in sent else None, reliable,
-    )  # fmt: skip
+        Detection3DArray,
+        'detections',
+        lambda m: (
+            latency_ms.append((time.monotonic() - sent[stamp_to_ns(m.header)]) * 1e3)
+            if stamp_to_ns(m.header) in sent
+            else None
+        ),
+        reliable,
+    )
     executor = SingleThreadedExecutor()
     executor.add_node(probe)
     family = RclpyFamily()
@@ -163,19 +172,27 @@ def main() -> None:
         f'start-up: subscribed to points {subscribed_s:.1f} s after start, ready (warmed up) '
         f'after {ready_s:.1f} s' + (' (empty numba cache)' if args.cold_cache else '')
     )
-    print(f'node at {args.rate:g} Hz for {args.seconds:g} s, {len(points)}-point clouds '
-          f'({len(template.data) / 1e6:.1f} MB), one thread')  # fmt: skip
-    print(f'published {n}, detections received {len(lat)}, dropped {n - len(lat)} '
-          f'({100 * (n - len(lat)) / n:.1f} %)')  # fmt: skip
+    print(
+        f'node at {args.rate:g} Hz for {args.seconds:g} s, {len(points)}-point clouds '
+        f'({len(template.data) / 1e6:.1f} MB), one thread'
+    )
+    print(
+        f'published {n}, detections received {len(lat)}, dropped {n - len(lat)} '
+        f'({100 * (n - len(lat)) / n:.1f} %)'
+    )
     if len(lat):
         p = np.percentile(lat, [50, 90, 99])
-        print(f'latency publish -> detections: p50 {p[0]:.1f} ms, p90 {p[1]:.1f} ms, '
-              f'p99 {p[2]:.1f} ms, max {lat.max():.1f} ms')  # fmt: skip
+        print(
+            f'latency publish -> detections: p50 {p[0]:.1f} ms, p90 {p[1]:.1f} ms, '
+            f'p99 {p[2]:.1f} ms, max {lat.max():.1f} ms'
+        )
         print(
             f'first cloud after start: {first_ms:.1f} ms, {first_ms / p[0]:.2f} x the steady p50'
         )
-    print(f'node memory (RSS): {rss_start:.0f} MB after warm-up, {rss_end:.0f} MB at the end '
-          f'({rss_end - rss_start:+.0f} MB)')  # fmt: skip
+    print(
+        f'node memory (RSS): {rss_start:.0f} MB after warm-up, {rss_end:.0f} MB at the end '
+        f'({rss_end - rss_start:+.0f} MB)'
+    )
     if diagnostics:
         d = {
             k: int(v)

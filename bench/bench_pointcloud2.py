@@ -31,23 +31,71 @@ F32, U8, U16, U32 = 7, 2, 4, 6
 #          to_xyzi keyword arguments)
 LAYOUTS: dict[str, tuple[list[tuple[str, int, int]], int, int, int, bool, dict]] = {
     'xyzi float32, packed 16 B': (
-        [('x', 0, F32), ('y', 4, F32), ('z', 8, F32), ('intensity', 12, F32)], 16, 1, 0, False,
-        {}),
+        [('x', 0, F32), ('y', 4, F32), ('z', 8, F32), ('intensity', 12, F32)],
+        16,
+        1,
+        0,
+        False,
+        {},
+    ),
     'velodyne xyzi+ring+time, 22 B unaligned': (
-        [('x', 0, F32), ('y', 4, F32), ('z', 8, F32), ('intensity', 12, F32), ('ring', 16, U16),
-         ('time', 18, F32)], 22, 1, 0, False, {}),
+        [
+            ('x', 0, F32),
+            ('y', 4, F32),
+            ('z', 8, F32),
+            ('intensity', 12, F32),
+            ('ring', 16, U16),
+            ('time', 18, F32),
+        ],
+        22,
+        1,
+        0,
+        False,
+        {},
+    ),
     'ouster-like, 48 B, float32 intensity at 16': (
-        [('x', 0, F32), ('y', 4, F32), ('z', 8, F32), ('intensity', 16, F32), ('t', 20, U32),
-         ('reflectivity', 24, U16), ('ring', 26, U16), ('ambient', 28, U16), ('range', 32, U32)],
-        48, 1, 0, False, {}),
+        [
+            ('x', 0, F32),
+            ('y', 4, F32),
+            ('z', 8, F32),
+            ('intensity', 16, F32),
+            ('t', 20, U32),
+            ('reflectivity', 24, U16),
+            ('ring', 26, U16),
+            ('ambient', 28, U16),
+            ('range', 32, U32),
+        ],
+        48,
+        1,
+        0,
+        False,
+        {},
+    ),
     'livox-like, uint8 reflectivity scaled 1/255, 19 B': (
-        [('x', 0, F32), ('y', 4, F32), ('z', 8, F32), ('reflectivity', 12, U8), ('tag', 13, U8),
-         ('line', 14, U8), ('offset_time', 15, U32)], 19, 1, 0, False,
-        {'intensity_field': 'reflectivity', 'intensity_scale': 1 / 255}),
+        [
+            ('x', 0, F32),
+            ('y', 4, F32),
+            ('z', 8, F32),
+            ('reflectivity', 12, U8),
+            ('tag', 13, U8),
+            ('line', 14, U8),
+            ('offset_time', 15, U32),
+        ],
+        19,
+        1,
+        0,
+        False,
+        {'intensity_field': 'reflectivity', 'intensity_scale': 1 / 255},
+    ),
     'organized 64 rows, big-endian, row padding, 32 B': (
-        [('x', 0, F32), ('y', 4, F32), ('z', 8, F32), ('intensity', 16, F32)], 32, 64, 24, True,
-        {}),
-}  # fmt: skip
+        [('x', 0, F32), ('y', 4, F32), ('z', 8, F32), ('intensity', 16, F32)],
+        32,
+        64,
+        24,
+        True,
+        {},
+    ),
+}
 
 
 def make_cloud(family: MessageFamily, name: str, n: int, rng: np.random.Generator) -> Any:
@@ -153,8 +201,10 @@ def main() -> None:
             args.slow_repeats,
         )
         copy = 'zero-copy' if stats.zero_copy else 'copied'
-        print(f'{name:52s} {fast_ms:10.3f} {slow_ms:12.1f} {slow_ms / fast_ms:7.0f}x  {copy}, '
-              f'{stats.n_dropped_nonfinite} NaN points dropped')  # fmt: skip
+        print(
+            f'{name:52s} {fast_ms:10.3f} {slow_ms:12.1f} {slow_ms / fast_ms:7.0f}x  {copy}, '
+            f'{stats.n_dropped_nonfinite} NaN points dropped'
+        )
 
     try:
         rclpy_family = RclpyFamily()
@@ -166,8 +216,11 @@ def main() -> None:
         print(f'(rclpy message not timed: {err})')
 
     # The packed cloud once more, as from_xyzi writes it and with every point finite.
-    packed = from_xyzi(rng.uniform(-60, 60, (args.points, 4)).astype(np.float32),
-                       make_header(family, 0, 'lidar'), family)  # fmt: skip
+    packed = from_xyzi(
+        rng.uniform(-60, 60, (args.points, 4)).astype(np.float32),
+        make_header(family, 0, 'lidar'),
+        family,
+    )
     ms = time_ms(lambda: to_xyzi(packed), args.repeats)
     print(f'{"from_xyzi output (all finite), packed 16 B":52s} {ms:10.3f}')
     decoded = to_xyzi(packed)[0]

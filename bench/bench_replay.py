@@ -52,8 +52,14 @@ def sample_scans() -> tuple[list[np.ndarray], str]:
     n = 120_000
     azimuth = rng.uniform(-np.pi, np.pi, n)
     dist = rng.uniform(3, 70, n)
-    pts = np.column_stack([dist * np.cos(azimuth), dist * np.sin(azimuth),
-                           rng.uniform(-1.8, 1.0, n), rng.uniform(0, 1, n)])  # fmt: skip
+    pts = np.column_stack(
+        [
+            dist * np.cos(azimuth),
+            dist * np.sin(azimuth),
+            rng.uniform(-1.8, 1.0, n),
+            rng.uniform(0, 1, n),
+        ]
+    )
     return [pts.astype(np.float32)], 'synthetic 120k-point scans (no KITTI samples here)'
 
 
@@ -93,10 +99,13 @@ def load_model(
         return replay.load_pipeline(config), config, what
     # The node's loading, with a precision override for comparison.
     pipeline = Pipeline.from_checkpoint(
-        config.model_path, device='cpu', score_thresholds=config.score_thresholds(),
+        config.model_path,
+        device='cpu',
+        score_thresholds=config.score_thresholds(),
         nms_iou=None if config.nms_iou < 0 else config.nms_iou,
-        sensor_height=config.sensor_height, precision=precision,
-    )  # fmt: skip
+        sensor_height=config.sensor_height,
+        precision=precision,
+    )
     return pipeline, config, what + f', precision {precision}'
 
 
@@ -104,8 +113,13 @@ def timed_replay(in_bag: Path, out_bag: Path, core: NodeCore) -> tuple[float, li
     """(seconds, detections per scan, output MB) of one replay."""
     detections: list[int] = []
     start = time.perf_counter()
-    replay.replay_bag(in_bag, out_bag, core, progress=False,
-                      on_output=lambda out: detections.append(out.n_detections))  # fmt: skip
+    replay.replay_bag(
+        in_bag,
+        out_bag,
+        core,
+        progress=False,
+        on_output=lambda out: detections.append(out.n_detections),
+    )
     elapsed = time.perf_counter() - start
     size = sum(f.stat().st_size for f in out_bag.iterdir()) / 1e6
     return elapsed, detections, size
@@ -117,10 +131,15 @@ def main() -> None:
     parser.add_argument('--repeats', type=int, default=3, help='timed replays (default 3)')
     parser.add_argument('--model', help='model file (default: the built-in model)')
     parser.add_argument('--bag', type=Path, help='replay this bag instead of a generated one')
-    parser.add_argument('--precision', choices=PRECISIONS, default='auto',
-                        help="the pipeline's precision (the node uses auto)")  # fmt: skip
-    parser.add_argument('--all-boxes', action='store_true',
-                        help='score thresholds 0: every box becomes a message')  # fmt: skip
+    parser.add_argument(
+        '--precision',
+        choices=PRECISIONS,
+        default='auto',
+        help="the pipeline's precision (the node uses auto)",
+    )
+    parser.add_argument(
+        '--all-boxes', action='store_true', help='score thresholds 0: every box becomes a message'
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
 
@@ -146,18 +165,24 @@ def main() -> None:
     rates = sorted(len(dets) / elapsed for elapsed, dets, _, _ in runs)
     best = max(runs, key=lambda r: len(r[1]) / r[0])
     _, detections, size, core = best
-    print(f'replay throughput, one CPU thread ({platform.processor() or platform.machine()}, '
-          f'torch {torch.__version__}, {torch.get_num_threads()} thread, '
-          f'{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f})')  # fmt: skip
+    print(
+        f'replay throughput, one CPU thread ({platform.processor() or platform.machine()}, '
+        f'torch {torch.__version__}, {torch.get_num_threads()} thread, '
+        f'{os.cpu_count()} CPUs, load average {os.getloadavg()[0]:.1f})'
+    )
     print(f'  model:  {what}')
     print(f'  input:  {source}')
-    print(f'  output: {len(detections)} scans, {np.mean(detections):.1f} detections per scan, '
-          f'{size:.1f} MB bag')  # fmt: skip
+    print(
+        f'  output: {len(detections)} scans, {np.mean(detections):.1f} detections per scan, '
+        f'{size:.1f} MB bag'
+    )
     rate = rates[-1]
     verdict = 'met' if rate >= 8 else 'NOT met'
     median = rates[len(rates) // 2]
-    print(f'  best {rate:.2f} scans/s ({1e3 / rate:.1f} ms per scan), median {median:.2f}, '
-          f'of {len(rates)} replays; target >= 8: {verdict}')  # fmt: skip
+    print(
+        f'  best {rate:.2f} scans/s ({1e3 / rate:.1f} ms per scan), median {median:.2f}, '
+        f'of {len(rates)} replays; target >= 8: {verdict}'
+    )
     print('    (the whole replay: read, decode, pipeline, messages, serialise, write)')
     print('  NodeCore latency per stage in the best replay, mean ms:')
     for stage, samples in core.latency_ms.items():

@@ -33,8 +33,16 @@ from topnet_ros.grid.fov import ImageFov
 from topnet_ros.pipeline import cpu_has_fast_bf16
 
 
-def _step_times(preset: str, device: torch.device, bf16: bool, warmup: int, iters: int,
-                points: np.ndarray, calib: object, objects: list) -> list[float]:  # fmt: skip
+def _step_times(
+    preset: str,
+    device: torch.device,
+    bf16: bool,
+    warmup: int,
+    iters: int,
+    points: np.ndarray,
+    calib: object,
+    objects: list,
+) -> list[float]:
     config = model_preset(preset)
     torch.manual_seed(0)
     model = TopNetDetector(config).to(device).train()
@@ -44,9 +52,17 @@ def _step_times(preset: str, device: torch.device, bf16: bool, warmup: int, iter
     boxes = target_boxes(objects, calib, config.class_names)
     train = TrainConfig(iters=10_000, lr=1e-3, workers=0, precision='bf16' if bf16 else 'fp32')
     optimizer = torch.optim.SGD(model.parameters(), lr=1e-3, momentum=0.9)
-    trainer = Trainer(DistContext(device=device), model, model, optimizer,
-                      StepSchedule(1e-3, train.iters), train,
-                      torch.bfloat16 if bf16 else None, config, sys.stdout)  # fmt: skip
+    trainer = Trainer(
+        DistContext(device=device),
+        model,
+        model,
+        optimizer,
+        StepSchedule(1e-3, train.iters),
+        train,
+        torch.bfloat16 if bf16 else None,
+        config,
+        sys.stdout,
+    )
     times = []
     for i in range(warmup + iters):
         if device.type == 'cuda':
@@ -71,11 +87,13 @@ def main() -> int:
     device = torch.device(args.device)
     frame = simulate_frame(0, 0)
     points, calib, objects = frame.points, frame.calib, list(frame.labels.objects)
-    print(f'torch {torch.__version__}, {args.threads} thread(s), device {device}'
-          f'{" (" + torch.cuda.get_device_name(device) + ")" if device.type == "cuda" else ""}, '
-          f'CPU native bf16: {cpu_has_fast_bf16()}; simulated scan of {len(points)} points, '
-          f'{len(objects)} labelled objects; batch 1, {args.warmup} warm-up + {args.iters} '
-          f'measured steps')  # fmt: skip
+    print(
+        f'torch {torch.__version__}, {args.threads} thread(s), device {device}'
+        f'{" (" + torch.cuda.get_device_name(device) + ")" if device.type == "cuda" else ""}, '
+        f'CPU native bf16: {cpu_has_fast_bf16()}; simulated scan of {len(points)} points, '
+        f'{len(objects)} labelled objects; batch 1, {args.warmup} warm-up + {args.iters} '
+        f'measured steps'
+    )
     if device.type == 'cpu' and not torch.cuda.is_available():
         print('no CUDA device here: CPU figures only')
     # The data side: what one worker does per training sample.
@@ -91,26 +109,34 @@ def main() -> int:
             aug = Augmentation.draw(rng)
             build_grid(aug.apply_points(cropped), spec, 'F1', fov=None).to_tensor()
         per = (time.perf_counter() - start) / 5
-        print(f'data: augment + grid (F1, {spec_name}, {spec.rows}x{spec.cols}) '
-              f'{per * 1e3:.1f} ms per sample on one worker')  # fmt: skip
+        print(
+            f'data: augment + grid (F1, {spec_name}, {spec.rows}x{spec.cols}) '
+            f'{per * 1e3:.1f} ms per sample on one worker'
+        )
     precisions = {'both': (False, True), 'fp32': (False,), 'bf16': (True,)}[args.precision]
-    print(f'{"preset":<8} {"backbone":<12} {"grid":>7} {"features":>8} {"precision":>9} '
-          f'{"s/it":>8} {"it/s":>8}')  # fmt: skip
+    print(
+        f'{"preset":<8} {"backbone":<12} {"grid":>7} {"features":>8} {"precision":>9} '
+        f'{"s/it":>8} {"it/s":>8}'
+    )
     for name in args.presets:
         config = model_preset(name)
         det = config.detector
         grid = f'{config.grid.rows}x{config.grid.cols}'
         for bf16 in precisions:
             try:
-                times = _step_times(name, device, bf16, args.warmup, args.iters, points, calib,
-                                    objects)  # fmt: skip
+                times = _step_times(
+                    name, device, bf16, args.warmup, args.iters, points, calib, objects
+                )
             except ConfigError as err:
                 print(f'{name:<8} {det.backbone:<12} skipped: {err}')
                 break
             per = float(np.median(times))
             precision = 'bf16' if bf16 else 'fp32'
-            print(f'{name:<8} {det.backbone:<12} {grid:>7} {config.features:>8} '
-                  f'{precision:>9} {per:>8.3f} {1 / per:>8.2f}', flush=True)  # fmt: skip
+            print(
+                f'{name:<8} {det.backbone:<12} {grid:>7} {config.features:>8} '
+                f'{precision:>9} {per:>8.3f} {1 / per:>8.2f}',
+                flush=True,
+            )
     return 0
 
 

@@ -78,8 +78,13 @@ def main() -> None:
     names = model.config.class_names
     split_dir = args.data / 'training' if (args.data / 'training').is_dir() else args.data
     ids = split_frames(split_dir, args.split, 'val')[: args.frames]
-    frames = GridFrameDataset(split_dir, ids, spec=model.config.grid,
-                              features=model.feature_set, cache_dir=args.grid_cache)  # fmt: skip
+    frames = GridFrameDataset(
+        split_dir,
+        ids,
+        spec=model.config.grid,
+        features=model.feature_set,
+        cache_dir=args.grid_cache,
+    )
 
     # Per box: class, moderate, recalled, best proposal IoU, best anchor IoU, positives, ignored.
     rows: list[tuple] = []
@@ -100,18 +105,35 @@ def main() -> None:
         if len(target) == 0:
             continue
         hulls = target.hulls
-        prop_iou = box_ops.box_iou(hulls, props).max(dim=1).values if props.numel() else (
-            torch.zeros(len(target)))  # fmt: skip
+        prop_iou = (
+            box_ops.box_iou(hulls, props).max(dim=1).values
+            if props.numel()
+            else (torch.zeros(len(target)))
+        )
         anchor_iou = box_ops.box_iou(hulls, anchors)  # (M, N)
         matches = model.rpn.match(anchor_iou, target.boxes)
         owner = anchor_iou.argmax(dim=0)  # the box each anchor overlaps most
         for m in range(len(target)):
             positives = int((matches == m).sum())
-            ignored = int(((matches < 0) & (matches != BELOW_NEGATIVE) & (owner == m)
-                           & (anchor_iou[m] > 0)).sum())  # fmt: skip
-            rows.append((int(target.labels[m]), bool(moderate[m]),
-                         float(prop_iou[m]) >= args.iou, float(prop_iou[m]),
-                         float(anchor_iou[m].max()), positives, ignored))  # fmt: skip
+            ignored = int(
+                (
+                    (matches < 0)
+                    & (matches != BELOW_NEGATIVE)
+                    & (owner == m)
+                    & (anchor_iou[m] > 0)
+                ).sum()
+            )
+            rows.append(
+                (
+                    int(target.labels[m]),
+                    bool(moderate[m]),
+                    float(prop_iou[m]) >= args.iou,
+                    float(prop_iou[m]),
+                    float(anchor_iou[m].max()),
+                    positives,
+                    ignored,
+                )
+            )
 
     print(
         f'model {args.model} ({args.config} config), {len(ids)} frames of {args.split}; '
@@ -121,9 +143,11 @@ def main() -> None:
         f' near boxes under {det.rpn_small_box_m2} m^2; proposals {det.rpn_pre_nms_test}/'
         f'{det.rpn_post_nms_test} (mean {np.mean(proposals_per_frame):.0f} a frame)'
     )
-    print(f'{"class":<11} {"set":<9} {"boxes":>5} {"recall@" + str(args.iou):>11} '
-          f'{"med prop IoU":>12} {"med anchor IoU":>14} {"pos/box":>8} {"0 pos":>6} '
-          f'{"ignored/box":>11}')  # fmt: skip
+    print(
+        f'{"class":<11} {"set":<9} {"boxes":>5} {"recall@" + str(args.iou):>11} '
+        f'{"med prop IoU":>12} {"med anchor IoU":>14} {"pos/box":>8} {"0 pos":>6} '
+        f'{"ignored/box":>11}'
+    )
     table = np.array(rows, dtype=object) if rows else np.zeros((0, 7), dtype=object)
     for k, name in enumerate(names):
         for label, only_moderate in (('all', False), ('moderate', True)):

@@ -41,15 +41,20 @@ SEEN_AS = {'Van': 'Car', 'Person_sitting': 'Pedestrian'}
 
 def difficulty(o: KittiObject) -> str:
     for level, name in enumerate(('easy', 'moderate', 'hard')):
-        if (o.height_px >= MIN_HEIGHT[level] and o.occluded <= MAX_OCCLUSION[level]
-                and o.truncated <= MAX_TRUNCATION[level]):  # fmt: skip
+        if (
+            o.height_px >= MIN_HEIGHT[level]
+            and o.occluded <= MAX_OCCLUSION[level]
+            and o.truncated <= MAX_TRUNCATION[level]
+        ):
             return name
     return 'none'
 
 
 def bev(objects: list[KittiObject]) -> torch.Tensor:
-    rows = [(o.location[0], o.location[2], abs(o.dimensions[2]), abs(o.dimensions[1]),
-             -o.rotation_y) for o in objects]  # fmt: skip
+    rows = [
+        (o.location[0], o.location[2], abs(o.dimensions[2]), abs(o.dimensions[1]), -o.rotation_y)
+        for o in objects
+    ]
     return torch.tensor(rows, dtype=torch.float64).reshape(-1, 5)
 
 
@@ -58,15 +63,21 @@ def main() -> None:
     parser.add_argument('--data', type=Path, default=ROOT.parent / 'shared' / 'kitti-real')
     parser.add_argument('--model', type=Path, default=None)
     parser.add_argument('--fold', nargs=2, action='append', metavar=('SPLIT', 'MODEL'))
-    parser.add_argument('--threshold', default='publish',
-                        help="'publish' (the model's thresholds) or a score")
+    parser.add_argument(
+        '--threshold', default='publish', help="'publish' (the model's thresholds) or a score"
+    )
     args = parser.parse_args()
     torch.set_num_threads(1)
     split_dir = resolve_split_dir(args.data)
-    runs = [(s, Path(m)) for s, m in args.fold] if args.fold else [
-        (None, args.model or default_model_path())]  # fmt: skip
-    print(f'{"frame":<7} {"what":<11} {"class":<14} {"range":>6} {"points":>6} {"occ":>3} '
-          f'{"trunc":>5} {"difficulty":<10} {"score":>6} {"IoU":>5}  note')
+    runs = (
+        [(s, Path(m)) for s, m in args.fold]
+        if args.fold
+        else [(None, args.model or default_model_path())]
+    )
+    print(
+        f'{"frame":<7} {"what":<11} {"class":<14} {"range":>6} {"points":>6} {"occ":>3} '
+        f'{"trunc":>5} {"difficulty":<10} {"score":>6} {"IoU":>5}  note'
+    )
     missed = found = fps = 0
     for split, model in runs:
         pipeline = Pipeline.from_checkpoint(model, tuned_thresholds=True)
@@ -74,8 +85,9 @@ def main() -> None:
         if args.threshold != 'publish':
             publish = dict.fromkeys(publish, float(args.threshold))
         pipeline.score_thresholds = class_thresholds(0.05, pipeline.class_names, 0.05)
-        ids, gt, det = predict_split(pipeline, split_dir, list_frames(split_dir, split),
-                                     progress=False)  # fmt: skip
+        ids, gt, det = predict_split(
+            pipeline, split_dir, list_frames(split_dir, split), progress=False
+        )
         for frame_id, labels, dets in zip(ids, gt, det, strict=True):
             frame = load_frame(split_dir, frame_id)
             objects = [o for o in labels if o.type != 'DontCare']
@@ -105,9 +117,11 @@ def main() -> None:
                 elif difficulty(o) != 'none':
                     found += ok
                     missed += not ok
-                print(f'{frame_id:<7} {"label":<11} {o.type:<14} {rng:>6.1f} {counts[k]:>6} '
-                      f'{o.occluded:>3} {o.truncated:>5.2f} {difficulty(o):<10} {score:>6.3f} '
-                      f'{iou:>5.2f}  {note}')  # fmt: skip
+                print(
+                    f'{frame_id:<7} {"label":<11} {o.type:<14} {rng:>6.1f} {counts[k]:>6} '
+                    f'{o.occluded:>3} {o.truncated:>5.2f} {difficulty(o):<10} {score:>6.3f} '
+                    f'{iou:>5.2f}  {note}'
+                )
             for d in dets:
                 if (d.score or 0.0) < publish[d.type]:
                     continue
@@ -122,12 +136,16 @@ def main() -> None:
                 span = float(z.max() - z.min()) if len(z) else 0.0
                 note = f'on {"/".join(near)}' if near else 'on no labelled object'
                 fps += 1
-                print(f'{frame_id:<7} {"false pos.":<11} {d.type:<14} '
-                      f'{math.hypot(*fb.data[0, :2]):>6.1f} {int(inside.sum()):>6} {"":>3} '
-                      f'{"":>5} {"":<10} {d.score:>6.3f} {"":>5}  {note}, points span '
-                      f'{span:.2f} m')  # fmt: skip
-    print(f'scored labelled objects (hard set): {found + missed}, found {found}, missed '
-          f'{missed}; false positives {fps}')
+                print(
+                    f'{frame_id:<7} {"false pos.":<11} {d.type:<14} '
+                    f'{math.hypot(*fb.data[0, :2]):>6.1f} {int(inside.sum()):>6} {"":>3} '
+                    f'{"":>5} {"":<10} {d.score:>6.3f} {"":>5}  {note}, points span '
+                    f'{span:.2f} m'
+                )
+    print(
+        f'scored labelled objects (hard set): {found + missed}, found {found}, missed '
+        f'{missed}; false positives {fps}'
+    )
 
 
 if __name__ == '__main__':

@@ -81,8 +81,9 @@ class Accumulator:
         self.refl_sum = {k: [0.0, 0, 0] for k in ('all', 'ground', 'car')}  # sum, n, zeros
         self.objects: list[tuple[str, float, int]] = []
 
-    def add_scan(self, points: np.ndarray, calib: kitti.Calibration,
-                 beam: np.ndarray | None) -> None:  # fmt: skip
+    def add_scan(
+        self, points: np.ndarray, calib: kitti.Calibration, beam: np.ndarray | None
+    ) -> None:
         """One full 360-degree scan (N, 4) float32, velodyne frame."""
         p = points.astype(np.float64)
         self.n_points.append(len(p))
@@ -109,8 +110,13 @@ class Accumulator:
         acc[1] += len(values)
         acc[2] += int((values == 0).sum())
 
-    def add_objects(self, points: np.ndarray, objects: list[kitti.KittiObject],
-                    calib: kitti.Calibration, car_reflectance: bool = True) -> None:  # fmt: skip
+    def add_objects(
+        self,
+        points: np.ndarray,
+        objects: list[kitti.KittiObject],
+        calib: kitti.Calibration,
+        car_reflectance: bool = True,
+    ) -> None:
         """Points in the label boxes of a scan (grown by 0.1 m), and car reflectance."""
         objs = [o for o in objects if o.type in CLASSES]
         if not objs:
@@ -130,8 +136,12 @@ class Accumulator:
         n = np.asarray(self.n_points, np.float64)
         out: dict = {
             'n_scans': len(n),
-            'points_per_scan': {'min': float(n.min()), 'median': float(np.median(n)),
-                                'max': float(n.max()), 'mean': float(n.mean())},
+            'points_per_scan': {
+                'min': float(n.min()),
+                'median': float(np.median(n)),
+                'max': float(n.max()),
+                'mean': float(n.mean()),
+            },
             'missing_frac': float(1.0 - n.mean() / (N_BEAMS * REAL_SLOTS)),
             'frac_in_camera_fov': float(np.median(self.frac_fov)),
             'frac_ground': float(np.mean(self.frac_ground)),
@@ -140,7 +150,7 @@ class Accumulator:
             'reflectance_hist': {k: v.tolist() for k, v in self.refl.items()},
             'reflectance_mean': {k: v[0] / max(v[1], 1) for k, v in self.refl_sum.items()},
             'reflectance_zero': {k: v[2] / max(v[1], 1) for k, v in self.refl_sum.items()},
-        }  # fmt: skip
+        }
         rng_centres = 0.5 * (RANGE_EDGES[1:] + RANGE_EDGES[:-1])
         cum = np.cumsum(self.range) / self.range.sum()
         out['range_median_m'] = float(np.interp(0.5, cum, rng_centres + 0.5))
@@ -167,15 +177,19 @@ def objects_summary(objects: list[tuple[str, float, int]]) -> dict:
         for lo in np.arange(0.0, 80.0, 5.0):
             sel = (rows[:, 0] >= lo) & (rows[:, 0] < lo + 5)
             if sel.any():
-                bins.append({'d_lo': float(lo), 'n_obj': int(sel.sum()),
-                             'median': float(np.median(rows[sel, 1]))})  # fmt: skip
+                bins.append(
+                    {
+                        'd_lo': float(lo),
+                        'n_obj': int(sel.sum()),
+                        'median': float(np.median(rows[sel, 1])),
+                    }
+                )
         fit = None
         pos = rows[rows[:, 1] > 0]
         if len(pos) >= 3:
             slope, icpt = np.polyfit(np.log(pos[:, 0] / 10.0), np.log(pos[:, 1]), 1)
             fit = {'a_at_10m': float(math.exp(icpt)), 'b': float(-slope), 'n_used': len(pos)}
-        out[cls] = {'n_objects': len(rows), 'distance_bins_5m': bins, 'powerlaw': fit,
-                    'at': at}  # fmt: skip
+        out[cls] = {'n_objects': len(rows), 'distance_bins_5m': bins, 'powerlaw': fit, 'at': at}
     return out
 
 
@@ -197,9 +211,10 @@ def reference_summary(ref: dict) -> dict:
         objs[cls] = {
             'n_objects': ref['objects']['per_class'][cls]['n_objects'],
             'distance_bins_5m': entry['distance_bins_5m'],
-            'powerlaw': None if fit is None else {'a_at_10m': fit['a_at_10m'], 'b': fit['b'],
-                                                  'n_used': fit['n_used']},
-        }  # fmt: skip
+            'powerlaw': None
+            if fit is None
+            else {'a_at_10m': fit['a_at_10m'], 'b': fit['b'], 'n_used': fit['n_used']},
+        }
     refl = ref['reflectance']
     return {
         'n_scans': len(ref['meta']['frames_full_360']),
@@ -215,13 +230,15 @@ def reference_summary(ref: dict) -> dict:
             'ground': refl['ground_points_z_lt_m1p5_full_scans']['counts'],
             'car': refl['car_box_points_strict_all_frames']['counts'],
         },
-        'reflectance_mean': dict(zip(('all', 'ground', 'car'),
-                                     rs['reflectance_mean_all_ground_car'], strict=True)),
-        'reflectance_zero': dict(zip(('all', 'ground', 'car'),
-                                     rs['reflectance_frac_zero_all_ground_car'], strict=True)),
+        'reflectance_mean': dict(
+            zip(('all', 'ground', 'car'), rs['reflectance_mean_all_ground_car'], strict=True)
+        ),
+        'reflectance_zero': dict(
+            zip(('all', 'ground', 'car'), rs['reflectance_frac_zero_all_ground_car'], strict=True)
+        ),
         'points_per_beam': ref['ring_structure']['points_per_beam_per_scan']['mean'],
         'objects': objs,
-    }  # fmt: skip
+    }
 
 
 def compare(sim: dict, real: dict) -> tuple[list[tuple[str, str, str, str, bool | None]], dict]:
@@ -229,19 +246,56 @@ def compare(sim: dict, real: dict) -> tuple[list[tuple[str, str, str, str, bool 
     rows: list[tuple[str, str, str, str, bool | None]] = []
     dist = {}
     sp, rp = sim['points_per_scan']['median'], real['points_per_scan']['median']
-    rows.append(('points per scan (median)', f'{sp:.0f}', f'{rp:.0f}',
-                 f'{100 * (sp / rp - 1):+.1f} %', abs(sp / rp - 1) <= 0.10))  # fmt: skip
+    rows.append(
+        (
+            'points per scan (median)',
+            f'{sp:.0f}',
+            f'{rp:.0f}',
+            f'{100 * (sp / rp - 1):+.1f} %',
+            abs(sp / rp - 1) <= 0.10,
+        )
+    )
     sm, rm = sim['missing_frac'], real['missing_frac']
-    rows.append(('missing returns', f'{100 * sm:.1f} %', f'{100 * rm:.1f} %',
-                 f'{100 * (sm / rm - 1):+.1f} %', abs(sm / rm - 1) <= 0.10))  # fmt: skip
-    rows.append(('share in camera view', f'{100 * sim["frac_in_camera_fov"]:.1f} %',
-                 f'{100 * real["frac_in_camera_fov"]:.1f} %', '', None))  # fmt: skip
-    rows.append(('share below z = -1.5 m', f'{100 * sim["frac_ground"]:.1f} %',
-                 f'{100 * real["frac_ground"]:.1f} %', '', None))  # fmt: skip
-    rows.append(('range median', f'{sim["range_median_m"]:.1f} m',
-                 f'{real["range_median_m"]:.1f} m', '', None))  # fmt: skip
-    for name, key, target in (('range histogram', 'range_hist', 0.15),
-                              ('elevation histogram', 'elevation_hist', None)):  # fmt: skip
+    rows.append(
+        (
+            'missing returns',
+            f'{100 * sm:.1f} %',
+            f'{100 * rm:.1f} %',
+            f'{100 * (sm / rm - 1):+.1f} %',
+            abs(sm / rm - 1) <= 0.10,
+        )
+    )
+    rows.append(
+        (
+            'share in camera view',
+            f'{100 * sim["frac_in_camera_fov"]:.1f} %',
+            f'{100 * real["frac_in_camera_fov"]:.1f} %',
+            '',
+            None,
+        )
+    )
+    rows.append(
+        (
+            'share below z = -1.5 m',
+            f'{100 * sim["frac_ground"]:.1f} %',
+            f'{100 * real["frac_ground"]:.1f} %',
+            '',
+            None,
+        )
+    )
+    rows.append(
+        (
+            'range median',
+            f'{sim["range_median_m"]:.1f} m',
+            f'{real["range_median_m"]:.1f} m',
+            '',
+            None,
+        )
+    )
+    for name, key, target in (
+        ('range histogram', 'range_hist', 0.15),
+        ('elevation histogram', 'elevation_hist', None),
+    ):
         d = tv_distance(sim[key], real[key])
         dist[key] = d
         rows.append((name, '', '', f'TV {d:.3f}', None if target is None else d < target))
@@ -266,12 +320,15 @@ def compare(sim: dict, real: dict) -> tuple[list[tuple[str, str, str, str, bool 
             ratio = None if s_fit is None or r_fit is None else s_fit / r_fit
             ok = None if ratio is None else 1 / 1.5 <= ratio <= 1.5
             med = '' if s_med is None else f', median {s_med:.0f} n={s_n}'
-            rows.append((
-                f'{cls} points in box at {d:.0f} m',
-                '-' if s_fit is None else f'{s_fit:.0f}{med}',
-                '-' if r_fit is None else f'{r_fit:.0f}',
-                '' if ratio is None else f'x{ratio:.2f}', ok,
-            ))  # fmt: skip
+            rows.append(
+                (
+                    f'{cls} points in box at {d:.0f} m',
+                    '-' if s_fit is None else f'{s_fit:.0f}{med}',
+                    '-' if r_fit is None else f'{r_fit:.0f}',
+                    '' if ratio is None else f'x{ratio:.2f}',
+                    ok,
+                )
+            )
     return rows, dist
 
 
@@ -297,24 +354,38 @@ def plot(sim: dict, real: dict, path: Path) -> None:
 
     beams = np.arange(N_BEAMS + 1) - 0.5
     if 'points_per_beam' in sim:
-        pair(axs[0, 0], beams, sim['points_per_beam'], real['points_per_beam'],
-             'points per beam')  # fmt: skip
+        pair(axs[0, 0], beams, sim['points_per_beam'], real['points_per_beam'], 'points per beam')
     pair(axs[0, 1], ELEV_EDGES, sim['elevation_hist'], real['elevation_hist'], 'elevation (deg)')
     pair(axs[0, 2], RANGE_EDGES, sim['range_hist'], real['range_hist'], 'range (m)', log=True)
     for ax, k in zip(axs[1], ('all', 'ground', 'car'), strict=True):
-        pair(ax, REFL_EDGES, sim['reflectance_hist'][k], real['reflectance_hist'][k],
-             f'reflectance, {k}')  # fmt: skip
+        pair(
+            ax,
+            REFL_EDGES,
+            sim['reflectance_hist'][k],
+            real['reflectance_hist'][k],
+            f'reflectance, {k}',
+        )
     for ax, cls in zip(axs[2], CLASSES, strict=True):
         for data, colour, name in ((real, 'k', 'real'), (sim, 'tab:red', 'simulated')):
             entry = data['objects'][cls]
             b = entry['distance_bins_5m']
-            ax.plot([x['d_lo'] + 2.5 for x in b], [max(x['median'], 0.5) for x in b], 'o',
-                    color=colour, label=f'{name} bin medians')  # fmt: skip
+            ax.plot(
+                [x['d_lo'] + 2.5 for x in b],
+                [max(x['median'], 0.5) for x in b],
+                'o',
+                color=colour,
+                label=f'{name} bin medians',
+            )
             fit = entry.get('powerlaw')
             if fit:
                 d = np.linspace(5, 70, 50)
-                ax.plot(d, fit['a_at_10m'] * (d / 10) ** -fit['b'], '-', color=colour,
-                        label=f'{name} fit a={fit["a_at_10m"]:.0f} b={fit["b"]:.2f}')  # fmt: skip
+                ax.plot(
+                    d,
+                    fit['a_at_10m'] * (d / 10) ** -fit['b'],
+                    '-',
+                    color=colour,
+                    label=f'{name} fit a={fit["a_at_10m"]:.0f} b={fit["b"]:.2f}',
+                )
         ax.set_yscale('log')
         ax.set_title(f'{cls}: points in box (+0.1 m) vs distance (m)')
         ax.legend(fontsize=8)
@@ -367,10 +438,12 @@ def main() -> int:
         acc.add_objects(f.points, f.labels.objects, f.calib, car_reflectance=False)
     sim = acc.summary()
     rows, dist = compare(sim, real)
-    print(f'simulated: {args.frames} scans (seed {args.seed}), objects of those and of '
-          f'{args.object_frames} more frames (seed {args.seed + 1}, pedestrians and cyclists '
-          f'x{args.object_boost:g}); real: {real["n_scans"]} scans and the objects of 12 frames '
-          f'(kitti-real-stats)')  # fmt: skip
+    print(
+        f'simulated: {args.frames} scans (seed {args.seed}), objects of those and of '
+        f'{args.object_frames} more frames (seed {args.seed + 1}, pedestrians and cyclists '
+        f'x{args.object_boost:g}); real: {real["n_scans"]} scans and the objects of 12 frames '
+        f'(kitti-real-stats)'
+    )
     width = max(len(r[0]) for r in rows)
     print(f'{"figure":{width}s}  {"simulated":>28s}  {"real":>22s}  {"measure":>10s}  target')
     for name, s, r, m, ok in rows:
@@ -387,9 +460,11 @@ def main() -> int:
         samples = check.summary()
         tv_refl = tv_distance(samples['reflectance_hist']['all'], real['reflectance_hist']['all'])
         tv_range = tv_distance(samples['range_hist'], real['range_hist'])
-        print('check, the real sample frames measured here against the reference: TV '
-              f'reflectance {tv_refl:.3f}, range {tv_range:.3f}, points per scan '
-              f'{samples["points_per_scan"]["median"]:.0f}')  # fmt: skip
+        print(
+            'check, the real sample frames measured here against the reference: TV '
+            f'reflectance {tv_refl:.3f}, range {tv_range:.3f}, points per scan '
+            f'{samples["points_per_scan"]["median"]:.0f}'
+        )
     if args.png is not None:
         plot(sim, real, args.png)
         print(f'wrote {args.png}')

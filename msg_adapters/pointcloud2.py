@@ -294,8 +294,14 @@ def _copy_columns(
     pairs = []
     for k, (col, _, ncols) in enumerate(runs):
         if ncols:
-            dst_type = np.dtype({'names': ['r'], 'formats': [f'V{4 * ncols}'],
-                                 'offsets': [4 * col], 'itemsize': 16})  # fmt: skip
+            dst_type = np.dtype(
+                {
+                    'names': ['r'],
+                    'formats': [f'V{4 * ncols}'],
+                    'offsets': [4 * col],
+                    'itemsize': 16,
+                }
+            )
             dst = points.view(dst_type).reshape(height, width)['r']
         else:
             dst = grid[:, :, col]
@@ -326,8 +332,9 @@ def _copy_blocks(
             for src, dst, scaled in pairs:
                 if scaled:
                     assert scale is not None
-                    np.multiply(src[block], scale, out=dst[block], dtype=np.float32,
-                                casting='unsafe')  # fmt: skip
+                    np.multiply(
+                        src[block], scale, out=dst[block], dtype=np.float32, casting='unsafe'
+                    )
                 else:
                     dst[block] = src[block]
             if no_intensity:

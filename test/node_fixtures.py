@@ -25,11 +25,23 @@ def street_cloud(seed: int = 0, n: int = 20000) -> np.ndarray:
     """(n, 4) float32: a ground plane KITTI_SENSOR_HEIGHT_M below the sensor and two boxes."""
     rng = np.random.default_rng(seed)
     road_z = -KITTI_SENSOR_HEIGHT_M
-    ground = np.c_[rng.uniform(2, 60, n // 2), rng.uniform(-30, 30, n // 2),
-                   np.full(n // 2, road_z), rng.uniform(0, 0.4, n // 2)]  # fmt: skip
+    ground = np.c_[
+        rng.uniform(2, 60, n // 2),
+        rng.uniform(-30, 30, n // 2),
+        np.full(n // 2, road_z),
+        rng.uniform(0, 0.4, n // 2),
+    ]
     k = n - n // 2
-    car = np.c_[rng.uniform(10, 14, k // 2), rng.uniform(-3, -1, k // 2),
-                rng.uniform(-1.7, -0.3, k // 2), rng.uniform(0, 1, k // 2)]  # fmt: skip
-    wall = np.c_[rng.uniform(20, 40, k - k // 2), np.full(k - k // 2, 8.0),
-                 rng.uniform(-1.7, 2.0, k - k // 2), rng.uniform(0, 1, k - k // 2)]  # fmt: skip
+    car = np.c_[
+        rng.uniform(10, 14, k // 2),
+        rng.uniform(-3, -1, k // 2),
+        rng.uniform(-1.7, -0.3, k // 2),
+        rng.uniform(0, 1, k // 2),
+    ]
+    wall = np.c_[
+        rng.uniform(20, 40, k - k // 2),
+        np.full(k - k // 2, 8.0),
+        rng.uniform(-1.7, 2.0, k - k // 2),
+        rng.uniform(0, 1, k - k // 2),
+    ]
     return np.concatenate([ground, car, wall]).astype(np.float32)

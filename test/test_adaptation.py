@@ -54,17 +54,34 @@ def test_topnet_adapt_writes_a_model_with_the_scans_statistics(
     model = TopNetDetector(toy_model_config()).eval()
     source = save_model(tmp_path / 'm.pt', model, {'score_thresholds': {'Car': 0.7}})
     out = tmp_path / 'adapted.pt'
-    assert cli.main(['adapt', str(source), str(out), '--data', str(scans), '--workers', '0',
-                     '--no-progress']) == 0  # fmt: skip
+    assert (
+        cli.main(
+            [
+                'adapt',
+                str(source),
+                str(out),
+                '--data',
+                str(scans),
+                '--workers',
+                '0',
+                '--no-progress',
+            ]
+        )
+        == 0
+    )
     assert '3 scans' in capsys.readouterr().out
     adapted = load_model(out)
     assert adapted.metadata['score_thresholds'] == {'Car': 0.7}
     assert adapted.metadata['batch_norm_adapted_on']['scans'] == 3
     # The same statistics as a plain re-estimation over the same grids.
-    dataset = GridFrameDataset(scans / 'training', ['000000', '000001', '000002'],
-                               spec=model.config.grid, features=model.feature_set, labels=False)
-    reestimate_batch_norm(model.backbone,
-                          [torch.from_numpy(f.grid.to_tensor()) for f in dataset])  # fmt: skip
+    dataset = GridFrameDataset(
+        scans / 'training',
+        ['000000', '000001', '000002'],
+        spec=model.config.grid,
+        features=model.feature_set,
+        labels=False,
+    )
+    reestimate_batch_norm(model.backbone, [torch.from_numpy(f.grid.to_tensor()) for f in dataset])
     for mine, theirs in zip(batch_norms(model), batch_norms(adapted.model), strict=True):
         torch.testing.assert_close(mine.running_mean, theirs.running_mean)
         torch.testing.assert_close(mine.running_var, theirs.running_var)
@@ -77,21 +94,43 @@ def test_topnet_adapt_writes_a_model_with_the_scans_statistics(
 
 
 def test_pseudo_labels_are_confident_labels_and_doubtful_dontcare_boxes(
-    scans: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str],
+    scans: Path,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
     monkeypatch: pytest.MonkeyPatch,
-) -> None:  # fmt: skip
-    model = save_model(tmp_path / 'm.pt', TopNetDetector(toy_model_config()),
-                       {'score_thresholds': {'Car': 0.8, 'Pedestrian': 0.6}})  # fmt: skip
+) -> None:
+    model = save_model(
+        tmp_path / 'm.pt',
+        TopNetDetector(toy_model_config()),
+        {'score_thresholds': {'Car': 0.8, 'Pedestrian': 0.6}},
+    )
     # The detector's answer on every scan: a sure car, a doubtful pedestrian and a car below
     # the doubtful band.
-    found = Boxes(np.array([[10.0, 1.0, -0.95, 3.9, 1.6, 1.5, 0.3],
-                            [14.0, -2.0, -0.85, 0.8, 0.6, 1.75, 0.0],
-                            [18.0, 3.0, -0.95, 3.9, 1.6, 1.5, 1.0]]),
-                  np.array([0, 1, 0]), np.array([0.9, 0.5, 0.2]))  # fmt: skip
+    found = Boxes(
+        np.array(
+            [
+                [10.0, 1.0, -0.95, 3.9, 1.6, 1.5, 0.3],
+                [14.0, -2.0, -0.85, 0.8, 0.6, 1.75, 0.0],
+                [18.0, 3.0, -0.95, 3.9, 1.6, 1.5, 1.0],
+            ]
+        ),
+        np.array([0, 1, 0]),
+        np.array([0.9, 0.5, 0.2]),
+    )
     monkeypatch.setattr(Pipeline, 'detect', lambda self, grid: found)
     out = tmp_path / 'pseudo'
-    args = ['pseudo-label', str(scans), str(out), '--model', str(model), '--workers', '0',
-            '--doubtful', '0.3', '--no-progress']
+    args = [
+        'pseudo-label',
+        str(scans),
+        str(out),
+        '--model',
+        str(model),
+        '--workers',
+        '0',
+        '--doubtful',
+        '0.3',
+        '--no-progress',
+    ]
     assert cli.main(args) == 0
     assert 'Car 3 (+0 doubtful), Pedestrian 0 (+3 doubtful)' in capsys.readouterr().out
     record = json.loads((out / 'pseudo_labels.json').read_text())
@@ -102,10 +141,12 @@ def test_pseudo_labels_are_confident_labels_and_doubtful_dontcare_boxes(
     assert all(o.score is None for o in objects)
     # The car's label and the pedestrian's ignore region keep their 3D boxes.
     np.testing.assert_allclose(
-        target_boxes(objects, calib, ('Car', 'Pedestrian')).data, found.data[:1], atol=1e-6)
+        target_boxes(objects, calib, ('Car', 'Pedestrian')).data, found.data[:1], atol=1e-6
+    )
     np.testing.assert_allclose(ignore_boxes(objects, calib).data, found.data[1:2], atol=1e-6)
     assert (out / 'training' / 'velodyne' / '000001.bin').read_bytes() == (
-        scans / 'training' / 'velodyne' / '000001.bin').read_bytes()  # fmt: skip
+        scans / 'training' / 'velodyne' / '000001.bin'
+    ).read_bytes()
     assert (out / 'ImageSets' / 'train.txt').read_text().split() == ['000000', '000001', '000002']
     # --confident overrides the model's thresholds; OUT is not replaced without --force.
     assert cli.main([*args, '--confident', 'Pedestrian=0.4']) == 1
@@ -114,6 +155,26 @@ def test_pseudo_labels_are_confident_labels_and_doubtful_dontcare_boxes(
     assert 'Pedestrian 3 (+0 doubtful)' in capsys.readouterr().out
     monkeypatch.undo()
     # The folder trains as a source, its DontCare boxes as ignore regions.
-    assert cli.main(['train', '--data', str(out), '--out', str(tmp_path / 'run'), '--iters', '1',
-                     '--workers', '0', '--device', 'cpu', '--precision', 'fp32',
-                     '--no-progress', '--init-from', str(model)]) == 0  # fmt: skip
+    assert (
+        cli.main(
+            [
+                'train',
+                '--data',
+                str(out),
+                '--out',
+                str(tmp_path / 'run'),
+                '--iters',
+                '1',
+                '--workers',
+                '0',
+                '--device',
+                'cpu',
+                '--precision',
+                'fp32',
+                '--no-progress',
+                '--init-from',
+                str(model),
+            ]
+        )
+        == 0
+    )

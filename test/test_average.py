@@ -129,13 +129,28 @@ def test_training_only_fields_are_the_marked_ones() -> None:
     marked = {f.name for f in fields if f.metadata.get('training_only')}
     assert TRAINING_ONLY_FIELDS == marked
     assert TRAINING_ONLY_FIELDS == {
-        'rpn_positive_iou', 'rpn_negative_iou', 'rpn_force_match_top_k',
-        'rpn_force_match_min_iou', 'rpn_small_box_m2', 'rpn_small_box_negative_iou',
-        'rpn_batch_size', 'rpn_positive_fraction', 'rpn_pre_nms_train', 'rpn_post_nms_train',
-        'roi_batch_size', 'roi_positive_fraction', 'roi_positive_iou', 'add_gt_proposals',
-        'roi_balance_objects', 'rpn_objectness_weight', 'rpn_box_weight',
-        'classification_weight', 'axis_box_weight', 'rotated_box_weight', 'heading_weight',
-    }  # fmt: skip
+        'rpn_positive_iou',
+        'rpn_negative_iou',
+        'rpn_force_match_top_k',
+        'rpn_force_match_min_iou',
+        'rpn_small_box_m2',
+        'rpn_small_box_negative_iou',
+        'rpn_batch_size',
+        'rpn_positive_fraction',
+        'rpn_pre_nms_train',
+        'rpn_post_nms_train',
+        'roi_batch_size',
+        'roi_positive_fraction',
+        'roi_positive_iou',
+        'add_gt_proposals',
+        'roi_balance_objects',
+        'rpn_objectness_weight',
+        'rpn_box_weight',
+        'classification_weight',
+        'axis_box_weight',
+        'rotated_box_weight',
+        'heading_weight',
+    }
     # The marks leave the defaults and the model file's dict as they were.
     assert DetectorConfig().rpn_positive_iou == 0.7 and DetectorConfig().roi_batch_size == 64
     assert DetectorConfig.from_dict(DetectorConfig().to_dict()) == DetectorConfig()
@@ -152,8 +167,10 @@ def test_training_only_fields_do_not_change_detections(name: str) -> None:
     twin = TopNetDetector(changed)
     twin.load_state_dict(model.state_dict())
     points, _ = toy_frame(np.random.default_rng(3))
-    results = [Pipeline(m, m.config, score_thresholds=0.0, precision='fp32')(points).detections
-               for m in (model, twin)]  # fmt: skip
+    results = [
+        Pipeline(m, m.config, score_thresholds=0.0, precision='fp32')(points).detections
+        for m in (model, twin)
+    ]
     assert len(results[0]) > 0
     np.testing.assert_array_equal(results[0].data, results[1].data)
     np.testing.assert_array_equal(results[0].score, results[1].score)
@@ -164,8 +181,18 @@ def test_cli_writes_a_loadable_file_and_tunes_on_frames(tmp_path: Path, capsys) 
     split = write_toy_split(tmp_path / 'kitti', 0, seed=2, n_val=3)
     paths = [save_checkpoint(tmp_path / f'{s}.pt', model_dict(s)) for s in (1, 2)]
     out = tmp_path / 'avg.pt'
-    argv = ['average', str(out), *map(str, paths), '--tune-on', str(tmp_path / 'kitti'),
-            '--split', 'val', '--workers', '0', '--no-progress']  # fmt: skip
+    argv = [
+        'average',
+        str(out),
+        *map(str, paths),
+        '--tune-on',
+        str(tmp_path / 'kitti'),
+        '--split',
+        'val',
+        '--workers',
+        '0',
+        '--no-progress',
+    ]
     assert cli.main(argv) == 0
     text = capsys.readouterr().out
     assert f'{out}: mean of 2 model files' in text
@@ -177,8 +204,11 @@ def test_cli_writes_a_loadable_file_and_tunes_on_frames(tmp_path: Path, capsys) 
     loaded = load_model(out)
     pipeline = Pipeline(loaded.model, loaded.config, feature_set=loaded.feature_set)
     _, gt, det = predict_split(pipeline, split, ['000000', '000001', '000002'], progress=False)
-    want = {c: r.f1_threshold for c, r in evaluate(gt, det, ['Car', 'Pedestrian']).classes.items()
-            if np.isfinite(r.f1_threshold)}  # fmt: skip
+    want = {
+        c: r.f1_threshold
+        for c, r in evaluate(gt, det, ['Car', 'Pedestrian']).classes.items()
+        if np.isfinite(r.f1_threshold)
+    }
     n, tuned, _ = tune_thresholds(loaded, tmp_path / 'kitti', 'val', progress=False)
     assert n == 3 and tuned == want
     assert content['metadata'].get('score_thresholds', {}) == want
@@ -190,7 +220,9 @@ def test_cli_refuses_to_overwrite_an_input(tmp_path: Path, capsys) -> None:
     assert cli.main(['average', str(paths[0]), *map(str, paths)]) == 1
     assert 'is one of the inputs' in capsys.readouterr().err
     assert paths[0].read_bytes() == before
-    assert cli.main(['average', str(tmp_path / 'o.pt'), str(paths[0]),
-                     str(tmp_path / 'missing.pt')]) == 1  # fmt: skip
+    assert (
+        cli.main(['average', str(tmp_path / 'o.pt'), str(paths[0]), str(tmp_path / 'missing.pt')])
+        == 1
+    )
     assert 'missing.pt does not exist' in capsys.readouterr().err
     assert not (tmp_path / 'o.pt').exists()

@@ -125,8 +125,10 @@ def test_decoded_clouds_match_what_was_written(tmp_path: Path) -> None:
 
 def big_clouds(n: int, points: int = 20_000) -> list[tuple[str, str, int, Any]]:
     """n clouds of 320 kB: about three to an mcap chunk (rosbags closes one past 1 MiB)."""
-    return [('/cloud', POINTCLOUD2, t, cloud(k, t, points))
-            for k, t in enumerate(1_000_000_000 + k * 100_000_000 for k in range(n))]  # fmt: skip
+    return [
+        ('/cloud', POINTCLOUD2, t, cloud(k, t, points))
+        for k, t in enumerate(1_000_000_000 + k * 100_000_000 for k in range(n))
+    ]
 
 
 def whole_chunk_messages(path: Path) -> int:
@@ -308,8 +310,10 @@ def test_full_disk_leaves_a_valid_bag_of_what_reached_it(
 
 def test_unwritable_bag_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     (tmp_path / 'file').write_text('')
-    for path, reason in ((Path('/proc/topnet/out'), 'ENOENT'),
-                         (tmp_path / 'file' / 'out', 'ENOTDIR')):  # fmt: skip
+    for path, reason in (
+        (Path('/proc/topnet/out'), 'ENOENT'),
+        (tmp_path / 'file' / 'out', 'ENOTDIR'),
+    ):
         with pytest.raises(OutputError, match=f'cannot create the bag: .* \\({reason}\\)'):
             bagio.BagWriter(path)
         assert not path.exists()

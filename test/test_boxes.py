@@ -101,23 +101,26 @@ def test_axis_aligned_hull_of_rotated_box() -> None:
         bev((0, 0, 4, 2, 0), (1, 1, 2, 2, math.pi / 4), (0, 0, 4, 2, -math.pi / 2))
     )
     r = math.sqrt(2)
-    expected = torch.tensor([[-2, -1, 2, 1], [1 - r, 1 - r, 1 + r, 1 + r], [-1, -2, 1, 2]],
-                            dtype=torch.float64)  # fmt: skip
+    expected = torch.tensor(
+        [[-2, -1, 2, 1], [1 - r, 1 - r, 1 + r, 1 + r], [-1, -2, 1, 2]], dtype=torch.float64
+    )
     torch.testing.assert_close(hull, expected, atol=1e-12, rtol=0)
 
 
 def test_boxes_bev_and_corners() -> None:
     boxes = Boxes(np.array([[1.0, 2.0, -1.0, 4.0, 2.0, 1.5, math.pi / 2]]))
     np.testing.assert_array_equal(boxes.bev(), [[1.0, 2.0, 4.0, 2.0, math.pi / 2]])
-    np.testing.assert_allclose(boxes.corners_bev()[0], [[0, 4], [0, 0], [2, 0], [2, 4]],
-                               atol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(
+        boxes.corners_bev()[0], [[0, 4], [0, 0], [2, 0], [2, 4]], atol=1e-12
+    )
 
 
 def test_numpy_corners_are_the_torch_corners() -> None:
     rng = np.random.default_rng(19)
     n = 2000
-    bev_np = np.column_stack([rng.uniform(-80, 80, (n, 2)), rng.uniform(0.3, 20, (n, 2)),
-                              rng.uniform(-7, 7, n)])  # fmt: skip
+    bev_np = np.column_stack(
+        [rng.uniform(-80, 80, (n, 2)), rng.uniform(0.3, 20, (n, 2)), rng.uniform(-7, 7, n)]
+    )
     bev_np[:8, 4] = [0, math.pi / 2, -math.pi / 2, math.pi, -math.pi, math.pi / 4, 1e-9, -3.0]
     got = bev_corners(bev_np)
     want = corners(torch.from_numpy(bev_np)).numpy()
@@ -154,8 +157,11 @@ def test_numpy_corners_are_the_torch_corners() -> None:
         # contained with two shared edges: 2 x 2 in the right end of 4 x 2 -> 4 / 8
         ((0, 0, 4, 2, 0), (1, 0, 2, 2, 0), 0.5),
         # unit square against itself turned 45 degrees: octagon 2 (sqrt 2 - 1)
-        ((0, 0, 1, 1, 0), (0, 0, 1, 1, math.pi / 4),
-         2 * (math.sqrt(2) - 1) / (2 - 2 * (math.sqrt(2) - 1))),
+        (
+            (0, 0, 1, 1, 0),
+            (0, 0, 1, 1, math.pi / 4),
+            2 * (math.sqrt(2) - 1) / (2 - 2 * (math.sqrt(2) - 1)),
+        ),
         # touching edges: area 0
         ((0, 0, 4, 2, 0), (4, 0, 4, 2, 0), 0.0),
         ((0, 0, 4, 2, 0), (0, 2, 4, 2, 0), 0.0),
@@ -166,14 +172,17 @@ def test_numpy_corners_are_the_torch_corners() -> None:
         # edges aligned: shifted along the length, both long edges on the same lines -> 6 / 10
         ((0, 0, 4, 2, 0), (1, 0, 4, 2, 0), 0.6),
         # edges aligned, rotated 30 degrees as a pair
-        ((0, 0, 4, 2, math.pi / 6), (math.cos(math.pi / 6), math.sin(math.pi / 6), 4, 2,
-                                     math.pi / 6), 0.6),
+        (
+            (0, 0, 4, 2, math.pi / 6),
+            (math.cos(math.pi / 6), math.sin(math.pi / 6), 4, 2, math.pi / 6),
+            0.6,
+        ),
         # a cross: 4 x 2 and the same turned 90 degrees -> 4 / 12
         ((0, 0, 4, 2, 0), (0, 0, 4, 2, math.pi / 2), 1 / 3),
         # quarter overlap of two unit squares -> 0.25 / 1.75
         ((0, 0, 1, 1, 0), (0.5, 0.5, 1, 1, 0), 0.25 / 1.75),
     ],
-)  # fmt: skip
+)
 def test_rotated_iou_hand_cases(a: tuple, b: tuple, expected: float) -> None:
     iou = rotated_iou(bev(a), bev(b))
     assert iou.dtype == torch.float64 and iou.shape == (1, 1)
@@ -184,10 +193,24 @@ def test_rotated_iou_hand_cases(a: tuple, b: tuple, expected: float) -> None:
 def test_rotated_iou_matches_plain_clipper_on_random_boxes() -> None:
     rng = np.random.default_rng(5)
     n, m = 40, 30
-    a = np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-3, 3, n), rng.uniform(0.3, 5, n),
-                         rng.uniform(0.3, 3, n), rng.uniform(-4, 4, n)])  # fmt: skip
-    b = np.column_stack([rng.uniform(-3, 3, m), rng.uniform(-3, 3, m), rng.uniform(0.3, 5, m),
-                         rng.uniform(0.3, 3, m), rng.uniform(-4, 4, m)])  # fmt: skip
+    a = np.column_stack(
+        [
+            rng.uniform(-3, 3, n),
+            rng.uniform(-3, 3, n),
+            rng.uniform(0.3, 5, n),
+            rng.uniform(0.3, 3, n),
+            rng.uniform(-4, 4, n),
+        ]
+    )
+    b = np.column_stack(
+        [
+            rng.uniform(-3, 3, m),
+            rng.uniform(-3, 3, m),
+            rng.uniform(0.3, 5, m),
+            rng.uniform(0.3, 3, m),
+            rng.uniform(-4, 4, m),
+        ]
+    )
     # Some exact copies and quarter turns, where vertices coincide.
     b[:5] = a[:5]
     b[5:10] = a[5:10] + [0, 0, 0, 0, math.pi / 2]
@@ -200,8 +223,9 @@ def test_rotated_iou_matches_plain_clipper_on_random_boxes() -> None:
 
 def test_rotated_iou_is_invariant_under_a_rigid_motion() -> None:
     rng = np.random.default_rng(1)
-    a = np.column_stack([rng.uniform(-2, 2, (20, 2)), rng.uniform(1, 4, (20, 2)),
-                         rng.uniform(-3, 3, 20)])  # fmt: skip
+    a = np.column_stack(
+        [rng.uniform(-2, 2, (20, 2)), rng.uniform(1, 4, (20, 2)), rng.uniform(-3, 3, 20)]
+    )
     b = a + rng.normal(0, 0.5, a.shape) * [1, 1, 0.1, 0.1, 0.3]
     base = rotated_iou(torch.from_numpy(a), torch.from_numpy(b))
 
@@ -249,8 +273,7 @@ def test_box_iou_hand_cases_and_agreement_with_rotated() -> None:
     torch.testing.assert_close(box_iou(a, b), expected, atol=1e-12, rtol=0)
     # Yaw 0 rotated boxes are axis-aligned boxes.
     rng = np.random.default_rng(2)
-    r = np.column_stack([rng.uniform(-3, 3, (25, 2)), rng.uniform(0.5, 4, (25, 2)),
-                         np.zeros(25)])  # fmt: skip
+    r = np.column_stack([rng.uniform(-3, 3, (25, 2)), rng.uniform(0.5, 4, (25, 2)), np.zeros(25)])
     rt = torch.from_numpy(r)
     aligned = axis_aligned_hull(rt)
     torch.testing.assert_close(box_iou(aligned, aligned), rotated_iou(rt, rt), atol=1e-9, rtol=0)
@@ -297,8 +320,14 @@ def test_nms_rotated_suppresses_on_rotated_overlap() -> None:
 def test_nms_rotated_matches_plain_reference() -> None:
     rng = np.random.default_rng(3)
     n = 60
-    b = np.column_stack([rng.uniform(0, 8, (n, 2)), rng.uniform(1, 4, n), rng.uniform(0.8, 2, n),
-                         rng.uniform(-3, 3, n)])  # fmt: skip
+    b = np.column_stack(
+        [
+            rng.uniform(0, 8, (n, 2)),
+            rng.uniform(1, 4, n),
+            rng.uniform(0.8, 2, n),
+            rng.uniform(-3, 3, n),
+        ]
+    )
     scores = rng.uniform(0, 1, n)
     labels = rng.integers(0, 2, n)
     bt = torch.from_numpy(b)
@@ -323,9 +352,15 @@ def test_nms_bad_scores_shape() -> None:
 
 def _random_boxes_and_proposals(n: int, seed: int) -> tuple[torch.Tensor, torch.Tensor]:
     rng = np.random.default_rng(seed)
-    boxes = np.column_stack([rng.uniform(0, 60, n), rng.uniform(-30, 30, n),
-                             rng.uniform(0.4, 12, n), rng.uniform(0.4, 3, n),
-                             rng.uniform(-math.pi, math.pi, n)])  # fmt: skip
+    boxes = np.column_stack(
+        [
+            rng.uniform(0, 60, n),
+            rng.uniform(-30, 30, n),
+            rng.uniform(0.4, 12, n),
+            rng.uniform(0.4, 3, n),
+            rng.uniform(-math.pi, math.pi, n),
+        ]
+    )
     hull = axis_aligned_hull(torch.from_numpy(boxes)).numpy()
     # Proposals near the boxes, jittered in position and size.
     jitter = rng.normal(0, 0.5, (n, 4))
@@ -372,8 +407,9 @@ def test_b2_round_trip_exact() -> None:
     torch.testing.assert_close(codes[:, 4], boxes[:, 4], atol=1e-12, rtol=0)  # yaw in [-pi, pi)
     torch.testing.assert_close(decode_b2(codes, proposals), boxes, atol=1e-9, rtol=0)
     w = (2.0, 3.0, 4.0, 5.0, 6.0)
-    torch.testing.assert_close(decode_b2(encode_b2(boxes, proposals, w), proposals, w), boxes,
-                               atol=1e-9, rtol=0)  # fmt: skip
+    torch.testing.assert_close(
+        decode_b2(encode_b2(boxes, proposals, w), proposals, w), boxes, atol=1e-9, rtol=0
+    )
 
 
 def test_b3_hand_values_and_side_convention() -> None:

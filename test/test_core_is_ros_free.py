@@ -121,17 +121,20 @@ def test_the_scan_catches_a_broken_rule(relative: str, statement: str, rule: str
 
 def msg_adapter_modules() -> list[str]:
     return ['msg_adapters'] + [
-        f'msg_adapters.{p.stem}' for p in sorted((ROOT / 'msg_adapters').glob('*.py'))
+        f'msg_adapters.{p.stem}'
+        for p in sorted((ROOT / 'msg_adapters').glob('*.py'))
         if p.stem != '__init__'
-    ]  # fmt: skip
+    ]
 
 
 def test_msg_adapters_import_without_rosbags() -> None:
     # rosbags is imported by msg_adapters.typestore only when a typestore is asked for.
     result = subprocess.run(
-        [sys.executable, '-c', BLOCKER, *msg_adapter_modules()], capture_output=True, text=True,
+        [sys.executable, '-c', BLOCKER, *msg_adapter_modules()],
+        capture_output=True,
+        text=True,
         cwd=ROOT,
-    )  # fmt: skip
+    )
     assert result.returncode == 0, result.stderr
 
 

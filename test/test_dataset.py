@@ -36,8 +36,9 @@ def toy_split(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def _object(cls: str, x_cam: float = 0.0, z_cam: float = 20.0) -> kitti.KittiObject:
-    return kitti.KittiObject(cls, 0.0, 0, 0.0, (500.0, 150.0, 600.0, 250.0), (1.5, 1.6, 3.9),
-                             (x_cam, 1.65, z_cam), 0.0)  # fmt: skip
+    return kitti.KittiObject(
+        cls, 0.0, 0, 0.0, (500.0, 150.0, 600.0, 250.0), (1.5, 1.6, 3.9), (x_cam, 1.65, z_cam), 0.0
+    )
 
 
 def test_merge_classes_follows_the_paper() -> None:
@@ -67,14 +68,18 @@ def test_inside_grid_tests_every_corner() -> None:
     # Hand-computed: a box at 45 degrees with l = 4, w = 2 reaches (4 + 2) / (2 sqrt 2) m.
     assert 2.0 - 6.0 / (2 * math.sqrt(2)) < 0
     assert inside_grid(Boxes(np.array(rows)), spec).tolist() == [
-        True, True, False, False, True, False
-    ]  # fmt: skip
+        True,
+        True,
+        False,
+        False,
+        True,
+        False,
+    ]
     assert inside_grid(Boxes.empty(), spec).shape == (0,)
 
 
 def test_unaugmented_sample_is_the_camera_grid_and_the_labels(toy_split: Path) -> None:
-    ds = DetectionDataset(toy_split, ['000000'], spec=TOY_GRID, features='F1',
-                          class_names=CLASSES)  # fmt: skip
+    ds = DetectionDataset(toy_split, ['000000'], spec=TOY_GRID, features='F1', class_names=CLASSES)
     sample = ds[0]
     frame = load_frame(toy_split, '000000')
     fov = ImageFov.from_calibration(frame.calib, kitti.KITTI_IMAGE_SIZE)
@@ -97,8 +102,15 @@ def test_crop_then_grid_equals_gridding_with_the_crop(toy_split: Path) -> None:
 
 
 def test_augmentation_is_keyed_by_seed_epoch_and_index(toy_split: Path) -> None:
-    ds = DetectionDataset(toy_split, ['000000', '000001', '000002'], spec=TOY_GRID,
-                          features='F1', class_names=CLASSES, augment=True, seed=3)  # fmt: skip
+    ds = DetectionDataset(
+        toy_split,
+        ['000000', '000001', '000002'],
+        spec=TOY_GRID,
+        features='F1',
+        class_names=CLASSES,
+        augment=True,
+        seed=3,
+    )
     first, again = ds[(4, 1)], ds[(4, 1)]
     np.testing.assert_array_equal(first.image.numpy(), again.image.numpy())
     ds.set_epoch(4)
@@ -109,8 +121,15 @@ def test_augmentation_is_keyed_by_seed_epoch_and_index(toy_split: Path) -> None:
     moved = ds.augmentation(4, 1).apply_boxes(target_boxes(frame.objects, frame.calib, CLASSES))
     moved = moved[inside_grid(moved, TOY_GRID)]
     np.testing.assert_allclose(first.boxes.data, moved.data)
-    other = DetectionDataset(toy_split, ['000000', '000001', '000002'], spec=TOY_GRID,
-                             features='F1', class_names=CLASSES, augment=True, seed=4)  # fmt: skip
+    other = DetectionDataset(
+        toy_split,
+        ['000000', '000001', '000002'],
+        spec=TOY_GRID,
+        features='F1',
+        class_names=CLASSES,
+        augment=True,
+        seed=4,
+    )
     assert ds.augmentation(4, 1) != other.augmentation(4, 1)
 
 
@@ -121,9 +140,13 @@ def test_boxes_leaving_the_grid_are_dropped(tmp_path: Path) -> None:
     boxes = Boxes(np.array(rows), np.array([0, 0]))
     split = tmp_path / 'training'
     kitti.write_velodyne(split / 'velodyne' / '000000.bin', np.zeros((0, 4), np.float32))
-    kitti.write_label(split / 'label_2' / '000000.txt',
-                      [replace(o, truncated=0.0, occluded=0, score=None)
-                       for o in kitti.boxes_to_objects(boxes, calib, CLASSES)])  # fmt: skip
+    kitti.write_label(
+        split / 'label_2' / '000000.txt',
+        [
+            replace(o, truncated=0.0, occluded=0, score=None)
+            for o in kitti.boxes_to_objects(boxes, calib, CLASSES)
+        ],
+    )
     kitti.write_calib(split / 'calib' / '000000.txt', calib)
     ds = DetectionDataset(split, ['000000'], spec=TOY_GRID, features='F1', class_names=CLASSES)
     sample = ds[0]
@@ -132,8 +155,9 @@ def test_boxes_leaving_the_grid_are_dropped(tmp_path: Path) -> None:
 
 
 def test_collate_stacks_images_and_keeps_boxes_per_frame(toy_split: Path) -> None:
-    ds = DetectionDataset(toy_split, ['000000', '000001'], spec=TOY_GRID, features='F1',
-                          class_names=CLASSES)  # fmt: skip
+    ds = DetectionDataset(
+        toy_split, ['000000', '000001'], spec=TOY_GRID, features='F1', class_names=CLASSES
+    )
     images, boxes, ids = collate([ds[0], ds[1]])
     assert images.shape == (2, 5, *TOY_GRID.shape)
     assert ids == ['000000', '000001']
@@ -147,8 +171,7 @@ def test_grid_cache_round_trip_and_rebuild(toy_split: Path, tmp_path: Path) -> N
     files = list(cache.glob('000002-*.npz'))
     assert len(files) == 1
     cached = ds[0]  # now read back from the file
-    assert set(cached.grid.layers) == {'intensity', 'z_min', 'z_max', 'detections',
-                                       'observations'}  # fmt: skip
+    assert set(cached.grid.layers) == {'intensity', 'z_min', 'z_max', 'detections', 'observations'}
     for name, layer in fresh.grid.layers.items():
         np.testing.assert_array_equal(cached.grid.layers[name], layer)
     np.testing.assert_array_equal(cached.grid.observed, fresh.grid.observed)
@@ -163,15 +186,15 @@ def test_grid_cache_round_trip_and_rebuild(toy_split: Path, tmp_path: Path) -> N
     rebuilt = ds[0]
     np.testing.assert_array_equal(rebuilt.grid.to_tensor(), fresh.grid.to_tensor())
     # The non-augmented training samples share the cache and give the same tensor.
-    train_ds = DetectionDataset(toy_split, ['000002'], spec=TOY_GRID, features='F1',
-                                class_names=CLASSES, cache_dir=cache)  # fmt: skip
+    train_ds = DetectionDataset(
+        toy_split, ['000002'], spec=TOY_GRID, features='F1', class_names=CLASSES, cache_dir=cache
+    )
     np.testing.assert_array_equal(train_ds[0].image.numpy(), fresh.grid.to_tensor())
 
 
 def test_grid_frames_keep_only_the_layers_detection_reads(toy_split: Path) -> None:
     frame = GridFrameDataset(toy_split, ['000000'], spec=TOY_GRID, features='F3')[0]
-    assert set(frame.grid.layers) == {'intensity', 'detections', 'observations', 'z_min',
-                                      'z_max'}  # fmt: skip
+    assert set(frame.grid.layers) == {'intensity', 'detections', 'observations', 'z_min', 'z_max'}
     assert frame.grid.features == feature_set('F3')
     assert frame.objects and all(o.type in CLASSES for o in frame.objects)
 

@@ -28,9 +28,13 @@ from topnet_ros.errors import ModelError
 
 def tiny_config(classes: tuple[str, ...] = ('Car', 'Pedestrian', 'Cyclist')) -> ModelConfig:
     det = dataclasses.replace(
-        model_preset('default').detector, light_widths=(4, 8, 8, 16), light_channels=16,
-        rpn_channels=16, light_head_channels=8, light_head_hidden=32,
-    )  # fmt: skip
+        model_preset('default').detector,
+        light_widths=(4, 8, 8, 16),
+        light_channels=16,
+        rpn_channels=16,
+        light_head_channels=8,
+        light_head_hidden=32,
+    )
     return ModelConfig('tiny', GridSpec((0.0, 12.0), (-6.0, 6.0), 0.15), 'F1', det, classes)
 
 
@@ -215,46 +219,77 @@ def _bad_shape(content: dict) -> dict:
 
 
 BAD_FILES: dict[str, tuple[Callable[[dict], dict], str]] = {
-    'string cell size': (lambda c: _set(c, 'model_config.grid.cell_size', '0.15'),
-                         r"model_config\.grid\.cell_size must be a number, got '0\.15'"),
-    'list for the grid': (lambda c: _set(c, 'model_config.grid', [0.0, 60.0]),
-                          r'model_config\.grid must be a mapping, got list'),
-    'list for the config': (lambda c: _set(c, 'model_config', ['default']),
-                            r'model_config must be a mapping, got list'),
+    'string cell size': (
+        lambda c: _set(c, 'model_config.grid.cell_size', '0.15'),
+        r"model_config\.grid\.cell_size must be a number, got '0\.15'",
+    ),
+    'list for the grid': (
+        lambda c: _set(c, 'model_config.grid', [0.0, 60.0]),
+        r'model_config\.grid must be a mapping, got list',
+    ),
+    'list for the config': (
+        lambda c: _set(c, 'model_config', ['default']),
+        r'model_config must be a mapping, got list',
+    ),
     'string score threshold': (
         lambda c: _set(c, 'model_config.detector.score_threshold', 'high'),
-        r"model_config\.detector\.score_threshold must be a number, got 'high'"),
-    'string tuned threshold': (lambda c: _set(c, 'metadata.score_thresholds', {'Car': 'x'}),
-                               r"metadata\.score_thresholds\.Car must be a number in \[0, 1\]"),
-    'class names as one string': (lambda c: _set(c, 'model_config.class_names', 'Car'),
-                                  r"model_config\.class_names must be a list, got 'Car'"),
-    'bool for a count': (lambda c: _set(c, 'model_config.detector.rpn_channels', True),
-                         r'model_config\.detector\.rpn_channels must be an integer, got True'),
-    'unknown field': (lambda c: _set(c, 'model_config.detector.colour', 'red'),
-                      r"model_config\.detector has no field 'colour'"),
-    'list for the features': (lambda c: _set(c, 'feature_set', ['F1']),
-                              r'feature_set must be a mapping, got list'),
-    'metadata list': (lambda c: _set(c, 'metadata', [1, 2]),
-                      r'metadata must be a mapping, got list'),
-    'state dict a list': (lambda c: _set(c, 'state_dict', list(c['state_dict'].values())),
-                          r'state_dict must be a mapping of names to tensors, got list'),
-    'state dict of numbers': (lambda c: _set(c, 'state_dict', dict.fromkeys(c['state_dict'], 1)),
-                              r"state_dict\['[\w.]+'\] must be a tensor, got int"),
+        r"model_config\.detector\.score_threshold must be a number, got 'high'",
+    ),
+    'string tuned threshold': (
+        lambda c: _set(c, 'metadata.score_thresholds', {'Car': 'x'}),
+        r'metadata\.score_thresholds\.Car must be a number in \[0, 1\]',
+    ),
+    'class names as one string': (
+        lambda c: _set(c, 'model_config.class_names', 'Car'),
+        r"model_config\.class_names must be a list, got 'Car'",
+    ),
+    'bool for a count': (
+        lambda c: _set(c, 'model_config.detector.rpn_channels', True),
+        r'model_config\.detector\.rpn_channels must be an integer, got True',
+    ),
+    'unknown field': (
+        lambda c: _set(c, 'model_config.detector.colour', 'red'),
+        r"model_config\.detector has no field 'colour'",
+    ),
+    'list for the features': (
+        lambda c: _set(c, 'feature_set', ['F1']),
+        r'feature_set must be a mapping, got list',
+    ),
+    'metadata list': (
+        lambda c: _set(c, 'metadata', [1, 2]),
+        r'metadata must be a mapping, got list',
+    ),
+    'state dict a list': (
+        lambda c: _set(c, 'state_dict', list(c['state_dict'].values())),
+        r'state_dict must be a mapping of names to tensors, got list',
+    ),
+    'state dict of numbers': (
+        lambda c: _set(c, 'state_dict', dict.fromkeys(c['state_dict'], 1)),
+        r"state_dict\['[\w.]+'\] must be a tensor, got int",
+    ),
     'a grid of 400000 x 400000 cells': (
-        lambda c: _set(c, 'model_config.grid', {'x_range': [0.0, 60000.0],
-                                                'y_range': [-30000.0, 30000.0],
-                                                'cell_size': 0.15}),
-        r'400000 x 400000 cells'),
+        lambda c: _set(
+            c,
+            'model_config.grid',
+            {'x_range': [0.0, 60000.0], 'y_range': [-30000.0, 30000.0], 'cell_size': 0.15},
+        ),
+        r'400000 x 400000 cells',
+    ),
     'a weight of the wrong shape': (_bad_shape, r'weights do not fit .*shape'),
     # Refused while the layers are made, before gigabytes are allocated or a billion built.
     'layers wider than the weights': (
         lambda c: _set(c, 'model_config.detector.rpn_channels', 100_000),
-        r"configuration of 'tiny' asks for more than the \d+ weight values the file holds"),
-    'a size past 32 bits': (lambda c: _set(c, 'model_config.detector.light_head_hidden', 2**70),
-                            r'light_head_hidden must be an integer of magnitude below 2\*\*31'),
-    'a billion blocks': (lambda c: _set(c, 'model_config.detector.light_blocks', [0, 1, 2, 10**9]),
-                         r'asks for more than the \d+ weight values'),
-}  # fmt: skip
+        r"configuration of 'tiny' asks for more than the \d+ weight values the file holds",
+    ),
+    'a size past 32 bits': (
+        lambda c: _set(c, 'model_config.detector.light_head_hidden', 2**70),
+        r'light_head_hidden must be an integer of magnitude below 2\*\*31',
+    ),
+    'a billion blocks': (
+        lambda c: _set(c, 'model_config.detector.light_blocks', [0, 1, 2, 10**9]),
+        r'asks for more than the \d+ weight values',
+    ),
+}
 
 
 @pytest.fixture(scope='module')
@@ -306,9 +341,11 @@ def test_description_alone_is_checked_the_same(good_content: dict) -> None:
 
 
 def test_unwritable_model_file_is_one_line(
-    tmp_path: Path, good_content: dict, monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+    good_content: dict,
+    monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture[str],
-) -> None:  # fmt: skip
+) -> None:
     """topnet export and average: a missing folder, a file as parent, a full disk."""
     import io
     import os
@@ -317,15 +354,20 @@ def test_unwritable_model_file_is_one_line(
 
     src = save_checkpoint(tmp_path / 'src.pt', good_content)
     (tmp_path / 'file').write_text('')
-    for out, reason in (('/proc/topnet/m.pt', 'No such file or directory (ENOENT)'),
-                        (str(tmp_path / 'file' / 'm.pt'), 'File exists (EEXIST)')):  # fmt: skip
+    for out, reason in (
+        ('/proc/topnet/m.pt', 'No such file or directory (ENOENT)'),
+        (str(tmp_path / 'file' / 'm.pt'), 'File exists (EEXIST)'),
+    ):
         for argv in (['export', str(src), out], ['average', out, str(src), str(src)]):
             assert cli.main(argv) == 1
             said = f'topnet {argv[0]}: error: {out}: cannot write the model file: {reason}\n'
             assert capsys.readouterr().err == said
     fdopen = os.fdopen
-    monkeypatch.setattr(os, 'fdopen', lambda fd, mode: io.BufferedWriter(
-        FullDisk(fdopen(fd, mode, buffering=0), 20_000)))  # fmt: skip
+    monkeypatch.setattr(
+        os,
+        'fdopen',
+        lambda fd, mode: io.BufferedWriter(FullDisk(fdopen(fd, mode, buffering=0), 20_000)),
+    )
     out = tmp_path / 'full' / 'm.pt'
     assert cli.main(['export', str(src), str(out)]) == 1
     said = f'{out}: cannot write the model file: No space left on device (ENOSPC)\n'

@@ -53,8 +53,9 @@ def test_decode_clamps_wild_log_terms() -> None:
 def test_b1_codes_by_hand() -> None:
     # Proposal 3 m x 4 m: centre (1.5, 2), diagonal 5. Box centre (2.5, 2), 4 x 2 m, yaw pi/4.
     coder = RotatedCoder('B1', WEIGHTS['B1'])
-    codes = coder.encode(torch.tensor([[2.5, 2.0, 4.0, 2.0, math.pi / 4]]),
-                         torch.tensor([[0.0, 0.0, 3.0, 4.0]]))  # fmt: skip
+    codes = coder.encode(
+        torch.tensor([[2.5, 2.0, 4.0, 2.0, math.pi / 4]]), torch.tensor([[0.0, 0.0, 3.0, 4.0]])
+    )
     expected = torch.tensor([[10 * 0.2, 0.0, 5 * math.log(0.8), 5 * math.log(0.4), 5.0, 0.0]])
     torch.testing.assert_close(codes, expected, atol=1e-6, rtol=1e-6)
 
@@ -76,10 +77,11 @@ def heads(encoding: str, heading: bool, add_gt: bool = True) -> RoIHeads:
 
 
 GT = FrameTargets(
-    torch.tensor([[6.0, 2.0, 3.9, 1.6, 2.6], [15.0, -4.0, 0.8, 0.6, -1.2],
-                  [9.0, -7.0, 1.8, 0.6, 1.5]]),
+    torch.tensor(
+        [[6.0, 2.0, 3.9, 1.6, 2.6], [15.0, -4.0, 0.8, 0.6, -1.2], [9.0, -7.0, 1.8, 0.6, 1.5]]
+    ),
     torch.tensor([0, 1, 2]),
-)  # fmt: skip
+)
 
 
 def perfect_output(roi_heads: RoIHeads, batch: RoIBatch, logit: float = 20.0) -> RoIHeadOutput:
@@ -118,8 +120,15 @@ def test_encodings_through_the_heads(encoding: str) -> None:
     assert losses.classification.item() < 1e-6 and losses.heading.item() < 1e-6
     # Decoding it gives back every ground-truth box, heading included (B2 codes the yaw
     # itself; B1 and B3 fold it by pi and the heading classifier restores it).
-    post = Postprocessor(roi_heads.axis_coder, roi_heads.rotated_coder, (0.5, 0.5, 0.5),
-                         'rotated', 0.5, 100, (1.5, 1.7, 1.7))  # fmt: skip
+    post = Postprocessor(
+        roi_heads.axis_coder,
+        roi_heads.rotated_coder,
+        (0.5, 0.5, 0.5),
+        'rotated',
+        0.5,
+        100,
+        (1.5, 1.7, 1.7),
+    )
     dets = post(out, RoIBatch(batch.rois, batch.per_image, None, None))[0]
     assert len(dets) == 3
     order = np.argsort(dets.label)
@@ -136,8 +145,9 @@ def test_without_heading_classifier_b1_yaw_is_folded() -> None:
     batch = roi_heads.select([GT.hulls], [GT])
     out = perfect_output(roi_heads, batch)
     out = RoIHeadOutput(out.cls_logits, out.axis_deltas, out.rotated_deltas, None)
-    post = Postprocessor(roi_heads.axis_coder, roi_heads.rotated_coder, (0.5,) * 3, 'rotated',
-                         0.5, 100, (1.5,) * 3)  # fmt: skip
+    post = Postprocessor(
+        roi_heads.axis_coder, roi_heads.rotated_coder, (0.5,) * 3, 'rotated', 0.5, 100, (1.5,) * 3
+    )
     dets = post(out, RoIBatch(batch.rois, batch.per_image))[0]
     order = np.argsort(dets.label)
     folded = box_ops.fold_yaw(GT.boxes[:, 4].double()).numpy()
@@ -231,8 +241,7 @@ def test_heading_choice_picks_the_direction_the_logits_favour() -> None:
     # Folded yaw 0.3: cos > 0 expected -> 0.3; cos < 0 expected -> 0.3 - pi.
     folded = torch.tensor([0.3, 0.3])
     logits = torch.tensor([[10.0, 0.0], [-10.0, 0.0]])
-    torch.testing.assert_close(heading_choice(folded, logits),
-                               torch.tensor([0.3, 0.3 - math.pi]))  # fmt: skip
+    torch.testing.assert_close(heading_choice(folded, logits), torch.tensor([0.3, 0.3 - math.pi]))
     # Driving along +y, slightly backwards: yaw pi/2 + 0.05 folds to -pi/2 + 0.05. Its cos
     # sign is ill-defined (weight |cos| ~ 0.05 in training), its sin sign clear.
     folded = box_ops.fold_yaw(torch.tensor([math.pi / 2 + 0.05]))
@@ -246,4 +255,7 @@ def test_predictor_shapes() -> None:
     assert out.axis_deltas.shape == (7, 6, 4) and out.rotated_deltas.shape == (7, 6, 5)
     assert out.heading_logits is None
     assert BoxPredictor(16, 6, 6, heading=True)(torch.zeros(7, 16)).heading_logits.shape == (
-        7, 6, 2)  # fmt: skip
+        7,
+        6,
+        2,
+    )

@@ -21,10 +21,7 @@ PAPER_ANCHORS = AnchorGenerator((1.75, 2.5, 9.0, 22.0), (1.0, 2.0, 0.5), 16, Gri
 
 
 def test_thresholds_and_sentinels() -> None:
-    iou = torch.tensor(
-        [[0.80, 0.50, 0.10, 0.00, 0.69],
-         [0.20, 0.72, 0.29, 0.00, 0.30]]
-    )  # fmt: skip
+    iou = torch.tensor([[0.80, 0.50, 0.10, 0.00, 0.69], [0.20, 0.72, 0.29, 0.00, 0.30]])
     matches = Matcher(0.7, 0.3, force_match=False)(iou)
     # 0.8 -> box 0; 0.72 -> box 1; 0.29 < 0.3 -> negative; 0 -> negative; 0.69 -> ignored.
     assert matches.tolist() == [0, 1, BELOW_NEGATIVE, BELOW_NEGATIVE, BETWEEN_THRESHOLDS]
@@ -79,9 +76,17 @@ def test_rpn_loss_trains_the_pedestrian_anchor() -> None:
     # An RPN whose predictions are all zero: the box loss is only non-zero through the
     # forced positive, so it equals the smooth L1 of that anchor's code.
     rpn = RegionProposalNetwork(
-        RPNHead(8, 8, 12), PAPER_ANCHORS, GridSpec(), Matcher(0.7, 0.3, True),
-        BalancedSampler(256, 0.5), AxisAlignedCoder(), (100, 100), (10, 10), 0.7, 0.0,
-    )  # fmt: skip
+        RPNHead(8, 8, 12),
+        PAPER_ANCHORS,
+        GridSpec(),
+        Matcher(0.7, 0.3, True),
+        BalancedSampler(256, 0.5),
+        AxisAlignedCoder(),
+        (100, 100),
+        (10, 10),
+        0.7,
+        0.0,
+    )
     n = len(PAPER_ANCHORS)
     out = RPNOutput(torch.zeros(1, n), torch.zeros(1, n, 4), PAPER_ANCHORS.anchors())
     target = pedestrian_at_anchor_centre()
@@ -161,8 +166,9 @@ def test_pedestrian_between_two_anchor_centres_gets_its_four_best_anchors() -> N
     target = pedestrian(6.0, 0.6)
     iou = box_ops.box_iou(target.hulls, DEFAULT_ANCHORS.anchors())
     top = iou[0].topk(6).values
-    torch.testing.assert_close(top, torch.tensor([0.2588, 0.2588, 0.1567, 0.1567, 0.1385,
-                                                  0.1385]), atol=2e-4, rtol=0)  # fmt: skip
+    torch.testing.assert_close(
+        top, torch.tensor([0.2588, 0.2588, 0.1567, 0.1567, 0.1385, 0.1385]), atol=2e-4, rtol=0
+    )
     # The paper's rule: one of the two equally good anchors is positive, the other negative.
     old = Matcher(0.7, 0.3, force_match=True)(iou)
     assert counts(old) == (1, 0)
@@ -184,8 +190,9 @@ def test_pedestrian_at_an_anchor_centre_gains_an_ignore_band() -> None:
     target = pedestrian(5.4, 0.6)
     iou = box_ops.box_iou(target.hulls, DEFAULT_ANCHORS.anchors())
     top = iou[0].topk(6).values
-    torch.testing.assert_close(top, torch.tensor([0.48, 0.48, 0.4019, 0.1567, 0.1567, 0.1567]),
-                               atol=2e-4, rtol=0)  # fmt: skip
+    torch.testing.assert_close(
+        top, torch.tensor([0.48, 0.48, 0.4019, 0.1567, 0.1567, 0.1567]), atol=2e-4, rtol=0
+    )
     # Paper rule: 1 forced positive, the other 0.48 and the 0.40 ignored, 1.75 m ones negative.
     assert counts(Matcher(0.7, 0.3, force_match=True)(iou)) == (1, 2)
     # Top 4 (0.48, 0.48, 0.40 and one 0.1567) positive; the other two 1.75 m anchors fall in
@@ -198,10 +205,7 @@ def test_pedestrian_at_an_anchor_centre_gains_an_ignore_band() -> None:
 
 
 def test_top_k_respects_the_floor_and_never_steals() -> None:
-    iou = torch.tensor(
-        [[0.90, 0.40, 0.05, 0.00, 0.30],
-         [0.00, 0.35, 0.20, 0.12, 0.00]]
-    )  # fmt: skip
+    iou = torch.tensor([[0.90, 0.40, 0.05, 0.00, 0.30], [0.00, 0.35, 0.20, 0.12, 0.00]])
     matches = Matcher(0.7, 0.3, force_match=True, top_k=3, top_k_min_iou=0.1)(iou)
     # Box 0 claims 0.40 and 0.30 besides its 0.90; box 1 claims 0.35 (its best, forced), 0.20
     # and 0.12. Candidate 1 is claimed by both: it is box 1's best, so box 1 keeps it.
@@ -238,10 +242,18 @@ def test_per_box_negative_thresholds() -> None:
 
 def test_rpn_match_widens_the_band_around_small_boxes_only() -> None:
     rpn = RegionProposalNetwork(
-        RPNHead(8, 8, 12), DEFAULT_ANCHORS, GridSpec(), default_matcher(),
-        BalancedSampler(256, 0.5), AxisAlignedCoder(), (100, 100), (10, 10), 0.7, 0.0,
+        RPNHead(8, 8, 12),
+        DEFAULT_ANCHORS,
+        GridSpec(),
+        default_matcher(),
+        BalancedSampler(256, 0.5),
+        AxisAlignedCoder(),
+        (100, 100),
+        (10, 10),
+        0.7,
+        0.0,
         small_box=(2.0, 0.15),
-    )  # fmt: skip
+    )
     target = pedestrian(5.4, 0.6)  # 0.8 x 0.6 = 0.48 m^2 < 2 m^2
     iou = box_ops.box_iou(target.hulls, DEFAULT_ANCHORS.anchors())
     assert counts(rpn.match(iou, target.boxes)) == (4, 2)
@@ -264,8 +276,12 @@ def test_paper_presets_keep_the_single_forced_match() -> None:
         assert (det.rpn_force_match_top_k, det.rpn_small_box_m2) == (1, 0.0)
     # A model file written before these fields existed reads back with the paper's rule.
     data = model_preset('default').to_dict()
-    new = ('rpn_force_match_top_k', 'rpn_force_match_min_iou', 'rpn_small_box_m2',
-           'rpn_small_box_negative_iou')  # fmt: skip
+    new = (
+        'rpn_force_match_top_k',
+        'rpn_force_match_min_iou',
+        'rpn_small_box_m2',
+        'rpn_small_box_negative_iou',
+    )
     for key in new:
         del data['detector'][key]
     old = ModelConfig.from_dict(data)

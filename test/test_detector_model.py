@@ -30,9 +30,14 @@ SMALL_GRID = GridSpec((0.0, 24.0), (-12.0, 12.0), 0.15)  # 160 x 160 cells
 def small_config(**changes: object) -> ModelConfig:
     """The default preset's architecture, narrower, on a small grid (fast tests)."""
     det = dataclasses.replace(
-        model_preset('default').detector, light_widths=(8, 16, 16, 32), light_channels=32,
-        rpn_channels=32, light_head_channels=16, light_head_hidden=64, rpn_post_nms_test=50,
-    )  # fmt: skip
+        model_preset('default').detector,
+        light_widths=(8, 16, 16, 32),
+        light_channels=32,
+        rpn_channels=32,
+        light_head_channels=16,
+        light_head_hidden=64,
+        rpn_post_nms_test=50,
+    )
     det = dataclasses.replace(det, **changes)
     return ModelConfig('small', SMALL_GRID, 'F1', det, ('Car', 'Pedestrian', 'Cyclist'))
 
@@ -63,8 +68,9 @@ ARCHITECTURES: dict[str, dict[str, object]] = {
 
 def frame() -> tuple[torch.Tensor, FrameTargets]:
     """A grid tensor with a car, a pedestrian and a cyclist drawn as raised blocks of cells."""
-    boxes = torch.tensor([[8.0, 3.0, 3.9, 1.6, 0.0], [14.0, -5.0, 0.8, 0.6, 0.0],
-                          [18.0, 4.0, 1.8, 0.6, 1.5708]])  # fmt: skip
+    boxes = torch.tensor(
+        [[8.0, 3.0, 3.9, 1.6, 0.0], [14.0, -5.0, 0.8, 0.6, 0.0], [18.0, 4.0, 1.8, 0.6, 1.5708]]
+    )
     image = torch.zeros(1, 5, *SMALL_GRID.shape)
     for x, y, length, width, yaw in boxes.tolist():
         ex, ey = (length, width) if abs(yaw) < 0.1 else (width, length)
@@ -158,8 +164,13 @@ def test_height_limits_default_per_class_and_old_files_get_them() -> None:
     assert ModelConfig.from_dict(old) == config
     paper = model_preset('net1')
     assert dict(zip(paper.class_names, paper.class_max_heights_m, strict=True)) == {
-        'Car': 0.0, 'Pedestrian': 2.2, 'Cyclist': 2.2, 'Truck': 0.0, 'Misc': 0.0, 'Tram': 0.0
-    }  # fmt: skip
+        'Car': 0.0,
+        'Pedestrian': 2.2,
+        'Cyclist': 2.2,
+        'Truck': 0.0,
+        'Misc': 0.0,
+        'Tram': 0.0,
+    }
     for key in ('class_max_heights_m', 'class_min_spans_m'):
         for bad in ((2.0,), (0.0, -1.0, 2.0), (0.0, float('nan'), 2.0)):
             with pytest.raises(ConfigError, match=key):
@@ -168,8 +179,15 @@ def test_height_limits_default_per_class_and_old_files_get_them() -> None:
 
 def test_detector_settings_from_strings() -> None:
     base = model_preset('default')
-    got = with_detector_settings(base, ['roi_min_crop_m=2.4', 'anchor_ratios=[1.0, 2.0]',
-                                        'box_head=light', 'heading_classifier=False'])  # fmt: skip
+    got = with_detector_settings(
+        base,
+        [
+            'roi_min_crop_m=2.4',
+            'anchor_ratios=[1.0, 2.0]',
+            'box_head=light',
+            'heading_classifier=False',
+        ],
+    )
     assert got.detector == dataclasses.replace(
         base.detector, roi_min_crop_m=2.4, anchor_ratios=(1.0, 2.0), heading_classifier=False
     )

@@ -57,10 +57,20 @@ def output_for(probs: list[list[float]], codes: torch.Tensor) -> RoIHeadOutput:
     return RoIHeadOutput(logits, torch.zeros(r, 3, 4), codes, torch.zeros(r, 3, 2))
 
 
-def post(thresholds: tuple[float, ...] = (0.5, 0.5, 0.5), nms: str = 'rotated',
-         max_detections: int = 100) -> Postprocessor:  # fmt: skip
-    return Postprocessor(AxisAlignedCoder(), RotatedCoder('B1', (10, 10, 5, 5, 5, 5)),
-                         thresholds, nms, 0.3, max_detections, (1.5, 1.8, 1.7))  # fmt: skip
+def post(
+    thresholds: tuple[float, ...] = (0.5, 0.5, 0.5),
+    nms: str = 'rotated',
+    max_detections: int = 100,
+) -> Postprocessor:
+    return Postprocessor(
+        AxisAlignedCoder(),
+        RotatedCoder('B1', (10, 10, 5, 5, 5, 5)),
+        thresholds,
+        nms,
+        0.3,
+        max_detections,
+        (1.5, 1.8, 1.7),
+    )
 
 
 def two_rois() -> RoIBatch:
@@ -80,8 +90,9 @@ def test_per_class_thresholds_and_prior_heights() -> None:
     np.testing.assert_allclose(dets.z, [-1.73 + 0.75, -1.73 + 0.9, -1.73 + 0.85])
     # Centre of the RoI, length and width its diagonal (log terms 0).
     diagonal = math.sqrt(20.0)
-    np.testing.assert_allclose(dets.data[0, [0, 1, 3, 4]], [4.0, 0.0, diagonal, diagonal],
-                               rtol=1e-6)  # fmt: skip
+    np.testing.assert_allclose(
+        dets.data[0, [0, 1, 3, 4]], [4.0, 0.0, diagonal, diagonal], rtol=1e-6
+    )
     assert len(post((0.8, 0.8, 0.8))(output_for(probs, codes), two_rois())[0]) == 0
 
 
@@ -158,9 +169,11 @@ def test_rotated_box_takes_only_the_cells_inside_it() -> None:
 
 def test_box_without_points_keeps_its_prior() -> None:
     z_min, z_max, occupied = car_grid()
-    dets = Boxes(np.array([[20.0, -8.0, 0.0, 0.8, 0.6, 1.0, 0.3], [9.6, 0.0, 0.0, 3.2, 2.0, 1.0,
-                                                                  0.0]]),
-                 np.array([1, 0]), np.array([0.5, 0.9]))  # fmt: skip
+    dets = Boxes(
+        np.array([[20.0, -8.0, 0.0, 0.8, 0.6, 1.0, 0.3], [9.6, 0.0, 0.0, 3.2, 2.0, 1.0, 0.0]]),
+        np.array([1, 0]),
+        np.array([0.5, 0.9]),
+    )
     out = measure_heights(dets, SPEC, z_min, z_max, occupied, (1.56, 1.76), None, -1.73)[0]
     assert out.height[0] == pytest.approx(1.76) and out.z[0] == pytest.approx(-1.73 + 0.88)
     assert out.height[1] == pytest.approx(1.7)
@@ -195,8 +208,15 @@ def test_implausible_heights_are_dropped_cars_have_no_limits() -> None:
     }
     for (r, c), (lo, hi) in cells.items():
         z_min[r, c], z_max[r, c], occupied[r, c] = lo, hi, True
-    bev = [[10.05, 0.075], [15.075, -5.925], [15.075, -5.925], [6.075, 6.075], [20.0, 8.0],
-           [3.075, -8.925], [3.075, -8.925]]  # fmt: skip
+    bev = [
+        [10.05, 0.075],
+        [15.075, -5.925],
+        [15.075, -5.925],
+        [6.075, 6.075],
+        [20.0, 8.0],
+        [3.075, -8.925],
+        [3.075, -8.925],
+    ]
     data = np.array([[x, y, 0.0, 0.8, 0.6, 1.0, 0.0] for x, y in bev])
     # Pedestrian on the person, pedestrian and car on the post, cyclist, pedestrian on no
     # point, pedestrian and car on the road.

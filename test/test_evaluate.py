@@ -43,8 +43,17 @@ def obj(
     score: float | None = None,
 ) -> KittiObject:
     top = 150.0
-    return KittiObject(type, truncated, occluded, -10.0, (100.0, top, 180.0, top + height_px),
-                       (1.5, width, length), (x, 1.7, z), ry, score)  # fmt: skip
+    return KittiObject(
+        type,
+        truncated,
+        occluded,
+        -10.0,
+        (100.0, top, 180.0, top + height_px),
+        (1.5, width, length),
+        (x, 1.7, z),
+        ry,
+        score,
+    )
 
 
 def det_of(o: KittiObject, score: float = 0.9, **changes: object) -> KittiObject:
@@ -66,8 +75,13 @@ def ap(result, cls: str = 'Car') -> tuple[list[float], list[float]]:
 
 def test_perfect_detections_with_enough_ground_truth_give_100() -> None:
     # 50 visible objects of each class (KITTI needs >= 41 per class and difficulty for 100).
-    gt = [[obj(0.0, type=c, length=4.0 if c == 'Car' else 1.0, width=1.0)
-           for c in ('Car', 'Pedestrian', 'Cyclist')] for _ in range(50)]  # fmt: skip
+    gt = [
+        [
+            obj(0.0, type=c, length=4.0 if c == 'Car' else 1.0, width=1.0)
+            for c in ('Car', 'Pedestrian', 'Cyclist')
+        ]
+        for _ in range(50)
+    ]
     # The three classes stand on one spot; with IoU 1 each detection matches its own class.
     det = [[det_of(o, score=0.5 + 0.001 * f) for o in frame] for f, frame in enumerate(gt)]
     result = evaluate(gt, det)
@@ -77,11 +91,14 @@ def test_perfect_detections_with_enough_ground_truth_give_100() -> None:
     assert result.to_json_dict()['Car'] == {'bev': {'ap11': [100.0] * 3, 'ap40': [100.0] * 3}}
 
 
-@pytest.mark.parametrize(('n', 'ap11', 'ap40'), [
-    (1, 100 / 11, 0.0),         # one threshold: only sample 0 counts
-    (10, 300 / 11, 22.5),       # samples 0..9: AP11 takes 0, 4, 8; AP40 takes 1..9
-    (40, 1000 / 11, 97.5),      # samples 0..39: sample 40 is 0
-])  # fmt: skip
+@pytest.mark.parametrize(
+    ('n', 'ap11', 'ap40'),
+    [
+        (1, 100 / 11, 0.0),  # one threshold: only sample 0 counts
+        (10, 300 / 11, 22.5),  # samples 0..9: AP11 takes 0, 4, 8; AP40 takes 1..9
+        (40, 1000 / 11, 97.5),  # samples 0..39: sample 40 is 0
+    ],
+)
 def test_few_objects_score_below_100_as_in_the_devkit(n: int, ap11: float, ap40: float) -> None:
     gt = [cars(n)]
     det = [[det_of(o, score=0.1 + 0.01 * i) for i, o in enumerate(gt[0])]]
@@ -154,8 +171,21 @@ def test_match_needs_iou_strictly_above_threshold() -> None:
 def test_dontcare_does_not_absorb_bev_false_positives() -> None:
     # label_2 DontCare rows sit at location -1000: in the BEV metric a detection inside a
     # DontCare image region is still a false positive.
-    gt = [cars(50) + [KittiObject('DontCare', -1, -1, -10, (0, 0, 1242, 375), (-1, -1, -1),
-                                  (-1000, -1000, -1000), -10)]]  # fmt: skip
+    gt = [
+        cars(50)
+        + [
+            KittiObject(
+                'DontCare',
+                -1,
+                -1,
+                -10,
+                (0, 0, 1242, 375),
+                (-1, -1, -1),
+                (-1000, -1000, -1000),
+                -10,
+            )
+        ]
+    ]
     det = [[det_of(o) for o in gt[0][:50]] + [det_of(obj(900.0), score=0.99)]]
     assert ap(evaluate(gt, det))[0] == [round(100 * 50 / 51, 4)] * 3
     # A DontCare area placed in the ground plane does absorb it (overlap / detection area).
@@ -258,9 +288,14 @@ def _clip_area(p: list, q: list) -> float:
         poly = new
         if len(poly) < 3:
             return 0.0
-    return max(0.0, 0.5 * sum(poly[i][0] * poly[(i + 1) % len(poly)][1]
-                              - poly[(i + 1) % len(poly)][0] * poly[i][1]
-                              for i in range(len(poly))))  # fmt: skip
+    return max(
+        0.0,
+        0.5
+        * sum(
+            poly[i][0] * poly[(i + 1) % len(poly)][1] - poly[(i + 1) % len(poly)][0] * poly[i][1]
+            for i in range(len(poly))
+        ),
+    )
 
 
 def _overlap(d: KittiObject, g: KittiObject, criterion: int) -> float:
@@ -284,8 +319,11 @@ def _clean_data(cls, gt, det, difficulty):
             valid = 0
         else:
             valid = -1
-        ignore = (g.occluded > MAX_OCC[difficulty] or g.truncated > MAX_TRUNC[difficulty]
-                  or height < MIN_H[difficulty])  # fmt: skip
+        ignore = (
+            g.occluded > MAX_OCC[difficulty]
+            or g.truncated > MAX_TRUNC[difficulty]
+            or height < MIN_H[difficulty]
+        )
         if valid == 1 and not ignore:
             ignored_gt.append(0)
             n_gt += 1
@@ -308,8 +346,7 @@ def _clean_data(cls, gt, det, difficulty):
     return ignored_gt, dc, ignored_det, n_gt
 
 
-def _compute_statistics(gt, det, dc, ignored_gt, ignored_det, compute_fp, min_overlap,
-                        thresh=0.0):  # fmt: skip
+def _compute_statistics(gt, det, dc, ignored_gt, ignored_det, compute_fp, min_overlap, thresh=0.0):
     no_det = -10000000
     tp = fp = fn = 0
     v = []
@@ -392,20 +429,36 @@ def ref_eval_class(gt_frames, det_frames, cls, difficulty, min_overlap) -> list[
 
 
 def _random_scene(rng: random.Random, n_frames: int) -> tuple[list, list]:
-    types = ['Car', 'Car', 'Car', 'Van', 'Truck', 'Pedestrian', 'Pedestrian', 'Person_sitting',
-             'Cyclist', 'Cyclist', 'DontCare']  # fmt: skip
+    types = [
+        'Car',
+        'Car',
+        'Car',
+        'Van',
+        'Truck',
+        'Pedestrian',
+        'Pedestrian',
+        'Person_sitting',
+        'Cyclist',
+        'Cyclist',
+        'DontCare',
+    ]
     gt_frames, det_frames = [], []
     for _ in range(n_frames):
         gt, det = [], []
         for _ in range(rng.randint(0, 7)):
             kind = rng.choice(types)
             size = (4.0, 1.7) if kind in ('Car', 'Van', 'Truck') else (1.0, 0.7)
-            o = obj(rng.uniform(-15, 15), type=kind, z=rng.uniform(5, 50),
-                    height_px=rng.choice([rng.uniform(10, 90), 24.9, 25.0, 39.99, 40.0]),
-                    occluded=rng.choice([0, 0, 1, 2, 3]),
-                    truncated=rng.choice([0.0, 0.0, 0.15, 0.2, 0.3, 0.45, 0.6]),
-                    length=size[0] * rng.uniform(0.8, 1.2), width=size[1] * rng.uniform(0.8, 1.2),
-                    ry=rng.uniform(-math.pi, math.pi))  # fmt: skip
+            o = obj(
+                rng.uniform(-15, 15),
+                type=kind,
+                z=rng.uniform(5, 50),
+                height_px=rng.choice([rng.uniform(10, 90), 24.9, 25.0, 39.99, 40.0]),
+                occluded=rng.choice([0, 0, 1, 2, 3]),
+                truncated=rng.choice([0.0, 0.0, 0.15, 0.2, 0.3, 0.45, 0.6]),
+                length=size[0] * rng.uniform(0.8, 1.2),
+                width=size[1] * rng.uniform(0.8, 1.2),
+                ry=rng.uniform(-math.pi, math.pi),
+            )
             if kind == 'DontCare' and rng.random() < 0.7:
                 o = replace(o, dimensions=(-1, -1, -1), location=(-1000, -1000, -1000))
             gt.append(o)
@@ -418,12 +471,27 @@ def _random_scene(rng: random.Random, n_frames: int) -> tuple[list, list]:
                     moved = (x + rng.gauss(0, 0.3), y, z + rng.gauss(0, 0.3))
                     bbox = (0.0, 100.0, 10.0, 100 + rng.uniform(15, 80))
                     turned = o.rotation_y + rng.gauss(0, 0.15)
-                    det.append(det_of(o, score=round(rng.random(), 2), type=label,
-                                      location=moved, rotation_y=turned, bbox=bbox))  # fmt: skip
+                    det.append(
+                        det_of(
+                            o,
+                            score=round(rng.random(), 2),
+                            type=label,
+                            location=moved,
+                            rotation_y=turned,
+                            bbox=bbox,
+                        )
+                    )
         for _ in range(rng.randint(0, 2)):  # stray false positives
-            det.append(det_of(obj(rng.uniform(-15, 15), z=rng.uniform(5, 50),
-                                  type=rng.choice(['Car', 'Pedestrian', 'Cyclist'])),
-                              score=round(rng.random(), 2)))  # fmt: skip
+            det.append(
+                det_of(
+                    obj(
+                        rng.uniform(-15, 15),
+                        z=rng.uniform(5, 50),
+                        type=rng.choice(['Car', 'Pedestrian', 'Cyclist']),
+                    ),
+                    score=round(rng.random(), 2),
+                )
+            )
         rng.shuffle(det)
         gt_frames.append(gt)
         det_frames.append(det)
@@ -451,8 +519,11 @@ def test_accuracy_vs_iou_equals_separate_evaluations() -> None:
     gt_frames, det_frames = _random_scene(rng, 20)
     curves = accuracy_vs_iou(gt_frames, det_frames, ious=(0.3, 0.6))
     for iou in (0.3, 0.6):
-        single = evaluate(gt_frames, det_frames, min_overlaps=dict.fromkeys(
-            ('Car', 'Pedestrian', 'Cyclist'), iou))  # fmt: skip
+        single = evaluate(
+            gt_frames,
+            det_frames,
+            min_overlaps=dict.fromkeys(('Car', 'Pedestrian', 'Cyclist'), iou),
+        )
         for cls in ('Car', 'Pedestrian', 'Cyclist'):
             np.testing.assert_array_equal(curves[iou].classes[cls].ap11, single.classes[cls].ap11)
     # Accuracy can only fall as the IoU bar rises.
@@ -470,8 +541,18 @@ def _write_dataset(root: Path, n: int = 45) -> tuple[Path, Path]:
     for f in range(n):
         gt = [obj(0.0), obj(10.0, type='Pedestrian', length=1.0, width=1.0)]
         if f % 3 == 0:
-            gt.append(KittiObject('DontCare', -1, -1, -10, (0, 0, 50, 50), (-1, -1, -1),
-                                  (-1000, -1000, -1000), -10))  # fmt: skip
+            gt.append(
+                KittiObject(
+                    'DontCare',
+                    -1,
+                    -1,
+                    -10,
+                    (0, 0, 50, 50),
+                    (-1, -1, -1),
+                    (-1000, -1000, -1000),
+                    -10,
+                )
+            )
         write_label(labels / f'{f:06d}.txt', gt)
         if f == n - 1:
             continue  # no result file: no detections
@@ -484,8 +565,19 @@ def test_cli_scores_result_files_and_writes_json_and_curve(
 ) -> None:
     labels, results = _write_dataset(tmp_path)
     out_json, out_png = tmp_path / 'out' / 'ap.json', tmp_path / 'out' / 'curve.png'
-    rc = cli.main(['eval', '--gt', str(labels), '--results', str(results), '--json',
-                   str(out_json), '--curve', str(out_png)])  # fmt: skip
+    rc = cli.main(
+        [
+            'eval',
+            '--gt',
+            str(labels),
+            '--results',
+            str(results),
+            '--json',
+            str(out_json),
+            '--curve',
+            str(out_png),
+        ]
+    )
     assert rc == 0
     printed = capsys.readouterr().out
     assert 'car_detection_ground AP:' in printed and '45 frames' in printed
@@ -495,9 +587,11 @@ def test_cli_scores_result_files_and_writes_json_and_curve(
     # 44 of 45 cars found, at the best scores: 40 recall samples of 41 have precision 1.
     expected = evaluate(
         [read_label(labels / f'{f:06d}.txt') for f in range(45)],
-        [[det_of(read_label(labels / f'{f:06d}.txt')[0], score=0.5 + f / 100)] if f < 44 else []
-         for f in range(45)],
-    )  # fmt: skip
+        [
+            [det_of(read_label(labels / f'{f:06d}.txt')[0], score=0.5 + f / 100)] if f < 44 else []
+            for f in range(45)
+        ],
+    )
     assert data == json.loads(json.dumps(expected.to_json_dict()))
     assert data['Car']['bev']['ap11'] == pytest.approx([1000 / 11] * 3, abs=1e-4)
     assert data['Pedestrian']['bev']['ap11'] == [0.0, 0.0, 0.0]
@@ -507,8 +601,17 @@ def test_cli_scores_result_files_and_writes_json_and_curve(
 def test_cli_split_selects_frames(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     labels, results = _write_dataset(tmp_path, n=6)
     (tmp_path / 'val.txt').write_text('000000\n000001\n')
-    rc = cli.main(['eval', '--gt', str(labels), '--results', str(results), '--split',
-                   str(tmp_path / 'val.txt')])  # fmt: skip
+    rc = cli.main(
+        [
+            'eval',
+            '--gt',
+            str(labels),
+            '--results',
+            str(results),
+            '--split',
+            str(tmp_path / 'val.txt'),
+        ]
+    )
     printed = capsys.readouterr().out
     assert rc == 0 and '2 frames' in printed
     assert 'note: 3 result files have no frame among these labels' in printed  # 5 written

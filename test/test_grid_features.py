@@ -154,16 +154,16 @@ def test_f1_star_removes_ground_from_points_but_keeps_its_rays() -> None:
     np.testing.assert_array_equal(star.layers['path_length'], full.layers['path_length'])
     assert np.nanmin(star.layers['z_min']) >= -1.23 - 1e-6
     # Without ground rays, only the block's rays remain.
-    no_rays = FeatureSet('F1*', FEATURE_SETS['F1*'].layers, remove_ground=True,
-                         ground_rays=False)  # fmt: skip
+    no_rays = FeatureSet('F1*', FEATURE_SETS['F1*'].layers, remove_ground=True, ground_rays=False)
     sparse = build_grid(points, spec, no_rays, fov=None)
     assert sparse.layers['observations'].sum() < full.layers['observations'].sum() / 3
 
 
 def test_to_tensor_normalises_by_the_feature_set() -> None:
     spec = GridSpec(x_range=(0.0, 4.0), y_range=(0.0, 4.0), cell_size=1.0)
-    points = np.array([[1.25, 0.5, -1.5, 0.4], [1.5, 0.25, -0.73, 0.8],
-                       [1.75, 0.75, 5.0, 2.0]], dtype=np.float32)  # fmt: skip
+    points = np.array(
+        [[1.25, 0.5, -1.5, 0.4], [1.5, 0.25, -0.73, 0.8], [1.75, 0.75, 5.0, 2.0]], dtype=np.float32
+    )
     features = FeatureSet('all', GRID_LAYERS)
     grid = build_grid(points, spec, features, fov=None, sensor_height=1.73)
     tensor = grid.to_tensor()
@@ -239,8 +239,12 @@ def test_grid_size_is_bounded() -> None:
 
 def test_feature_sets_are_the_papers() -> None:
     assert FEATURE_SETS['F1'].layers == (
-        'intensity', 'z_min', 'z_max', 'detections', 'observations'
-    )  # fmt: skip
+        'intensity',
+        'z_min',
+        'z_max',
+        'detections',
+        'observations',
+    )
     assert FEATURE_SETS['F2'].layers == ('intensity', 'z_min', 'z_max', 'decay_rate')
     assert FEATURE_SETS['F3'].layers == ('intensity', 'detections', 'observations')
     assert FEATURE_SETS['F1*'].layers == FEATURE_SETS['F1'].layers
@@ -297,8 +301,9 @@ def test_threads_building_grids_at_once_do_not_share_accumulators() -> None:
     scans = [random_scan(2000, seed=20 + k) for k in range(6)]
     expected = [build_grid(s, ODD, fov=None).layers['observations'] for s in scans]
     with ThreadPoolExecutor(max_workers=3) as pool:
-        got = list(pool.map(lambda s: build_grid(s, ODD, fov=None).layers['observations'],
-                            scans * 3))  # fmt: skip
+        got = list(
+            pool.map(lambda s: build_grid(s, ODD, fov=None).layers['observations'], scans * 3)
+        )
     for k, layer in enumerate(got):
         np.testing.assert_array_equal(layer, expected[k % len(scans)])
 

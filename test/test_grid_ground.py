@@ -23,11 +23,13 @@ def tilted_scene(seed: int = 0, outliers: int = 3000) -> tuple[np.ndarray, np.nd
     xy = rng.uniform((2.0, -15.0), (40.0, 15.0), size=(6000, 2))
     z = -1.98 + slope * xy[:, 0] + rng.normal(0.0, 0.02, 6000)
     road = np.column_stack([xy, z])
-    clutter = np.column_stack([
-        rng.uniform(2.0, 40.0, outliers),
-        rng.uniform(-15.0, 15.0, outliers),
-        rng.uniform(-1.8, 0.5, outliers),
-    ])  # fmt: skip
+    clutter = np.column_stack(
+        [
+            rng.uniform(2.0, 40.0, outliers),
+            rng.uniform(-15.0, 15.0, outliers),
+            rng.uniform(-1.8, 0.5, outliers),
+        ]
+    )
     normal = np.array([-slope, 0.0, 1.0]) / math.hypot(slope, 1.0)
     truth = np.append(normal, 1.98 * normal[2])
     return np.concatenate([road, clutter]).astype(np.float32), truth
@@ -74,8 +76,13 @@ def test_fit_falls_back_to_the_nominal_plane() -> None:
     assert not fit.fitted and fit.plane == nominal_plane(1.73) and '10 points' in fit.reason
     # A wall in the band (a steep plane) is not ground.
     rng = np.random.default_rng(0)
-    wall = np.column_stack([np.full(500, 5.0) + rng.normal(0, 0.01, 500),
-                            rng.uniform(-5, 5, 500), rng.uniform(-2.6, -0.8, 500)])  # fmt: skip
+    wall = np.column_stack(
+        [
+            np.full(500, 5.0) + rng.normal(0, 0.01, 500),
+            rng.uniform(-5, 5, 500),
+            rng.uniform(-2.6, -0.8, 500),
+        ]
+    )
     fit = fit_ground_plane(wall.astype(np.float32), sensor_height=1.73)
     assert not fit.fitted and 'tilted' in fit.reason and fit.plane == nominal_plane(1.73)
     assert fit_ground_plane(np.zeros((0, 3), np.float32)).fitted is False
@@ -83,10 +90,12 @@ def test_fit_falls_back_to_the_nominal_plane() -> None:
 
 def test_ground_split_uses_the_signed_height() -> None:
     plane = nominal_plane(1.73)
-    points = np.array([[0, 0, -1.73, 0], [0, 0, -1.54, 0], [0, 0, -1.52, 0],
-                       [0, 0, -3.0, 0]], dtype=np.float32)  # fmt: skip
-    np.testing.assert_allclose(height_above_plane(points, plane), [0, 0.19, 0.21, -1.27],
-                               atol=1e-6)  # fmt: skip
+    points = np.array(
+        [[0, 0, -1.73, 0], [0, 0, -1.54, 0], [0, 0, -1.52, 0], [0, 0, -3.0, 0]], dtype=np.float32
+    )
+    np.testing.assert_allclose(
+        height_above_plane(points, plane), [0, 0.19, 0.21, -1.27], atol=1e-6
+    )
     assert above_plane_mask(points, plane, 0.2).tolist() == [False, False, True, False]
     within = np.array([True, True, False, True])
     assert above_plane_mask(points, plane, 0.2, within).tolist() == [False] * 4

@@ -38,8 +38,10 @@ def reference_rays(xy, spec: GridSpec, origin=(0.0, 0.0)) -> tuple[np.ndarray, n
         end_in = 0 <= end[0] < spec.rows and 0 <= end[1] < spec.cols
         t0, t1 = 0.0, 1.0
         crossings = []
-        for o, d, lo, hi, n in ((ox, dx, x_min, x_max, spec.rows), (oy, dy, y_min, y_max,
-                                                                     spec.cols)):  # fmt: skip
+        for o, d, lo, hi, n in (
+            (ox, dx, x_min, x_max, spec.rows),
+            (oy, dy, y_min, y_max, spec.cols),
+        ):
             if d == 0.0:
                 if not lo <= o < hi:
                     t1 = -1.0
@@ -58,8 +60,10 @@ def reference_rays(xy, spec: GridSpec, origin=(0.0, 0.0)) -> tuple[np.ndarray, n
                 if piece <= MIN_PIECE_M:
                     continue
                 tm = 0.5 * (ta + tb)
-                key = (math.floor((ox + tm * dx - x_min) / cell),
-                       math.floor((oy + tm * dy - y_min) / cell))  # fmt: skip
+                key = (
+                    math.floor((ox + tm * dx - x_min) / cell),
+                    math.floor((oy + tm * dy - y_min) / cell),
+                )
                 pieces[key] = pieces.get(key, 0.0) + piece
         if end_in:
             pieces.setdefault(end, 0.0)
@@ -94,8 +98,9 @@ def test_diagonal_ray_through_corners_skips_the_corner_cells() -> None:
     obs, path = fast_rays([(3.0, 1.5)], spec)
     assert cells(obs) == {(0, 0), (1, 0), (2, 1), (3, 1)}
     third = math.hypot(3.0, 1.5) / 3.0
-    np.testing.assert_allclose([path[0, 0], path[1, 0], path[2, 1], path[3, 1]],
-                               [third, third, third, 0.0], atol=1e-12)  # fmt: skip
+    np.testing.assert_allclose(
+        [path[0, 0], path[1, 0], path[2, 1], path[3, 1]], [third, third, third, 0.0], atol=1e-12
+    )
 
 
 def test_ray_ending_mid_cell_adds_length_only_up_to_the_point() -> None:

@@ -17,8 +17,11 @@ from topnet_ros.grid import build_grid
 
 
 def test_box_corners() -> None:
-    corners = box_corners_xy(np.array([[10.0, 2.0, -1.0, 4.0, 2.0, 1.5, 0.0],
-                                       [0.0, 0.0, 0.0, 4.0, 2.0, 1.5, math.pi / 2]]))  # fmt: skip
+    corners = box_corners_xy(
+        np.array(
+            [[10.0, 2.0, -1.0, 4.0, 2.0, 1.5, 0.0], [0.0, 0.0, 0.0, 4.0, 2.0, 1.5, math.pi / 2]]
+        )
+    )
     np.testing.assert_allclose(corners[0], [[12, 3], [8, 3], [8, 1], [12, 1]])
     # Heading +y: the front (length) edge is at y = +2.
     np.testing.assert_allclose(corners[1], [[-1, 2], [-1, -2], [1, -2], [1, 2]], atol=1e-12)
@@ -69,8 +72,21 @@ def test_picture_puts_forward_up_and_left_left(tmp_path: Path) -> None:
 
 def test_render_a_kitti_frame(tmp_path: Path, kitti_samples: Path) -> None:
     out = tmp_path / 'frame.png'
-    assert main(['render', str(kitti_samples), '--frame', '000003', '--features', 'F1star',
-                 '-o', str(out)]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                'render',
+                str(kitti_samples),
+                '--frame',
+                '000003',
+                '--features',
+                'F1star',
+                '-o',
+                str(out),
+            ]
+        )
+        == 0
+    )
     image = read_png(out)
     assert image.shape[0] > 1000 and image.shape[1] > 1500
     # A lone .bin finds its calib and labels in the KITTI folders beside it.
@@ -93,8 +109,9 @@ def test_render_a_bag_message(tmp_path: Path) -> None:
             points = np.zeros((50 + k, 4), dtype=np.float32)
             points[:, 0] = np.linspace(5, 30, 50 + k)
             header = make_header(family, 1_000_000_000 + k, 'velo_link')
-            writer.write('/points', POINTCLOUD2, 1_000_000_000 + k,
-                         from_xyzi(points, header, family))  # fmt: skip
+            writer.write(
+                '/points', POINTCLOUD2, 1_000_000_000 + k, from_xyzi(points, header, family)
+            )
     out = tmp_path / 'bag.png'
     assert main(['render', str(bag), '--index', '1', '-o', str(out)]) == 0
     read_png(out)
@@ -127,9 +144,13 @@ def test_render_of_a_singular_calibration_or_corrupt_cloud_is_one_line(
     write_velodyne(split / 'velodyne' / '000000.bin', np.zeros((10, 4), np.float32))
     (split / 'calib').mkdir()
     calib = format_calib(default_calibration()).splitlines()
-    (split / 'calib' / '000000.txt').write_text('\n'.join(
-        'Tr_velo_to_cam:' + ' 0' * 12 if line.startswith('Tr_velo_to_cam') else line
-        for line in calib) + '\n')  # fmt: skip
+    (split / 'calib' / '000000.txt').write_text(
+        '\n'.join(
+            'Tr_velo_to_cam:' + ' 0' * 12 if line.startswith('Tr_velo_to_cam') else line
+            for line in calib
+        )
+        + '\n'
+    )
     (split / 'label_2').mkdir()
     (split / 'label_2' / '000000.txt').write_text(
         'Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 3.64 -0.65 1.71 46.70 -1.59\n'

@@ -51,8 +51,9 @@ def test_read_sample_label_values(kitti_samples: Path) -> None:
 
 
 @pytest.mark.parametrize('frame', FRAMES)
-def test_sample_label_write_read_round_trip(kitti_samples: Path, tmp_path: Path,
-                                            frame: str) -> None:  # fmt: skip
+def test_sample_label_write_read_round_trip(
+    kitti_samples: Path, tmp_path: Path, frame: str
+) -> None:
     source = kitti_samples / 'training' / 'label_2' / f'{frame}.txt'
     objects = read_label(source)
     write_label(tmp_path / 'out.txt', objects)
@@ -65,8 +66,17 @@ def test_sample_label_write_read_round_trip(kitti_samples: Path, tmp_path: Path,
 
 
 def test_result_file_round_trip_with_score(tmp_path: Path) -> None:
-    obj = KittiObject('Car', -1, -1, 0.123456789, (1.5, 2.25, 100.125, 200.0), (1.5, 1.6, 3.9),
-                      (1.0, 1.7, 20.0), -1.2345678901, score=0.87654321)  # fmt: skip
+    obj = KittiObject(
+        'Car',
+        -1,
+        -1,
+        0.123456789,
+        (1.5, 2.25, 100.125, 200.0),
+        (1.5, 1.6, 3.9),
+        (1.0, 1.7, 20.0),
+        -1.2345678901,
+        score=0.87654321,
+    )
     write_label(tmp_path / 'r.txt', [obj])
     line = (tmp_path / 'r.txt').read_text().split()
     assert len(line) == 16
@@ -143,8 +153,11 @@ def test_velo_cam_points_round_trip(kitti_samples: Path) -> None:
 @pytest.mark.parametrize('frame', FRAMES)
 def test_camera_velodyne_box_round_trip(kitti_samples: Path, frame: str) -> None:
     calib = read_calib(kitti_samples / 'training' / 'calib' / f'{frame}.txt')
-    objects = [o for o in read_label(kitti_samples / 'training' / 'label_2' / f'{frame}.txt')
-               if o.type != 'DontCare']  # fmt: skip
+    objects = [
+        o
+        for o in read_label(kitti_samples / 'training' / 'label_2' / f'{frame}.txt')
+        if o.type != 'DontCare'
+    ]
     boxes = objects_to_boxes(objects, calib, CLASSES)
     assert len(boxes) == len(objects)
     # Hand check of one box: centre z = converted bottom z + h / 2, yaw = -ry - pi / 2.
@@ -181,8 +194,10 @@ def test_labels_outside_classes_get_minus_one(kitti_samples: Path) -> None:
 
 def test_box_behind_camera_gets_empty_2d_box() -> None:
     calib = default_calibration()
-    boxes = Boxes(np.array([[-10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0],
-                            [10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0]]), label=[0, 0])  # fmt: skip
+    boxes = Boxes(
+        np.array([[-10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0], [10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0]]),
+        label=[0, 0],
+    )
     objects = boxes_to_objects(boxes, calib, ('Car',))
     assert objects[0].bbox == (0.0, 0.0, 0.0, 0.0)
     x1, y1, x2, y2 = objects[1].bbox
@@ -205,8 +220,15 @@ def pinhole() -> Calibration:
     """A camera at the velodyne's origin looking along +x: f = 100 px, centre (50, 40) px."""
     to_cam = np.array([[0, -1, 0, 0], [0, 0, -1, 0], [1, 0, 0, 0]], dtype=np.float64)
     p2 = np.array([[100, 0, 50, 0], [0, 100, 40, 0], [0, 0, 1, 0]], dtype=np.float64)
-    return Calibration(P0=p2, P1=p2, P2=p2, P3=p2, R0_rect=np.eye(3), Tr_velo_to_cam=to_cam,
-                       Tr_imu_to_velo=np.eye(3, 4))  # fmt: skip
+    return Calibration(
+        P0=p2,
+        P1=p2,
+        P2=p2,
+        P3=p2,
+        R0_rect=np.eye(3),
+        Tr_velo_to_cam=to_cam,
+        Tr_imu_to_velo=np.eye(3, 4),
+    )
 
 
 def test_box_projection_by_hand() -> None:
@@ -287,8 +309,10 @@ def test_split_dirs_and_frame_lists(kitti_samples: Path, tmp_path: Path) -> None
 
 def test_calibration_rejects_wrong_shapes() -> None:
     default = default_calibration()
-    values = {k: getattr(default, k) for k in ('P0', 'P1', 'P2', 'P3', 'R0_rect',
-                                                'Tr_velo_to_cam', 'Tr_imu_to_velo')}  # fmt: skip
+    values = {
+        k: getattr(default, k)
+        for k in ('P0', 'P1', 'P2', 'P3', 'R0_rect', 'Tr_velo_to_cam', 'Tr_imu_to_velo')
+    }
     values['R0_rect'] = np.eye(4)
     with pytest.raises(DataError, match='R0_rect needs 3x3'):
         Calibration(**values)

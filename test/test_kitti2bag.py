@@ -51,15 +51,25 @@ def png_bytes(width: int, height: int, seed: int = 0) -> bytes:
         return struct.pack('>I', len(data)) + kind + data + struct.pack('>I', crc)
 
     ihdr = struct.pack('>IIBBBBB', width, height, 8, 2, 0, 0, 0)
-    return (b'\x89PNG\r\n\x1a\n' + chunk(b'IHDR', ihdr) + chunk(b'IDAT', zlib.compress(raw))
-            + chunk(b'IEND', b''))  # fmt: skip
+    return (
+        b'\x89PNG\r\n\x1a\n'
+        + chunk(b'IHDR', ihdr)
+        + chunk(b'IDAT', zlib.compress(raw))
+        + chunk(b'IEND', b'')
+    )
 
 
 def scan(seed: int, n: int = 3000) -> np.ndarray:
     """(n, 4) float32 points in front of the sensor with intensity in [0, 1]."""
     rng = np.random.default_rng(seed)
-    pts = np.column_stack([rng.uniform(2, 40, n), rng.uniform(-15, 15, n),
-                           rng.uniform(-1.8, 0.5, n), rng.uniform(0, 1, n)])  # fmt: skip
+    pts = np.column_stack(
+        [
+            rng.uniform(2, 40, n),
+            rng.uniform(-15, 15, n),
+            rng.uniform(-1.8, 0.5, n),
+            rng.uniform(0, 1, n),
+        ]
+    )
     return pts.astype(np.float32)
 
 
@@ -90,9 +100,16 @@ def make_object_layout(
 
 def decode_all(bag: Path) -> dict[str, list[tuple[int, object]]]:
     topics: dict[str, list[tuple[int, object]]] = {}
-    names = [kitti2bag.CLOUD_TOPIC, kitti2bag.TF_STATIC_TOPIC, kitti2bag.IMAGE_TOPIC,
-             kitti2bag.CAMERA_INFO_TOPIC, kitti2bag.GROUND_TRUTH_TOPIC, kitti2bag.LABEL_TOPIC,
-             kitti2bag.CALIB_TOPIC, kitti2bag.FRAME_ID_TOPIC]  # fmt: skip
+    names = [
+        kitti2bag.CLOUD_TOPIC,
+        kitti2bag.TF_STATIC_TOPIC,
+        kitti2bag.IMAGE_TOPIC,
+        kitti2bag.CAMERA_INFO_TOPIC,
+        kitti2bag.GROUND_TRUTH_TOPIC,
+        kitti2bag.LABEL_TOPIC,
+        kitti2bag.CALIB_TOPIC,
+        kitti2bag.FRAME_ID_TOPIC,
+    ]
     for topic, log_ns, msg in read_messages(bag, names):
         topics.setdefault(topic, []).append((log_ns, msg))
     return topics
@@ -125,16 +142,18 @@ def test_object_layout_round_trip(tmp_path: Path, storage: str) -> None:
     labels = got[kitti2bag.LABEL_TOPIC]
     assert [m.data for _, m in labels] == LABELS and [t for t, _ in labels] == stamps
     calibs = got[kitti2bag.CALIB_TOPIC]
-    assert [m.data for _, m in calibs] == [(split / 'calib' / f'{n}.txt').read_text()
-                                           for n in names]  # fmt: skip
+    assert [m.data for _, m in calibs] == [
+        (split / 'calib' / f'{n}.txt').read_text() for n in names
+    ]
 
     # Ground truth: the label's boxes in velo_link, DontCare dropped, class_id the type.
     for k, (t, msg) in enumerate(got[kitti2bag.GROUND_TRUTH_TOPIC]):
         assert t == stamps[k] and stamp_to_ns(msg.header) == t
         assert msg.header.frame_id == 'velo_link'
         calib = other_calibration() if k == 2 else default_calibration()
-        want = objects_to_boxes(read_label(split / 'label_2' / f'{names[k]}.txt'), calib,
-                                kitti2bag.KITTI_TYPES)  # fmt: skip
+        want = objects_to_boxes(
+            read_label(split / 'label_2' / f'{names[k]}.txt'), calib, kitti2bag.KITTI_TYPES
+        )
         want = want[want.label >= 0]
         boxes = from_detection3d_array(msg, kitti2bag.KITTI_TYPES)
         np.testing.assert_allclose(boxes.data, want.data, atol=1e-9)
@@ -173,11 +192,13 @@ def test_tf_static_is_transient_local(tmp_path: Path) -> None:
 
 
 def quaternion_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-        [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-        [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-    ])  # fmt: skip
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    )
 
 
 def test_rotation_to_quaternion_recovers_known_rotations() -> None:
@@ -261,10 +282,16 @@ def test_refuses_to_overwrite_without_force(tmp_path: Path, capsys: pytest.Captu
 # ---------------------------------------------------------------------------------------------
 # Raw drives
 
-RAW_STAMPS = ['2011-09-26 13:02:25.964389445', '2011-09-26 13:02:26.074898137',
-              '2011-09-26 13:02:26.185420834']  # fmt: skip
-IMAGE_STAMPS = ['2011-09-26 13:02:25.951199337', '2011-09-26 13:02:26.055980456',
-                '2011-09-26 13:02:26.160738412']  # fmt: skip
+RAW_STAMPS = [
+    '2011-09-26 13:02:25.964389445',
+    '2011-09-26 13:02:26.074898137',
+    '2011-09-26 13:02:26.185420834',
+]
+IMAGE_STAMPS = [
+    '2011-09-26 13:02:25.951199337',
+    '2011-09-26 13:02:26.055980456',
+    '2011-09-26 13:02:26.160738412',
+]
 # One car, driving away along +x over frames 0..2; it is visible from frame 0 on.
 CAR = {'h': 1.52, 'w': 1.63, 'l': 4.10}
 CAR_POSES = [(10.0 + 1.5 * k, 2.0, -1.65, 0.1 * k) for k in range(3)]
@@ -307,10 +334,14 @@ def make_raw_drive(root: Path) -> Path:
     c = default_calibration()
     cam_lines = ['calib_time: 09-Jan-2012 13:57:47', 'corner_dist: 9.950000e-02']
     for k in range(4):
-        cam_lines += [f'S_0{k}: 1.392000e+03 5.120000e+02', f'K_0{k}: ' + _numbers(np.eye(3)),
-                      f'D_0{k}: 0 0 0 0 0', f'S_rect_0{k}: 1.242000e+03 3.750000e+02',
-                      f'R_rect_0{k}: ' + _numbers(c.R0_rect if k == 0 else np.eye(3)),
-                      f'P_rect_0{k}: ' + _numbers(getattr(c, f'P{k}'))]  # fmt: skip
+        cam_lines += [
+            f'S_0{k}: 1.392000e+03 5.120000e+02',
+            f'K_0{k}: ' + _numbers(np.eye(3)),
+            f'D_0{k}: 0 0 0 0 0',
+            f'S_rect_0{k}: 1.242000e+03 3.750000e+02',
+            f'R_rect_0{k}: ' + _numbers(c.R0_rect if k == 0 else np.eye(3)),
+            f'P_rect_0{k}: ' + _numbers(getattr(c, f'P{k}')),
+        ]
     date.mkdir(parents=True)
     (date / 'calib_cam_to_cam.txt').write_text('\n'.join(cam_lines) + '\n')
     (date / 'calib_velo_to_cam.txt').write_text(
@@ -430,8 +461,9 @@ def test_tracklet_truncation_from_the_image_border() -> None:
 
 def test_timestamps_keep_every_nanosecond(tmp_path: Path) -> None:
     path = tmp_path / 'timestamps.txt'
-    path.write_text('2011-09-26 13:02:25.964389445\n1970-01-01 00:00:01.000000001\n'
-                    '1970-01-01 00:00:02.5\n')  # fmt: skip
+    path.write_text(
+        '2011-09-26 13:02:25.964389445\n1970-01-01 00:00:01.000000001\n1970-01-01 00:00:02.5\n'
+    )
     assert kitti2bag.parse_timestamps(path) == [1317042145964389445, 1_000_000_001, 2_500_000_000]
 
 
@@ -464,12 +496,20 @@ def test_converted_bag_reads_with_the_independent_mcap_reader(tmp_path: Path) ->
     assert 'float32 x' not in schemas[kitti2bag.CLOUD_TOPIC].data.decode()  # fields, not points
     assert schemas[kitti2bag.GROUND_TRUTH_TOPIC].name == 'vision_msgs/msg/Detection3DArray'
     assert counts == {
-        kitti2bag.TF_STATIC_TOPIC: 2, kitti2bag.CLOUD_TOPIC: 3, kitti2bag.GROUND_TRUTH_TOPIC: 3,
-        kitti2bag.LABEL_TOPIC: 3, kitti2bag.CALIB_TOPIC: 3, kitti2bag.FRAME_ID_TOPIC: 3,
-        kitti2bag.IMAGE_TOPIC: 2, kitti2bag.CAMERA_INFO_TOPIC: 2,
-    }  # fmt: skip
-    assert frame_ids == [(1_000_000_000, '000000'), (1_100_000_000, '000001'),
-                         (1_200_000_000, '000007')]  # fmt: skip
+        kitti2bag.TF_STATIC_TOPIC: 2,
+        kitti2bag.CLOUD_TOPIC: 3,
+        kitti2bag.GROUND_TRUTH_TOPIC: 3,
+        kitti2bag.LABEL_TOPIC: 3,
+        kitti2bag.CALIB_TOPIC: 3,
+        kitti2bag.FRAME_ID_TOPIC: 3,
+        kitti2bag.IMAGE_TOPIC: 2,
+        kitti2bag.CAMERA_INFO_TOPIC: 2,
+    }
+    assert frame_ids == [
+        (1_000_000_000, '000000'),
+        (1_100_000_000, '000001'),
+        (1_200_000_000, '000007'),
+    ]
     # The cloud's data array is the scan's float32 bytes, found whole in the payload.
     for k, payload in enumerate(clouds):
         assert scan(k).astype('<f4').tobytes() in payload
@@ -506,8 +546,10 @@ def test_real_kitti_samples(kitti_samples: Path, tmp_path: Path) -> None:
         png = (kitti_samples / 'training' / 'image_2' / f'{name}.png').read_bytes()
         assert as_array(msg.data, np.uint8).tobytes() == png
     width, height = kitti2bag.png_size(png)
-    assert (width, height) == (got[kitti2bag.CAMERA_INFO_TOPIC][-1][1].width,
-                               got[kitti2bag.CAMERA_INFO_TOPIC][-1][1].height)  # fmt: skip
+    assert (width, height) == (
+        got[kitti2bag.CAMERA_INFO_TOPIC][-1][1].width,
+        got[kitti2bag.CAMERA_INFO_TOPIC][-1][1].height,
+    )
     assert 1200 < width < 1250 and 370 <= height <= 376
 
 
@@ -580,18 +622,28 @@ def test_sigterm_closes_the_bag_after_the_frame_being_written(
 
 
 BAD_KITTI_FILES = {
-    'a label file that is not UTF-8': ('label_2/000001.txt', b'Car 0.00 0 \xff\xfe\n',
-                                       "000001.txt: cannot read label file: 'utf-8' codec"),
-    'a calib file that is not UTF-8': ('calib/000001.txt', b'P0: \xe9\n',
-                                       "000001.txt: cannot read calib file: 'utf-8' codec"),
+    'a label file that is not UTF-8': (
+        'label_2/000001.txt',
+        b'Car 0.00 0 \xff\xfe\n',
+        "000001.txt: cannot read label file: 'utf-8' codec",
+    ),
+    'a calib file that is not UTF-8': (
+        'calib/000001.txt',
+        b'P0: \xe9\n',
+        "000001.txt: cannot read calib file: 'utf-8' codec",
+    ),
     'a singular calibration': ('calib/000001.txt', None, '000001.txt: R0_rect .* is singular'),
     'a negative label size': (
         'label_2/000001.txt',
         b'Car 0.00 0 -1.58 587.01 173.33 614.12 200.12 1.65 1.67 -3.64 -0.65 1.71 46.70 -1.59\n',
-        r'000001.txt:1: Car has a negative size \(h w l = 1.65 1.67 -3.64\)'),
-    'a scan of 18 bytes': ('velodyne/000001.bin', bytes(18),
-                           '000001.bin: 18 bytes is not a whole number of 16-byte points'),
-}  # fmt: skip
+        r'000001.txt:1: Car has a negative size \(h w l = 1.65 1.67 -3.64\)',
+    ),
+    'a scan of 18 bytes': (
+        'velodyne/000001.bin',
+        bytes(18),
+        '000001.bin: 18 bytes is not a whole number of 16-byte points',
+    ),
+}
 
 
 @pytest.mark.parametrize('case', list(BAD_KITTI_FILES))
@@ -605,8 +657,12 @@ def test_bad_kitti_files_are_one_line_errors(
     path = root / 'training' / name
     if data is None:  # R0_rect all zeros
         lines = path.read_text().splitlines()
-        path.write_text('\n'.join('R0_rect:' + ' 0' * 9 if line.startswith('R0_rect:') else line
-                                  for line in lines) + '\n')  # fmt: skip
+        path.write_text(
+            '\n'.join(
+                'R0_rect:' + ' 0' * 9 if line.startswith('R0_rect:') else line for line in lines
+            )
+            + '\n'
+        )
     else:
         path.write_bytes(data)
     bag = tmp_path / 'out.bag'

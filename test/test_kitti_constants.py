@@ -13,6 +13,8 @@ import pytest
 from topnet_ros.kitti_constants import KITTI_IMAGE_SIZE, KITTI_SENSOR_HEIGHT_M
 
 PACKAGE = Path(__file__).resolve().parent.parent / 'topnet_ros'
+
+
 def number_literals(path: Path) -> set[str]:
     """The number tokens of a source file (docstrings and comments excluded)."""
     tokens = tokenize.generate_tokens(io.StringIO(path.read_text()).readline)

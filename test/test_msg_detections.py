@@ -56,8 +56,9 @@ def test_detection3d_array_fields(family) -> None:
         msg.header.frame_id == 'velodyne' and stamp_to_ns(msg.header) == 1_600_000_000_500_000_000
     )
     assert len(msg.detections) == 3
-    for det, box, name, score in zip(msg.detections, boxes.data, ('Car', 'Pedestrian', 'Cyclist'),
-                                     boxes.score):  # fmt: skip
+    for det, box, name, score in zip(
+        msg.detections, boxes.data, ('Car', 'Pedestrian', 'Cyclist'), boxes.score
+    ):
         assert stamp_to_ns(det.header) == stamp_to_ns(header) and det.header.frame_id == 'velodyne'
         assert len(det.results) == 1
         hyp = det.results[0].hypothesis
@@ -140,8 +141,11 @@ def test_marker_array_draws_box_edges_and_labels(family) -> None:
     first = markers[0]
     assert first.action == DELETEALL and first.ns == 'topnet'
     assert len({(m.ns, m.id) for m in markers[1:]}) == 2 * len(boxes)
-    colours = {'Car': (0.0, 1.0, 0.0), 'Pedestrian': (0.0, 1.0, 1.0),
-               'Cyclist': (127 / 255, 1.0, 212 / 255)}  # fmt: skip
+    colours = {
+        'Car': (0.0, 1.0, 0.0),
+        'Pedestrian': (0.0, 1.0, 1.0),
+        'Cyclist': (127 / 255, 1.0, 212 / 255),
+    }
     for k, (box, name) in enumerate(zip(boxes.data, CLASSES)):
         lines, text = markers[1 + 2 * k], markers[2 + 2 * k]
         assert lines.type == LINE_LIST and lines.action == 0 and lines.ns == 'topnet'
@@ -155,11 +159,15 @@ def test_marker_array_draws_box_edges_and_labels(family) -> None:
         # Hand-made corners in the cloud frame.
         c, s = math.cos(box[6]), math.sin(box[6])
         corners = {
-            (round(box[0] + c * dx - s * dy, 9), round(box[1] + s * dx + c * dy, 9),
-             round(box[2] + dz, 9))
-            for dx in (-box[3] / 2, box[3] / 2) for dy in (-box[4] / 2, box[4] / 2)
+            (
+                round(box[0] + c * dx - s * dy, 9),
+                round(box[1] + s * dx + c * dy, 9),
+                round(box[2] + dz, 9),
+            )
+            for dx in (-box[3] / 2, box[3] / 2)
+            for dy in (-box[4] / 2, box[4] / 2)
             for dz in (-box[5] / 2, box[5] / 2)
-        }  # fmt: skip
+        }
         seen = [tuple(np.round(e, 9)) for e in ends]
         assert set(seen) == corners and all(seen.count(corner) == 3 for corner in corners)
         lengths = sorted(
@@ -185,9 +193,20 @@ def test_marker_edges_are_the_box_edges_in_a_fixed_order() -> None:
     # The order of the points: the length edges, the width edges, the verticals, each from
     # its negative end (a replayed bag's markers depend on it).
     first = [tuple(signs[2 * e]) for e in range(12)]
-    assert first == [(-1, -1, -1), (-1, 1, -1), (-1, -1, 1), (-1, 1, 1),
-                     (-1, -1, -1), (1, -1, -1), (-1, -1, 1), (1, -1, 1),
-                     (-1, -1, -1), (1, -1, -1), (-1, 1, -1), (1, 1, -1)]  # fmt: skip
+    assert first == [
+        (-1, -1, -1),
+        (-1, 1, -1),
+        (-1, -1, 1),
+        (-1, 1, 1),
+        (-1, -1, -1),
+        (1, -1, -1),
+        (-1, -1, 1),
+        (1, -1, 1),
+        (-1, -1, -1),
+        (1, -1, -1),
+        (-1, 1, -1),
+        (1, 1, -1),
+    ]
     np.testing.assert_array_equal(np.abs(ends), np.tile([2.0, 1.0, 0.5], (24, 1)))
 
 
@@ -201,8 +220,10 @@ def test_marker_array_without_boxes_only_deletes(family) -> None:
 def test_label_info(family) -> None:
     msg = to_label_info(CLASSES, make_header(family, 3, 'velodyne'), family, threshold=0.25)
     assert [(c.class_id, c.class_name) for c in msg.class_map] == [
-        (0, 'Car'), (1, 'Pedestrian'), (2, 'Cyclist')
-    ]  # fmt: skip
+        (0, 'Car'),
+        (1, 'Pedestrian'),
+        (2, 'Cyclist'),
+    ]
     assert msg.threshold == 0.25 and msg.header.frame_id == 'velodyne'
     with pytest.raises(MessageError, match=r'threshold must be in \[0, 1\]'):
         to_label_info(CLASSES, make_header(family, 3, 'velodyne'), family, threshold=1.5)

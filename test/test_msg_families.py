@@ -34,13 +34,22 @@ def test_new_builds_a_message_with_every_field(family) -> None:
     assert type(point.z) is float  # numpy scalars become plain Python numbers
     assert typename_of(point) == 'geometry_msgs/msg/Point'
     assert family.field_names('sensor_msgs/msg/PointField') == (
-        'name', 'offset', 'datatype', 'count'
-    )  # fmt: skip
+        'name',
+        'offset',
+        'datatype',
+        'count',
+    )
     # rclpy's float fields refuse ints; the family converts them.
     assert family.new('geometry_msgs/msg/Vector3', x=1, y=0, z=0).x == 1.0
     # A `byte` field takes an int 0-255 in both families (rclpy stores bytes of length 1).
-    status = family.new('diagnostic_msgs/msg/DiagnosticStatus', level=2, name='n',
-                        message='', hardware_id='', values=[])  # fmt: skip
+    status = family.new(
+        'diagnostic_msgs/msg/DiagnosticStatus',
+        level=2,
+        name='n',
+        message='',
+        hardware_id='',
+        values=[],
+    )
     assert status.level in (2, b'\x02')
     assert (status.level if isinstance(status.level, int) else status.level[0]) == 2
 
@@ -91,9 +100,14 @@ def test_as_array_is_zero_copy_for_buffers() -> None:
 
 @pytest.mark.parametrize(
     ('stamp_ns', 'sec', 'nanosec'),
-    [(0, 0, 0), (1_700_000_000_123_456_789, 1_700_000_000, 123_456_789),
-     (999_999_999, 0, 999_999_999), (-1, -1, 999_999_999), ((2**31 - 1) * 10**9, 2**31 - 1, 0)],
-)  # fmt: skip
+    [
+        (0, 0, 0),
+        (1_700_000_000_123_456_789, 1_700_000_000, 123_456_789),
+        (999_999_999, 0, 999_999_999),
+        (-1, -1, 999_999_999),
+        ((2**31 - 1) * 10**9, 2**31 - 1, 0),
+    ],
+)
 def test_header_stamp_round_trip(family, stamp_ns: int, sec: int, nanosec: int) -> None:
     header = make_header(family, stamp_ns, 'velodyne')
     assert (header.stamp.sec, header.stamp.nanosec, header.frame_id) == (sec, nanosec, 'velodyne')
@@ -124,8 +138,12 @@ def test_to_plain_describes_nested_messages(family) -> None:
     )
     plain = to_plain(pose)
     assert plain['_type'] == 'geometry_msgs/msg/PoseWithCovariance'
-    assert plain['pose']['position'] == {'_type': 'geometry_msgs/msg/Point', 'x': 1.0,
-                                         'y': 2.0, 'z': 3.0}  # fmt: skip
+    assert plain['pose']['position'] == {
+        '_type': 'geometry_msgs/msg/Point',
+        'x': 1.0,
+        'y': 2.0,
+        'z': 3.0,
+    }
     np.testing.assert_array_equal(plain['covariance'], np.arange(36))
 
 
@@ -149,7 +167,7 @@ def test_both_families_build_equal_messages() -> None:
                     position=f.new('geometry_msgs/msg/Point', x=1.0, y=2.0, z=0.0),
                     orientation=f.new('geometry_msgs/msg/Quaternion', x=0.0, y=0.0, z=0.0, w=1.0),
                 ),
-            )  # fmt: skip
+            )
         )
         for f in (rosbags, rclpy)
     ]
@@ -163,9 +181,19 @@ def test_typestore_is_jazzy_cached_and_holds_exactly_the_msg_files() -> None:
     typestore = jazzy_typestore()
     assert jazzy_typestore() is typestore
     files = extra_msg_files()
-    assert len(files) == 18 and 'grid_map_msgs/msg/GridMap' in files
+    # vision_msgs' 16 messages, grid_map_msgs' GridMap and its info, and the 5 of
+    # autoware_perception_msgs' DetectedObjects.
+    packages = [name.split('/')[0] for name in files]
+    assert {p: packages.count(p) for p in set(packages)} == {
+        'vision_msgs': 16,
+        'grid_map_msgs': 2,
+        'autoware_perception_msgs': 5,
+    }
+    assert 'grid_map_msgs/msg/GridMap' in files
+    assert 'autoware_perception_msgs/msg/DetectedObjects' in files
     for typename, path in files.items():
-        lines = [line.split() for line in path.read_text().splitlines() if line.strip()]
+        text = [line.split('#')[0] for line in path.read_text().splitlines()]
+        lines = [line.split() for line in text if line.strip()]
         names = [fields[1] for fields in lines if '=' not in ' '.join(fields)]
         assert [name for name, _ in typestore.fielddefs[typename][1]] == names, typename
     assert typestore.fielddefs['vision_msgs/msg/Detection3D'][1][1][1][1][0][1] == (
@@ -193,15 +221,18 @@ def test_typestore_hashes_equal_the_built_interfaces() -> None:
     from msg_adapters.typestore import extra_msg_files, jazzy_typestore
 
     typestore = jazzy_typestore()
-    standard = ['sensor_msgs/msg/PointCloud2', 'nav_msgs/msg/OccupancyGrid',
-                'visualization_msgs/msg/MarkerArray']  # fmt: skip
+    standard = [
+        'sensor_msgs/msg/PointCloud2',
+        'nav_msgs/msg/OccupancyGrid',
+        'visualization_msgs/msg/MarkerArray',
+    ]
     typenames = [*extra_msg_files(), *standard]
     for typename in typenames:
         package, _, name = typename.split('/')
         description = json.loads((_share_dir(package) / 'msg' / f'{name}.json').read_text())
         hashes = {h['type_name']: h['hash_string'] for h in description['type_hashes']}
         assert typestore.hash_rihs01(typename) == hashes[typename], typename
-    assert len(typenames) == 21
+    assert len(typenames) == 16 + 2 + 5 + 3  # vision, grid_map, autoware, standard
 
 
 def test_typestore_imports_rosbags_only_when_asked() -> None:

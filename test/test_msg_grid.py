@@ -45,8 +45,10 @@ def layers_and_observed() -> tuple[dict[str, np.ndarray], np.ndarray]:
 
 def spec_cell(x: float, y: float) -> tuple[int, int]:
     """The GridSpec cell of a point, as DESIGN.md defines it."""
-    return (math.floor((x - SPEC.x_range[0]) / SPEC.cell_size),
-            math.floor((y - SPEC.y_range[0]) / SPEC.cell_size))  # fmt: skip
+    return (
+        math.floor((x - SPEC.x_range[0]) / SPEC.cell_size),
+        math.floor((y - SPEC.y_range[0]) / SPEC.cell_size),
+    )
 
 
 def test_occupancy_grid_geometry_follows_nav_msgs(family) -> None:
@@ -60,8 +62,12 @@ def test_occupancy_grid_geometry_follows_nav_msgs(family) -> None:
     assert msg.info.resolution == pytest.approx(0.2)
     origin = msg.info.origin
     assert (origin.position.x, origin.position.y, origin.position.z) == (-1.0, -0.6, 0.0)
-    assert (origin.orientation.x, origin.orientation.y, origin.orientation.z,
-            origin.orientation.w) == (0.0, 0.0, 0.0, 1.0)  # fmt: skip
+    assert (
+        origin.orientation.x,
+        origin.orientation.y,
+        origin.orientation.z,
+        origin.orientation.w,
+    ) == (0.0, 0.0, 0.0, 1.0)
     data = as_array(msg.data, np.int8)
     assert data.size == ROWS * COLS
     lo, hi = 0.0, 84.0  # min and max cell_id over the observed cells
@@ -134,8 +140,9 @@ def test_grid_map_follows_grid_map_conventions(family) -> None:
 
 def test_grid_map_reads_back(family) -> None:
     layers, observed = layers_and_observed()
-    back = grid_map_to_layers(to_grid_map(layers, observed, SPEC, make_header(family, 0, 'l'),
-                                          family))  # fmt: skip
+    back = grid_map_to_layers(
+        to_grid_map(layers, observed, SPEC, make_header(family, 0, 'l'), family)
+    )
     assert list(back) == ['cell_id', 'height']
     for name, layer in layers.items():
         np.testing.assert_array_equal(back[name], np.where(observed, layer, np.nan))
@@ -143,8 +150,14 @@ def test_grid_map_reads_back(family) -> None:
 
 def test_occupancy_grid_reads_back(family) -> None:
     layers, observed = layers_and_observed()
-    grids = to_occupancy_grids(layers, observed, SPEC, make_header(family, 0, 'l'), family,
-                               scaling={'cell_id': (0.0, 100.0)})  # fmt: skip
+    grids = to_occupancy_grids(
+        layers,
+        observed,
+        SPEC,
+        make_header(family, 0, 'l'),
+        family,
+        scaling={'cell_id': (0.0, 100.0)},
+    )
     back = occupancy_grid_to_array(grids['cell_id'])
     np.testing.assert_array_equal(back, np.where(observed, layers['cell_id'], -1))
 

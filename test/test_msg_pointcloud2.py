@@ -15,8 +15,14 @@ from msg_adapters import pointcloud2 as pc2
 from msg_adapters.pointcloud2 import from_xyzi, to_xyzi
 
 FMT = {1: 'b', 2: 'B', 3: 'h', 4: 'H', 5: 'i', 6: 'I', 7: 'f', 8: 'd'}
-RANGES = {1: (-128, 127), 2: (0, 255), 3: (-32768, 32767), 4: (0, 65535),
-          5: (-(2**31), 2**31 - 1), 6: (0, 2**32 - 1)}  # fmt: skip
+RANGES = {
+    1: (-128, 127),
+    2: (0, 255),
+    3: (-32768, 32767),
+    4: (0, 65535),
+    5: (-(2**31), 2**31 - 1),
+    6: (0, 2**32 - 1),
+}
 F32, F64, U8, U16, I16 = pc2.FLOAT32, pc2.FLOAT64, pc2.UINT8, pc2.UINT16, pc2.INT16
 
 
@@ -148,7 +154,7 @@ LAYOUTS = {
             f32('time', 18),
         ],
         22,
-    ),  # fmt: skip
+    ),
     'row_step_padding': xyzi((0, 4, 8, 12), F32, 16, height=3, width=5, row_pad=7),
     'organized_4x5': xyzi((0, 4, 8, 16), F32, 32, height=4, width=5),
     'big_endian_f32': xyzi((0, 4, 8, 16), F32, 32, big=True, height=2, width=4),
@@ -158,7 +164,7 @@ LAYOUTS = {
         25,
         big=True,
         row_pad=3,
-    ),  # fmt: skip
+    ),
     'count_gt_1': Layout(
         [
             ('rgb', 0, U8, 3),
@@ -169,7 +175,7 @@ LAYOUTS = {
             ('intensity', 28, U16, 2),
         ],
         32,
-    ),  # fmt: skip
+    ),
     'mixed_int_xyz_f32_i': Layout(
         [
             ('x', 0, pc2.INT32, 1),
@@ -178,7 +184,7 @@ LAYOUTS = {
             f32('intensity', 9),
         ],
         13,
-    ),  # fmt: skip
+    ),
 }
 
 
@@ -200,7 +206,10 @@ def test_values_survive_exactly_for_a_hand_written_cloud(family) -> None:
     # Two points, big-endian int16 coordinates and a uint8 intensity, 2 bytes of padding.
     layout = Layout(
         [('x', 0, I16, 1), ('y', 2, I16, 1), ('z', 4, I16, 1), ('intensity', 6, U8, 1)],
-        9, width=2, big=True)  # fmt: skip
+        9,
+        width=2,
+        big=True,
+    )
     values = {'x': [[1], [-300]], 'y': [[2], [400]], 'z': [[-3], [5]], 'intensity': [[255], [7]]}
     points, _ = to_xyzi(make_cloud(family, layout, values))
     np.testing.assert_array_equal(points, [[1, 2, -3, 255], [-300, 400, 5, 7]])
@@ -267,8 +276,16 @@ def test_intensity_names(family, intensity_name: str) -> None:
 
 def test_intensity_name_precedence_and_explicit_field(family) -> None:
     layout = Layout(
-        [f32('x', 0), f32('y', 4), f32('z', 8), f32('i', 12), f32('intensity', 16),
-         ('signal', 20, U16, 1)], 24)  # fmt: skip
+        [
+            f32('x', 0),
+            f32('y', 4),
+            f32('z', 8),
+            f32('i', 12),
+            f32('intensity', 16),
+            ('signal', 20, U16, 1),
+        ],
+        24,
+    )
     msg = make_cloud(family, layout)
     _, stats = to_xyzi(msg)
     assert stats.intensity_source == 'intensity'
@@ -280,8 +297,7 @@ def test_intensity_name_precedence_and_explicit_field(family) -> None:
 
 
 def test_intensity_scale_maps_uint8_to_unit_range(family) -> None:
-    layout = Layout([f32('x', 0), f32('y', 4), f32('z', 8), ('intensity', 12, U8, 1)], 16,
-                    width=4)  # fmt: skip
+    layout = Layout([f32('x', 0), f32('y', 4), f32('z', 8), ('intensity', 12, U8, 1)], 16, width=4)
     values = random_values(layout)
     values['intensity'] = [[0], [51], [128], [255]]
     msg = make_cloud(family, layout, values)
@@ -398,8 +414,11 @@ def test_from_xyzi_layout_and_round_trip(family) -> None:
     msg = from_xyzi(points, header, family)
     assert (msg.height, msg.width, msg.point_step, msg.row_step) == (1, 9, 16, 144)
     assert [(f.name, f.offset, f.datatype, f.count) for f in msg.fields] == [
-        ('x', 0, F32, 1), ('y', 4, F32, 1), ('z', 8, F32, 1), ('intensity', 12, F32, 1)
-    ]  # fmt: skip
+        ('x', 0, F32, 1),
+        ('y', 4, F32, 1),
+        ('z', 8, F32, 1),
+        ('intensity', 12, F32, 1),
+    ]
     assert msg.is_bigendian is False and msg.is_dense is True
     assert msg.header.frame_id == 'velodyne'
     # Little-endian float32 bytes, point after point.

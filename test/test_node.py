@@ -98,8 +98,13 @@ def spin_up(context, node, probe) -> SingleThreadedExecutor:
     executor.add_node(node)
     executor.add_node(probe.node)
     # Discovery: wait until the detector sees the probe's publisher and subscriptions.
-    probe.wait(executor, lambda: node.sub_points.get_publisher_count() > 0
-               and node.pub_detections.get_subscription_count() > 0)  # fmt: skip
+    probe.wait(
+        executor,
+        lambda: (
+            node.sub_points.get_publisher_count() > 0
+            and node.pub_detections.get_subscription_count() > 0
+        ),
+    )
     return executor
 
 
@@ -273,11 +278,25 @@ def test_console_script_detects_and_stops_on_sigint(context, model_file) -> None
     script = Path(sys.executable).parent / 'detector'
     assert script.exists(), 'the console script is installed with the package'
     proc = subprocess.Popen(
-        [str(script), '--ros-args', '-p', f'model_path:={model_file}',
-         '-p', 'qos_reliability:=reliable', '-p', 'score_threshold.car:=0.0',
-         '-r', 'points:=/lidar/points', '-r', '__ns:=/perception'],
-        env=_env(), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )  # fmt: skip
+        [
+            str(script),
+            '--ros-args',
+            '-p',
+            f'model_path:={model_file}',
+            '-p',
+            'qos_reliability:=reliable',
+            '-p',
+            'score_threshold.car:=0.0',
+            '-r',
+            'points:=/lidar/points',
+            '-r',
+            '__ns:=/perception',
+        ],
+        env=_env(),
+        stdout=subprocess.PIPE,
+        stderr=subprocess.STDOUT,
+        text=True,
+    )
     try:
         probe = Probe(context, namespace='/perception')
         probe.pub = probe.node.create_publisher(PointCloud2, '/lidar/points', RELIABLE)
@@ -307,8 +326,11 @@ def test_console_script_refuses_a_missing_model(tmp_path: Path) -> None:
     missing = tmp_path / 'nope.pt'
     result = subprocess.run(
         [str(script), '--ros-args', '-p', f'model_path:={missing}'],
-        env=_env(), capture_output=True, text=True, timeout=START_TIMEOUT_S,
-    )  # fmt: skip
+        env=_env(),
+        capture_output=True,
+        text=True,
+        timeout=START_TIMEOUT_S,
+    )
     assert result.returncode == 1
     assert str(missing) in result.stderr and 'does not exist' in result.stderr
 

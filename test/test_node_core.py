@@ -62,10 +62,7 @@ def read_clouds(path: Path, typestore) -> list:
     from rosbags.rosbag2 import Reader
 
     with Reader(path) as reader:
-        return [
-            typestore.deserialize_cdr(raw, conn.msgtype)
-            for conn, _, raw in reader.messages()
-        ]  # fmt: skip
+        return [typestore.deserialize_cdr(raw, conn.msgtype) for conn, _, raw in reader.messages()]
 
 
 def test_bag_clouds_through_nodecore_equal_the_pipeline(tmp_path: Path, typestore, model_file):
@@ -98,15 +95,27 @@ def test_bad_clouds_are_counted_not_raised(typestore, model_file) -> None:
     core = NodeCore(load_pipeline(config), config, family)
     good = from_xyzi(street_cloud(1), make_header(family, 10**9, 'velo'), family)
     short = typestore.types['sensor_msgs/msg/PointCloud2'](
-        header=good.header, height=1, width=good.width, fields=good.fields,
-        is_bigendian=False, point_step=16, row_step=good.row_step,
-        data=good.data[:100], is_dense=True,
-    )  # fmt: skip
+        header=good.header,
+        height=1,
+        width=good.width,
+        fields=good.fields,
+        is_bigendian=False,
+        point_step=16,
+        row_step=good.row_step,
+        data=good.data[:100],
+        is_dense=True,
+    )
     no_xyz = typestore.types['sensor_msgs/msg/PointCloud2'](
-        header=good.header, height=1, width=good.width, fields=good.fields[3:],
-        is_bigendian=False, point_step=16, row_step=good.row_step,
-        data=good.data, is_dense=True,
-    )  # fmt: skip
+        header=good.header,
+        height=1,
+        width=good.width,
+        fields=good.fields[3:],
+        is_bigendian=False,
+        point_step=16,
+        row_step=good.row_step,
+        data=good.data,
+        is_dense=True,
+    )
     for bad in (short, no_xyz):
         out = core.process(bad)
         assert out.error is not None and out.detections is None
@@ -141,10 +150,18 @@ def test_input_monitor_counts_gaps_in_stamps() -> None:
 
 @pytest.mark.parametrize(
     ('name', 'value'),
-    [('device', 'tpu'), ('fov', 'wide'), ('qos_reliability', 'sometimes'), ('qos_depth', 0),
-     ('score_threshold.car', 1.5), ('publish_layers', ['intensity', 'colour']),
-     ('intensity_scale', 0.0), ('nms_iou', 2.0), ('fov_min_deg', 50.0)],
-)  # fmt: skip
+    [
+        ('device', 'tpu'),
+        ('fov', 'wide'),
+        ('qos_reliability', 'sometimes'),
+        ('qos_depth', 0),
+        ('score_threshold.car', 1.5),
+        ('publish_layers', ['intensity', 'colour']),
+        ('intensity_scale', 0.0),
+        ('nms_iou', 2.0),
+        ('fov_min_deg', 50.0),
+    ],
+)
 def test_invalid_parameters_name_the_parameter(name: str, value: object) -> None:
     with pytest.raises(ConfigError, match=name.replace('.', r'\.')):
         NodeConfig.from_parameters({name: value})

@@ -138,7 +138,8 @@ def test_topnet_help_lists_subcommands() -> None:
     for name in names:
         sub = subprocess.run(
             [sys.executable, '-m', 'topnet_ros.commands.cli', name, '--help'],
-            capture_output=True, text=True,
-        )  # fmt: skip
+            capture_output=True,
+            text=True,
+        )
         assert sub.returncode == 0, f'topnet {name} --help: {sub.stderr}'
         assert f'usage: topnet {name}' in sub.stdout

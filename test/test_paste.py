@@ -33,8 +33,9 @@ def pedestrian_at(x: float, y: float, bottom_z: float = GROUND_Z) -> BankObject:
     """A 0.6 x 0.6 x 1.7 m column of points standing at (x, y)."""
     box = np.array([x, y, bottom_z + 0.85, 0.6, 0.6, 1.7, 0.0])
     gz, gy = np.meshgrid(np.linspace(-0.8, 0.8, 33), np.linspace(-0.25, 0.25, 26))
-    pts = np.c_[np.full(gz.size, x - 0.25), y + gy.ravel(), box[2] + gz.ravel(),
-                np.full(gz.size, 0.5)]  # fmt: skip
+    pts = np.c_[
+        np.full(gz.size, x - 0.25), y + gy.ravel(), box[2] + gz.ravel(), np.full(gz.size, 0.5)
+    ]
     return BankObject(box, pts.astype(np.float32), 'bank/000001')
 
 
@@ -77,8 +78,9 @@ def test_bank_keeps_at_most_max_per_class_drawn_from_every_frame() -> None:
 def _paste(points: np.ndarray, boxes: Boxes, obj: BankObject, **config: object):
     bank = ObjectBank({'Pedestrian': [obj]}, 'bank')
     cfg = PasteConfig(counts={'Pedestrian': 1}, **config)  # type: ignore[arg-type]
-    return paste_objects(points, boxes, bank, cfg, CLASSES, np.random.default_rng(0),
-                         ground_z_m=GROUND_Z)  # fmt: skip
+    return paste_objects(
+        points, boxes, bank, cfg, CLASSES, np.random.default_rng(0), ground_z_m=GROUND_Z
+    )
 
 
 def test_an_object_stands_on_the_local_ground_and_casts_its_shadow() -> None:
@@ -90,11 +92,20 @@ def test_an_object_stands_on_the_local_ground_and_casts_its_shadow() -> None:
     assert boxes.z[0] - boxes.height[0] / 2 == pytest.approx(GROUND_Z + 0.3, abs=1e-6)
     pasted = points[len(points) - len(obj.points) :]
     np.testing.assert_allclose(pasted[:, 2], obj.points[:, 2] + 0.3, atol=1e-6)
+
     # Its shadow: road points right behind it, seen through the same angles, are gone;
     # those in front of it and beside it stay.
     def count(x0: float, x1: float, y0: float, y1: float, pts: np.ndarray) -> int:
-        return int(((pts[:, 0] > x0) & (pts[:, 0] < x1) & (abs(pts[:, 1]) >= y0)
-                    & (abs(pts[:, 1]) < y1) & (pts[:, 2] < GROUND_Z + 0.35)).sum())  # fmt: skip
+        return int(
+            (
+                (pts[:, 0] > x0)
+                & (pts[:, 0] < x1)
+                & (abs(pts[:, 1]) >= y0)
+                & (abs(pts[:, 1]) < y1)
+                & (pts[:, 2] < GROUND_Z + 0.35)
+            ).sum()
+        )
+
     assert count(11.0, 14.0, 0.0, 0.2, scene) > 0
     assert count(11.0, 14.0, 0.0, 0.2, points) == 0
     assert count(5.0, 9.0, 0.0, 0.2, points) == count(5.0, 9.0, 0.0, 0.2, scene)
@@ -118,10 +129,13 @@ def test_an_object_is_not_pasted_into_a_wall_or_onto_a_labelled_box() -> None:
     bank = ObjectBank({'Pedestrian': [obj]}, 'bank')
     cfg = PasteConfig(counts={'Pedestrian': 1})
     rng = np.random.default_rng(0)
-    assert paste_objects(scene, Boxes.empty(), bank, cfg, CLASSES, rng,
-                         frame_source='bank/000001')[2] == 0  # fmt: skip
-    blind = paste_objects(scene, Boxes.empty(), bank, cfg, CLASSES, rng,
-                          visible=lambda p: p[:, 1] > 5.0)  # fmt: skip
+    assert (
+        paste_objects(scene, Boxes.empty(), bank, cfg, CLASSES, rng, frame_source='bank/000001')[2]
+        == 0
+    )
+    blind = paste_objects(
+        scene, Boxes.empty(), bank, cfg, CLASSES, rng, visible=lambda p: p[:, 1] > 5.0
+    )
     assert blind[2] == 0
 
 

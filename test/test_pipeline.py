@@ -25,9 +25,13 @@ STAGES = {'grid', 'tensor', 'network', 'postprocess', 'heights', 'total'}
 
 def tiny_config(features: str = 'F1') -> ModelConfig:
     det = dataclasses.replace(
-        model_preset('default').detector, light_widths=(4, 8, 8, 16), light_channels=16,
-        rpn_channels=16, light_head_channels=8, light_head_hidden=32,
-    )  # fmt: skip
+        model_preset('default').detector,
+        light_widths=(4, 8, 8, 16),
+        light_channels=16,
+        rpn_channels=16,
+        light_head_channels=8,
+        light_head_hidden=32,
+    )
     return ModelConfig('tiny', SPEC, features, det, ('Car', 'Pedestrian', 'Cyclist'))
 
 
@@ -41,10 +45,22 @@ def scan(seed: int = 0) -> np.ndarray:
     """Ground points and a box-shaped object, (N, 4) float32."""
     rng = np.random.default_rng(seed)
     road_z = -KITTI_SENSOR_HEIGHT_M
-    ground = np.column_stack([rng.uniform(1, 12, 3000), rng.uniform(-6, 6, 3000),
-                              np.full(3000, road_z), rng.uniform(0, 0.3, 3000)])  # fmt: skip
-    car = np.column_stack([rng.uniform(5, 9, 800), rng.uniform(-1, 1, 800),
-                           rng.uniform(-1.7, -0.3, 800), rng.uniform(0, 1, 800)])  # fmt: skip
+    ground = np.column_stack(
+        [
+            rng.uniform(1, 12, 3000),
+            rng.uniform(-6, 6, 3000),
+            np.full(3000, road_z),
+            rng.uniform(0, 0.3, 3000),
+        ]
+    )
+    car = np.column_stack(
+        [
+            rng.uniform(5, 9, 800),
+            rng.uniform(-1, 1, 800),
+            rng.uniform(-1.7, -0.3, 800),
+            rng.uniform(0, 1, 800),
+        ]
+    )
     return np.concatenate([ground, car]).astype(np.float32)
 
 
@@ -76,8 +92,9 @@ def test_pipeline_equals_the_stages_run_by_hand(model_file: Path) -> None:
     dets = model.postprocess(out, (0.0, 0.1, 0.2), ground_z_m=-1.73)[0]
     layers = grid.layers
     occupied = layers['detections'] > 0
-    want, span = measure_heights(dets, SPEC, layers['z_min'], layers['z_max'], occupied,
-                                 model.config.class_heights_m)  # fmt: skip
+    want, span = measure_heights(
+        dets, SPEC, layers['z_min'], layers['z_max'], occupied, model.config.class_heights_m
+    )
     ungated = Pipeline.from_checkpoint(
         model_file, score_thresholds=(0.0, 0.1, 0.2), precision='fp32', height_gate=False
     )(points, fov=None).detections

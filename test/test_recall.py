@@ -15,10 +15,26 @@ from topnet_ros.detector.model import TopNetDetector
 from topnet_ros.recall import count_detections, counts_table, merge_counts
 
 
-def obj(x: float, type: str = 'Car', z: float = 20.0, height_px: float = 50.0,
-        occluded: int = 0, score: float | None = None, bbox_x: float = 100.0) -> KittiObject:
-    return KittiObject(type, 0.0, occluded, 0.0, (bbox_x, 150.0, bbox_x + 80, 150.0 + height_px),
-                       (1.5, 1.8, 4.0), (x, 1.7, z), 0.0, score)  # fmt: skip
+def obj(
+    x: float,
+    type: str = 'Car',
+    z: float = 20.0,
+    height_px: float = 50.0,
+    occluded: int = 0,
+    score: float | None = None,
+    bbox_x: float = 100.0,
+) -> KittiObject:
+    return KittiObject(
+        type,
+        0.0,
+        occluded,
+        0.0,
+        (bbox_x, 150.0, bbox_x + 80, 150.0 + height_px),
+        (1.5, 1.8, 4.0),
+        (x, 1.7, z),
+        0.0,
+        score,
+    )
 
 
 def det(o: KittiObject, score: float, **changes: object) -> KittiObject:
@@ -28,8 +44,16 @@ def det(o: KittiObject, score: float, **changes: object) -> KittiObject:
 def test_counts_by_hand() -> None:
     a, b, far = obj(0.0), obj(10.0), obj(20.0, height_px=20.0)  # far: below 25 px, not scored
     van = obj(30.0, type='Van')
-    dontcare = KittiObject('DontCare', -1, -1, -10, (500.0, 100.0, 700.0, 200.0),
-                           (-1, -1, -1), (-1000, -1000, -1000), -10)  # fmt: skip
+    dontcare = KittiObject(
+        'DontCare',
+        -1,
+        -1,
+        -10,
+        (500.0, 100.0, 700.0, 200.0),
+        (-1, -1, -1),
+        (-1000, -1000, -1000),
+        -10,
+    )
     gt = [[a, b, far, van, dontcare], [obj(0.0)]]
     dets = [
         [
@@ -69,8 +93,11 @@ def test_a_detection_finds_one_object_only_and_the_best_scored_first() -> None:
 def small_set(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
     root = tmp_path_factory.mktemp('small')
     write_toy_split(root, 2, seed=11, n_val=2)
-    model = save_model(root / 'm.pt', TopNetDetector(toy_model_config()),
-                       {'score_thresholds': {'Car': 0.6, 'Pedestrian': 0.7}})  # fmt: skip
+    model = save_model(
+        root / 'm.pt',
+        TopNetDetector(toy_model_config()),
+        {'score_thresholds': {'Car': 0.6, 'Pedestrian': 0.7}},
+    )
     return root, model
 
 
@@ -99,15 +126,42 @@ def test_eval_folds_pool_each_models_frames(
     root, model = small_set
     (tmp_path / 'a.txt').write_text('000000\n000001\n')
     (tmp_path / 'b.txt').write_text('000002\n000003\n')
-    code = cli.main(['eval', '--data', str(root), '--workers', '0',
-                     '--fold', str(tmp_path / 'a.txt'), str(model),
-                     '--fold', str(tmp_path / 'b.txt'), str(model),
-                     '--results-out', str(tmp_path / 'res')])  # fmt: skip
+    code = cli.main(
+        [
+            'eval',
+            '--data',
+            str(root),
+            '--workers',
+            '0',
+            '--fold',
+            str(tmp_path / 'a.txt'),
+            str(model),
+            '--fold',
+            str(tmp_path / 'b.txt'),
+            str(model),
+            '--results-out',
+            str(tmp_path / 'res'),
+        ]
+    )
     assert code == 0
     out = capsys.readouterr().out
     assert '4 frames of' in out and '2 folds' in out
     assert sorted(p.name for p in (tmp_path / 'res').iterdir()) == [
-        '000000.txt', '000001.txt', '000002.txt', '000003.txt']  # fmt: skip
-    code = cli.main(['eval', '--data', str(root), '--model', str(model),
-                     '--fold', str(tmp_path / 'a.txt'), str(model)])  # fmt: skip
+        '000000.txt',
+        '000001.txt',
+        '000002.txt',
+        '000003.txt',
+    ]
+    code = cli.main(
+        [
+            'eval',
+            '--data',
+            str(root),
+            '--model',
+            str(model),
+            '--fold',
+            str(tmp_path / 'a.txt'),
+            str(model),
+        ]
+    )
     assert code == 1 and 'leave --model and --split out' in capsys.readouterr().err

@@ -41,9 +41,11 @@ def labels_of(rows: list[tuple[str, list[float]]]) -> Boxes:
 
 
 def detections_of(rows: list[tuple[str, list[float], float]]) -> Boxes:
-    return Boxes(np.array([r for _, r, _ in rows]).reshape(-1, 7),
-                 np.array([MODEL_CLASSES.index(c) for c, _, _ in rows], dtype=np.int64),
-                 np.array([s for _, _, s in rows]))  # fmt: skip
+    return Boxes(
+        np.array([r for _, r, _ in rows]).reshape(-1, 7),
+        np.array([MODEL_CLASSES.index(c) for c, _, _ in rows], dtype=np.int64),
+        np.array([s for _, _, s in rows]),
+    )
 
 
 def test_detections_are_drawn_in_the_markers_colours() -> None:
@@ -59,23 +61,27 @@ def test_detections_are_drawn_in_the_markers_colours() -> None:
 
 
 def test_match_report_on_hand_made_boxes() -> None:
-    labels = labels_of([
-        ('Car', box(10.0, 0.0, 4.0, 2.0)),             # L0: found by D0
-        ('Person_sitting', box(5.0, 3.0, 0.8, 0.6)),   # L1: D2 is off by half its width
-        ('Cyclist', box(20.0, -5.0, 1.8, 0.6)),        # L2: only a Car detection on it
-        ('Van', box(30.0, 5.0, 5.0, 2.0)),             # L3: a Van counts as a Car
-        ('Truck', box(40.0, 0.0, 8.0, 2.5)),           # L4: not a model class
-        ('Pedestrian', box(15.0, 10.0, 0.8, 0.6)),     # L5: nothing near it
-    ])  # fmt: skip
-    dets = detections_of([
-        ('Car', box(10.5, 0.0, 4.0, 2.0), 0.9),        # D0: IoU 7 / 9 with L0
-        ('Car', box(10.0, 0.0, 4.0, 2.0), 0.5),        # D1: on L0 too, but L0 is D0's
-        ('Pedestrian', box(5.0, 3.3, 0.8, 0.6), 0.6),  # D2: IoU 0.24 / 0.72 with L1
-        ('Car', box(20.0, -5.0, 1.8, 0.6), 0.7),       # D3: wrong class on L2
-        ('Car', box(30.5, 5.0, 5.0, 2.0), 0.8),        # D4: IoU 9 / 11 with L3
-        ('Car', box(40.0, 0.0, 4.0, 2.0), 0.4),        # D5: IoU 8 / 20 with the Truck
-        ('Cyclist', box(50.0, 20.0, 1.8, 0.6), 0.3),   # D6: on nothing
-    ])  # fmt: skip
+    labels = labels_of(
+        [
+            ('Car', box(10.0, 0.0, 4.0, 2.0)),  # L0: found by D0
+            ('Person_sitting', box(5.0, 3.0, 0.8, 0.6)),  # L1: D2 is off by half its width
+            ('Cyclist', box(20.0, -5.0, 1.8, 0.6)),  # L2: only a Car detection on it
+            ('Van', box(30.0, 5.0, 5.0, 2.0)),  # L3: a Van counts as a Car
+            ('Truck', box(40.0, 0.0, 8.0, 2.5)),  # L4: not a model class
+            ('Pedestrian', box(15.0, 10.0, 0.8, 0.6)),  # L5: nothing near it
+        ]
+    )
+    dets = detections_of(
+        [
+            ('Car', box(10.5, 0.0, 4.0, 2.0), 0.9),  # D0: IoU 7 / 9 with L0
+            ('Car', box(10.0, 0.0, 4.0, 2.0), 0.5),  # D1: on L0 too, but L0 is D0's
+            ('Pedestrian', box(5.0, 3.3, 0.8, 0.6), 0.6),  # D2: IoU 0.24 / 0.72 with L1
+            ('Car', box(20.0, -5.0, 1.8, 0.6), 0.7),  # D3: wrong class on L2
+            ('Car', box(30.5, 5.0, 5.0, 2.0), 0.8),  # D4: IoU 9 / 11 with L3
+            ('Car', box(40.0, 0.0, 4.0, 2.0), 0.4),  # D5: IoU 8 / 20 with the Truck
+            ('Cyclist', box(50.0, 20.0, 1.8, 0.6), 0.3),  # D6: on nothing
+        ]
+    )
     report = match_report(dets, labels, MODEL_CLASSES, label_names=KITTI_TYPES)
 
     by_label = {m.label_index: m for m in report.labels}
@@ -92,8 +98,13 @@ def test_match_report_on_hand_made_boxes() -> None:
     assert [m.label_index for m in report.found] == [0, 3]
 
     fps = [(f.detection_index, f.class_name, f.overlap_type) for f in report.false_positives]
-    assert fps == [(3, 'Car', 'Cyclist'), (2, 'Pedestrian', 'Person_sitting'),
-                   (1, 'Car', 'Car'), (5, 'Car', 'Truck'), (6, 'Cyclist', None)]  # fmt: skip
+    assert fps == [
+        (3, 'Car', 'Cyclist'),
+        (2, 'Pedestrian', 'Person_sitting'),
+        (1, 'Car', 'Car'),
+        (5, 'Car', 'Truck'),
+        (6, 'Cyclist', None),
+    ]
     overlap = {f.detection_index: f.overlap_iou for f in report.false_positives}
     assert overlap[1] == pytest.approx(1.0) and overlap[5] == pytest.approx(0.4)
     assert overlap[2] == pytest.approx(1 / 3) and overlap[6] == 0.0
@@ -149,19 +160,24 @@ def reference_edges(data: np.ndarray, calib, size: tuple[int, int]) -> list:
             out.append(None)
             continue
         lo, hi = idx[0], idx[-1]
-        step = max(np.linalg.norm(uv[min(lo + 1, 4000)] - uv[lo]),
-                   np.linalg.norm(uv[hi] - uv[max(hi - 1, 0)]))  # fmt: skip
+        step = max(
+            np.linalg.norm(uv[min(lo + 1, 4000)] - uv[lo]),
+            np.linalg.norm(uv[hi] - uv[max(hi - 1, 0)]),
+        )
         out.append((uv[lo], uv[hi], step))
     return out
 
 
-@pytest.mark.parametrize('data', [
-    box(15.0, 1.0, 4.0, 1.8, 0.3),    # wholly in view
-    box(7.0, 6.0, 4.5, 1.9, -0.4),    # leaves the image on the left
-    box(1.0, -2.0, 6.0, 2.0, 0.0),    # reaches behind the camera plane
-    box(-10.0, 0.0, 4.0, 1.8, 0.0),   # behind the camera
-    box(10.0, 40.0, 4.0, 1.8, 0.0),   # in front but out of the image
-])  # fmt: skip
+@pytest.mark.parametrize(
+    'data',
+    [
+        box(15.0, 1.0, 4.0, 1.8, 0.3),  # wholly in view
+        box(7.0, 6.0, 4.5, 1.9, -0.4),  # leaves the image on the left
+        box(1.0, -2.0, 6.0, 2.0, 0.0),  # reaches behind the camera plane
+        box(-10.0, 0.0, 4.0, 1.8, 0.0),  # behind the camera
+        box(10.0, 40.0, 4.0, 1.8, 0.0),  # in front but out of the image
+    ],
+)
 def test_projected_edges_match_a_sampled_reference(data: list[float]) -> None:
     calib = default_calibration()
     segments, visible = project_box_edges(Boxes(np.array([data])), calib, KITTI_IMAGE_SIZE)
@@ -216,16 +232,26 @@ def test_detection_figure_draws_every_box(tmp_path: Path) -> None:
     )  # behind: BEV only
     labels = labels_of([('Car', box(15.2, 1.1, 4.1, 1.8, 0.3)), ('Van', box(30.0, 8.0, 5, 2))])
     image = np.zeros((KITTI_IMAGE_SIZE[1], KITTI_IMAGE_SIZE[0], 3), dtype=np.float32)
-    drawn = detection_figure(grid, detections=dets, class_names=MODEL_CLASSES, labels=labels,
-                             image=image, calib=default_calibration())  # fmt: skip
+    drawn = detection_figure(
+        grid,
+        detections=dets,
+        class_names=MODEL_CLASSES,
+        labels=labels,
+        image=image,
+        calib=default_calibration(),
+    )
     try:
         fig = drawn.figure
         assert fig.axes[:6] == drawn.layer_axes and drawn.image_axes in fig.axes
         bev_dets = [b for b in drawn.bev if b.kind == 'detection']
-        assert [(b.index, b.class_name) for b in bev_dets] == [(0, 'Car'), (1, 'Pedestrian'),
-                                                               (2, 'Cyclist')]  # fmt: skip
-        np.testing.assert_allclose(np.stack([b.points for b in bev_dets]),
-                                   box_corners_xy(dets.data))  # fmt: skip
+        assert [(b.index, b.class_name) for b in bev_dets] == [
+            (0, 'Car'),
+            (1, 'Pedestrian'),
+            (2, 'Cyclist'),
+        ]
+        np.testing.assert_allclose(
+            np.stack([b.points for b in bev_dets]), box_corners_xy(dets.data)
+        )
         assert [b.class_name for b in drawn.bev if b.kind == 'label'] == ['Car', 'Van']
         for ax in drawn.layer_axes:
             outlines = [ln for ln in ax.lines if ln.get_gid() == 'detection']
@@ -233,24 +259,29 @@ def test_detection_figure_draws_every_box(tmp_path: Path) -> None:
                 CLASS_COLOURS[c] for c in MODEL_CLASSES
             ]
             # Outlines in (y, x) data coordinates, closed.
-            np.testing.assert_allclose(outlines[0].get_xydata()[:4],
-                                       box_corners_xy(dets.data)[0][:, ::-1])  # fmt: skip
+            np.testing.assert_allclose(
+                outlines[0].get_xydata()[:4], box_corners_xy(dets.data)[0][:, ::-1]
+            )
             heading = [ln for ln in ax.lines if ln.get_gid() == 'heading'][0].get_xydata()
             front = [15.0 + 2.0 * math.cos(0.3), 1.0 + 2.0 * math.sin(0.3)]
             np.testing.assert_allclose(heading, [[1.0, 15.0], front[::-1]])
             dashed = [ln for ln in ax.lines if ln.get_gid() == 'label']
             assert len(dashed) == 2
-            assert all(ln.get_linestyle() == '--' and ln.get_color() == LABEL_COLOUR_BEV
-                       for ln in dashed)  # fmt: skip
+            assert all(
+                ln.get_linestyle() == '--' and ln.get_color() == LABEL_COLOUR_BEV for ln in dashed
+            )
             scores = [t.get_text() for t in ax.texts if t.get_gid() == 'score']
             assert scores == ['0.91', '0.42', '0.33']
         legend = [t.get_text() for t in drawn.layer_axes[5].get_legend().get_texts()]
-        assert legend == ['Car detection', 'Pedestrian detection', 'Cyclist detection',
-                          'label box']  # fmt: skip
+        assert legend == [
+            'Car detection',
+            'Pedestrian detection',
+            'Cyclist detection',
+            'label box',
+        ]
         # The photo: the two boxes in front of the camera, at their projected edges.
         in_photo = {(b.kind, b.index): b.points for b in drawn.image}
-        assert sorted(in_photo) == [('detection', 0), ('detection', 1), ('label', 0),
-                                    ('label', 1)]  # fmt: skip
+        assert sorted(in_photo) == [('detection', 0), ('detection', 1), ('label', 0), ('label', 1)]
         expected = project_boxes_to_image(dets[:2], default_calibration())
         for k in range(2):
             uv = in_photo[('detection', k)].reshape(-1, 2)
@@ -312,8 +343,24 @@ def test_render_a_kitti_frame_with_detections_and_photo(
 
     monkeypatch.setattr(Pipeline, '__call__', spy)
     out = tmp_path / 'det.png'
-    assert main(['render', str(kitti_samples), '--frame', '000003', '--model', str(random_model),
-                 '--score-threshold', '0', '--image', '-o', str(out)]) == 0  # fmt: skip
+    assert (
+        main(
+            [
+                'render',
+                str(kitti_samples),
+                '--frame',
+                '000003',
+                '--model',
+                str(random_model),
+                '--score-threshold',
+                '0',
+                '--image',
+                '-o',
+                str(out),
+            ]
+        )
+        == 0
+    )
     printed = capsys.readouterr().out
     # The detector saw the picture's crop: the camera view from the frame's calibration.
     ((fov, result),) = seen

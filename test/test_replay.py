@@ -195,22 +195,39 @@ def odd_cloud(points: np.ndarray, stamp_ns: int, frame: str) -> Any:
     """A cloud laid out unlike KITTI's: float64 x y z, a uint16 intensity, padding."""
     family = RosbagsFamily(jazzy_typestore())
     n = len(points)
-    dtype = np.dtype({'names': ['x', 'y', 'z', 'intensity'],
-                      'formats': ['<f8', '<f8', '<f8', '<u2'],
-                      'offsets': [0, 8, 16, 28], 'itemsize': 32})  # fmt: skip
+    dtype = np.dtype(
+        {
+            'names': ['x', 'y', 'z', 'intensity'],
+            'formats': ['<f8', '<f8', '<f8', '<u2'],
+            'offsets': [0, 8, 16, 28],
+            'itemsize': 32,
+        }
+    )
     arr = np.zeros(n, dtype)
     for k, name in enumerate(('x', 'y', 'z')):
         arr[name] = points[:, k]
     arr['intensity'] = np.round(points[:, 3] * 1000)
-    fields = [family.new('sensor_msgs/msg/PointField', name=name, offset=off, datatype=dt,
-                         count=1)
-              for name, off, dt in (('x', 0, FLOAT64), ('y', 8, FLOAT64), ('z', 16, FLOAT64),
-                                    ('intensity', 28, UINT16))]  # fmt: skip
+    fields = [
+        family.new('sensor_msgs/msg/PointField', name=name, offset=off, datatype=dt, count=1)
+        for name, off, dt in (
+            ('x', 0, FLOAT64),
+            ('y', 8, FLOAT64),
+            ('z', 16, FLOAT64),
+            ('intensity', 28, UINT16),
+        )
+    ]
     return family.new(
-        'sensor_msgs/msg/PointCloud2', header=make_header(family, stamp_ns, frame), height=1,
-        width=n, fields=fields, is_bigendian=False, point_step=32, row_step=32 * n,
-        data=family.sequence(arr.view(np.uint8), np.uint8), is_dense=True,
-    )  # fmt: skip
+        'sensor_msgs/msg/PointCloud2',
+        header=make_header(family, stamp_ns, frame),
+        height=1,
+        width=n,
+        fields=fields,
+        is_bigendian=False,
+        point_step=32,
+        row_step=32 * n,
+        data=family.sequence(arr.view(np.uint8), np.uint8),
+        is_dense=True,
+    )
 
 
 def write_bag(path: Path, messages: list[tuple[str, str, int, Any]], storage: str) -> None:
@@ -235,23 +252,32 @@ def test_replay_any_bag_picks_the_topic(tmp_path: Path) -> None:
         msgs.append(('/lidar_a', replay.POINTCLOUD2, t, odd_cloud(scan(k, 500), t, 'lidar_a')))
         other = from_xyzi(scan(10 + k, 700), make_header(family, t + 1, 'b'), family)
         msgs.append(('/lidar_b', replay.POINTCLOUD2, t + 1, other))
-        msgs.append(('/note', 'std_msgs/msg/String', t + 2,
-                     family.new('std_msgs/msg/String', data=f'note {k}')))  # fmt: skip
+        msgs.append(
+            (
+                '/note',
+                'std_msgs/msg/String',
+                t + 2,
+                family.new('std_msgs/msg/String', data=f'note {k}'),
+            )
+        )
     in_bag = tmp_path / 'any.bag'
     write_bag(in_bag, msgs, 'sqlite3')
     with pytest.raises(DataError, match='several PointCloud2 topics'):
         replay.replay_bag(in_bag, tmp_path / 'x.bag', rosbags_core(), progress=False)
     with pytest.raises(DataError, match=r"topic '/note' holds \['std_msgs/msg/String'\]"):
-        replay.replay_bag(in_bag, tmp_path / 'x.bag', rosbags_core(), topic='/note',
-                          progress=False)  # fmt: skip
+        replay.replay_bag(
+            in_bag, tmp_path / 'x.bag', rosbags_core(), topic='/note', progress=False
+        )
     with pytest.raises(DataError, match='no topic'):
-        replay.replay_bag(in_bag, tmp_path / 'x.bag', rosbags_core(), topic='/nothing',
-                          progress=False)  # fmt: skip
+        replay.replay_bag(
+            in_bag, tmp_path / 'x.bag', rosbags_core(), topic='/nothing', progress=False
+        )
     assert not (tmp_path / 'x.bag').exists()
 
     out_bag = tmp_path / 'out.bag'
-    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), topic='/lidar_a',
-                                storage='sqlite3', progress=False)  # fmt: skip
+    summary = replay.replay_bag(
+        in_bag, out_bag, rosbags_core(), topic='/lidar_a', storage='sqlite3', progress=False
+    )
     assert summary.processed == 4 and list(out_bag.glob('*.db3'))
     pipeline = StandInPipeline()
     dets = outputs(out_bag)[DETECTIONS]
@@ -259,22 +285,23 @@ def test_replay_any_bag_picks_the_topic(tmp_path: Path) -> None:
     for k, (_, det) in enumerate(dets):
         assert det.header.frame_id == 'lidar_a'
         want = direct_boxes(pipeline, odd_cloud(scan(k, 500), 0, 'lidar_a'), NodeConfig())
-        np.testing.assert_allclose(from_detection3d_array(det, CLASSES).data, want.data,
-                                   atol=1e-9)  # fmt: skip
+        np.testing.assert_allclose(from_detection3d_array(det, CLASSES).data, want.data, atol=1e-9)
 
 
 def test_copy_input_copies_every_input_message(tmp_path: Path) -> None:
     in_bag = tmp_path / 'in.bag'
     kitti2bag.convert(make_object_layout(tmp_path / 'kitti'), in_bag, progress=False)
     out_bag = tmp_path / 'out.bag'
-    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), copy_input=True,
-                                progress=False)  # fmt: skip
+    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), copy_input=True, progress=False)
     with bagio.BagReader(in_bag) as reader:
         raw_in = [(c.topic, t, bytes(d)) for c, t, d in reader.messages()]
         qos_in = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
     with bagio.BagReader(out_bag) as reader:
-        raw_out = [(c.topic, t, bytes(d)) for c, t, d in reader.messages()
-                   if c.topic.startswith('/kitti') or c.topic == '/tf_static']  # fmt: skip
+        raw_out = [
+            (c.topic, t, bytes(d))
+            for c, t, d in reader.messages()
+            if c.topic.startswith('/kitti') or c.topic == '/tf_static'
+        ]
         qos_out = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
     assert summary.copied == len(raw_in)
     assert sorted(raw_out) == sorted(raw_in)  # byte for byte, at the same log times
@@ -327,8 +354,9 @@ def test_ctrl_c_leaves_a_valid_bag_of_what_was_done(tmp_path: Path) -> None:
             os.kill(os.getpid(), signal.SIGINT)
 
     out_bag = tmp_path / 'out.bag'
-    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(StandInPipeline(ctrl_c)),
-                                progress=False)  # fmt: skip
+    summary = replay.replay_bag(
+        in_bag, out_bag, rosbags_core(StandInPipeline(ctrl_c)), progress=False
+    )
     assert summary.stopped == 'interrupted (Ctrl-C)'
     assert (summary.processed, summary.clouds_read, summary.clouds_total) == (3, 3, 5)
     assert 'stopped early after 3 of 5 clouds: interrupted' in summary.report()
@@ -339,9 +367,11 @@ def test_ctrl_c_leaves_a_valid_bag_of_what_was_done(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize('signum', [signal.SIGTERM, signal.SIGHUP])
 def test_sigterm_and_sighup_leave_a_valid_bag_of_what_was_done(
-    tmp_path: Path, signum: int, monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+    signum: int,
+    monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture,
-) -> None:  # fmt: skip
+) -> None:
     """timeout, systemd and docker stop with SIGTERM, a closed terminal sends SIGHUP: the
     replay ends as on Ctrl-C, with the shell's exit code of the signal."""
     in_bag = five_frame_bag(tmp_path)
@@ -386,8 +416,9 @@ def test_keyboard_interrupt_inside_the_pipeline(tmp_path: Path) -> None:
             raise KeyboardInterrupt
 
     out_bag = tmp_path / 'out.bag'
-    summary = replay.replay_bag(in_bag, out_bag, rosbags_core(StandInPipeline(interrupt)),
-                                progress=False)  # fmt: skip
+    summary = replay.replay_bag(
+        in_bag, out_bag, rosbags_core(StandInPipeline(interrupt)), progress=False
+    )
     assert summary.stopped == 'interrupted (Ctrl-C)' and summary.processed == 3
     assert_valid_partial(out_bag, 3)
 
@@ -418,9 +449,11 @@ def test_corrupt_cloud_stops_with_a_valid_bag(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize('cut_bytes', [200, 300_000])
 def test_cut_input_mcap_is_replayed_up_to_its_cut(
-    tmp_path: Path, cut_bytes: int, monkeypatch: pytest.MonkeyPatch,
+    tmp_path: Path,
+    cut_bytes: int,
+    monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture,
-) -> None:  # fmt: skip
+) -> None:
     """A recorder that crashed leaves an mcap without its end (and no metadata.yaml): replay
     reads the clouds of its whole records and says so."""
     msgs = kitti_like_messages(30)
@@ -441,8 +474,9 @@ def test_cut_input_mcap_is_replayed_up_to_its_cut(
     assert [t for t, _ in dets] == [m[2] for m in msgs[:kept]]
 
 
-def test_cli_reports_how_far_it_got(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                    capsys: pytest.CaptureFixture) -> None:  # fmt: skip
+def test_cli_reports_how_far_it_got(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
     msgs = kitti_like_messages(4)
     msgs[3] = (*msgs[3][:3], b'\x00\x01\x00\x00' + b'\xff' * 40)
     in_bag = tmp_path / 'corrupt.bag'
@@ -458,7 +492,7 @@ def test_cli_reports_how_far_it_got(tmp_path: Path, monkeypatch: pytest.MonkeyPa
 
 def test_full_disk_leaves_a_valid_bag_of_what_reached_it(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
-) -> None:  # fmt: skip
+) -> None:
     from test_bagio import fill_disk_after, raw_messages
 
     in_bag = tmp_path / 'in.bag'
@@ -552,8 +586,9 @@ def test_diagnostics_every_period_of_bag_time(tmp_path: Path) -> None:
     # which is also the last (no second copy at the end).
     assert [t for t, _ in diags] == [1_200_000_000, 1_400_000_000]
     assert [stamp_to_ns(m.header) for _, m in diags] == [t for t, _ in diags]
-    processed = [{kv.key: kv.value for kv in m.status[0].values}['clouds_processed']
-                 for _, m in diags]  # fmt: skip
+    processed = [
+        {kv.key: kv.value for kv in m.status[0].values}['clouds_processed'] for _, m in diags
+    ]
     assert processed == ['3', '5'] and all(m.status[0].level == 0 for _, m in diags)
     # A replayed bag's /diagnostics are not copied into the next replay: it writes its own.
     twice = tmp_path / 'twice.bag'
@@ -561,8 +596,9 @@ def test_diagnostics_every_period_of_bag_time(tmp_path: Path) -> None:
     assert len(outputs(twice)[DIAGNOSTICS]) == 1
 
 
-def test_refuses_to_overwrite_out_bag(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
-                                      capsys: pytest.CaptureFixture) -> None:  # fmt: skip
+def test_refuses_to_overwrite_out_bag(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture
+) -> None:
     in_bag = tmp_path / 'in.bag'
     write_bag(in_bag, kitti_like_messages(2), 'mcap')
     out_bag = tmp_path / 'out.bag'
@@ -592,8 +628,10 @@ def test_progress_bar_counts_scans(tmp_path: Path) -> None:
 
 def test_params_file_sets_the_node_config(tmp_path: Path) -> None:
     params = tmp_path / 'params.yaml'
-    params.write_text('/**:\n  ros__parameters:\n    fov: \'off\'\n    publish_markers: false\n'
-                      '    score_threshold:\n      car: 0.7\n')  # fmt: skip
+    params.write_text(
+        "/**:\n  ros__parameters:\n    fov: 'off'\n    publish_markers: false\n"
+        '    score_threshold:\n      car: 0.7\n'
+    )
     config = replay.load_node_config(params, model='m.pt')
     assert (config.fov, config.publish_markers, config.score_threshold_car) == ('off', False, 0.7)
     assert config.model_path == 'm.pt'
@@ -678,8 +716,10 @@ def test_eval_bag_pairs_labels_with_detections(tmp_path: Path) -> None:
     assert frames == ['000000', '000001', '000007'] and what.startswith('3 frames of')
     ref_gt = [read_label(split / 'label_2' / f'{f}.txt') for f in frames]
     assert gt == ref_gt  # the label files, verbatim
-    ref_det = [boxes_to_objects(boxes[f], read_calib(split / 'calib' / f'{f}.txt'), CLASSES)
-               for f in frames]  # fmt: skip
+    ref_det = [
+        boxes_to_objects(boxes[f], read_calib(split / 'calib' / f'{f}.txt'), CLASSES)
+        for f in frames
+    ]
     assert [len(d) for d in det] == [len(d) for d in ref_det] == [2, 1, 0]
     for got_frame, ref_frame in zip(det, ref_det):
         for a, b in zip(got_frame, ref_frame):
@@ -758,9 +798,13 @@ def tiny_model_file(path: Path) -> Path:
     from topnet_ros.detector.model import TopNetDetector
 
     det = dataclasses.replace(
-        model_preset('default').detector, light_widths=(4, 8, 8, 16), light_channels=16,
-        rpn_channels=16, light_head_channels=8, light_head_hidden=32,
-    )  # fmt: skip
+        model_preset('default').detector,
+        light_widths=(4, 8, 8, 16),
+        light_channels=16,
+        rpn_channels=16,
+        light_head_channels=8,
+        light_head_hidden=32,
+    )
     config = ModelConfig('tiny', GridSpec((0.0, 12.0), (-6.0, 6.0), 0.15), 'F1', det, CLASSES)
     torch.manual_seed(0)
     return save_model(path, TopNetDetector(config))
@@ -770,10 +814,22 @@ def near_scan(seed: int) -> np.ndarray:
     """Ground and a box-shaped object inside the tiny model's grid, (N, 4) float32."""
     rng = np.random.default_rng(seed)
     road_z = -KITTI_SENSOR_HEIGHT_M
-    ground = np.column_stack([rng.uniform(1, 12, 3000), rng.uniform(-6, 6, 3000),
-                              np.full(3000, road_z), rng.uniform(0, 0.3, 3000)])  # fmt: skip
-    car = np.column_stack([rng.uniform(5, 9, 800), rng.uniform(-1, 1, 800),
-                           rng.uniform(-1.7, -0.3, 800), rng.uniform(0, 1, 800)])  # fmt: skip
+    ground = np.column_stack(
+        [
+            rng.uniform(1, 12, 3000),
+            rng.uniform(-6, 6, 3000),
+            np.full(3000, road_z),
+            rng.uniform(0, 0.3, 3000),
+        ]
+    )
+    car = np.column_stack(
+        [
+            rng.uniform(5, 9, 800),
+            rng.uniform(-1, 1, 800),
+            rng.uniform(-1.7, -0.3, 800),
+            rng.uniform(0, 1, 800),
+        ]
+    )
     return np.concatenate([ground, car]).astype(np.float32)
 
 
@@ -796,17 +852,27 @@ def test_replay_with_the_real_pipeline(tmp_path: Path, capsys: pytest.CaptureFix
     thresholds = ''.join(f'      {c}: 0.0\n' for c in ('car', 'pedestrian', 'cyclist'))
     params.write_text('/**:\n  ros__parameters:\n    score_threshold:\n' + thresholds)
     out_bag = tmp_path / 'out.bag'
-    argv = ['replay', str(in_bag), str(out_bag), '--model', str(model), '--params', str(params),
-            '--no-progress']  # fmt: skip
+    argv = [
+        'replay',
+        str(in_bag),
+        str(out_bag),
+        '--model',
+        str(model),
+        '--params',
+        str(params),
+        '--no-progress',
+    ]
     assert topnet_main(argv) == 0
     assert '3/3 clouds of /kitti/velo/pointcloud replayed' in capsys.readouterr().out
 
-    config = NodeConfig(score_threshold_car=0.0, score_threshold_pedestrian=0.0,
-                        score_threshold_cyclist=0.0)  # fmt: skip
+    config = NodeConfig(
+        score_threshold_car=0.0, score_threshold_pedestrian=0.0, score_threshold_cyclist=0.0
+    )
     pipeline = Pipeline.from_checkpoint(
-        model, score_thresholds={'Car': 0.0, 'Pedestrian': 0.0, 'Cyclist': 0.0},
+        model,
+        score_thresholds={'Car': 0.0, 'Pedestrian': 0.0, 'Cyclist': 0.0},
         sensor_height=config.sensor_height,
-    )  # fmt: skip
+    )
     assert_replayed(in_bag, out_bag, 3, pipeline)
 
 

@@ -25,8 +25,14 @@ def test_the_file_is_small_weights_and_config_with_tuned_thresholds() -> None:
     path = default_model_path()
     assert path.stat().st_size < 50e6
     content = read_checkpoint(path)  # torch.load(weights_only=True)
-    assert set(content) == {'format', 'version', 'model_config', 'feature_set', 'state_dict',
-                            'metadata'}  # fmt: skip
+    assert set(content) == {
+        'format',
+        'version',
+        'model_config',
+        'feature_set',
+        'state_dict',
+        'metadata',
+    }
     assert tuple(content['model_config']['class_names']) == CLASSES
     thresholds = content['metadata']['score_thresholds']
     assert set(thresholds) == set(CLASSES)

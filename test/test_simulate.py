@@ -41,8 +41,11 @@ def _inside(points: np.ndarray, box: np.ndarray, margin: float) -> np.ndarray:
     d = points[:, :3].astype(np.float64) - box[:3]
     lx = c * d[:, 0] + s * d[:, 1]
     ly = -s * d[:, 0] + c * d[:, 1]
-    return ((np.abs(lx) <= box[3] / 2 + margin) & (np.abs(ly) <= box[4] / 2 + margin)
-            & (np.abs(d[:, 2]) <= box[5] / 2 + margin))  # fmt: skip
+    return (
+        (np.abs(lx) <= box[3] / 2 + margin)
+        & (np.abs(ly) <= box[4] / 2 + margin)
+        & (np.abs(d[:, 2]) <= box[5] / 2 + margin)
+    )
 
 
 def _difficulty(o: kitti.KittiObject) -> str:
@@ -72,8 +75,9 @@ def test_label_boxes_hold_their_objects_points_and_little_else(frames) -> None:
     for f in frames:
         objs, idx = _labelled(f)
         # The boxes as a reader gets them back from the label text.
-        text_objs = [kitti.parse_label_line(line) for line in kitti.format_label(objs).split('\n')
-                     if line]  # fmt: skip
+        text_objs = [
+            kitti.parse_label_line(line) for line in kitti.format_label(objs).split('\n') if line
+        ]
         boxes = kitti.objects_to_boxes(text_objs, f.calib, SIM_CLASSES).data
         ground = (f.point_code <= rc.HIT_GROUND_BASE) & (f.point_code > rc.HIT_KERB_BASE)
         ground |= f.point_code <= rc.HIT_KERB_BASE
@@ -94,8 +98,7 @@ def test_label_boxes_hold_their_objects_points_and_little_else(frames) -> None:
             g = np.linspace(-0.5, 0.5, 5)
             gx, gy = np.meshgrid(g * box_w[3], g * box_w[4])
             c, s = math.cos(box_w[6]), math.sin(box_w[6])
-            relief = f.scene.ground_height(box_w[0] + c * gx - s * gy,
-                                           box_w[1] + s * gx + c * gy)  # fmt: skip
+            relief = f.scene.ground_height(box_w[0] + c * gx - s * gy, box_w[1] + s * gx + c * gy)
             assert np.all(gz <= relief.max() - (box_w[2] - box_w[5] / 2) + 0.05)
     assert n_checked > 50
     assert own_inside / own_total > 0.999
@@ -128,8 +131,9 @@ def test_2d_boxes_are_the_clipped_projection_of_the_3d_boxes(frames) -> None:
             unit = np.concatenate(faces)
             c, s = math.cos(box[6]), math.sin(box[6])
             lx, ly, lz = unit[:, 0] * box[3], unit[:, 1] * box[4], unit[:, 2] * box[5]
-            velo = np.column_stack([box[0] + c * lx - s * ly, box[1] + s * lx + c * ly,
-                                    box[2] + lz])  # fmt: skip
+            velo = np.column_stack(
+                [box[0] + c * lx - s * ly, box[1] + s * lx + c * ly, box[2] + lz]
+            )
             cam = f.calib.velo_to_cam(velo)
             uv, _ = f.calib.cam_to_image(cam[cam[:, 2] >= 0.1])
             ref = np.array([*uv.min(0), *uv.max(0)])
@@ -172,9 +176,12 @@ def test_objects_out_of_view_are_not_labelled_and_clear_ones_in_view_are(frames)
             if bbox is None:
                 assert k not in labelled
             elif (
-                np.linalg.norm(box[:3]) < 40 and n_pts > 50 and bbox[0] > 50 and bbox[2] < 1190
+                np.linalg.norm(box[:3]) < 40
+                and n_pts > 50
+                and bbox[0] > 50
+                and bbox[2] < 1190
                 and bbox[3] - bbox[1] > 30
-            ):  # fmt: skip
+            ):
                 assert k in labelled
 
 
@@ -204,14 +211,14 @@ def test_difficulty_levels_come_in_realistic_proportions(frames) -> None:
 
 
 def test_every_class_can_be_simulated_and_labelled() -> None:
-    cfg = sim.SimConfig(scene=SceneConfig(class_frequency={c: 1.0 for c in SIM_CLASSES},
-                                          objects_mean=25.0))  # fmt: skip
+    cfg = sim.SimConfig(
+        scene=SceneConfig(class_frequency={c: 1.0 for c in SIM_CLASSES}, objects_mean=25.0)
+    )
     seen = Counter()
     for i in range(4):
         f = sim.simulate_frame(9, i, cfg)
         seen.update(o.type for o in f.labels.objects)
-        seen.update('pts:' + f.scene.objects[k].cls for k in np.unique(f.point_object)
-                    if k >= 0)  # fmt: skip
+        seen.update('pts:' + f.scene.objects[k].cls for k in np.unique(f.point_object) if k >= 0)
     for c in SIM_CLASSES:
         assert seen['pts:' + c] > 0, c
     assert sum(seen[c] for c in SIM_CLASSES) > 20
@@ -247,8 +254,9 @@ def test_data_set_has_kittis_layout_and_readable_files(tmp_path: Path) -> None:
         for key in kitti.CALIB_KEYS:
             np.testing.assert_array_equal(getattr(calib, key), getattr(ref, key))
         frame = sim.simulate_frame(4, int(name))
-        np.testing.assert_array_equal(kitti.read_velodyne(split / 'velodyne' / f'{name}.bin'),
-                                      frame.points)  # fmt: skip
+        np.testing.assert_array_equal(
+            kitti.read_velodyne(split / 'velodyne' / f'{name}.bin'), frame.points
+        )
         assert kitti.read_label(split / 'label_2' / f'{name}.txt') == frame.labels.objects
     assert not list(tmp_path.rglob('*.tmp'))
 
@@ -299,8 +307,9 @@ def test_several_jobs_write_the_same_bytes(tmp_path: Path) -> None:
 
 
 def test_command_line_writes_a_data_set(tmp_path: Path, capsys) -> None:
-    rc_ = cli.main(['simulate', str(tmp_path / 'out'), '--frames', '1', '--seed', '5',
-                    '--no-progress'])  # fmt: skip
+    rc_ = cli.main(
+        ['simulate', str(tmp_path / 'out'), '--frames', '1', '--seed', '5', '--no-progress']
+    )
     assert rc_ == 0
     assert 'wrote 1 frames' in capsys.readouterr().out
     assert kitti.list_frames(tmp_path / 'out' / 'training') == ['000000']
@@ -314,8 +323,10 @@ def test_unwritable_data_set_is_one_line(tmp_path: Path, capsys) -> None:
     argv = ['simulate', str(out), '--frames', '1', '--seed', '5', '--no-progress']
     assert cli.main(argv) == 1
     err = capsys.readouterr().err
-    assert err == (f'topnet simulate: error: {out / "training" / "velodyne"}: cannot write the '
-                   'data set: File exists (EEXIST)\n')  # fmt: skip
+    assert err == (
+        f'topnet simulate: error: {out / "training" / "velodyne"}: cannot write the '
+        'data set: File exists (EEXIST)\n'
+    )
 
 
 def test_boxes_convert_back_to_the_scene_geometry(frames) -> None:

@@ -11,12 +11,22 @@ from topnet_ros.data.sim import materials as mt
 from topnet_ros.data.simulate import Randomisation, SimConfig, simulate_frame
 
 
-def _apply(model: mt.ReturnModel, material: int, albedo: float, cos_inc: float, range_m: float,
-           n: int = 20000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+def _apply(
+    model: mt.ReturnModel,
+    material: int,
+    albedo: float,
+    cos_inc: float,
+    range_m: float,
+    n: int = 20000,
+    seed: int = 0,
+) -> tuple[np.ndarray, np.ndarray]:
     return model.apply(
-        np.random.default_rng(seed), np.full(n, material), np.full(n, albedo),
-        np.full(n, cos_inc), np.full(n, range_m),
-    )  # fmt: skip
+        np.random.default_rng(seed),
+        np.full(n, material),
+        np.full(n, albedo),
+        np.full(n, cos_inc),
+        np.full(n, range_m),
+    )
 
 
 def test_reflectance_is_flat_with_range_then_fades_as_measured() -> None:

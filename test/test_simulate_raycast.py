@@ -30,8 +30,9 @@ def _inside(arr, k: int, p: np.ndarray) -> np.ndarray:
     return (x * x + z * z <= a * a) & (np.abs(y) <= b)
 
 
-def _reference_entry(inside, o: np.ndarray, d: np.ndarray, t_max: float,
-                     step: float = 2e-3) -> float:  # fmt: skip
+def _reference_entry(
+    inside, o: np.ndarray, d: np.ndarray, t_max: float, step: float = 2e-3
+) -> float:
     """First t where inside(o + t d) holds: sample in small steps, then bisect."""
     ts = np.arange(step, t_max, step)
     hits = np.flatnonzero(inside(o + ts[:, None] * d))
@@ -57,8 +58,13 @@ def _random_primitives(rng: np.random.Generator) -> PrimitiveBuffer:
             rot = Placement(buf, 0, 0, 0, 0, 0)
             del rot
             pitch = rng.uniform(-0.5, 0.5)
-            rmat = np.array([[math.cos(pitch), 0, math.sin(pitch)], [0, 1, 0],
-                             [-math.sin(pitch), 0, math.cos(pitch)]])  # fmt: skip
+            rmat = np.array(
+                [
+                    [math.cos(pitch), 0, math.sin(pitch)],
+                    [0, 1, 0],
+                    [-math.sin(pitch), 0, math.cos(pitch)],
+                ]
+            )
             buf.add_convex(centre, yaw, box_planes((0.6, 0.3, 0.4), rmat), 1.0, k, 0, 0.5)
         elif k == 1:
             profile = np.array([[-1.0, 0.0], [1.0, 0.0], [1.1, 0.4], [0.2, 0.9], [-0.9, 0.7]])
@@ -85,9 +91,15 @@ def test_primitive_entry_matches_marching_reference(seed: int) -> None:
             target = centre + rng.uniform(-0.8, 0.8, 3)
             d = (target - o) / np.linalg.norm(target - o)
             t_in, t_out, nx, ny, nz = rc._intersect(
-                k, *o, *d, arr.prim_type, arr.prim_par, arr.plane_start, arr.plane_count,
+                k,
+                *o,
+                *d,
+                arr.prim_type,
+                arr.prim_par,
+                arr.plane_start,
+                arr.plane_count,
                 arr.planes,
-            )  # fmt: skip
+            )
             ref = _reference_entry(lambda p, k=k: _inside(arr, k, p), o, d, 12.0)
             hit = t_in <= t_out and t_in > 0
             if math.isinf(ref):
@@ -139,8 +151,9 @@ def test_ground_hit_matches_marching_reference(bumps: bool) -> None:
         d = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
         o = np.array([0.0, 0.0, 0.2])
         t, code, nx, ny, nz = rc._ground_hit(*o, *d, 100.0, g, edges, offsets, slopes)
-        ref = _reference_entry(lambda p: p[:, 2] < _ground_ref(g, edges, offsets, slopes, p), o,
-                               d, 100.0, step=0.002)  # fmt: skip
+        ref = _reference_entry(
+            lambda p: p[:, 2] < _ground_ref(g, edges, offsets, slopes, p), o, d, 100.0, step=0.002
+        )
         if math.isinf(ref):
             assert t < 0
             continue
@@ -169,10 +182,24 @@ def test_ground_hit_matches_marching_reference(bumps: bool) -> None:
 
 def _cast(arr, origins, dirs, bins, ground, edges, offsets, slopes, seed=1):
     return rc.cast_rays(
-        origins, dirs, 100.0, np.arange(len(dirs), dtype=np.int64), arr.prim_type,
-        arr.prim_par, arr.prim_obj, arr.plane_start, arr.plane_count, arr.planes, bins[0],
-        bins[1], ground, edges, offsets, slopes, seed,
-    )  # fmt: skip
+        origins,
+        dirs,
+        100.0,
+        np.arange(len(dirs), dtype=np.int64),
+        arr.prim_type,
+        arr.prim_par,
+        arr.prim_obj,
+        arr.plane_start,
+        arr.plane_count,
+        arr.planes,
+        bins[0],
+        bins[1],
+        ground,
+        edges,
+        offsets,
+        slopes,
+        seed,
+    )
 
 
 def _fan(n: int, rng: np.random.Generator, origin_jitter: float = 0.0):
@@ -202,9 +229,16 @@ def test_cast_rays_is_the_nearest_of_all_primitives_and_ground() -> None:
     for i in range(0, len(dirs), 7):
         best, best_code = math.inf, rc.HIT_NONE
         for k in range(len(arr.prim_type)):
-            t_in, t_out, *_ = rc._intersect(k, *origins[i], *dirs[i], arr.prim_type,
-                                            arr.prim_par, arr.plane_start, arr.plane_count,
-                                            arr.planes)  # fmt: skip
+            t_in, t_out, *_ = rc._intersect(
+                k,
+                *origins[i],
+                *dirs[i],
+                arr.prim_type,
+                arr.prim_par,
+                arr.plane_start,
+                arr.plane_count,
+                arr.planes,
+            )
             if t_in <= t_out and t_in > 0 and t_in < best:
                 best, best_code = t_in, k
         tg, gcode, *_ = rc._ground_hit(*origins[i], *dirs[i], 100.0, g, edges, offsets, slopes)
@@ -219,16 +253,20 @@ def test_azimuth_bins_change_nothing() -> None:
     buf = PrimitiveBuffer()
     for k in range(40):
         centre = rng.uniform(-15, 15, 3) * [1, 1, 0.1]
-        buf.add_ellipsoid(centre, rng.uniform(-3, 3), (0.8, 0.5, 0.6), k, 0, 0.4,
-                          transp=0.3, depth=0.2)  # fmt: skip
-    buf.add_convex(np.array([0.0, 0.0, -1.0]), 0.0, box_planes((20.0, 0.2, 0.5)), 20.1, 40, 0,
-                   0.4)  # a long wall through the sensor's axis: in every bin  # fmt: skip
+        buf.add_ellipsoid(
+            centre, rng.uniform(-3, 3), (0.8, 0.5, 0.6), k, 0, 0.4, transp=0.3, depth=0.2
+        )
+    buf.add_convex(
+        np.array([0.0, 0.0, -1.0]), 0.0, box_planes((20.0, 0.2, 0.5)), 20.1, 40, 0, 0.4
+    )  # a long wall through the sensor's axis: in every bin
     arr = buf.arrays()
     g, edges, offsets, slopes = _scene_ground()
     origins, dirs = _fan(5000, rng, origin_jitter=0.4)
     bins = rc.build_azimuth_bins(arr.prim_par, 0.45, rc.N_AZIMUTH_BINS)
-    everything = (np.array([0, len(arr.prim_type)], np.int64),
-                  np.arange(len(arr.prim_type), dtype=np.int32))  # fmt: skip
+    everything = (
+        np.array([0, len(arr.prim_type)], np.int64),
+        np.arange(len(arr.prim_type), dtype=np.int32),
+    )
     binned = _cast(arr, origins, dirs, bins, g, edges, offsets, slopes)
     brute = _cast(arr, origins, dirs, everything, g, edges, offsets, slopes)
     for a, b in zip(binned, brute, strict=True):
@@ -238,8 +276,9 @@ def test_azimuth_bins_change_nothing() -> None:
 
 def test_transparency_passes_its_share_of_rays_deterministically() -> None:
     buf = PrimitiveBuffer()
-    buf.add_convex(np.array([5.0, 0.0, 0.0]), 0.0, box_planes((0.05, 3.0, 3.0)), 3.1, 0, 0, 0.5,
-                   transp=0.3)  # fmt: skip
+    buf.add_convex(
+        np.array([5.0, 0.0, 0.0]), 0.0, box_planes((0.05, 3.0, 3.0)), 3.1, 0, 0, 0.5, transp=0.3
+    )
     arr = buf.arrays()
     g, edges, offsets, slopes = _scene_ground(bumps=False)
     g[rc.G_Z0] = -50.0  # no ground in reach
@@ -272,10 +311,25 @@ def test_visibility_counts_the_occluded_share() -> None:
     origins = np.zeros_like(dirs)
     bins = rc.build_azimuth_bins(arr.prim_par, 0.0, rc.N_AZIMUTH_BINS)
     meets, sees = rc.cast_rays_visibility(
-        origins, dirs, np.zeros(len(dirs), np.int32), 100.0, np.arange(len(dirs)),
-        arr.prim_type, arr.prim_par, arr.prim_obj, arr.plane_start, arr.plane_count,
-        arr.planes, bins[0], bins[1], g, edges, offsets, slopes, 0,
-    )  # fmt: skip
+        origins,
+        dirs,
+        np.zeros(len(dirs), np.int32),
+        100.0,
+        np.arange(len(dirs)),
+        arr.prim_type,
+        arr.prim_par,
+        arr.prim_obj,
+        arr.plane_start,
+        arr.plane_count,
+        arr.planes,
+        bins[0],
+        bins[1],
+        g,
+        edges,
+        offsets,
+        slopes,
+        0,
+    )
     assert meets.all()
     # The occluder spans y in [0, 1] at x = 5, i.e. y in [0, 2] at x = 10: the left half.
     np.testing.assert_array_equal(sees, targets_pts[:, 1] < 0)

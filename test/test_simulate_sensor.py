@@ -28,8 +28,9 @@ def test_rays_start_on_each_beams_apex_and_keep_kittis_order() -> None:
     rays = sn.Hdl64().rays()
     el = np.degrees(np.arcsin(rays.dirs_sensor[:, 2]))
     np.testing.assert_allclose(el, np.asarray(sn.BEAM_ELEVATION_DEG)[rays.beam], atol=1e-9)
-    np.testing.assert_allclose(rays.origins_sensor[:, 2],
-                               np.asarray(sn.BEAM_APEX_HEIGHT_M)[rays.beam])  # fmt: skip
+    np.testing.assert_allclose(
+        rays.origins_sensor[:, 2], np.asarray(sn.BEAM_APEX_HEIGHT_M)[rays.beam]
+    )
     assert np.all(np.diff(rays.beam) >= 0)  # beam by beam, top first
     first = rays.beam == 0
     az = np.degrees(np.arctan2(rays.dirs_sensor[first, 1], rays.dirs_sensor[first, 0]))
@@ -53,8 +54,9 @@ def test_ego_car_blocks_only_low_beams_at_the_measured_sectors() -> None:
     # last is full enough to count as unblocked.
     az = np.linspace(-150.0, -110.0, 4001)[:-1]
     frac = sn.ego_blocked(np.full(len(az), 63), az).reshape(4, -1).mean(axis=1)
-    np.testing.assert_allclose(frac, [1 - 0.3 / 0.95, 1 - 0.1 / 0.95, 1 - 0.5 / 0.95, 0.0],
-                               atol=0.01)  # fmt: skip
+    np.testing.assert_allclose(
+        frac, [1 - 0.3 / 0.95, 1 - 0.1 / 0.95, 1 - 0.5 / 0.95, 0.0], atol=0.01
+    )
 
 
 def test_pose_tilts_world_rays_only() -> None:

@@ -19,8 +19,13 @@ def _shoot(arr, rng: np.random.Generator, box: np.ndarray, n: int = 6000):
     el = np.radians(rng.uniform(-5.0, 70.0, n))
     az = rng.uniform(-math.pi, math.pi, n)
     dist = rng.uniform(8.0, 20.0, n)
-    origins = np.column_stack([x + dist * np.cos(el) * np.cos(az), y + dist * np.cos(el) *
-                               np.sin(az), zc + dist * np.sin(el)])  # fmt: skip
+    origins = np.column_stack(
+        [
+            x + dist * np.cos(el) * np.cos(az),
+            y + dist * np.cos(el) * np.sin(az),
+            zc + dist * np.sin(el),
+        ]
+    )
     aim = np.column_stack([x, y, zc]) + rng.uniform(-0.6, 0.6, (n, 3)) * [l, w, h]
     dirs = aim - origins
     dirs /= np.linalg.norm(dirs, axis=1, keepdims=True)
@@ -28,13 +33,29 @@ def _shoot(arr, rng: np.random.Generator, box: np.ndarray, n: int = 6000):
     ground = np.zeros(rc.N_GROUND)
     ground[rc.G_Z0] = -100.0
     ground[rc.G_CPSI] = 1.0
-    everything = (np.array([0, len(arr.prim_type)], np.int64),
-                  np.arange(len(arr.prim_type), dtype=np.int32))  # fmt: skip
+    everything = (
+        np.array([0, len(arr.prim_type)], np.int64),
+        np.arange(len(arr.prim_type), dtype=np.int32),
+    )
     t, code, _ = rc.cast_rays(
-        origins, dirs, 100.0, np.arange(n, dtype=np.int64), arr.prim_type, arr.prim_par,
-        arr.prim_obj, arr.plane_start, arr.plane_count, arr.planes, everything[0],
-        everything[1], ground, np.zeros(0), np.zeros(1), np.zeros(1), 3,
-    )  # fmt: skip
+        origins,
+        dirs,
+        100.0,
+        np.arange(n, dtype=np.int64),
+        arr.prim_type,
+        arr.prim_par,
+        arr.prim_obj,
+        arr.plane_start,
+        arr.plane_count,
+        arr.planes,
+        everything[0],
+        everything[1],
+        ground,
+        np.zeros(0),
+        np.zeros(1),
+        np.zeros(1),
+        3,
+    )
     hit = code >= 0
     return origins[hit] + t[hit, None] * dirs[hit], code[hit]
 

@@ -42,11 +42,23 @@ def two_roots(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
 
 
 def test_parse_source_reads_every_key() -> None:
-    spec = parse_source('data/real,name=real,weight=0.5,split=f.txt,val=g.txt,paste=sim+self,'
-                        'paste_counts=Car=2+Pedestrian=5,scale=0.95:1.05,rotation=30,'
-                        'augment=false')  # fmt: skip
-    assert spec == SourceSpec('data/real', 'real', 0.5, 'f.txt', 'g.txt', ('sim', 'self'),
-                              {'Car': 2, 'Pedestrian': 5}, (0.95, 1.05), 30.0, False)  # fmt: skip
+    spec = parse_source(
+        'data/real,name=real,weight=0.5,split=f.txt,val=g.txt,paste=sim+self,'
+        'paste_counts=Car=2+Pedestrian=5,scale=0.95:1.05,rotation=30,'
+        'augment=false'
+    )
+    assert spec == SourceSpec(
+        'data/real',
+        'real',
+        0.5,
+        'f.txt',
+        'g.txt',
+        ('sim', 'self'),
+        {'Car': 2, 'Pedestrian': 5},
+        (0.95, 1.05),
+        30.0,
+        False,
+    )
     assert SourceSpec.from_dict(spec.to_dict()) == spec
     assert parse_source('x') == SourceSpec('x')
 
@@ -82,10 +94,12 @@ def test_source_file_resolves_paths_next_to_it(tmp_path: Path) -> None:
     (tmp_path / 'folds').mkdir()
     (tmp_path / 'folds' / 'f0.txt').write_text('000001\n')
     spec_file = tmp_path / 'sources.yaml'
-    spec_file.write_text('- path: sim\n  weight: 3\n  val: none\n'
-                         '- path: real\n  name: real\n  split: folds/f0.txt\n'
-                         '  paste: [sim, self]\n  paste_counts: {Pedestrian: 4}\n'
-                         '  scale: "0.9:1.1"\n')  # fmt: skip
+    spec_file.write_text(
+        '- path: sim\n  weight: 3\n  val: none\n'
+        '- path: real\n  name: real\n  split: folds/f0.txt\n'
+        '  paste: [sim, self]\n  paste_counts: {Pedestrian: 4}\n'
+        '  scale: "0.9:1.1"\n'
+    )
     sim, real = read_source_file(spec_file)
     assert sim.path == str(tmp_path / 'sim') and sim.weight == 3 and sim.val == 'none'
     assert real.split == str(tmp_path / 'folds' / 'f0.txt')
@@ -177,11 +191,18 @@ def test_a_run_trains_on_two_sources_with_pasting_and_resumes(
     sim, real = two_roots
     sources = [
         SourceSpec(str(sim), name='sim', weight=2.0, val='none'),
-        SourceSpec(str(real), name='real', val=str(_val_file(tmp_path)),
-                   paste=('sim',), paste_counts={'Pedestrian': 2}, scale=(0.95, 1.05)),
-    ]  # fmt: skip
-    config = TrainConfig(iters=4, val_every=4, checkpoint_every=2, log_every=1, workers=0,
-                         precision='fp32', seed=3)  # fmt: skip
+        SourceSpec(
+            str(real),
+            name='real',
+            val=str(_val_file(tmp_path)),
+            paste=('sim',),
+            paste_counts={'Pedestrian': 2},
+            scale=(0.95, 1.05),
+        ),
+    ]
+    config = TrainConfig(
+        iters=4, val_every=4, checkpoint_every=2, log_every=1, workers=0, precision='fp32', seed=3
+    )
     out = _quiet()
     common = {'device': 'cpu', 'progress': False, 'log': out}
     straight = train(sources, tmp_path / 'a', toy_model_config(), config, **common)
@@ -218,9 +239,26 @@ def test_cli_trains_on_a_folder_without_image_sets_and_warns(
     two_roots: tuple[Path, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     _, real = two_roots
-    code = cli.main(['train', '--data', str(real), '--out', str(tmp_path / 'r'), '--iters', '1',
-                     '--workers', '0', '--device', 'cpu', '--precision', 'fp32',
-                     '--no-progress', '--checkpoint-every', '1'])  # fmt: skip
+    code = cli.main(
+        [
+            'train',
+            '--data',
+            str(real),
+            '--out',
+            str(tmp_path / 'r'),
+            '--iters',
+            '1',
+            '--workers',
+            '0',
+            '--device',
+            'cpu',
+            '--precision',
+            'fp32',
+            '--no-progress',
+            '--checkpoint-every',
+            '1',
+        ]
+    )
     assert code == 0
     out = capsys.readouterr().out
     assert 'warning: no validation frames' in out and 'on 3 frames of' in out, out

@@ -89,8 +89,13 @@ def test_step_sampler_gives_each_process_its_own_slice_of_a_step() -> None:
 def test_train_config_validates_and_round_trips() -> None:
     config = TrainConfig(iters=10, lr=0.02, warmup_iters=3, workers=0)
     assert TrainConfig.from_dict(config.to_dict()) == config
-    for bad in ({'iters': 0}, {'lr': -1.0}, {'precision': 'fp16'}, {'batch_size': 1.5},
-                {'momentum': float('nan')}):  # fmt: skip
+    for bad in (
+        {'iters': 0},
+        {'lr': -1.0},
+        {'precision': 'fp16'},
+        {'batch_size': 1.5},
+        {'momentum': float('nan')},
+    ):
         with pytest.raises(ConfigError):
             TrainConfig(**bad)
     with pytest.raises(ConfigError, match='unknown'):
@@ -108,15 +113,24 @@ def test_split_frames_defaults_to_image_sets(toy_root: Path) -> None:
 
 
 def test_workers_give_the_same_batches_as_the_main_process(toy_root: Path) -> None:
-    ds = DetectionDataset(toy_root / 'training', ['000000', '000001', '000002'],
-                          spec=toy_model_config().grid, features='F1',
-                          class_names=('Car', 'Pedestrian'), augment=True, seed=2)  # fmt: skip
+    ds = DetectionDataset(
+        toy_root / 'training',
+        ['000000', '000001', '000002'],
+        spec=toy_model_config().grid,
+        features='F1',
+        class_names=('Car', 'Pedestrian'),
+        augment=True,
+        seed=2,
+    )
     batches = []
     for workers in (0, 2):
         loader = torch.utils.data.DataLoader(
-            ds, batch_size=2, sampler=StepSampler(3, 2, 2, 0, 2), num_workers=workers,
+            ds,
+            batch_size=2,
+            sampler=StepSampler(3, 2, 2, 0, 2),
+            num_workers=workers,
             collate_fn=collate,
-        )  # fmt: skip
+        )
         batches.append(list(loader))
     for (a_img, a_box, a_ids), (b_img, b_box, b_ids) in zip(*batches, strict=True):
         assert a_ids == b_ids
@@ -126,8 +140,17 @@ def test_workers_give_the_same_batches_as_the_main_process(toy_root: Path) -> No
 
 
 def _config(**changes: object) -> TrainConfig:
-    base = dict(iters=4, lr=0.01, warmup_iters=2, checkpoint_every=2, log_every=1, workers=0,
-                precision='fp32', val_every=0, seed=3)  # fmt: skip
+    base = dict(
+        iters=4,
+        lr=0.01,
+        warmup_iters=2,
+        checkpoint_every=2,
+        log_every=1,
+        workers=0,
+        precision='fp32',
+        val_every=0,
+        seed=3,
+    )
     base.update(changes)
     return TrainConfig(**base)  # type: ignore[arg-type]
 
@@ -141,8 +164,15 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(toy_root: Path, tmp_pa
     common = dict(val_split='none', device='cpu', progress=False)
     straight = train(toy_root, tmp_path / 'a', model_config, _config(), log=_quiet(), **common)
     # Stopped half way (gridding in a worker process this time), then resumed.
-    first = train(toy_root, tmp_path / 'b', model_config, _config(workers=1), stop_at=2,
-                  log=_quiet(), **common)  # fmt: skip
+    first = train(
+        toy_root,
+        tmp_path / 'b',
+        model_config,
+        _config(workers=1),
+        stop_at=2,
+        log=_quiet(),
+        **common,
+    )
     assert first.iteration == 2
     assert load_model(first.exported).metadata['finished'] is False
     resumed = train(toy_root, tmp_path / 'b', None, None, resume=True, log=_quiet(), **common)
@@ -174,8 +204,16 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(toy_root: Path, tmp_pa
 
 def test_checkpoint_holds_what_resume_and_shipping_need(toy_root: Path, tmp_path: Path) -> None:
     run = tmp_path / 'run'
-    result = train(toy_root, run, toy_model_config(), _config(iters=2), val_split='none',
-                   device='cpu', progress=False, log=_quiet())  # fmt: skip
+    result = train(
+        toy_root,
+        run,
+        toy_model_config(),
+        _config(iters=2),
+        val_split='none',
+        device='cpu',
+        progress=False,
+        log=_quiet(),
+    )
     ckpt = run / 'checkpoints'
     assert sorted(p.name for p in ckpt.iterdir()) == ['iter_0000002.pt', 'last.pt']
     content = torch.load(ckpt / 'last.pt', weights_only=True)  # data only
@@ -201,42 +239,61 @@ def test_init_from_starts_a_new_run_from_exported_weights(toy_root: Path, tmp_pa
     exported = tmp_path / 'one' / 'model.pt'
     start = load_model(exported).model.state_dict()
     # One step with a negligible rate: the weights are those of the file.
-    second = train(toy_root, tmp_path / 'two', None, _config(iters=1, lr=None, checkpoint_every=1),
-                   init_from=exported, **common)  # fmt: skip
+    second = train(
+        toy_root,
+        tmp_path / 'two',
+        None,
+        _config(iters=1, lr=None, checkpoint_every=1),
+        init_from=exported,
+        **common,
+    )
     for name, value in second.model.named_parameters():
         assert torch.allclose(value, start[name], atol=1e-2), name
     content = read_checkpoint(tmp_path / 'two' / 'checkpoints' / 'last.pt')
     assert content['iteration'] == 1
     assert content['train_config']['lr'] == 5e-4  # the paper's halved rate for fine-tuning
     with pytest.raises(ConfigError, match='init-from.*grid'):
-        train(toy_root, tmp_path / 'three', model_preset('default'), _config(iters=1),
-              init_from=exported, **common)  # fmt: skip
+        train(
+            toy_root,
+            tmp_path / 'three',
+            model_preset('default'),
+            _config(iters=1),
+            init_from=exported,
+            **common,
+        )
 
 
 def test_init_from_into_a_preset_with_new_training_options(toy_root: Path, tmp_path: Path):
     # The next chunk of a run whose preset gained a training-only option keeps the weights.
     common = dict(val_split='none', device='cpu', progress=False, log=_quiet())
     old = toy_model_config()
-    old = ModelConfig(old.name, old.grid, old.features,
-                      DetectorConfig.from_dict({**old.detector.to_dict(),
-                                                'roi_balance_objects': False}),
-                      old.class_names)  # fmt: skip
+    old = ModelConfig(
+        old.name,
+        old.grid,
+        old.features,
+        DetectorConfig.from_dict({**old.detector.to_dict(), 'roi_balance_objects': False}),
+        old.class_names,
+    )
     train(toy_root, tmp_path / 'one', old, _config(iters=1), **common)
     exported = tmp_path / 'one' / 'model.pt'
     new = toy_model_config()
     assert new != old and new.detector.roi_balance_objects
-    run = train(toy_root, tmp_path / 'two', new, _config(iters=1, lr=1e-9),
-                init_from=exported, **common)  # fmt: skip
+    run = train(
+        toy_root, tmp_path / 'two', new, _config(iters=1, lr=1e-9), init_from=exported, **common
+    )
     assert run.model.config == new
     start = load_model(exported).model.state_dict()
     for name, value in run.model.named_parameters():
         assert torch.allclose(value, start[name], atol=1e-5), name
-    other = ModelConfig(new.name, new.grid, new.features,
-                        DetectorConfig.from_dict({**new.detector.to_dict(), 'rpn_channels': 32}),
-                        new.class_names)  # fmt: skip
+    other = ModelConfig(
+        new.name,
+        new.grid,
+        new.features,
+        DetectorConfig.from_dict({**new.detector.to_dict(), 'rpn_channels': 32}),
+        new.class_names,
+    )
     with pytest.raises(ConfigError, match='do not fit'):
-        train(toy_root, tmp_path / 'three', other, _config(iters=1), init_from=exported,
-              **common)  # fmt: skip
+        train(toy_root, tmp_path / 'three', other, _config(iters=1), init_from=exported, **common)
 
 
 def test_init_partial_takes_the_weights_that_fit_another_feature_set(
@@ -251,8 +308,15 @@ def test_init_partial_takes_the_weights_that_fit_another_feature_set(
     f3 = with_detector_settings(toy_model_config(), ['features=F3'])
     with pytest.raises(ConfigError, match='features'):
         train(toy_root, tmp_path / 'two', f3, _config(iters=1), init_from=exported, **common)
-    run = train(toy_root, tmp_path / 'three', f3, _config(iters=1, lr=1e-9),
-                init_from=exported, init_partial=True, **common)  # fmt: skip
+    run = train(
+        toy_root,
+        tmp_path / 'three',
+        f3,
+        _config(iters=1, lr=1e-9),
+        init_from=exported,
+        init_partial=True,
+        **common,
+    )
     assert run.model.config.features == 'F3'
     mine = dict(run.model.named_parameters())  # (batch-norm statistics move in one step)
     differ = sorted(n for n, v in mine.items() if v.shape != start[n].shape)
@@ -291,8 +355,14 @@ def test_a_time_budget_stops_with_a_checkpoint_and_an_export(
 ) -> None:
     run = tmp_path / 'run'
     common = dict(val_split='none', device='cpu', progress=False, log=_quiet())
-    result = train(toy_root, run, toy_model_config(), _config(iters=50, checkpoint_every=50),
-                   max_minutes=1e-9, **common)  # fmt: skip
+    result = train(
+        toy_root,
+        run,
+        toy_model_config(),
+        _config(iters=50, checkpoint_every=50),
+        max_minutes=1e-9,
+        **common,
+    )
     assert result.iteration == 1
     assert read_checkpoint(run / 'checkpoints' / 'last.pt')['iteration'] == 1
     assert load_model(run / 'model.pt').metadata['iterations'] == 1
@@ -305,9 +375,27 @@ def test_topnet_train_command_runs_the_default_preset(
     toy_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     run = tmp_path / 'cli'
-    code = cli.main(['train', '--data', str(toy_root), '--out', str(run), '--iters', '2',
-                     '--val-split', 'none', '--workers', '0', '--device', 'cpu',
-                     '--checkpoint-every', '1', '--precision', 'fp32'])  # fmt: skip
+    code = cli.main(
+        [
+            'train',
+            '--data',
+            str(toy_root),
+            '--out',
+            str(run),
+            '--iters',
+            '2',
+            '--val-split',
+            'none',
+            '--workers',
+            '0',
+            '--device',
+            'cpu',
+            '--checkpoint-every',
+            '1',
+            '--precision',
+            'fp32',
+        ]
+    )
     assert code == 0
     captured = capsys.readouterr()
     assert "train 'default' (fresh weights) on 3 frames" in captured.out
@@ -320,28 +408,70 @@ def test_topnet_train_command_runs_the_default_preset(
     assert load_model(run / 'model.pt').config == model_preset('default')
     # --resume of a finished run has nothing left to do and keeps the weights.
     before = read_checkpoint(run / 'checkpoints' / 'last.pt')['state_dict']
-    assert cli.main(['train', '--data', str(toy_root), '--out', str(run), '--resume',
-                     '--no-progress', '--workers', '0', '--device', 'cpu']) == 0  # fmt: skip
+    assert (
+        cli.main(
+            [
+                'train',
+                '--data',
+                str(toy_root),
+                '--out',
+                str(run),
+                '--resume',
+                '--no-progress',
+                '--workers',
+                '0',
+                '--device',
+                'cpu',
+            ]
+        )
+        == 0
+    )
     after = read_checkpoint(run / 'checkpoints' / 'last.pt')['state_dict']
     assert all(torch.equal(before[k], after[k]) for k in before)
-    assert cli.main(['train', '--data', str(toy_root), '--out', str(tmp_path / 'x'),
-                     '--threads', '0']) == 1  # fmt: skip
+    assert (
+        cli.main(
+            ['train', '--data', str(toy_root), '--out', str(tmp_path / 'x'), '--threads', '0']
+        )
+        == 1
+    )
 
 
 def test_topnet_train_set_changes_preset_fields(toy_root: Path, tmp_path: Path) -> None:
     run = tmp_path / 'set'
-    args = ['train', '--data', str(toy_root), '--out', str(run), '--iters', '1',
-            '--val-split', 'none', '--workers', '0', '--device', 'cpu', '--no-progress',
-            '--precision', 'fp32', '--preset', 'default', '--set', 'roi_min_crop_m=2.4',
-            '--set', 'roi_batch_size=32']  # fmt: skip
+    args = [
+        'train',
+        '--data',
+        str(toy_root),
+        '--out',
+        str(run),
+        '--iters',
+        '1',
+        '--val-split',
+        'none',
+        '--workers',
+        '0',
+        '--device',
+        'cpu',
+        '--no-progress',
+        '--precision',
+        'fp32',
+        '--preset',
+        'default',
+        '--set',
+        'roi_min_crop_m=2.4',
+        '--set',
+        'roi_batch_size=32',
+    ]
     assert cli.main(args) == 0
     det = load_model(run / 'model.pt').config.detector
     assert det.roi_min_crop_m == 2.4 and det.roi_batch_size == 32
     assert det.anchor_sizes_m == model_preset('default').detector.anchor_sizes_m
     # Without --preset, a wrong field or a bad value: exit 1 before anything is written.
-    for bad in (['--set', 'roi_batch_size=32'],
-                ['--preset', 'default', '--set', 'roi_batch=32'],
-                ['--preset', 'default', '--set', 'roi_min_crop_m=-1']):  # fmt: skip
+    for bad in (
+        ['--set', 'roi_batch_size=32'],
+        ['--preset', 'default', '--set', 'roi_batch=32'],
+        ['--preset', 'default', '--set', 'roi_min_crop_m=-1'],
+    ):
         out = tmp_path / f'bad{len(bad)}{bad[-1]}'
         assert cli.main(['train', '--data', str(toy_root), '--out', str(out), *bad]) == 1
         assert not out.exists()
@@ -351,16 +481,33 @@ def test_eval_data_writes_result_files_for_a_split_without_labels(
     toy_root: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     run = tmp_path / 'run'
-    train(toy_root, run, toy_model_config(), _config(iters=1), val_split='none', device='cpu',
-          progress=False, log=_quiet())  # fmt: skip
+    train(
+        toy_root,
+        run,
+        toy_model_config(),
+        _config(iters=1),
+        val_split='none',
+        device='cpu',
+        progress=False,
+        log=_quiet(),
+    )
     # A testing-style split: scans and calibration, no label_2/.
     testing = tmp_path / 'testing'
     for sub in ('velodyne', 'calib'):
         (testing / sub).mkdir(parents=True)
         for path in sorted((toy_root / 'training' / sub).iterdir())[:2]:
             (testing / sub / path.name).write_bytes(path.read_bytes())
-    args = ['eval', '--data', str(testing), '--model', str(run / 'model.pt'), '--workers', '0',
-            '--device', 'cpu']  # fmt: skip
+    args = [
+        'eval',
+        '--data',
+        str(testing),
+        '--model',
+        str(run / 'model.pt'),
+        '--workers',
+        '0',
+        '--device',
+        'cpu',
+    ]
     assert cli.main(args) == 1
     assert 'no label_2/' in capsys.readouterr().err
     results = tmp_path / 'results'

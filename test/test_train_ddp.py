@@ -32,13 +32,35 @@ def test_two_gloo_processes_average_their_gradients(tmp_path: Path) -> None:
     write_toy_split(data, 3, seed=4)
     run = tmp_path / 'run'
     env = {**os.environ, 'OMP_NUM_THREADS': '1', 'PYTHONPATH': str(ROOT)}
-    command = [sys.executable, '-m', 'torch.distributed.run', '--standalone',
-               '--nproc_per_node', '2', '-m', 'topnet_ros', 'train', '--data', str(data),
-               '--out', str(run), '--iters', '2', '--checkpoint-every', '1', '--workers', '0',
-               '--val-split', 'train', '--device', 'cpu', '--precision', 'fp32',
-               '--no-progress']  # fmt: skip
-    done = subprocess.run(command, env=env, cwd=ROOT, capture_output=True, text=True,
-                          timeout=300)  # fmt: skip
+    command = [
+        sys.executable,
+        '-m',
+        'torch.distributed.run',
+        '--standalone',
+        '--nproc_per_node',
+        '2',
+        '-m',
+        'topnet_ros',
+        'train',
+        '--data',
+        str(data),
+        '--out',
+        str(run),
+        '--iters',
+        '2',
+        '--checkpoint-every',
+        '1',
+        '--workers',
+        '0',
+        '--val-split',
+        'train',
+        '--device',
+        'cpu',
+        '--precision',
+        'fp32',
+        '--no-progress',
+    ]
+    done = subprocess.run(command, env=env, cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stdout[-3000:] + done.stderr[-3000:]
     assert '2 process(es) x batch 1 on cpu' in done.stdout
     # Validation at the end: each process ran its share of the frames, rank 0 scored them all.
@@ -54,9 +76,15 @@ def test_two_gloo_processes_average_their_gradients(tmp_path: Path) -> None:
     config, train = model_preset('default'), TrainConfig()
     torch.manual_seed(train.seed)
     start = TopNetDetector(config).state_dict()
-    dataset = DetectionDataset(data / 'training', ['000000', '000001', '000002'],
-                               spec=config.grid, features='F1', class_names=config.class_names,
-                               augment=True, seed=train.seed)  # fmt: skip
+    dataset = DetectionDataset(
+        data / 'training',
+        ['000000', '000001', '000002'],
+        spec=config.grid,
+        features='F1',
+        class_names=config.class_names,
+        augment=True,
+        seed=train.seed,
+    )
     grads = []
     frames = []
     for rank in (0, 1):

@@ -30,10 +30,18 @@ def test_overfit_a_tiny_set_then_eval_the_checkpoint(
     root = tmp_path / 'kitti'
     write_toy_split(root, 14, seed=11, same_val=True)
     run = tmp_path / 'run'
-    config = TrainConfig(iters=ITERATIONS, lr=0.01, warmup_iters=20, val_every=0,
-                         checkpoint_every=ITERATIONS, log_every=50, workers=1)  # fmt: skip
-    result = train(root, run, toy_model_config(), config, device='cpu', progress=False,
-                   log=io.StringIO())  # fmt: skip
+    config = TrainConfig(
+        iters=ITERATIONS,
+        lr=0.01,
+        warmup_iters=20,
+        val_every=0,
+        checkpoint_every=ITERATIONS,
+        log_every=50,
+        workers=1,
+    )
+    result = train(
+        root, run, toy_model_config(), config, device='cpu', progress=False, log=io.StringIO()
+    )
     assert result.iteration == ITERATIONS and result.exported == run / 'model.pt'
     with (run / 'train_log.csv').open() as f:
         losses = [float(r['total']) for r in csv.DictReader(f)]
@@ -54,9 +62,25 @@ def test_overfit_a_tiny_set_then_eval_the_checkpoint(
     # topnet eval on the exported model gives the numbers the run's validation gave.
     results = tmp_path / 'results'
     summary = tmp_path / 'ap.json'
-    code = cli.main(['eval', '--data', str(root), '--split', 'val', '--model',
-                     str(run / 'model.pt'), '--results-out', str(results), '--json',
-                     str(summary), '--workers', '0', '--device', 'cpu'])  # fmt: skip
+    code = cli.main(
+        [
+            'eval',
+            '--data',
+            str(root),
+            '--split',
+            'val',
+            '--model',
+            str(run / 'model.pt'),
+            '--results-out',
+            str(results),
+            '--json',
+            str(summary),
+            '--workers',
+            '0',
+            '--device',
+            'cpu',
+        ]
+    )
     assert code == 0
     out = capsys.readouterr().out
     assert '14 frames of' in out and 'car_detection_ground AP:' in out

@@ -104,10 +104,16 @@ def build_package(name: str) -> None:
     env['PATH'] = f'{PREFIX / "bin"}{os.pathsep}{env.get("PATH", "")}'
     env['LD_LIBRARY_PATH'] = f'{PREFIX / "lib"}{os.pathsep}{env.get("LD_LIBRARY_PATH", "")}'
     configure = [
-        'cmake', '-S', str(src), '-B', str(out), '-DBUILD_TESTING=OFF',
-        f'-DCMAKE_INSTALL_PREFIX={PREFIX}', f'-DPython3_EXECUTABLE={sys.executable}',
+        'cmake',
+        '-S',
+        str(src),
+        '-B',
+        str(out),
+        '-DBUILD_TESTING=OFF',
+        f'-DCMAKE_INSTALL_PREFIX={PREFIX}',
+        f'-DPython3_EXECUTABLE={sys.executable}',
         '-DCMAKE_BUILD_TYPE=Release',
-    ]  # fmt: skip
+    ]
     jobs = str(os.cpu_count() or 1)
     for cmd in (
         configure,

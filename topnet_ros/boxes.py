@@ -21,15 +21,30 @@ UNIT_CORNERS = ((0.5, 0.5), (-0.5, 0.5), (-0.5, -0.5), (0.5, -0.5))
 # its centre: the bottom face 0-3 (front-left, front-right, rear-right, rear-left), then the
 # top face 4-7 above it. Corners 0, 1, 4, 5 are at the front (along +yaw).
 BOX_CORNER_SIGNS = (
-    (1, 1, -1), (1, -1, -1), (-1, -1, -1), (-1, 1, -1),
-    (1, 1, 1), (1, -1, 1), (-1, -1, 1), (-1, 1, 1),
-)  # fmt: skip
+    (1, 1, -1),
+    (1, -1, -1),
+    (-1, -1, -1),
+    (-1, 1, -1),
+    (1, 1, 1),
+    (1, -1, 1),
+    (-1, -1, 1),
+    (-1, 1, 1),
+)
 # The 12 edges of a box as pairs of those corners: bottom ring, top ring, verticals.
 BOX_EDGES = (
-    (0, 1), (1, 2), (2, 3), (3, 0),
-    (4, 5), (5, 6), (6, 7), (7, 4),
-    (0, 4), (1, 5), (2, 6), (3, 7),
-)  # fmt: skip
+    (0, 1),
+    (1, 2),
+    (2, 3),
+    (3, 0),
+    (4, 5),
+    (5, 6),
+    (6, 7),
+    (7, 4),
+    (0, 4),
+    (1, 5),
+    (2, 6),
+    (3, 7),
+)
 
 
 def wrap_angle(angle_rad: np.ndarray | float) -> np.ndarray:

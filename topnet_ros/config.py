@@ -58,9 +58,11 @@ class GridSpec:
                     f'{self.cell_size} m cells'
                 )
         if self.rows * self.cols > MAX_GRID_CELLS:
-            raise ConfigError(f'GridSpec: {self.rows} x {self.cols} cells is more than the '
-                              f'{MAX_GRID_CELLS} a grid may have (4096 x 4096); use larger '
-                              'cells or a smaller area')  # fmt: skip
+            raise ConfigError(
+                f'GridSpec: {self.rows} x {self.cols} cells is more than the '
+                f'{MAX_GRID_CELLS} a grid may have (4096 x 4096); use larger '
+                'cells or a smaller area'
+            )
 
     @classmethod
     def preset(cls, cell_size: float) -> GridSpec:
@@ -84,8 +86,11 @@ class GridSpec:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain types, for checkpoints and YAML."""
-        return {'x_range': list(self.x_range), 'y_range': list(self.y_range),
-                'cell_size': self.cell_size}  # fmt: skip
+        return {
+            'x_range': list(self.x_range),
+            'y_range': list(self.y_range),
+            'cell_size': self.cell_size,
+        }
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> GridSpec:
@@ -101,8 +106,14 @@ class GridSpec:
 
 # Every layer a GridMap holds (topnet_ros.grid), in the order renderers show them.
 GRID_LAYERS: tuple[str, ...] = (
-    'intensity', 'z_min', 'z_max', 'detections', 'observations', 'path_length', 'decay_rate'
-)  # fmt: skip
+    'intensity',
+    'z_min',
+    'z_max',
+    'detections',
+    'observations',
+    'path_length',
+    'decay_rate',
+)
 
 
 @dataclass(frozen=True)
@@ -144,8 +155,7 @@ class FeatureSet:
     def __post_init__(self) -> None:
         object.__setattr__(self, 'layers', tuple(str(v) for v in self.layers))
         object.__setattr__(self, 'height_range_m', tuple(float(v) for v in self.height_range_m))
-        for field in ('ground_clearance_m', 'intensity_max', 'detections_max',
-                      'observations_max'):  # fmt: skip
+        for field in ('ground_clearance_m', 'intensity_max', 'detections_max', 'observations_max'):
             object.__setattr__(self, field, float(getattr(self, field)))
         if not self.name:
             raise ConfigError('FeatureSet: name must not be empty')
@@ -253,9 +263,15 @@ ROTATED_CODE_WEIGHTS: dict[str, tuple[float, ...]] = {
 PAPER_CLASSES = ('Car', 'Pedestrian', 'Cyclist', 'Truck', 'Misc', 'Tram')
 # Prior box heights (m, KITTI label means) where a detection's cells hold no height.
 CLASS_HEIGHTS_M: dict[str, float] = {
-    'Car': 1.56, 'Van': 2.21, 'Truck': 3.25, 'Pedestrian': 1.76, 'Person_sitting': 1.27,
-    'Cyclist': 1.74, 'Tram': 3.53, 'Misc': 1.91,
-}  # fmt: skip
+    'Car': 1.56,
+    'Van': 2.21,
+    'Truck': 3.25,
+    'Pedestrian': 1.76,
+    'Person_sitting': 1.27,
+    'Cyclist': 1.74,
+    'Tram': 3.53,
+    'Misc': 1.91,
+}
 _DEFAULT_HEIGHT_M = 1.7
 # The height check after NMS (postprocess.gate_heights), on what the grid measures in a box:
 # its points' span from the lowest to the highest. A pedestrian or cyclist taller than
@@ -373,8 +389,12 @@ class DetectorConfig:
         owner = 'DetectorConfig'
         for name in ('light_widths', 'light_blocks'):
             object.__setattr__(self, name, tuple(int(v) for v in getattr(self, name)))
-        for name in ('anchor_sizes_m', 'anchor_ratios', 'axis_code_weights',
-                     'rotated_code_weights'):  # fmt: skip
+        for name in (
+            'anchor_sizes_m',
+            'anchor_ratios',
+            'axis_code_weights',
+            'rotated_code_weights',
+        ):
             object.__setattr__(self, name, tuple(float(v) for v in getattr(self, name)))
         if not self.rotated_code_weights and self.box_encoding in ROTATED_CODE_WEIGHTS:
             object.__setattr__(
@@ -392,8 +412,9 @@ class DetectorConfig:
                 f'got {self.feature_stride}'
             )
         if self.feature_stride not in (8, 16):
-            raise ConfigError(f'{owner}: feature_stride must be 8 or 16, got '
-                              f'{self.feature_stride}')  # fmt: skip
+            raise ConfigError(
+                f'{owner}: feature_stride must be 8 or 16, got {self.feature_stride}'
+            )
         resnet = self.backbone.startswith('resnet')
         if self.meta_architecture == 'rfcn' and (self.box_head != 'resnet_conv5' or not resnet):
             raise ConfigError(
@@ -402,8 +423,9 @@ class DetectorConfig:
                 f'got {self.backbone!r} and {self.box_head!r}'
             )
         if self.box_head == 'resnet_conv5' and not resnet:
-            raise ConfigError(f'{owner}: box_head resnet_conv5 needs a ResNet backbone, got '
-                              f'{self.backbone!r}')  # fmt: skip
+            raise ConfigError(
+                f'{owner}: box_head resnet_conv5 needs a ResNet backbone, got {self.backbone!r}'
+            )
         if not (
             math.isfinite(self.inception_depth_multiplier) and self.inception_depth_multiplier > 0
         ):
@@ -422,8 +444,10 @@ class DetectorConfig:
         expected = len(ROTATED_CODE_WEIGHTS[self.box_encoding])
         if len(self.rotated_code_weights) != expected:
             got = len(self.rotated_code_weights)
-            raise ConfigError(f'{owner}: rotated_code_weights needs {expected} values for '
-                              f'{self.box_encoding}, got {got}')  # fmt: skip
+            raise ConfigError(
+                f'{owner}: rotated_code_weights needs {expected} values for '
+                f'{self.box_encoding}, got {got}'
+            )
         if any(not (w > 0) for w in (*self.axis_code_weights, *self.rotated_code_weights)):
             raise ConfigError(f'{owner}: code weights must be > 0')
         counts = (
@@ -447,18 +471,26 @@ class DetectorConfig:
             if int(getattr(self, name)) < 1:
                 raise ConfigError(f'{owner}: {name} must be >= 1, got {getattr(self, name)}')
         if self.meta_architecture == 'faster_rcnn' and self.crop_size % 2:
-            raise ConfigError(f'{owner}: crop_size must be even (2 x 2 max-pool), got '
-                              f'{self.crop_size}')  # fmt: skip
+            raise ConfigError(
+                f'{owner}: crop_size must be even (2 x 2 max-pool), got {self.crop_size}'
+            )
         if self.meta_architecture == 'rfcn' and self.crop_size % self.rfcn_spatial_bins:
             raise ConfigError(
                 f'{owner}: rfcn needs crop_size divisible by rfcn_spatial_bins, '
                 f'got {self.crop_size} and {self.rfcn_spatial_bins}'
             )
-        unit = ('rpn_positive_iou', 'rpn_negative_iou', 'rpn_force_match_min_iou',
-                'rpn_small_box_negative_iou',
-                'rpn_positive_fraction', 'rpn_nms_iou',
-                'roi_positive_fraction', 'roi_positive_iou', 'score_threshold',
-                'nms_iou')  # fmt: skip
+        unit = (
+            'rpn_positive_iou',
+            'rpn_negative_iou',
+            'rpn_force_match_min_iou',
+            'rpn_small_box_negative_iou',
+            'rpn_positive_fraction',
+            'rpn_nms_iou',
+            'roi_positive_fraction',
+            'roi_positive_iou',
+            'score_threshold',
+            'nms_iou',
+        )
         for name in unit:
             value = float(getattr(self, name))
             if not 0.0 <= value <= 1.0:
@@ -466,10 +498,15 @@ class DetectorConfig:
         if self.rpn_negative_iou > self.rpn_positive_iou:
             raise ConfigError(f'{owner}: rpn_negative_iou must be <= rpn_positive_iou')
         if self.rpn_small_box_negative_iou > self.rpn_positive_iou:
-            raise ConfigError(f'{owner}: rpn_small_box_negative_iou must be <= '
-                              f'rpn_positive_iou')  # fmt: skip
-        weights = ('rpn_objectness_weight', 'rpn_box_weight', 'classification_weight',
-                   'axis_box_weight', 'rotated_box_weight', 'heading_weight')  # fmt: skip
+            raise ConfigError(f'{owner}: rpn_small_box_negative_iou must be <= rpn_positive_iou')
+        weights = (
+            'rpn_objectness_weight',
+            'rpn_box_weight',
+            'classification_weight',
+            'axis_box_weight',
+            'rotated_box_weight',
+            'heading_weight',
+        )
         for name in weights:
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0):
@@ -531,24 +568,32 @@ class ModelConfig:
         object.__setattr__(self, 'features', feature_set(self.features).name)
         object.__setattr__(self, 'class_names', tuple(str(c) for c in self.class_names))
         if not self.class_names or len(set(self.class_names)) != len(self.class_names):
-            raise ConfigError(f'ModelConfig {self.name}: class_names must be non-empty and '
-                              f'unique, got {list(self.class_names)}')  # fmt: skip
+            raise ConfigError(
+                f'ModelConfig {self.name}: class_names must be non-empty and '
+                f'unique, got {list(self.class_names)}'
+            )
         heights = tuple(float(h) for h in self.class_heights_m) or tuple(
             CLASS_HEIGHTS_M.get(c, _DEFAULT_HEIGHT_M) for c in self.class_names
         )
         if len(heights) != len(self.class_names) or any(not (h > 0) for h in heights):
-            raise ConfigError(f'ModelConfig {self.name}: class_heights_m needs one height > 0 '
-                              f'per class ({len(self.class_names)})')  # fmt: skip
+            raise ConfigError(
+                f'ModelConfig {self.name}: class_heights_m needs one height > 0 '
+                f'per class ({len(self.class_names)})'
+            )
         object.__setattr__(self, 'class_heights_m', heights)
-        for key, defaults in (('class_max_heights_m', CLASS_MAX_HEIGHTS_M),
-                              ('class_min_spans_m', CLASS_MIN_SPANS_M)):  # fmt: skip
+        for key, defaults in (
+            ('class_max_heights_m', CLASS_MAX_HEIGHTS_M),
+            ('class_min_spans_m', CLASS_MIN_SPANS_M),
+        ):
             limits = tuple(float(h) for h in getattr(self, key)) or tuple(
                 defaults.get(c, 0.0) for c in self.class_names
             )
             if len(limits) != len(self.class_names) or any(not (h >= 0) for h in limits):
-                raise ConfigError(f'ModelConfig {self.name}: {key} needs one height >= 0 '
-                                  f'(0: no limit) per class '
-                                  f'({len(self.class_names)})')  # fmt: skip
+                raise ConfigError(
+                    f'ModelConfig {self.name}: {key} needs one height >= 0 '
+                    f'(0: no limit) per class '
+                    f'({len(self.class_names)})'
+                )
             object.__setattr__(self, key, limits)
 
     @property
@@ -661,8 +706,10 @@ def with_detector_settings(config: ModelConfig, items: Sequence[str]) -> ModelCo
         key, eq, text = item.partition('=')
         key = key.strip()
         if not eq or key not in known:
-            raise ConfigError(f'detector setting {item!r}: expected FIELD=VALUE with FIELD one of '
-                              f'the DetectorConfig fields, e.g. roi_batch_size=128')  # fmt: skip
+            raise ConfigError(
+                f'detector setting {item!r}: expected FIELD=VALUE with FIELD one of '
+                f'the DetectorConfig fields, e.g. roi_batch_size=128'
+            )
         try:
             value: Any = ast.literal_eval(text.strip())
         except (ValueError, SyntaxError):

@@ -126,8 +126,10 @@ class EvalResult:
                 lines.append(
                     f'{r.name:<11} {r.min_overlap:>5.2f} {metric:<6} {e:>8} {m:>9} {h:>8}{note}'
                 )
-        tuned = [f'{c} {t:.3f} (F1 {self.classes[c].best_f1:.3f})'
-                 for c, t in self.f1_thresholds().items()]  # fmt: skip
+        tuned = [
+            f'{c} {t:.3f} (F1 {self.classes[c].best_f1:.3f})'
+            for c, t in self.f1_thresholds().items()
+        ]
         if tuned:
             lines.append('score threshold of the best F1 (moderate): ' + ', '.join(tuned))
         lines.append('devkit-style lines:')
@@ -164,8 +166,10 @@ def _bev_of(objects: list[KittiObject]) -> np.ndarray:
     """(N, 5) [x, z, l, w, -rotation_y]: the devkit's toPolygon corners in our convention."""
     if not objects:
         return np.zeros((0, 5))
-    rows = [(o.location[0], o.location[2], o.dimensions[2], o.dimensions[1], o.rotation_y)
-            for o in objects]  # fmt: skip
+    rows = [
+        (o.location[0], o.location[2], o.dimensions[2], o.dimensions[1], o.rotation_y)
+        for o in objects
+    ]
     bev = np.array(rows, dtype=np.float64)
     # Sizes as magnitudes (DontCare rows hold -1) so every polygon is counter-clockwise.
     bev[:, 2:4] = np.abs(bev[:, 2:4])
@@ -177,8 +181,10 @@ def _prepare(
     gt_frames: Sequence[Sequence[KittiObject]], det_frames: Sequence[Sequence[KittiObject]]
 ) -> _Prepared:
     if len(gt_frames) != len(det_frames):
-        raise DataError(f'evaluate: {len(gt_frames)} ground-truth frames but '
-                        f'{len(det_frames)} detection frames')  # fmt: skip
+        raise DataError(
+            f'evaluate: {len(gt_frames)} ground-truth frames but '
+            f'{len(det_frames)} detection frames'
+        )
     gt = [o for frame in gt_frames for o in frame]
     det = [o for frame in det_frames for o in frame]
     for f, frame in enumerate(det_frames):
@@ -230,9 +236,11 @@ def _clean(p: _Prepared, cls: str, difficulty: int) -> tuple[np.ndarray, np.ndar
     neighbour = NEIGHBOUR_CLASS.get(key)
     is_class = p.gt_type == key
     is_neighbour = (p.gt_type == neighbour) if neighbour else np.zeros(len(p.gt_type), bool)
-    ignore = ((p.gt_occlusion > MAX_OCCLUSION[difficulty])
-              | (p.gt_truncation > MAX_TRUNCATION[difficulty])
-              | (p.gt_height < MIN_HEIGHT[difficulty]))  # fmt: skip
+    ignore = (
+        (p.gt_occlusion > MAX_OCCLUSION[difficulty])
+        | (p.gt_truncation > MAX_TRUNCATION[difficulty])
+        | (p.gt_height < MIN_HEIGHT[difficulty])
+    )
     ignored_gt = np.full(len(p.gt_type), _OTHER, np.int64)
     ignored_gt[is_neighbour | (is_class & ignore)] = _IGNORED
     ignored_gt[is_class & ~ignore] = _VALID
@@ -290,15 +298,22 @@ def _match_frame(
             if not compute_fp and overlap > min_overlap and score[d0 + j] > valid_detection:
                 det_idx = j
                 valid_detection = score[d0 + j]
-            elif (compute_fp and overlap > min_overlap and (overlap > max_overlap or
-                                                            assigned_ignored_det)
-                  and idet == _VALID):  # fmt: skip
+            elif (
+                compute_fp
+                and overlap > min_overlap
+                and (overlap > max_overlap or assigned_ignored_det)
+                and idet == _VALID
+            ):
                 max_overlap = overlap
                 det_idx = j
                 valid_detection = 1.0
                 assigned_ignored_det = False
-            elif (compute_fp and overlap > min_overlap and valid_detection == _NO_DETECTION
-                  and idet == _IGNORED):  # fmt: skip
+            elif (
+                compute_fp
+                and overlap > min_overlap
+                and valid_detection == _NO_DETECTION
+                and idet == _IGNORED
+            ):
                 det_idx = j
                 valid_detection = 1.0
                 assigned_ignored_det = True
@@ -351,9 +366,23 @@ def _tp_scores(
     out = np.empty(max(len(ignored_gt), 1), dtype=np.float64)
     count = 0
     for f in range(len(gt_off) - 1):
-        _, _, _, n = _match_frame(gt_off[f], gt_off[f + 1], det_off[f], det_off[f + 1],
-                                  pair_off[f], iou, inter_over_det, ignored_gt, ignored_det,
-                                  is_dc, score, False, 0.0, min_overlap, out[count:])  # fmt: skip
+        _, _, _, n = _match_frame(
+            gt_off[f],
+            gt_off[f + 1],
+            det_off[f],
+            det_off[f + 1],
+            pair_off[f],
+            iou,
+            inter_over_det,
+            ignored_gt,
+            ignored_det,
+            is_dc,
+            score,
+            False,
+            0.0,
+            min_overlap,
+            out[count:],
+        )
         count += n
     return out[:count]
 
@@ -377,10 +406,23 @@ def _pr_counts(
     scratch = np.empty(max(len(ignored_gt), 1), dtype=np.float64)
     for f in range(len(gt_off) - 1):
         for t in range(len(thresholds)):
-            tp, fp, fn, _ = _match_frame(gt_off[f], gt_off[f + 1], det_off[f], det_off[f + 1],
-                                         pair_off[f], iou, inter_over_det, ignored_gt,
-                                         ignored_det, is_dc, score, True, thresholds[t],
-                                         min_overlap, scratch)  # fmt: skip
+            tp, fp, fn, _ = _match_frame(
+                gt_off[f],
+                gt_off[f + 1],
+                det_off[f],
+                det_off[f + 1],
+                pair_off[f],
+                iou,
+                inter_over_det,
+                ignored_gt,
+                ignored_det,
+                is_dc,
+                score,
+                True,
+                thresholds[t],
+                min_overlap,
+                scratch,
+            )
             counts[t, 0] += tp
             counts[t, 1] += fp
             counts[t, 2] += fn
@@ -488,8 +530,18 @@ def _evaluate_prepared(
         for d in range(3):
             ignored_gt, ignored_det, is_dc = _clean(p, cls, d)
             n_gt[d] = int((ignored_gt == _VALID).sum())
-            args = (p.gt_off, p.det_off, p.pair_off, p.iou, p.inter_over_det, ignored_gt,
-                    ignored_det, is_dc, p.det_score, min_overlap)  # fmt: skip
+            args = (
+                p.gt_off,
+                p.det_off,
+                p.pair_off,
+                p.iou,
+                p.inter_over_det,
+                ignored_gt,
+                ignored_det,
+                is_dc,
+                p.det_score,
+                min_overlap,
+            )
             thresholds = get_thresholds(_tp_scores(*args), n_gt[d])
             counts = _pr_counts(*args, thresholds)
             precision[d] = interpolated_precision(counts)
@@ -497,8 +549,9 @@ def _evaluate_prepared(
             if d == 1:
                 f1_threshold, best_f1 = best_f1_threshold(counts, thresholds)
         evaluated = bool(((p.det_type == cls.lower()) & p.det_has_ground).any())
-        results[cls] = ClassResult(cls, min_overlap, precision, ap11, ap40, n_gt, evaluated,
-                                   f1_threshold, best_f1)  # fmt: skip
+        results[cls] = ClassResult(
+            cls, min_overlap, precision, ap11, ap40, n_gt, evaluated, f1_threshold, best_f1
+        )
     return EvalResult(results, p.n_frames)
 
 

@@ -757,9 +757,10 @@ class NodeCore:
             points, _stats = to_xyzi(
                 msg,
                 intensity_field=self.config.intensity_field or None,
-                intensity_scale=None if self.config.intensity_scale == 1.0 else
-                self.config.intensity_scale,
-            )  # fmt: skip
+                intensity_scale=None
+                if self.config.intensity_scale == 1.0
+                else self.config.intensity_scale,
+            )
         except MessageError as err:
             raise _RejectedCloud(stamp_ns, f'bad cloud: {err}') from None
         return stamp_ns, points

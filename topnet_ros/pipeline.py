@@ -100,14 +100,18 @@ def class_thresholds(
     elif isinstance(thresholds, Mapping):
         unknown = [k for k in thresholds if k not in class_names and k not in CLASS_HEIGHTS_M]
         if unknown:
-            raise ConfigError(f'score thresholds for unknown classes {unknown}; the model has '
-                              f'{list(class_names)}')  # fmt: skip
+            raise ConfigError(
+                f'score thresholds for unknown classes {unknown}; the model has '
+                f'{list(class_names)}'
+            )
         values = [float(thresholds.get(c, default)) for c in class_names]
     else:
         values = [float(v) for v in thresholds]
         if len(values) != len(class_names):
-            raise ConfigError(f'{len(values)} score thresholds for {len(class_names)} classes '
-                              f'{list(class_names)}')  # fmt: skip
+            raise ConfigError(
+                f'{len(values)} score thresholds for {len(class_names)} classes '
+                f'{list(class_names)}'
+            )
     if any(not 0.0 <= v <= 1.0 for v in values):
         raise ConfigError(f'score thresholds must be in [0, 1], got {values}')
     return tuple(values)
@@ -180,8 +184,10 @@ class Pipeline:
         source: str = '<model>',
     ) -> None:
         if model.config != model_config:
-            raise ModelError(f'Pipeline: the model was built for {model.config.name!r}, not '
-                             f'for the given configuration {model_config.name!r}')  # fmt: skip
+            raise ModelError(
+                f'Pipeline: the model was built for {model.config.name!r}, not '
+                f'for the given configuration {model_config.name!r}'
+            )
         onnx = isinstance(model, OnnxDetector)
         # ONNX Runtime hands back numpy arrays: the code between its parts runs on the CPU.
         self.device = torch.device('cpu') if onnx else resolve_device(device)
@@ -189,8 +195,10 @@ class Pipeline:
         self.model_config = model_config
         self._feature_set = model.feature_set if feature_set is None else feature_set
         if self._feature_set.name != model_config.features:
-            raise ModelError(f'Pipeline: feature set {self._feature_set.name!r} does not match '
-                             f'the model ({model_config.features!r})')  # fmt: skip
+            raise ModelError(
+                f'Pipeline: feature set {self._feature_set.name!r} does not match '
+                f'the model ({model_config.features!r})'
+            )
         det = model_config.detector
         self.score_thresholds = class_thresholds(
             score_thresholds, model_config.class_names, det.score_threshold
@@ -252,24 +260,28 @@ class Pipeline:
             loaded = load_model(path, dev)
         config = loaded.config
         if grid_spec is not None and grid_spec != config.grid:
-            raise ModelError(f'model file {path} was trained on {config.grid}, but '
-                             f'{grid_spec} was requested')  # fmt: skip
+            raise ModelError(
+                f'model file {path} was trained on {config.grid}, but {grid_spec} was requested'
+            )
         if features is not None:
             wanted = feature_set(features)
             if wanted.name != loaded.feature_set.name or (
                 isinstance(features, FeatureSet) and features != loaded.feature_set
             ):
-                raise ModelError(f'model file {path} was trained with features '
-                                 f'{loaded.feature_set.name} ({loaded.feature_set}), but '
-                                 f'{wanted.name} ({wanted}) was requested')  # fmt: skip
+                raise ModelError(
+                    f'model file {path} was trained with features '
+                    f'{loaded.feature_set.name} ({loaded.feature_set}), but '
+                    f'{wanted.name} ({wanted}) was requested'
+                )
         tuned = _with_tuned(None, loaded.metadata, config) if tuned_thresholds else None
         if tuned_thresholds:
             options['score_thresholds'] = _with_tuned(
                 options.get('score_thresholds'), loaded.metadata, config
             )
         model = loaded if isinstance(loaded, OnnxDetector) else loaded.model
-        pipeline = cls(model, config, dev, feature_set=loaded.feature_set,
-                       source=str(path), **options)  # fmt: skip
+        pipeline = cls(
+            model, config, dev, feature_set=loaded.feature_set, source=str(path), **options
+        )
         pipeline.model_score_thresholds = class_thresholds(
             tuned, config.class_names, config.detector.score_threshold
         )
@@ -354,8 +366,10 @@ class Pipeline:
             or points.shape[1] != 4
             or not np.issubdtype(points.dtype, np.floating)
         ):
-            raise DataError(f'pipeline: points must be an (N, 4) float array [x y z intensity], '
-                            f'got {points.dtype} {points.shape}')  # fmt: skip
+            raise DataError(
+                f'pipeline: points must be an (N, 4) float array [x y z intensity], '
+                f'got {points.dtype} {points.shape}'
+            )
         if points.dtype != np.float32:
             points = points.astype(np.float32)
         timings: dict[str, float] = {}
@@ -373,9 +387,11 @@ class Pipeline:
     def detect(self, grid: GridMap) -> Boxes:
         """Detections in an already built grid (it must be of the model's spec and features)."""
         if grid.spec != self.grid_spec or grid.features != self._feature_set:
-            raise ModelError(f'pipeline: grid of {grid.spec} with features {grid.features.name} '
-                             f'does not fit the model ({self.grid_spec}, '
-                             f'{self._feature_set.name})')  # fmt: skip
+            raise ModelError(
+                f'pipeline: grid of {grid.spec} with features {grid.features.name} '
+                f'does not fit the model ({self.grid_spec}, '
+                f'{self._feature_set.name})'
+            )
         return self._detect(grid, {}, time.perf_counter())
 
     def _detect(self, grid: GridMap, timings: dict[str, float], t: float) -> Boxes:
@@ -399,10 +415,15 @@ class Pipeline:
         t3 = time.perf_counter()
         timings['postprocess'] = (t3 - t2) * 1e3
         boxes, span = measure_heights(
-            boxes, self.grid_spec, grid.layers['z_min'], grid.layers['z_max'],
-            grid.layers['detections'] > 0, self.model_config.class_heights_m,
-            grid.ground_plane, -self.sensor_height,
-        )  # fmt: skip
+            boxes,
+            self.grid_spec,
+            grid.layers['z_min'],
+            grid.layers['z_max'],
+            grid.layers['detections'] > 0,
+            self.model_config.class_heights_m,
+            grid.ground_plane,
+            -self.sensor_height,
+        )
         if self.height_gate:
             mc = self.model_config
             boxes = gate_heights(boxes, span, mc.class_min_spans_m, mc.class_max_heights_m)

@@ -67,8 +67,10 @@ class ClassCounts:
 
 
 def _bev(objects: Sequence[KittiObject]) -> torch.Tensor:
-    rows = [(o.location[0], o.location[2], abs(o.dimensions[2]), abs(o.dimensions[1]),
-             -o.rotation_y) for o in objects]  # fmt: skip
+    rows = [
+        (o.location[0], o.location[2], abs(o.dimensions[2]), abs(o.dimensions[1]), -o.rotation_y)
+        for o in objects
+    ]
     return torch.tensor(rows, dtype=torch.float64).reshape(-1, 5)
 
 
@@ -110,8 +112,10 @@ def count_detections(
         objects = found = detections = false_positives = 0
         overlap = MIN_OVERLAP.get(cls, 0.5)
         for gt, det in zip(gt_frames, det_frames, strict=True):
-            mine = sorted((d for d in det if d.type == cls and (d.score or 0.0) >= threshold),
-                          key=lambda d: -(d.score or 0.0))  # fmt: skip
+            mine = sorted(
+                (d for d in det if d.type == cls and (d.score or 0.0) >= threshold),
+                key=lambda d: -(d.score or 0.0),
+            )
             labelled = [o for o in gt if o.type == cls]
             scored = [k for k, o in enumerate(labelled) if _scored(o)]
             alike = [o for o in gt if o.type in (cls, _NEIGHBOUR.get(cls))]
@@ -137,16 +141,19 @@ def count_detections(
             false_positives += sum(
                 not t and not _in_dontcare(d, regions) for d, t in zip(mine, touching, strict=True)
             )
-        out[cls] = ClassCounts(cls, float(threshold), objects, found, detections,
-                               false_positives, len(gt_frames))  # fmt: skip
+        out[cls] = ClassCounts(
+            cls, float(threshold), objects, found, detections, false_positives, len(gt_frames)
+        )
     return out
 
 
 def counts_table(counts: Mapping[str, ClassCounts], what: str) -> str:
     """The counts as text lines, objects beside every figure."""
-    lines = [f'found objects and false positives {what} (objects: the devkit\'s hard set)',
-             f'{"class":<11} {"score >=":>8} {"objects":>8} {"found":>6} {"recall":>7} '
-             f'{"detections":>10} {"false pos.":>10} {"per frame":>9}']  # fmt: skip
+    lines = [
+        f"found objects and false positives {what} (objects: the devkit's hard set)",
+        f'{"class":<11} {"score >=":>8} {"objects":>8} {"found":>6} {"recall":>7} '
+        f'{"detections":>10} {"false pos.":>10} {"per frame":>9}',
+    ]
     for c in counts.values():
         recall = f'{100 * c.recall:.1f}%' if c.objects else '-'
         lines.append(
@@ -166,8 +173,13 @@ def merge_counts(parts: Sequence[Mapping[str, ClassCounts]]) -> dict[str, ClassC
                 out[cls] = c
                 continue
             o = out[cls]
-            out[cls] = ClassCounts(cls, min(o.threshold, c.threshold), o.objects + c.objects,
-                                   o.found + c.found, o.detections + c.detections,
-                                   o.false_positives + c.false_positives,
-                                   o.frames + c.frames)  # fmt: skip
+            out[cls] = ClassCounts(
+                cls,
+                min(o.threshold, c.threshold),
+                o.objects + c.objects,
+                o.found + c.found,
+                o.detections + c.detections,
+                o.false_positives + c.false_positives,
+                o.frames + c.frames,
+            )
     return out

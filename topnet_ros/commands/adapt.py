@@ -64,9 +64,16 @@ def run(args: argparse.Namespace) -> int:
     for folder in args.data:
         split_dir = resolve_split_dir(folder)
         ids = list_frames(split_dir, args.split)
-        sets.append(GridFrameDataset(split_dir, ids, spec=loaded.config.grid,
-                                     features=loaded.feature_set, labels=False,
-                                     sensor_height=args.sensor_height))  # fmt: skip
+        sets.append(
+            GridFrameDataset(
+                split_dir,
+                ids,
+                spec=loaded.config.grid,
+                features=loaded.feature_set,
+                labels=False,
+                sensor_height=args.sensor_height,
+            )
+        )
     total = sum(len(s) for s in sets)
     if total == 0:
         raise DataError('no scans to adapt on')

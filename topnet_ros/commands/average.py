@@ -70,22 +70,29 @@ def average_checkpoints(
     differing: set[str] = set()
     for content, state, name in zip(contents[1:], states[1:], names[1:]):
         if dict(content['feature_set']) != dict(first['feature_set']):
-            raise ModelError(f'average: {name} has another feature set than {first_name}; '
-                             'only runs of one model average')  # fmt: skip
+            raise ModelError(
+                f'average: {name} has another feature set than {first_name}; '
+                'only runs of one model average'
+            )
         odd = _config_differences(content['model_config'], first['model_config'])
         if odd - TRAINING_ONLY_FIELDS:
-            raise ModelError(f'average: {name} and {first_name} are different models (they '
-                             f'differ in {sorted(odd - TRAINING_ONLY_FIELDS)}); only runs of '
-                             'one model average')  # fmt: skip
+            raise ModelError(
+                f'average: {name} and {first_name} are different models (they '
+                f'differ in {sorted(odd - TRAINING_ONLY_FIELDS)}); only runs of '
+                'one model average'
+            )
         differing |= odd
         if state.keys() != states[0].keys():
             unshared = sorted(state.keys() ^ states[0].keys())[:5]
-            raise ModelError(f'average: {name} and {first_name} hold different weights '
-                             f'({unshared})')  # fmt: skip
+            raise ModelError(
+                f'average: {name} and {first_name} hold different weights ({unshared})'
+            )
         for key, value in state.items():
             if value.shape != states[0][key].shape:
-                raise ModelError(f'average: {key} is {tuple(value.shape)} in {name} but '
-                                 f'{tuple(states[0][key].shape)} in {first_name}')  # fmt: skip
+                raise ModelError(
+                    f'average: {key} is {tuple(value.shape)} in {name} but '
+                    f'{tuple(states[0][key].shape)} in {first_name}'
+                )
     averaged = {}
     for key, value in states[0].items():
         if value.is_floating_point():
@@ -103,8 +110,10 @@ def average_checkpoints(
         parts.append(part)
     out = {k: first[k] for k in MODEL_KEYS if k in first}
     out['state_dict'] = averaged
-    out['metadata'] = {'source': f'mean of the weights of {len(contents)} model files',
-                       'averaged_from': parts}  # fmt: skip
+    out['metadata'] = {
+        'source': f'mean of the weights of {len(contents)} model files',
+        'averaged_from': parts,
+    }
     if differing:
         # The training settings of the first file stand; the others' are on record.
         out['metadata']['training_settings_differ'] = sorted(differing)
@@ -139,12 +148,14 @@ def tune_thresholds(
     from topnet_ros.evaluate import KITTI_CLASSES, evaluate
     from topnet_ros.pipeline import Pipeline
 
-    pipeline = Pipeline(loaded.model, loaded.config, 'cpu', feature_set=loaded.feature_set,
-                        precision=precision)  # fmt: skip
+    pipeline = Pipeline(
+        loaded.model, loaded.config, 'cpu', feature_set=loaded.feature_set, precision=precision
+    )
     split_dir = resolve_split_dir(data)
     frame_ids = list_frames(split_dir, split)
-    _, gt, det = predict_split(pipeline, split_dir, frame_ids, workers=workers,
-                               cache_dir=grid_cache, progress=progress)  # fmt: skip
+    _, gt, det = predict_split(
+        pipeline, split_dir, frame_ids, workers=workers, cache_dir=grid_cache, progress=progress
+    )
     scored = [c for c in KITTI_CLASSES if c in loaded.config.class_names]
     result = evaluate(gt, det, scored)
     return len(frame_ids), result.f1_thresholds(), result
@@ -153,17 +164,29 @@ def tune_thresholds(
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``topnet average``."""
     parser.add_argument('output', type=Path, help='model file to write')
-    parser.add_argument('models', type=Path, nargs='+',
-                        help='two or more model files (or checkpoints) of one model')  # fmt: skip
+    parser.add_argument(
+        'models',
+        type=Path,
+        nargs='+',
+        help='two or more model files (or checkpoints) of one model',
+    )
     group = parser.add_argument_group('score thresholds of the averaged model')
-    group.add_argument('--tune-on', metavar='KITTI_DIR', type=Path,
-                       help='labelled frames to tune the per-class score thresholds on (best '
-                            'F1, moderate); frames the models did not train on')  # fmt: skip
-    group.add_argument('--split', metavar='NAME|FILE', default=None,
-                       help="image set of --tune-on ('val' or a file of ids; default every "
-                            'frame)')  # fmt: skip
-    group.add_argument('--grid-cache', metavar='DIR', type=Path,
-                       help="keep the frames' grids here")  # fmt: skip
+    group.add_argument(
+        '--tune-on',
+        metavar='KITTI_DIR',
+        type=Path,
+        help='labelled frames to tune the per-class score thresholds on (best '
+        'F1, moderate); frames the models did not train on',
+    )
+    group.add_argument(
+        '--split',
+        metavar='NAME|FILE',
+        default=None,
+        help="image set of --tune-on ('val' or a file of ids; default every frame)",
+    )
+    group.add_argument(
+        '--grid-cache', metavar='DIR', type=Path, help="keep the frames' grids here"
+    )
     group.add_argument('--workers', type=int, default=1, help='gridding processes (1)')
     group.add_argument('--threads', type=int, default=1, help='torch threads (1)')
     group.add_argument('--no-progress', action='store_true', help='no progress bar')
@@ -180,9 +203,14 @@ def run(args: argparse.Namespace) -> int:
     out = average_checkpoints(contents, [str(m) for m in args.models])
     loaded = model_from_checkpoint(out, 'cpu', str(args.output))  # never write one that won't load
     if args.tune_on is not None:
-        n, tuned, result = tune_thresholds(loaded, args.tune_on, args.split, workers=args.workers,
-                                           grid_cache=args.grid_cache,
-                                           progress=not args.no_progress)  # fmt: skip
+        n, tuned, result = tune_thresholds(
+            loaded,
+            args.tune_on,
+            args.split,
+            workers=args.workers,
+            grid_cache=args.grid_cache,
+            progress=not args.no_progress,
+        )
         print(f'{n} frames of {args.tune_on}:')
         print(result.table())
         if tuned:
@@ -192,8 +220,11 @@ def run(args: argparse.Namespace) -> int:
             )
     save_checkpoint(args.output, out)
     thresholds = out['metadata'].get('score_thresholds')
-    said = (', '.join(f'{c} {t:.3f}' for c, t in thresholds.items()) if thresholds
-            else 'none stored (the configured thresholds apply; see --tune-on)')  # fmt: skip
+    said = (
+        ', '.join(f'{c} {t:.3f}' for c, t in thresholds.items())
+        if thresholds
+        else 'none stored (the configured thresholds apply; see --tune-on)'
+    )
     print(f'{args.output}: mean of {len(contents)} model files; score thresholds: {said}')
     sys.stdout.flush()
     return 0

@@ -46,8 +46,9 @@ def class_names_of(label_info: Any, detections: Iterable[Any]) -> tuple[str, ...
     if label_info is not None:
         by_id = sorted((int(c.class_id), str(c.class_name)) for c in label_info.class_map)
         return tuple(name for _, name in by_id)
-    names = {str(r.hypothesis.class_id) for msg in detections for d in msg.detections
-             for r in d.results}  # fmt: skip
+    names = {
+        str(r.hypothesis.class_id) for msg in detections for d in msg.detections for r in d.results
+    }
     return tuple(sorted(names))
 
 
@@ -80,11 +81,15 @@ def read_bag_frames(
         found[topic][log_ns] = msg
     labels, detections = found[LABEL_TOPIC], found[DETECTIONS_TOPIC]
     if not labels:
-        raise DataError(f'{bag}: no {LABEL_TOPIC} messages; convert with topnet kitti2bag and '
-                        'replay with --copy-input to keep the labels')  # fmt: skip
+        raise DataError(
+            f'{bag}: no {LABEL_TOPIC} messages; convert with topnet kitti2bag and '
+            'replay with --copy-input to keep the labels'
+        )
     if not detections:
-        raise DataError(f'{bag}: no {DETECTIONS_TOPIC} messages; it is not a replayed bag '
-                        '(run topnet replay --copy-input on it)')  # fmt: skip
+        raise DataError(
+            f'{bag}: no {DETECTIONS_TOPIC} messages; it is not a replayed bag '
+            '(run topnet replay --copy-input on it)'
+        )
     label_info = next(iter(found[LABEL_INFO_TOPIC].values()), None)
     names = class_names_of(label_info, detections.values())
     wanted = _read_imageset(imageset)
@@ -92,8 +97,11 @@ def read_bag_frames(
     frames, gt, det = [], [], []
     missing = 0
     for log_ns in sorted(labels):
-        frame = str(found[FRAME_ID_TOPIC][log_ns].data) if log_ns in found[FRAME_ID_TOPIC] \
-            else str(log_ns)  # fmt: skip
+        frame = (
+            str(found[FRAME_ID_TOPIC][log_ns].data)
+            if log_ns in found[FRAME_ID_TOPIC]
+            else str(log_ns)
+        )
         if wanted is not None and frame not in wanted:
             continue
         if log_ns not in detections:
@@ -107,22 +115,32 @@ def read_bag_frames(
             calibs[text] = parse_calib_text(text, f'{where} {CALIB_TOPIC}')
         msg = detections[log_ns]
         if str(msg.header.frame_id) != VELO_FRAME:
-            raise DataError(f'{where}: detections are in frame {msg.header.frame_id!r}; the '
-                            f'KITTI calibration maps {VELO_FRAME}')  # fmt: skip
+            raise DataError(
+                f'{where}: detections are in frame {msg.header.frame_id!r}; the '
+                f'KITTI calibration maps {VELO_FRAME}'
+            )
         boxes = from_detection3d_array(msg, names)
         label_text = str(labels[log_ns].data)
-        gt.append([parse_label_line(line, f'{where} {LABEL_TOPIC} line {k}')
-                   for k, line in enumerate(label_text.splitlines(), start=1)
-                   if line.strip()])  # fmt: skip
+        gt.append(
+            [
+                parse_label_line(line, f'{where} {LABEL_TOPIC} line {k}')
+                for k, line in enumerate(label_text.splitlines(), start=1)
+                if line.strip()
+            ]
+        )
         det.append(boxes_to_objects(boxes, calibs[text], names))
         frames.append(frame)
     if not frames:
-        raise DataError(f'{bag}: no frame has both a label and detections'
-                        + (' among the image set' if wanted is not None else ''))  # fmt: skip
+        raise DataError(
+            f'{bag}: no frame has both a label and detections'
+            + (' among the image set' if wanted is not None else '')
+        )
     what = f'{len(frames)} frames of {bag} ({LABEL_TOPIC} against {DETECTIONS_TOPIC})'
     if missing:
-        what += (f'; {missing} labelled frames have no detections (an interrupted replay or '
-                 'rejected clouds) and are not scored')  # fmt: skip
+        what += (
+            f'; {missing} labelled frames have no detections (an interrupted replay or '
+            'rejected clouds) and are not scored'
+        )
     return what, frames, gt, det
 
 
@@ -132,5 +150,4 @@ def _read_imageset(imageset: str | Path | None) -> set[str] | None:
     path = Path(imageset)
     if not path.is_file():
         raise DataError(f'{path}: with --bag, --split must be a file of frame ids')
-    return {line.strip() for line in read_text_file(path, 'frame id').splitlines()
-            if line.strip()}  # fmt: skip
+    return {line.strip() for line in read_text_file(path, 'frame id').splitlines() if line.strip()}

@@ -218,8 +218,9 @@ class BagWriter:
             OutputError: the bag cannot be written any more (see the class docs).
         """
         raw = self.typestore.serialize_cdr(msg, msgtype)
-        self._write(self._connection(topic, msgtype, qos or qos_profile(10), None, None),
-                    log_time_ns, raw)  # fmt: skip
+        self._write(
+            self._connection(topic, msgtype, qos or qos_profile(10), None, None), log_time_ns, raw
+        )
 
     def write_raw(
         self,
@@ -274,14 +275,18 @@ class BagWriter:
             self.fault = f'{head}; {again}'
             return self.fault
         except Exception as again:
-            self.fault = (f'{head}; {storage.path} cannot be finished either '
-                          f'({describe(again)}): topnet replay and render still read its '
-                          'whole records')  # fmt: skip
+            self.fault = (
+                f'{head}; {storage.path} cannot be finished either '
+                f'({describe(again)}): topnet replay and render still read its '
+                'whole records'
+            )
             return self.fault
         self.counts = kept
         held = ', '.join(f'{topic} {n}' for topic, n in kept.items() if n)
-        self.fault = (f'{head}; closed as a valid bag of the {sum(kept.values())} messages '
-                      'that reached the disk whole' + (f' ({held})' if held else ''))  # fmt: skip
+        self.fault = (
+            f'{head}; closed as a valid bag of the {sum(kept.values())} messages '
+            'that reached the disk whole' + (f' ({held})' if held else '')
+        )
         return self.fault
 
     def __enter__(self) -> BagWriter:
@@ -327,8 +332,10 @@ def _finish_mcap(writer: Writer, path: Path) -> dict[str, int]:
     try:
         writer.close()
     except OSError as err:
-        raise OutputError(f'{path} was finished, but not metadata.yaml ({describe(err)}): '
-                          'rosbags reads the file alone') from None  # fmt: skip
+        raise OutputError(
+            f'{path} was finished, but not metadata.yaml ({describe(err)}): '
+            'rosbags reads the file alone'
+        ) from None
     return {c.topic: held[c.id] for c in writer.connections}
 
 
@@ -407,8 +414,10 @@ class BagReader:
                 of it and it is not a Jazzy type.
         """
         if msgtype not in self.typestore.fielddefs:
-            raise DataError(f'{self.path}: {msgtype} has no definition in the bag and is not '
-                            'a ROS 2 Jazzy type')  # fmt: skip
+            raise DataError(
+                f'{self.path}: {msgtype} has no definition in the bag and is not '
+                'a ROS 2 Jazzy type'
+            )
         try:
             return self.typestore.deserialize_cdr(raw, msgtype)
         except Exception as err:  # a corrupt message: rosbags and struct raise several types
@@ -455,10 +464,14 @@ _OP_HEADER, _OP_FOOTER, _OP_DATA_END, _LAST_OP = 0x01, 0x02, 0x0F, 0x10
 # points to no summary section, and the closing magic. A reader then scans the records, as
 # it does for an mcap written without a summary.
 MCAP_END = (
-    bytes([_OP_DATA_END]) + (4).to_bytes(8, 'little') + bytes(4)
-    + bytes([_OP_FOOTER]) + (20).to_bytes(8, 'little') + bytes(20)
+    bytes([_OP_DATA_END])
+    + (4).to_bytes(8, 'little')
+    + bytes(4)
+    + bytes([_OP_FOOTER])
+    + (20).to_bytes(8, 'little')
+    + bytes(20)
     + MCAP_MAGIC
-)  # fmt: skip
+)
 
 
 def whole_records_end(path: Path) -> int | None:
@@ -583,8 +596,10 @@ def _recover(path: Path, jazzy: Any, why: str, error: str) -> tuple[AnyReader, s
         raise DataError(f'{error}; not one message in it is whole')
     topics = len({c.topic for c in reader.connections})
     kept = ', '.join(f'{p.name}: {p.end} of {p.size} bytes' for p in parts)
-    note = (f'{path} cannot be opened whole ({why}); read up to its last whole record '
-            f'instead: {count} messages on {topics} topics ({kept})')  # fmt: skip
+    note = (
+        f'{path} cannot be opened whole ({why}); read up to its last whole record '
+        f'instead: {count} messages on {topics} topics ({kept})'
+    )
     return reader, note
 
 

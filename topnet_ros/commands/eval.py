@@ -100,30 +100,51 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         help='ground-truth label_2 folder: its label files are the frames',
     )
-    src.add_argument('--results', metavar='RESULT_DIR', type=Path,
-                     help='result files (KITTI label lines with a score); a missing file '
-                          'means no detections')  # fmt: skip
-    src.add_argument('--data', metavar='KITTI_DIR', type=Path,
-                     help='run a model on a KITTI root or split folder first')  # fmt: skip
+    src.add_argument(
+        '--results',
+        metavar='RESULT_DIR',
+        type=Path,
+        help='result files (KITTI label lines with a score); a missing file means no detections',
+    )
+    src.add_argument(
+        '--data',
+        metavar='KITTI_DIR',
+        type=Path,
+        help='run a model on a KITTI root or split folder first',
+    )
     src.add_argument('--model', metavar='CKPT', type=Path, help='checkpoint for --data')
     src.add_argument('--bag', metavar='BAG', type=Path, help='score a replayed rosbag2 bag')
-    parser.add_argument('--split', metavar='NAME|FILE',
-                        help="image set: 'val' (ImageSets/val.txt of the KITTI root) or a file "
-                             'of frame ids; default every frame')  # fmt: skip
+    parser.add_argument(
+        '--split',
+        metavar='NAME|FILE',
+        help="image set: 'val' (ImageSets/val.txt of the KITTI root) or a file "
+        'of frame ids; default every frame',
+    )
     out = parser.add_argument_group('output')
-    out.add_argument('--json', metavar='FILE', type=Path,
-                     help='write {"Car": {"bev": {"ap11": [E, M, H], "ap40": [...]}}, ...} '
-                          '(percent)')  # fmt: skip
+    out.add_argument(
+        '--json',
+        metavar='FILE',
+        type=Path,
+        help='write {"Car": {"bev": {"ap11": [E, M, H], "ap40": [...]}}, ...} (percent)',
+    )
     out.add_argument(
         '--curve',
         metavar='PNG',
         type=Path,
         help='write the accuracy-versus-IoU figure (paper Figure 3)',
     )
-    out.add_argument('--curve-difficulty', choices=DIFFICULTIES, default='easy',
-                     help='difficulty of the curve (default easy, as in the paper)')  # fmt: skip
-    out.add_argument('--curve-metric', choices=('ap11', 'ap40'), default='ap11',
-                     help='AP of the curve (default ap11, as in the paper)')  # fmt: skip
+    out.add_argument(
+        '--curve-difficulty',
+        choices=DIFFICULTIES,
+        default='easy',
+        help='difficulty of the curve (default easy, as in the paper)',
+    )
+    out.add_argument(
+        '--curve-metric',
+        choices=('ap11', 'ap40'),
+        default='ap11',
+        help='AP of the curve (default ap11, as in the paper)',
+    )
     out.add_argument(
         '--replicate',
         type=int,
@@ -197,8 +218,9 @@ def run(args: argparse.Namespace) -> int:
         print(f'{args.curve_metric.upper()} ({args.curve_difficulty}) vs IoU:')
         print('  IoU  ' + ' '.join(f'{c:>10}' for c in KITTI_CLASSES))
         for iou, r in curves.items():
-            values = ' '.join(f'{getattr(r.classes[c], args.curve_metric)[d]:>10.2f}'
-                              for c in KITTI_CLASSES)  # fmt: skip
+            values = ' '.join(
+                f'{getattr(r.classes[c], args.curve_metric)[d]:>10.2f}' for c in KITTI_CLASSES
+            )
             print(f'  {iou:.2f} {values}')
         print(f'wrote {args.curve}')
     sys.stdout.flush()

@@ -196,12 +196,19 @@ def object_frames(
             ground_truth = _known(objects_to_boxes(objects, calib, KITTI_TYPES))
         image = split_dir / 'image_2' / f'{name}.png'
         stamp = OBJECT_START_NS + k * OBJECT_PERIOD_NS
-        frames.append(Frame(
-            frame_id=name, stamp_ns=stamp, velodyne=split_dir / 'velodyne' / f'{name}.bin',
-            calib=calib, calib_text=calib_text, label_text=label_text,
-            ground_truth=ground_truth, image=image if image.is_file() else None,
-            image_stamp_ns=stamp,
-        ))  # fmt: skip
+        frames.append(
+            Frame(
+                frame_id=name,
+                stamp_ns=stamp,
+                velodyne=split_dir / 'velodyne' / f'{name}.bin',
+                calib=calib,
+                calib_text=calib_text,
+                label_text=label_text,
+                ground_truth=ground_truth,
+                image=image if image.is_file() else None,
+                image_stamp_ns=stamp,
+            )
+        )
     return frames
 
 
@@ -274,8 +281,10 @@ def read_raw_calibration(drive_dir: str | Path) -> Calibration:
     ships them). P0..P3 are P_rect_00..03, R0_rect is R_rect_00.
     """
     drive_dir = Path(drive_dir)
-    paths = {n: _find_calib(drive_dir, f'calib_{n}.txt')
-             for n in ('cam_to_cam', 'velo_to_cam', 'imu_to_velo')}  # fmt: skip
+    paths = {
+        n: _find_calib(drive_dir, f'calib_{n}.txt')
+        for n in ('cam_to_cam', 'velo_to_cam', 'imu_to_velo')
+    }
     cam = _read_key_values(paths['cam_to_cam'])
     velo = _read_key_values(paths['velo_to_cam'])
     imu = _read_key_values(paths['imu_to_velo'])
@@ -288,11 +297,14 @@ def read_raw_calibration(drive_dir: str | Path) -> Calibration:
     p_rect = {k: _matrix(cam, f'P_rect_0{k}', 12, paths['cam_to_cam']) for k in range(4)}
     try:
         return Calibration(
-            P0=p_rect[0], P1=p_rect[1], P2=p_rect[2], P3=p_rect[3],
+            P0=p_rect[0],
+            P1=p_rect[1],
+            P2=p_rect[2],
+            P3=p_rect[3],
             R0_rect=_matrix(cam, 'R_rect_00', 9, paths['cam_to_cam']),
             Tr_velo_to_cam=rigid(velo, paths['velo_to_cam']),
             Tr_imu_to_velo=rigid(imu, paths['imu_to_velo']),
-        )  # fmt: skip
+        )
     except DataError as err:
         files = ', '.join(p.name for p in paths.values())
         raise DataError(f'{drive_dir} ({files}): {err}') from None
@@ -341,10 +353,17 @@ def read_tracklets(path: str | Path) -> dict[int, list[TrackletPose]]:
             for j, pose in enumerate(poses.findall('item')):
                 tx, ty, tz, rz = (float(_text(pose, t)) for t in ('tx', 'ty', 'tz', 'rz'))
                 state = TrackletPose(
-                    kind, h, w, l, tx, ty, tz, rz,
+                    kind,
+                    h,
+                    w,
+                    l,
+                    tx,
+                    ty,
+                    tz,
+                    rz,
                     occlusion=int(_text(pose, 'occlusion')),
                     truncation=int(_text(pose, 'truncation')),
-                )  # fmt: skip
+                )
                 frames.setdefault(first + j, []).append(state)
         except ValueError as err:
             raise DataError(f'{path}: tracklet {k}: {err}') from None
@@ -378,8 +397,11 @@ def tracklet_label_objects(
     fraction of the unclipped box outside the image (0 for state 0); ``occluded`` is the
     tracklet's occlusion state (unset: 3, unknown).
     """
-    keep = [p for p in poses if p.truncation in (TRUNC_IN_IMAGE, TRUNC_TRUNCATED)
-            and p.type in KITTI_TYPES]  # fmt: skip
+    keep = [
+        p
+        for p in poses
+        if p.truncation in (TRUNC_IN_IMAGE, TRUNC_TRUNCATED) and p.type in KITTI_TYPES
+    ]
     if not keep:
         return []
     boxes = tracklet_boxes(keep)
@@ -397,9 +419,9 @@ def tracklet_label_objects(
             inside = (x2 - x1) * (y2 - y1)
             truncated = float(np.clip(1.0 - inside / full, 0.0, 1.0)) if full > 0 else 1.0
         occluded = pose.occlusion if pose.occlusion in (0, 1, 2) else 3
-        out.append(dataclasses.replace(
-            obj, truncated=round(truncated, 2), occluded=occluded, score=None
-        ))  # fmt: skip
+        out.append(
+            dataclasses.replace(obj, truncated=round(truncated, 2), occluded=occluded, score=None)
+        )
     return out
 
 
@@ -431,8 +453,10 @@ def raw_frames(drive_dir: str | Path, ids: str | None = None) -> list[Frame]:
     for scan in scans:
         index = int(scan.stem)
         if index >= len(stamps):
-            raise DataError(f'{scan}: velodyne_points/timestamps.txt has only {len(stamps)} '
-                            f'stamps, none for scan {index}')  # fmt: skip
+            raise DataError(
+                f'{scan}: velodyne_points/timestamps.txt has only {len(stamps)} '
+                f'stamps, none for scan {index}'
+            )
         label_text = ground_truth = None
         if tracklets is not None:
             poses = tracklets.get(index, [])
@@ -441,12 +465,19 @@ def raw_frames(drive_dir: str | Path, ids: str | None = None) -> list[Frame]:
         image = image_dir / f'{scan.stem}.png'
         has_image = image.is_file()
         image_stamp = image_stamps[index] if has_image and index < len(image_stamps) else None
-        frames.append(Frame(
-            frame_id=scan.stem, stamp_ns=stamps[index], velodyne=scan, calib=calib,
-            calib_text=calib_text, label_text=label_text, ground_truth=ground_truth,
-            image=image if has_image else None,
-            image_stamp_ns=stamps[index] if image_stamp is None else image_stamp,
-        ))  # fmt: skip
+        frames.append(
+            Frame(
+                frame_id=scan.stem,
+                stamp_ns=stamps[index],
+                velodyne=scan,
+                calib=calib,
+                calib_text=calib_text,
+                label_text=label_text,
+                ground_truth=ground_truth,
+                image=image if has_image else None,
+                image_stamp_ns=stamps[index] if image_stamp is None else image_stamp,
+            )
+        )
     return frames
 
 
@@ -515,16 +546,18 @@ def tf_message(family: MessageFamily, calib: Calibration, stamp_ns: int) -> Any:
     for (parent, child), matrix in static_transforms(calib).items():
         qx, qy, qz, qw = rotation_to_quaternion(matrix[:3, :3])
         tx, ty, tz = (float(v) for v in matrix[:3, 3])
-        transforms.append(family.new(
-            'geometry_msgs/msg/TransformStamped',
-            header=make_header(family, stamp_ns, parent),
-            child_frame_id=child,
-            transform=family.new(
-                'geometry_msgs/msg/Transform',
-                translation=family.new('geometry_msgs/msg/Vector3', x=tx, y=ty, z=tz),
-                rotation=family.new('geometry_msgs/msg/Quaternion', x=qx, y=qy, z=qz, w=qw),
-            ),
-        ))  # fmt: skip
+        transforms.append(
+            family.new(
+                'geometry_msgs/msg/TransformStamped',
+                header=make_header(family, stamp_ns, parent),
+                child_frame_id=child,
+                transform=family.new(
+                    'geometry_msgs/msg/Transform',
+                    translation=family.new('geometry_msgs/msg/Vector3', x=tx, y=ty, z=tz),
+                    rotation=family.new('geometry_msgs/msg/Quaternion', x=qx, y=qy, z=qz, w=qw),
+                ),
+            )
+        )
     return family.new('tf2_msgs/msg/TFMessage', transforms=transforms)
 
 
@@ -549,15 +582,24 @@ def camera_info(
     return family.new(
         'sensor_msgs/msg/CameraInfo',
         header=make_header(family, stamp_ns, CAMERA_FRAME),
-        height=int(height), width=int(width), distortion_model='plumb_bob',
+        height=int(height),
+        width=int(width),
+        distortion_model='plumb_bob',
         d=family.sequence(np.zeros(5), np.float64),
         k=family.fixed(k.reshape(-1), np.float64),
         r=family.fixed(np.eye(3).reshape(-1), np.float64),
         p=family.fixed(p.reshape(-1), np.float64),
-        binning_x=0, binning_y=0,
-        roi=family.new('sensor_msgs/msg/RegionOfInterest', x_offset=0, y_offset=0, height=0,
-                       width=0, do_rectify=False),
-    )  # fmt: skip
+        binning_x=0,
+        binning_y=0,
+        roi=family.new(
+            'sensor_msgs/msg/RegionOfInterest',
+            x_offset=0,
+            y_offset=0,
+            height=0,
+            width=0,
+            do_rectify=False,
+        ),
+    )
 
 
 def _string(family: MessageFamily, text: str) -> Any:
@@ -588,8 +630,10 @@ class ConversionSummary:
         """A few lines for the terminal."""
         lines = [f'{self.frames} {self.source} frames -> {self.out_bag}']
         if self.stopped is not None:
-            lines.append(f'  {self.stopped}: stopped after {self.frames} frames; '
-                         f'{self.out_bag} is a complete bag of them')  # fmt: skip
+            lines.append(
+                f'  {self.stopped}: stopped after {self.frames} frames; '
+                f'{self.out_bag} is a complete bag of them'
+            )
         lines += [f'  {topic}: {n}' for topic, n in self.counts.items()]
         return '\n'.join(lines)
 
@@ -631,38 +675,64 @@ def write_frames(
                     break
                 t = frame.stamp_ns
                 if written_calib is None or not _same_calib(written_calib, frame.calib):
-                    bag.write(TF_STATIC_TOPIC, 'tf2_msgs/msg/TFMessage', t,
-                              tf_message(family, frame.calib, t), latched)  # fmt: skip
+                    bag.write(
+                        TF_STATIC_TOPIC,
+                        'tf2_msgs/msg/TFMessage',
+                        t,
+                        tf_message(family, frame.calib, t),
+                        latched,
+                    )
                     written_calib = frame.calib
                 header = make_header(family, t, VELO_FRAME)
                 cloud = from_xyzi(read_velodyne(frame.velodyne), header, family)
                 bag.write(CLOUD_TOPIC, 'sensor_msgs/msg/PointCloud2', t, cloud, sensor)
                 if frame.ground_truth is not None:
                     gt = to_detection3d_array(frame.ground_truth, KITTI_TYPES, header, family)
-                    bag.write(GROUND_TRUTH_TOPIC, 'vision_msgs/msg/Detection3DArray', t, gt,
-                              sensor)  # fmt: skip
+                    bag.write(
+                        GROUND_TRUTH_TOPIC, 'vision_msgs/msg/Detection3DArray', t, gt, sensor
+                    )
                 if frame.label_text is not None:
-                    bag.write(LABEL_TOPIC, 'std_msgs/msg/String', t,
-                              _string(family, frame.label_text), sensor)  # fmt: skip
-                bag.write(CALIB_TOPIC, 'std_msgs/msg/String', t,
-                          _string(family, frame.calib_text), sensor)  # fmt: skip
-                bag.write(FRAME_ID_TOPIC, 'std_msgs/msg/String', t,
-                          _string(family, frame.frame_id), sensor)  # fmt: skip
+                    bag.write(
+                        LABEL_TOPIC,
+                        'std_msgs/msg/String',
+                        t,
+                        _string(family, frame.label_text),
+                        sensor,
+                    )
+                bag.write(
+                    CALIB_TOPIC,
+                    'std_msgs/msg/String',
+                    t,
+                    _string(family, frame.calib_text),
+                    sensor,
+                )
+                bag.write(
+                    FRAME_ID_TOPIC,
+                    'std_msgs/msg/String',
+                    t,
+                    _string(family, frame.frame_id),
+                    sensor,
+                )
                 if frame.image is not None:
                     _write_image(bag, family, frame, frame.image, sensor)
                 done += 1
                 bar.update(1)
             bag.close()  # within reach of the handlers: finishing it writes to the disk too
         except KeyboardInterrupt:
-            print(f'kitti2bag: interrupted after {done} of {len(frames)} frames; '
-                  f'{out_bag} holds them', file=sys.stderr)  # fmt: skip
+            print(
+                f'kitti2bag: interrupted after {done} of {len(frames)} frames; '
+                f'{out_bag} holds them',
+                file=sys.stderr,
+            )
             raise
         except DataError as err:
-            raise DataError(f'{err}; stopped after {done} of {len(frames)} frames, which '
-                            f'{out_bag} holds') from None  # fmt: skip
+            raise DataError(
+                f'{err}; stopped after {done} of {len(frames)} frames, which {out_bag} holds'
+            ) from None
         except OutputError as err:  # the bag is closed with what reached the disk
-            raise OutputError(f'{err}; {done} of {len(frames)} frames had been sent to '
-                              'it') from None  # fmt: skip
+            raise OutputError(
+                f'{err}; {done} of {len(frames)} frames had been sent to it'
+            ) from None
         finally:
             counts = dict(bag.counts)
     if stop.requested:
@@ -671,8 +741,10 @@ def write_frames(
 
 
 def _same_calib(a: Calibration, b: Calibration) -> bool:
-    return all(np.array_equal(getattr(a, k), getattr(b, k))
-               for k in ('P2', 'R0_rect', 'Tr_velo_to_cam', 'Tr_imu_to_velo'))  # fmt: skip
+    return all(
+        np.array_equal(getattr(a, k), getattr(b, k))
+        for k in ('P2', 'R0_rect', 'Tr_velo_to_cam', 'Tr_imu_to_velo')
+    )
 
 
 def _write_image(
@@ -687,11 +759,20 @@ def _write_image(
         raise DataError(f'{path}: {err}') from None
     t = frame.image_stamp_ns
     header = make_header(family, t, CAMERA_FRAME)
-    image = family.new('sensor_msgs/msg/CompressedImage', header=header, format='png',
-                       data=family.sequence(np.frombuffer(data, np.uint8), np.uint8))  # fmt: skip
+    image = family.new(
+        'sensor_msgs/msg/CompressedImage',
+        header=header,
+        format='png',
+        data=family.sequence(np.frombuffer(data, np.uint8), np.uint8),
+    )
     bag.write(IMAGE_TOPIC, 'sensor_msgs/msg/CompressedImage', t, image, qos)
-    bag.write(CAMERA_INFO_TOPIC, 'sensor_msgs/msg/CameraInfo', t,
-              camera_info(family, frame.calib, t, size), qos)  # fmt: skip
+    bag.write(
+        CAMERA_INFO_TOPIC,
+        'sensor_msgs/msg/CameraInfo',
+        t,
+        camera_info(family, frame.calib, t, size),
+        qos,
+    )
 
 
 def convert(
@@ -711,27 +792,43 @@ def convert(
         frames, source = raw_frames(kitti_dir, ids), 'raw'
     else:
         frames, source = object_frames(kitti_dir, split, ids), 'object'
-    return write_frames(frames, out_bag, source=source, storage=storage, force=force,
-                        progress=progress)  # fmt: skip
+    return write_frames(
+        frames, out_bag, source=source, storage=storage, force=force, progress=progress
+    )
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of ``topnet kitti2bag``."""
-    parser.add_argument('kitti_dir', metavar='KITTI_DIR', type=Path,
-                        help='KITTI object root (holding training/ or testing/), one split '
-                             'folder, or a raw drive folder (velodyne_points/data/)')  # fmt: skip
+    parser.add_argument(
+        'kitti_dir',
+        metavar='KITTI_DIR',
+        type=Path,
+        help='KITTI object root (holding training/ or testing/), one split '
+        'folder, or a raw drive folder (velodyne_points/data/)',
+    )
     parser.add_argument('out_bag', metavar='OUT_BAG', type=Path, help='bag folder to create')
-    parser.add_argument('--split', choices=('training', 'testing'), default='training',
-                        help='object split under KITTI_DIR (default training)')  # fmt: skip
-    parser.add_argument('--ids', metavar='A-B',
-                        help='frame numbers: A-B inclusive, A, or a comma list')  # fmt: skip
+    parser.add_argument(
+        '--split',
+        choices=('training', 'testing'),
+        default='training',
+        help='object split under KITTI_DIR (default training)',
+    )
+    parser.add_argument(
+        '--ids', metavar='A-B', help='frame numbers: A-B inclusive, A, or a comma list'
+    )
     add_output_arguments(parser)
 
 
 def run(args: argparse.Namespace) -> int:
     """``topnet kitti2bag``."""
-    summary = convert(args.kitti_dir, args.out_bag, split=args.split, ids=args.ids,
-                      storage=args.storage, force=args.force,
-                      progress=not args.no_progress)  # fmt: skip
+    summary = convert(
+        args.kitti_dir,
+        args.out_bag,
+        split=args.split,
+        ids=args.ids,
+        storage=args.storage,
+        force=args.force,
+        progress=not args.no_progress,
+    )
     print(summary.report())
     return summary.exit_code

@@ -42,10 +42,13 @@ def frame_loader(dataset: GridFrameDataset, workers: int = 0) -> torch.utils.dat
         raise ConfigError(f'workers must be >= 0, got {workers}')
     # With batch_size=None collate_fn gets one frame, not the list torch's stubs say.
     return torch.utils.data.DataLoader(
-        dataset, batch_size=None, shuffle=False, num_workers=workers,
+        dataset,
+        batch_size=None,
+        shuffle=False,
+        num_workers=workers,
         collate_fn=_unbatched,  # type: ignore[arg-type]
         generator=torch.Generator().manual_seed(0),  # leaves torch's global RNG alone
-    )  # fmt: skip
+    )
 
 
 def detect_frames(
@@ -88,9 +91,14 @@ def predict_split(
     from topnet_ros.commands.progress import Progress
 
     dataset = GridFrameDataset(
-        split_dir, frame_ids, spec=pipeline.grid_spec, features=pipeline.feature_set,
-        labels=labels, cache_dir=cache_dir, sensor_height=pipeline.sensor_height,
-    )  # fmt: skip
+        split_dir,
+        frame_ids,
+        spec=pipeline.grid_spec,
+        features=pipeline.feature_set,
+        labels=labels,
+        cache_dir=cache_dir,
+        sensor_height=pipeline.sensor_height,
+    )
     out_dir = None if results_out is None else Path(results_out)
     if out_dir is not None:
         try:

@@ -149,9 +149,14 @@ def run(args: argparse.Namespace) -> int:
     low = min(args.doubtful, *confident.values())
     pipeline.score_thresholds = class_thresholds(low, pipeline.class_names, low)
     out_split = _prepare_out(args.out, args.force)
-    dataset = GridFrameDataset(split_dir, ids, spec=pipeline.grid_spec,
-                               features=pipeline.feature_set, labels=False,
-                               sensor_height=pipeline.sensor_height)  # fmt: skip
+    dataset = GridFrameDataset(
+        split_dir,
+        ids,
+        spec=pipeline.grid_spec,
+        features=pipeline.feature_set,
+        labels=False,
+        sensor_height=pipeline.sensor_height,
+    )
     labels: Counter[str] = Counter()
     regions: Counter[str] = Counter()
     with Progress(len(ids), 'scans', desc='pseudo-label', enabled=not args.no_progress) as bar:
@@ -167,17 +172,25 @@ def run(args: argparse.Namespace) -> int:
                     objects.append(_dontcare(obj))
                     regions[obj.type] += 1
             write_label(out_split / 'label_2' / f'{frame.frame_id}.txt', objects)
-            _link(split_dir / 'velodyne' / f'{frame.frame_id}.bin',
-                  out_split / 'velodyne' / f'{frame.frame_id}.bin')  # fmt: skip
-            shutil.copyfile(split_dir / 'calib' / f'{frame.frame_id}.txt',
-                            out_split / 'calib' / f'{frame.frame_id}.txt')  # fmt: skip
+            _link(
+                split_dir / 'velodyne' / f'{frame.frame_id}.bin',
+                out_split / 'velodyne' / f'{frame.frame_id}.bin',
+            )
+            shutil.copyfile(
+                split_dir / 'calib' / f'{frame.frame_id}.txt',
+                out_split / 'calib' / f'{frame.frame_id}.txt',
+            )
             bar.update(1, labels=sum(labels.values()))
     (args.out / 'ImageSets' / 'train.txt').write_text(''.join(f'{i}\n' for i in ids))
     record = {
-        'model': str(model), 'data': str(split_dir), 'frames': len(ids),
-        'confident': confident, 'doubtful': args.doubtful,
-        'labels': dict(labels), 'dontcare': dict(regions),
-    }  # fmt: skip
+        'model': str(model),
+        'data': str(split_dir),
+        'frames': len(ids),
+        'confident': confident,
+        'doubtful': args.doubtful,
+        'labels': dict(labels),
+        'dontcare': dict(regions),
+    }
     (args.out / 'pseudo_labels.json').write_text(json.dumps(record, indent=2) + '\n')
     summary = ', '.join(f'{c} {labels[c]} (+{regions[c]} doubtful)' for c in confident)
     print(f'{args.out}: {len(ids)} scans of {split_dir} labelled by {model}: {summary}')

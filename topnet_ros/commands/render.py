@@ -53,9 +53,15 @@ if TYPE_CHECKING:
 
 # The label boxes of the grid picture in a colour per KITTI type; other types are drawn grey.
 LABEL_TYPE_COLOURS = {
-    'Car': '#1f77b4', 'Van': '#17becf', 'Truck': '#9467bd', 'Pedestrian': '#d62728',
-    'Person_sitting': '#e377c2', 'Cyclist': '#2ca02c', 'Tram': '#8c564b', 'Misc': '#7f7f7f',
-}  # fmt: skip
+    'Car': '#1f77b4',
+    'Van': '#17becf',
+    'Truck': '#9467bd',
+    'Pedestrian': '#d62728',
+    'Person_sitting': '#e377c2',
+    'Cyclist': '#2ca02c',
+    'Tram': '#8c564b',
+    'Misc': '#7f7f7f',
+}
 HEIGHT_DIFF_MAX_M = 2.5  # colour scale of the height-difference panel (m)
 
 # Detections are drawn in kitti_constants.class_colour, as the node's markers are; label
@@ -208,26 +214,35 @@ class MatchReport:
     def lines(self, name: str = 'frame') -> list[str]:
         """The report as text lines: a summary, then label boxes by distance, then the
         false positives by score."""
-        per_class = ', '.join(f'{c} {found}/{labelled} found, {fp} false positive'
-                              f'{"" if fp == 1 else "s"}'
-                              for c, (found, labelled, fp) in self.counts().items())  # fmt: skip
-        out = [f'{name}: {len(self.found)} of {len(self.labels)} label boxes found, '
-               f'{len(self.false_positives)} false positives at BEV IoU >= '
-               f'{self.iou_threshold:g} ({per_class})']  # fmt: skip
+        per_class = ', '.join(
+            f'{c} {found}/{labelled} found, {fp} false positive{"" if fp == 1 else "s"}'
+            for c, (found, labelled, fp) in self.counts().items()
+        )
+        out = [
+            f'{name}: {len(self.found)} of {len(self.labels)} label boxes found, '
+            f'{len(self.false_positives)} false positives at BEV IoU >= '
+            f'{self.iou_threshold:g} ({per_class})'
+        ]
         width = max([len(_label_name(m)) for m in self.labels] + [10])
         for m in sorted(self.labels, key=lambda m: m.distance_m):
             if m.found:
                 what = f'IoU {m.iou:.2f}, score {m.score:.2f}'
             else:
                 what = f'best IoU {m.iou:.2f}'
-            out.append(f'  {"found" if m.found else "missed":14s} {_label_name(m):{width}s} '
-                       f'{m.distance_m:5.1f} m  {what}')  # fmt: skip
+            out.append(
+                f'  {"found" if m.found else "missed":14s} {_label_name(m):{width}s} '
+                f'{m.distance_m:5.1f} m  {what}'
+            )
         for f in self.false_positives:
-            on = '' if f.overlap_type is None else (
-                f', overlaps a {f.overlap_type} label box at IoU {f.overlap_iou:.2f}'
-            )  # fmt: skip
-            out.append(f'  {"false positive":14s} {f.class_name:{width}s} {f.distance_m:5.1f} m'
-                       f'  score {f.score:.2f}{on}')  # fmt: skip
+            on = (
+                ''
+                if f.overlap_type is None
+                else (f', overlaps a {f.overlap_type} label box at IoU {f.overlap_iou:.2f}')
+            )
+            out.append(
+                f'  {"false positive":14s} {f.class_name:{width}s} {f.distance_m:5.1f} m'
+                f'  score {f.score:.2f}{on}'
+            )
         return out
 
 
@@ -272,14 +287,17 @@ def match_report(
     label_names = class_names if label_names is None else tuple(label_names)
     det_label = np.asarray(detections.label)
     if len(det_label) and (det_label.min() < 0 or det_label.max() >= len(class_names)):
-        raise DataError(f'match_report: detection labels {sorted(set(det_label.tolist()))} are '
-                        f'not all indices into the classes {list(class_names)}')  # fmt: skip
+        raise DataError(
+            f'match_report: detection labels {sorted(set(det_label.tolist()))} are '
+            f'not all indices into the classes {list(class_names)}'
+        )
     det_class = [class_names[k] for k in det_label]
     label_type = [_box_name(label_names, k) for k in np.asarray(labels.label)]
     label_class = [CLASS_ALIASES.get(t, t) for t in label_type]
     iou = rotated_iou(torch.from_numpy(detections.bev()), torch.from_numpy(labels.bev())).numpy()
-    same = (np.array(det_class, dtype=object)[:, None]
-            == np.array(label_class, dtype=object)[None, :]).astype(bool)  # fmt: skip
+    same = (
+        np.array(det_class, dtype=object)[:, None] == np.array(label_class, dtype=object)[None, :]
+    ).astype(bool)
     det_dist = np.hypot(detections.data[:, 0], detections.data[:, 1])
     label_dist = np.hypot(labels.data[:, 0], labels.data[:, 1])
 
@@ -299,20 +317,36 @@ def match_report(
             continue
         d = int(found_by[k])
         if d >= 0:
-            matches.append(LabelMatch(k, label_type[k], cls, float(label_dist[k]), d,
-                                      float(iou[d, k]), float(detections.score[d])))  # fmt: skip
+            matches.append(
+                LabelMatch(
+                    k,
+                    label_type[k],
+                    cls,
+                    float(label_dist[k]),
+                    d,
+                    float(iou[d, k]),
+                    float(detections.score[d]),
+                )
+            )
         else:
             best_iou = float(iou[same[:, k], k].max()) if same[:, k].any() else 0.0
-            matches.append(LabelMatch(k, label_type[k], cls, float(label_dist[k]), -1, best_iou,
-                                      math.nan))  # fmt: skip
+            matches.append(
+                LabelMatch(k, label_type[k], cls, float(label_dist[k]), -1, best_iou, math.nan)
+            )
     false_positives = []
     for d in unmatched:
         k = int(np.argmax(iou[d])) if iou.shape[1] else -1
         overlaps = k >= 0 and iou[d, k] > 0
-        false_positives.append(FalsePositive(
-            d, det_class[d], float(det_dist[d]), float(detections.score[d]),
-            label_type[k] if overlaps else None, float(iou[d, k]) if overlaps else 0.0,
-        ))  # fmt: skip
+        false_positives.append(
+            FalsePositive(
+                d,
+                det_class[d],
+                float(det_dist[d]),
+                float(detections.score[d]),
+                label_type[k] if overlaps else None,
+                float(iou[d, k]) if overlaps else 0.0,
+            )
+        )
     return MatchReport(class_names, tuple(matches), tuple(false_positives), float(iou_threshold))
 
 
@@ -452,8 +486,10 @@ def grid_figure(
 
 def _default_title(grid: GridMap) -> str:
     plane = '' if grid.ground_plane is None else ', ground removed'
-    return (f'{grid.features.name} grid, {grid.spec.cell_size:g} m cells, '
-            f'{grid.points_in_fov} points in view{plane}')  # fmt: skip
+    return (
+        f'{grid.features.name} grid, {grid.spec.cell_size:g} m cells, '
+        f'{grid.points_in_fov} points in view{plane}'
+    )
 
 
 def _draw_layers(fig: Any, axes: list[Any], grid: GridMap) -> None:
@@ -471,24 +507,35 @@ def _draw_layers(fig: Any, axes: list[Any], grid: GridMap) -> None:
     obs_max = max(float(layers['observations'].max()), 2.0)
     panels = [
         ('intensity (mean reflectance)', layers['intensity'], occupied, Normalize(0.0, 1.0)),
-        ('height difference z_max - z_min (m)', layers['z_max'] - layers['z_min'], occupied,
-         Normalize(0.0, HEIGHT_DIFF_MAX_M)),
+        (
+            'height difference z_max - z_min (m)',
+            layers['z_max'] - layers['z_min'],
+            occupied,
+            Normalize(0.0, HEIGHT_DIFF_MAX_M),
+        ),
         ('detections (points per cell)', layers['detections'], occupied, LogNorm(1.0, det_max)),
-        ('observations (rays per cell)', layers['observations'], observed,
-         LogNorm(1.0, obs_max)),
+        ('observations (rays per cell)', layers['observations'], observed, LogNorm(1.0, obs_max)),
         ('decay rate as 1 - exp(-lambda cell)', hit_probability, observed, Normalize(0.0, 1.0)),
-    ]  # fmt: skip
+    ]
     extent = (spec.y_range[1], spec.y_range[0], spec.x_range[0], spec.x_range[1])
     cmap = plt.get_cmap('coolwarm').with_extremes(bad='white')
     for ax, (name, values, valid, norm) in zip(axes, panels):
         shown = np.ma.masked_array(values, mask=~valid)[:, ::-1]  # column 0 = +y (left)
-        image = ax.imshow(shown, origin='lower', extent=extent, cmap=cmap, norm=norm,
-                          interpolation='nearest')  # fmt: skip
+        image = ax.imshow(
+            shown, origin='lower', extent=extent, cmap=cmap, norm=norm, interpolation='nearest'
+        )
         fig.colorbar(image, ax=ax, shrink=0.8)
         ax.set_title(name)
     grey = np.ma.masked_array(np.ones(spec.shape), mask=~occupied)[:, ::-1]
-    axes[5].imshow(grey, origin='lower', extent=extent, cmap='Greys', vmin=0.0, vmax=2.0,
-                   interpolation='nearest')  # fmt: skip
+    axes[5].imshow(
+        grey,
+        origin='lower',
+        extent=extent,
+        cmap='Greys',
+        vmin=0.0,
+        vmax=2.0,
+        interpolation='nearest',
+    )
     for ax in axes:
         ax.set_xlim(extent[0], extent[1])
         ax.set_ylim(extent[2], extent[3])
@@ -506,13 +553,23 @@ def _draw_boxes(ax: Any, boxes: Any, class_names: tuple[str, ...]) -> int:
         name = _box_name(class_names, label)
         colour = LABEL_TYPE_COLOURS.get(name, '#555555')
         ring = np.vstack([box_corners, box_corners[:1]])
-        ax.plot(ring[:, 1], ring[:, 0], color=colour, linewidth=1.4,
-                label=None if name in seen else name)  # fmt: skip
+        ax.plot(
+            ring[:, 1],
+            ring[:, 0],
+            color=colour,
+            linewidth=1.4,
+            label=None if name in seen else name,
+        )
         # The front edge marks the heading; the dashed rectangle is the axis-aligned box.
         ax.plot(box_corners[[0, 3], 1], box_corners[[0, 3], 0], color=colour, linewidth=2.8)
         lo, hi = box_corners.min(axis=0), box_corners.max(axis=0)
-        ax.plot([lo[1], hi[1], hi[1], lo[1], lo[1]], [lo[0], lo[0], hi[0], hi[0], lo[0]],
-                color=colour, linewidth=0.7, linestyle='--')  # fmt: skip
+        ax.plot(
+            [lo[1], hi[1], hi[1], lo[1], lo[1]],
+            [lo[0], lo[0], hi[0], hi[0], lo[0]],
+            color=colour,
+            linewidth=0.7,
+            linestyle='--',
+        )
         seen.add(name)
     if seen:
         ax.legend(loc='upper right', fontsize='small')
@@ -606,8 +663,9 @@ def detection_figure(
     if detections is None:
         axes[5].set_title(f'label boxes ({n_lab}, dashed) over occupied cells')
     else:
-        axes[5].set_title(f'detections ({0 if dets is None else len(dets)}), label boxes '
-                          f'({n_lab}, dashed)')  # fmt: skip
+        axes[5].set_title(
+            f'detections ({0 if dets is None else len(dets)}), label boxes ({n_lab}, dashed)'
+        )
     _legend(axes[5], dets, class_names, labs is not None)
     drawn_image: list[DrawnBox] = []
     if image_ax is not None and image is not None:
@@ -680,8 +738,15 @@ def _draw_label_outlines(ax: Any, corners: np.ndarray) -> None:
     # Above the detections (zorder 3): dashed, a label box leaves the detection on it visible.
     for box in corners:
         ring = np.vstack([box, box[:1]])
-        ax.plot(ring[:, 1], ring[:, 0], color=LABEL_COLOUR_BEV, linewidth=1.1, linestyle='--',
-                gid='label', zorder=3)  # fmt: skip
+        ax.plot(
+            ring[:, 1],
+            ring[:, 0],
+            color=LABEL_COLOUR_BEV,
+            linewidth=1.1,
+            linestyle='--',
+            gid='label',
+            zorder=3,
+        )
 
 
 def _draw_detections_bev(
@@ -691,27 +756,59 @@ def _draw_detections_bev(
         label = int(dets.label[k])
         colour = class_colour(_box_name(class_names, label))
         ring = np.vstack([box, box[:1]])
-        ax.plot(ring[:, 1], ring[:, 0], color=colour, linewidth=1.2, path_effects=_stroke(1.2),
-                gid='detection')  # fmt: skip
+        ax.plot(
+            ring[:, 1],
+            ring[:, 0],
+            color=colour,
+            linewidth=1.2,
+            path_effects=_stroke(1.2),
+            gid='detection',
+        )
         x, y, length, yaw = dets.data[k, 0], dets.data[k, 1], dets.data[k, 3], dets.data[k, 6]
         front = (x + length / 2 * math.cos(yaw), y + length / 2 * math.sin(yaw))
-        ax.plot([y, front[1]], [x, front[0]], color=colour, linewidth=1.2,
-                path_effects=_stroke(1.2), gid='heading')  # fmt: skip
+        ax.plot(
+            [y, front[1]],
+            [x, front[0]],
+            color=colour,
+            linewidth=1.2,
+            path_effects=_stroke(1.2),
+            gid='heading',
+        )
         # The score at the box's left-most corner (the panel's left is +y), clear of the box.
         top = box[np.argmax(box[:, 1])]
-        ax.text(top[1] + 0.3, top[0], f'{dets.score[k]:.2f}', fontsize=5, color='black',
-                ha='right', va='center', clip_on=True, gid='score')  # fmt: skip
+        ax.text(
+            top[1] + 0.3,
+            top[0],
+            f'{dets.score[k]:.2f}',
+            fontsize=5,
+            color='black',
+            ha='right',
+            va='center',
+            clip_on=True,
+            gid='score',
+        )
 
 
 def _legend(ax: Any, dets: Any, class_names: tuple[str, ...], with_labels: bool) -> None:
     from matplotlib.lines import Line2D
 
-    handles = [Line2D([], [], color=class_colour(name), linewidth=1.6,
-                      path_effects=_stroke(1.6), label=f'{name} detection')
-               for name in class_names]  # fmt: skip
+    handles = [
+        Line2D(
+            [],
+            [],
+            color=class_colour(name),
+            linewidth=1.6,
+            path_effects=_stroke(1.6),
+            label=f'{name} detection',
+        )
+        for name in class_names
+    ]
     if with_labels:
-        handles.append(Line2D([], [], color=LABEL_COLOUR_BEV, linewidth=1.1, linestyle='--',
-                              label='label box'))  # fmt: skip
+        handles.append(
+            Line2D(
+                [], [], color=LABEL_COLOUR_BEV, linewidth=1.1, linestyle='--', label='label box'
+            )
+        )
     if dets is not None or with_labels:
         ax.legend(handles=handles, loc='upper right', fontsize='small', framealpha=0.85)
 
@@ -745,8 +842,9 @@ def _draw_photo(
     if dets is not None:
         segments, visible = project_box_edges(dets, calib, (width, height))
         drawn += _draw_photo_detections(ax, dets, class_names, segments, visible)
-    ax.set_title('image_2 with the boxes projected (detections solid, front face thick; '
-                 'label boxes dashed)')  # fmt: skip
+    ax.set_title(
+        'image_2 with the boxes projected (detections solid, front face thick; label boxes dashed)'
+    )
     _legend(ax, dets, class_names, labs is not None)
     return drawn
 
@@ -761,10 +859,12 @@ def _draw_photo_labels(
     for k in range(len(labs)):
         if visible[k].any():
             edges = segments[k][visible[k]]
-            drawn.append(DrawnBox('label', k, _box_name(label_names, int(labs.label[k])), 1.0,
-                                  edges))  # fmt: skip
-            lines = LineCollection(edges, colors=LABEL_COLOUR_IMAGE, linewidths=0.8,
-                                   linestyles='--', zorder=3)  # fmt: skip
+            drawn.append(
+                DrawnBox('label', k, _box_name(label_names, int(labs.label[k])), 1.0, edges)
+            )
+            lines = LineCollection(
+                edges, colors=LABEL_COLOUR_IMAGE, linewidths=0.8, linestyles='--', zorder=3
+            )
             lines.set_gid('label')
             ax.add_collection(lines)
     return drawn
@@ -788,9 +888,14 @@ def _draw_photo_detections(
         name = _box_name(class_names, int(dets.label[k]))
         colour = class_colour(name)
         drawn.append(DrawnBox('detection', int(k), name, float(dets.score[k]), edges))
-        ax.add_collection(LineCollection(edges, colors=[colour],
-                                         linewidths=np.where(front, 2.2, 1.2)[visible[k]],
-                                         gid='detection'))  # fmt: skip
+        ax.add_collection(
+            LineCollection(
+                edges,
+                colors=[colour],
+                linewidths=np.where(front, 2.2, 1.2)[visible[k]],
+                gid='detection',
+            )
+        )
         corner = np.nanmin(edges.reshape(-1, 2), axis=0)
         u, v = float(corner[0]), max(float(corner[1]) - 2.0, 0.0)
         # Boxes side by side far away would print their scores over each other: lift a
@@ -798,9 +903,18 @@ def _draw_photo_detections(
         while any(abs(u - pu) < TEXT_PX[0] and abs(v - pv) < TEXT_PX[1] for pu, pv in placed):
             v -= TEXT_PX[1]
         placed.append((u, v))
-        ax.text(u, v, f'{name[:3]} {dets.score[k]:.2f}', fontsize=6, color=colour,
-                ha='left', va='bottom', clip_on=True, path_effects=_stroke(0.2),
-                gid='score')  # fmt: skip
+        ax.text(
+            u,
+            v,
+            f'{name[:3]} {dets.score[k]:.2f}',
+            fontsize=6,
+            color=colour,
+            ha='left',
+            va='bottom',
+            clip_on=True,
+            path_effects=_stroke(0.2),
+            gid='score',
+        )
     return drawn
 
 
@@ -811,16 +925,22 @@ def _draw_photo_detections(
 def is_bag(path: Path) -> bool:
     """A rosbag2 bag: a folder with metadata.yaml, or a lone .mcap / .db3 file."""
     return (path.is_dir() and (path / 'metadata.yaml').is_file()) or path.suffix in (
-        '.mcap', '.db3'
-    )  # fmt: skip
+        '.mcap',
+        '.db3',
+    )
 
 
 def load_kitti_frame(split_dir: Path, frame: str, fov: str) -> Scan:
     """A KITTI-format frame: its scan, camera crop (or ``fov``) and label boxes."""
     from topnet_ros.data.kitti import read_velodyne
 
-    return _kitti_scan(read_velodyne(split_dir / 'velodyne' / f'{frame}.bin'),
-                       split_dir, frame, fov, f'{split_dir.name} {frame}')  # fmt: skip
+    return _kitti_scan(
+        read_velodyne(split_dir / 'velodyne' / f'{frame}.bin'),
+        split_dir,
+        frame,
+        fov,
+        f'{split_dir.name} {frame}',
+    )
 
 
 def _kitti_scan(points: np.ndarray, split_dir: Path, frame: str, fov: str, name: str) -> Scan:
@@ -837,8 +957,14 @@ def _kitti_scan(points: np.ndarray, split_dir: Path, frame: str, fov: str, name:
         objects = [o for o in read_label(label_path) if o.type != 'DontCare']
         boxes = objects_to_boxes(objects, calib, KITTI_TYPES)
     crop = _fov(fov, calib)
-    return Scan(name, points, crop, boxes, calib=calib,
-                image_path=image_path if image_path.is_file() else None)  # fmt: skip
+    return Scan(
+        name,
+        points,
+        crop,
+        boxes,
+        calib=calib,
+        image_path=image_path if image_path.is_file() else None,
+    )
 
 
 def load_velodyne_file(path: Path, fov: str) -> Scan:
@@ -868,8 +994,11 @@ def load_bag_message(path: Path, topic: str | None, index: int, fov: str) -> Sca
             if k == index:
                 points, _ = to_xyzi(reader.deserialize(raw, POINTCLOUD2))
                 crop = _fov('angle' if fov in ('auto', 'camera') else fov, None)
-                return Scan(f'{path.name} {topic} #{index} ({log_ns} ns)',
-                            np.ascontiguousarray(points), crop)  # fmt: skip
+                return Scan(
+                    f'{path.name} {topic} #{index} ({log_ns} ns)',
+                    np.ascontiguousarray(points),
+                    crop,
+                )
     raise DataError(f'{path}: topic {topic} has fewer than {index + 1} messages')
 
 
@@ -906,32 +1035,54 @@ def load_scan(args: argparse.Namespace) -> Scan:
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``topnet render``."""
-    parser.add_argument('source', help='KITTI root or split folder, a velodyne .bin, or a '
-                        'rosbag2 bag (folder, .mcap or .db3)')  # fmt: skip
+    parser.add_argument(
+        'source',
+        help='KITTI root or split folder, a velodyne .bin, or a '
+        'rosbag2 bag (folder, .mcap or .db3)',
+    )
     parser.add_argument('--frame', help='KITTI frame id, e.g. 000001 (default: the first)')
     parser.add_argument('--split', default='training', help='KITTI split under the root')
     parser.add_argument('--topic', help='bag: the PointCloud2 topic (default: the only one)')
     parser.add_argument('--index', type=int, default=0, help='bag: which message (from 0)')
-    parser.add_argument('--features', help=f'feature set: {sorted(FEATURE_SETS)} or F1star '
-                        '(F1* draws the grid with the ground removed); default F1, or the '
-                        "model's with --model")  # fmt: skip
-    parser.add_argument('--cell-size', type=float, help="cell size in m (default 0.15, or the "
-                        "model's with --model)")  # fmt: skip
-    parser.add_argument('--fov', choices=('auto', 'camera', 'angle', 'off'), default='auto',
-                        help='crop: camera (KITTI calib; the default for KITTI), angle '
-                        '(-40..41 degrees; the default for bags), off')  # fmt: skip
-    parser.add_argument('--sensor-height', type=float, default=KITTI_SENSOR_HEIGHT_M,
-                        help='m above ground')  # fmt: skip
+    parser.add_argument(
+        '--features',
+        help=f'feature set: {sorted(FEATURE_SETS)} or F1star '
+        '(F1* draws the grid with the ground removed); default F1, or the '
+        "model's with --model",
+    )
+    parser.add_argument(
+        '--cell-size',
+        type=float,
+        help="cell size in m (default 0.15, or the model's with --model)",
+    )
+    parser.add_argument(
+        '--fov',
+        choices=('auto', 'camera', 'angle', 'off'),
+        default='auto',
+        help='crop: camera (KITTI calib; the default for KITTI), angle '
+        '(-40..41 degrees; the default for bags), off',
+    )
+    parser.add_argument(
+        '--sensor-height', type=float, default=KITTI_SENSOR_HEIGHT_M, help='m above ground'
+    )
     parser.add_argument('--no-boxes', action='store_true', help='do not draw label boxes')
-    parser.add_argument('--model', metavar='PATH|default',
-                        help="run this detector on the scan (with the picture's crop) and draw "
-                        "its boxes; 'default' is the model shipped with the package")  # fmt: skip
-    parser.add_argument('--score-threshold', type=float, metavar='T',
-                        help="with --model: keep detections scoring >= T (default: the model's "
-                        'thresholds)')  # fmt: skip
-    parser.add_argument('--image', action='store_true',
-                        help='KITTI frame: add a panel with its image_2 photo and the boxes '
-                        'projected into it')  # fmt: skip
+    parser.add_argument(
+        '--model',
+        metavar='PATH|default',
+        help="run this detector on the scan (with the picture's crop) and draw "
+        "its boxes; 'default' is the model shipped with the package",
+    )
+    parser.add_argument(
+        '--score-threshold',
+        type=float,
+        metavar='T',
+        help="with --model: keep detections scoring >= T (default: the model's thresholds)",
+    )
+    parser.add_argument(
+        '--image',
+        action='store_true',
+        help='KITTI frame: add a panel with its image_2 photo and the boxes projected into it',
+    )
     parser.add_argument('-o', '--output', help='PNG to write (default: render_<scan>.png)')
 
 
@@ -941,13 +1092,19 @@ def load_pipeline(model: str, score_threshold: float | None, sensor_height: floa
 
     path = default_model_path() if model == 'default' else Path(model)
     if not path.is_file():
-        hint = ('the package has no trained model yet' if model == 'default'
-                else 'give a model file, or --model default')  # fmt: skip
+        hint = (
+            'the package has no trained model yet'
+            if model == 'default'
+            else 'give a model file, or --model default'
+        )
         raise DataError(f'--model: {path} does not exist ({hint})')
     # Without --score-threshold: what the node publishes (the model's tuned thresholds).
-    return Pipeline.from_checkpoint(path, score_thresholds=score_threshold,
-                                    tuned_thresholds=score_threshold is None,
-                                    sensor_height=sensor_height)  # fmt: skip
+    return Pipeline.from_checkpoint(
+        path,
+        score_thresholds=score_threshold,
+        tuned_thresholds=score_threshold is None,
+        sensor_height=sensor_height,
+    )
 
 
 def read_image(path: Path) -> np.ndarray:
@@ -976,8 +1133,10 @@ def run(args: argparse.Namespace) -> int:
     image = None
     if args.image:
         if scan.image_path is None:
-            raise DataError(f'--image: {scan.name} has no image_2 photo (a KITTI frame with '
-                            'image_2/<id>.png is needed)')  # fmt: skip
+            raise DataError(
+                f'--image: {scan.name} has no image_2 photo (a KITTI frame with '
+                'image_2/<id>.png is needed)'
+            )
         image = read_image(scan.image_path)
     result = None
     if pipeline is not None:
@@ -990,12 +1149,15 @@ def run(args: argparse.Namespace) -> int:
     if result is not None and spec == result.grid.spec and features == result.grid.features:
         grid = result.grid  # the picture shows what the detector saw
     else:
-        grid = build_grid(scan.points, spec, features, fov=scan.fov,
-                          sensor_height=args.sensor_height)  # fmt: skip
+        grid = build_grid(
+            scan.points, spec, features, fov=scan.fov, sensor_height=args.sensor_height
+        )
     stem = ''.join(ch if ch.isalnum() else '_' for ch in scan.name).strip('_')
     output = Path(args.output) if args.output else Path(f'render_{stem}.png')
-    title = (f'{scan.name}: {features.name}, {spec.cell_size:g} m cells, '
-             f'{grid.points_in_fov} of {len(scan.points)} points in view')  # fmt: skip
+    title = (
+        f'{scan.name}: {features.name}, {spec.cell_size:g} m cells, '
+        f'{grid.points_in_fov} of {len(scan.points)} points in view'
+    )
     labels = None if args.no_boxes else scan.boxes
     if pipeline is None and image is None:
         render_grid(grid, output, boxes=labels, class_names=scan.class_names, title=title)
@@ -1006,14 +1168,20 @@ def run(args: argparse.Namespace) -> int:
             thresholds = ', '.join(f'{c} {t:g}' for c, t in pairs)
             title += f'; model {pipeline.source} (scores >= {thresholds})'
         drawn = detection_figure(
-            grid, detections=dets, class_names=pipeline.class_names if pipeline else (),
-            labels=labels, label_names=scan.class_names, image=image, calib=scan.calib,
+            grid,
+            detections=dets,
+            class_names=pipeline.class_names if pipeline else (),
+            labels=labels,
+            label_names=scan.class_names,
+            image=image,
+            calib=scan.calib,
             title=title,
-        )  # fmt: skip
+        )
         save_figure(drawn.figure, output)
     if result is not None and pipeline is not None and scan.boxes is not None:
-        report = match_report(result.detections, scan.boxes, pipeline.class_names,
-                              label_names=scan.class_names)  # fmt: skip
+        report = match_report(
+            result.detections, scan.boxes, pipeline.class_names, label_names=scan.class_names
+        )
         print('\n'.join(report.lines(scan.name)))
     print(f'wrote {output}')
     return 0

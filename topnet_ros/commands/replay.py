@@ -102,17 +102,22 @@ class ReplaySummary:
             held = self.counts.get(OUTPUT_TOPICS.detections.bag_topic(), 0)
             lines[0] += f'; it holds the outputs of {held} of them'
         if self.first_stamp_ns is not None:
-            lines.append(f'  stamps {_fmt_stamp(self.first_stamp_ns)} .. '
-                         f'{_fmt_stamp(self.last_stamp_ns)}')  # fmt: skip
+            lines.append(
+                f'  stamps {_fmt_stamp(self.first_stamp_ns)} .. {_fmt_stamp(self.last_stamp_ns)}'
+            )
         if self.recovered is not None:
             lines.append(f'  input: {self.recovered}')
         lines.extend(f'  rejected: {e}' for e in self.errors)
         if self.stopped is not None:
-            kept = '' if self.output_fault else (
-                f'; {self.out_bag} is a complete bag of everything before it'
-            )  # fmt: skip
-            lines.append(f'  stopped early after {self.clouds_read} of {self.clouds_total} '
-                         f'clouds: {self.stopped}{kept}')  # fmt: skip
+            kept = (
+                ''
+                if self.output_fault
+                else (f'; {self.out_bag} is a complete bag of everything before it')
+            )
+            lines.append(
+                f'  stopped early after {self.clouds_read} of {self.clouds_total} '
+                f'clouds: {self.stopped}{kept}'
+            )
         lines.append('  written: ' + ', '.join(f'{t} {n}' for t, n in self.counts.items()))
         return '\n'.join(lines)
 
@@ -221,12 +226,23 @@ def replay_bag(
             conns = cloud_conns
         prepare_output(out_bag, force)
         writer = BagWriter(out_bag, storage, core.family.typestore)
-        bar = Progress(summary.clouds_total, 'scans', desc='replay', stream=stream,
-                       enabled=progress)  # fmt: skip
+        bar = Progress(
+            summary.clouds_total, 'scans', desc='replay', stream=stream, enabled=progress
+        )
         try:
             with StopSignals() as interrupt, bar:
-                _replay_loop(reader, writer, core, conns, name, summary, interrupt, bar,
-                             on_output, copy_input)  # fmt: skip
+                _replay_loop(
+                    reader,
+                    writer,
+                    core,
+                    conns,
+                    name,
+                    summary,
+                    interrupt,
+                    bar,
+                    on_output,
+                    copy_input,
+                )
             if summary.last_log_ns is not None and summary.diagnosed_clouds != summary.clouds_read:
                 # The final counts, however the replay ended.
                 _write_diagnostics(writer, core, summary.last_log_ns, summary)
@@ -335,8 +351,15 @@ def _reject(summary: ReplaySummary, error: str) -> None:
 
 def _copy(writer: BagWriter, conn: Connection, log_ns: int, raw: bytes | memoryview) -> None:
     msgdef, digest = connection_msgdef(conn)
-    writer.write_raw(conn.topic, conn.msgtype, log_ns, raw, msgdef=msgdef, digest=digest,
-                     qos=connection_qos(conn))  # fmt: skip
+    writer.write_raw(
+        conn.topic,
+        conn.msgtype,
+        log_ns,
+        raw,
+        msgdef=msgdef,
+        digest=digest,
+        qos=connection_qos(conn),
+    )
 
 
 def _write(writer: BagWriter, output: OutputTopic, log_ns: int, msg: Any, layer: str = '') -> None:
@@ -405,8 +428,14 @@ def load_node_config(params: str | Path | None = None, model: str | Path | None 
             raise ConfigError(f'{path}: cannot read the parameter file: {describe(err)}') from None
         block = None
         if isinstance(doc, Mapping):
-            block = next((v['ros__parameters'] for v in doc.values()
-                          if isinstance(v, Mapping) and 'ros__parameters' in v), None)  # fmt: skip
+            block = next(
+                (
+                    v['ros__parameters']
+                    for v in doc.values()
+                    if isinstance(v, Mapping) and 'ros__parameters' in v
+                ),
+                None,
+            )
         if not isinstance(block, Mapping):
             raise ConfigError(f'{path}: no "<node>: ros__parameters:" block')
         values = flatten_parameters(block)
@@ -433,22 +462,35 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags of ``topnet replay``."""
     parser.add_argument('in_bag', metavar='IN_BAG', type=Path, help='rosbag2 bag (mcap/sqlite3)')
     parser.add_argument('out_bag', metavar='OUT_BAG', type=Path, help='bag to write')
-    parser.add_argument('--topic', metavar='T',
-                        help='PointCloud2 topic (default: the bag\'s only one)')  # fmt: skip
-    parser.add_argument('--model', metavar='M', type=Path,
-                        help='model file (default: model_path of --params, else the built-in '
-                             'model)')  # fmt: skip
-    parser.add_argument('--params', metavar='YAML', type=Path,
-                        help='node parameter file (config/detector.yaml format)')  # fmt: skip
-    parser.add_argument('--copy-input', action='store_true',
-                        help='also copy the input topics (labels among them)')  # fmt: skip
+    parser.add_argument(
+        '--topic', metavar='T', help="PointCloud2 topic (default: the bag's only one)"
+    )
+    parser.add_argument(
+        '--model',
+        metavar='M',
+        type=Path,
+        help='model file (default: model_path of --params, else the built-in model)',
+    )
+    parser.add_argument(
+        '--params',
+        metavar='YAML',
+        type=Path,
+        help='node parameter file (config/detector.yaml format)',
+    )
+    parser.add_argument(
+        '--copy-input', action='store_true', help='also copy the input topics (labels among them)'
+    )
     add_output_arguments(parser)
 
 
 def add_output_arguments(parser: argparse.ArgumentParser) -> None:
     """--storage, --force and --no-progress, as the bag-writing commands share them."""
-    parser.add_argument('--storage', choices=tuple(STORAGES), default='mcap',
-                        help='storage of OUT_BAG (default mcap)')  # fmt: skip
+    parser.add_argument(
+        '--storage',
+        choices=tuple(STORAGES),
+        default='mcap',
+        help='storage of OUT_BAG (default mcap)',
+    )
     parser.add_argument('--force', action='store_true', help='overwrite OUT_BAG')
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
 
@@ -459,17 +501,25 @@ def run(args: argparse.Namespace) -> int:
     when not one cloud could be replayed (all rejected, or none there)."""
     config = load_node_config(args.params, args.model)
     if config.target_frame:
-        raise ConfigError(f'parameter target_frame: replay works in the cloud frame (a bag has '
-                          f'no live tf); leave it empty, got {config.target_frame!r}')  # fmt: skip
+        raise ConfigError(
+            f'parameter target_frame: replay works in the cloud frame (a bag has '
+            f'no live tf); leave it empty, got {config.target_frame!r}'
+        )
     # Check the bags before paying for the model.
     if args.out_bag.exists() and not args.force:
         raise DataError(f'{args.out_bag} exists; pass --force to overwrite it')
     with open_reader(args.in_bag) as reader:
         core = make_core(load_pipeline(config), config)
         summary = replay_bag(
-            reader, args.out_bag, core, topic=args.topic, copy_input=args.copy_input,
-            force=args.force, storage=args.storage, progress=not args.no_progress,
-        )  # fmt: skip
+            reader,
+            args.out_bag,
+            core,
+            topic=args.topic,
+            copy_input=args.copy_input,
+            force=args.force,
+            storage=args.storage,
+            progress=not args.no_progress,
+        )
     print(summary.report())
     sys.stdout.flush()
     if summary.stopped is not None:
@@ -477,7 +527,9 @@ def run(args: argparse.Namespace) -> int:
     if summary.processed == 0:  # nothing replayed is a failure, not a success
         if summary.rejected == 0:
             raise DataError(f'{args.in_bag}: {summary.topic} holds no cloud')
-        raise DataError(f'all {summary.rejected} clouds of {summary.topic} were rejected '
-                        f'({summary.errors[0]}); the output bag holds only '
-                        f'{OUTPUT_TOPICS.diagnostics.bag_topic()}')  # fmt: skip
+        raise DataError(
+            f'all {summary.rejected} clouds of {summary.topic} were rejected '
+            f'({summary.errors[0]}); the output bag holds only '
+            f'{OUTPUT_TOPICS.diagnostics.bag_topic()}'
+        )
     return 0

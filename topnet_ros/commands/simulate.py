@@ -22,14 +22,22 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('--seed', type=int, default=0, help='data set seed (0)')
     parser.add_argument('--jobs', type=int, default=1, help='worker processes (1)')
     parser.add_argument('--start', type=int, default=0, help='index of the first frame (0)')
-    parser.add_argument('--val-fraction', type=float, default=0.2,
-                        help='share of frames in ImageSets/val.txt (0.2)')  # fmt: skip
+    parser.add_argument(
+        '--val-fraction',
+        type=float,
+        default=0.2,
+        help='share of frames in ImageSets/val.txt (0.2)',
+    )
     parser.add_argument('--resume', action='store_true', help='skip frames already written')
-    parser.add_argument('--class-frequency', type=parse_class_frequency, default=None,
-                        metavar='CLASS=W,...',
-                        help='relative class frequencies to change, e.g. Pedestrian=25,Cyclist=15 '
-                             '(default: the paper\'s Table I; a training set may boost rare '
-                             'classes, a validation set should not)')  # fmt: skip
+    parser.add_argument(
+        '--class-frequency',
+        type=parse_class_frequency,
+        default=None,
+        metavar='CLASS=W,...',
+        help='relative class frequencies to change, e.g. Pedestrian=25,Cyclist=15 '
+        "(default: the paper's Table I; a training set may boost rare "
+        'classes, a validation set should not)',
+    )
     parser.add_argument('--no-progress', action='store_true', help='no progress bar')
 
 
@@ -65,9 +73,15 @@ def run(args: argparse.Namespace) -> int:
     """Run ``topnet simulate``."""
     with Progress(args.frames, 'frames', desc='simulate', enabled=not args.no_progress) as bar:
         split_dir = simulate_dataset(
-            args.out, args.frames, args.seed, jobs=args.jobs, start=args.start,
-            val_fraction=args.val_fraction, resume=args.resume,
-            config=config_with_class_frequency(args.class_frequency), on_frames=bar.update,
-        )  # fmt: skip
+            args.out,
+            args.frames,
+            args.seed,
+            jobs=args.jobs,
+            start=args.start,
+            val_fraction=args.val_fraction,
+            resume=args.resume,
+            config=config_with_class_frequency(args.class_frequency),
+            on_frames=bar.update,
+        )
     print(f'wrote {args.frames} frames to {split_dir}')
     return 0

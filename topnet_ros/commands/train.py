@@ -619,9 +619,15 @@ def _object_bank(
     merged: dict[str, list[Any]] = {c: [] for c in model_config.class_names}
     for name in names:
         source = by_name[name]
-        what = {'split': str(source.split_dir.resolve()), 'frames': _digest(source.train_ids),
-                'classes': list(model_config.class_names), 'min_points': paste.min_points,
-                'max_per_class': paste.max_per_class, 'seed': seed, 'version': 1}  # fmt: skip
+        what = {
+            'split': str(source.split_dir.resolve()),
+            'frames': _digest(source.train_ids),
+            'classes': list(model_config.class_names),
+            'min_points': paste.min_points,
+            'max_per_class': paste.max_per_class,
+            'seed': seed,
+            'version': 1,
+        }
         path = cache_dir / f'bank-{name}-{bank_key(what)}.npz'
         if path.is_file():
             bank = ObjectBank.load(path)

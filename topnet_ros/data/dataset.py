@@ -124,9 +124,10 @@ def ignore_boxes(objects: Sequence[KittiObject], calib: Calibration) -> Boxes:
     location; a pseudo-label writes its doubtful detections this way) as Boxes of label
     IGNORE: regions training counts neither as objects nor as background."""
     regions = [
-        o for o in objects
+        o
+        for o in objects
         if o.type == 'DontCare' and min(o.dimensions) > 0 and o.location[2] > -999
-    ]  # fmt: skip
+    ]
     if not regions:
         return Boxes.empty()
     boxes = objects_to_boxes(regions, calib, ())

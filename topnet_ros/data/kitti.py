@@ -38,12 +38,19 @@ CALIB_KEYS: dict[str, tuple[int, int]] = {
 }
 # The 3 x 3 parts the code inverts (velodyne <-> camera, the tf tree of kitti2bag, camera 2's
 # offset), which must therefore be invertible; a condition number past the bound is singular.
-_INVERTED = {'R0_rect': 'the rectifying rotation', 'Tr_velo_to_cam': 'its rotation',
-             'Tr_imu_to_velo': 'its rotation', 'P2': 'its left 3 x 3'}  # fmt: skip
+_INVERTED = {
+    'R0_rect': 'the rectifying rotation',
+    'Tr_velo_to_cam': 'its rotation',
+    'Tr_imu_to_velo': 'its rotation',
+    'P2': 'its left 3 x 3',
+}
 _SINGULAR_CONDITION = 1e12
 # Spellings of the same matrices in KITTI tracking / raw-style calib files.
-_CALIB_ALIASES = {'R_rect': 'R0_rect', 'Tr_velo_cam': 'Tr_velo_to_cam',
-                  'Tr_imu_velo': 'Tr_imu_to_velo'}  # fmt: skip
+_CALIB_ALIASES = {
+    'R_rect': 'R0_rect',
+    'Tr_velo_cam': 'Tr_velo_to_cam',
+    'Tr_imu_velo': 'Tr_imu_to_velo',
+}
 
 # Label fields: type, truncated, occluded, alpha, bbox(4), dimensions(3), location(3), rot_y.
 _LABEL_FIELDS = 15
@@ -111,8 +118,9 @@ class Calibration:
         for key, shape in CALIB_KEYS.items():
             value = np.array(getattr(self, key), dtype=np.float64)
             if value.size != shape[0] * shape[1]:
-                raise DataError(f'Calibration: {key} needs {shape[0]}x{shape[1]} values, '
-                                f'got {value.size}')  # fmt: skip
+                raise DataError(
+                    f'Calibration: {key} needs {shape[0]}x{shape[1]} values, got {value.size}'
+                )
             if not np.all(np.isfinite(value)):
                 raise DataError(f'Calibration: {key} has non-finite values')
             value = value.reshape(shape)
@@ -207,8 +215,9 @@ def parse_calib(text: str, where: str = '<calib>') -> Calibration:
         if key in CALIB_KEYS:
             rows, cols = CALIB_KEYS[key]
             if numbers.size != rows * cols:
-                raise DataError(f'{where}:{lineno}: {key} needs {rows * cols} values, '
-                                f'got {numbers.size}')  # fmt: skip
+                raise DataError(
+                    f'{where}:{lineno}: {key} needs {rows * cols} values, got {numbers.size}'
+                )
             values[key] = numbers.reshape(rows, cols)
     missing = [key for key in CALIB_KEYS if key not in values]
     if missing:
@@ -242,23 +251,116 @@ def default_calibration() -> Calibration:
     Used by the simulator and as the fallback for live data without a calib file.
     """
     return Calibration(
-        P0=np.array([7.215377e02, 0.0, 6.095593e02, 0.0, 0.0, 7.215377e02, 1.728540e02, 0.0, 0.0,
-                     0.0, 1.0, 0.0]),
-        P1=np.array([7.215377e02, 0.0, 6.095593e02, -3.875744e02, 0.0, 7.215377e02, 1.728540e02,
-                     0.0, 0.0, 0.0, 1.0, 0.0]),
-        P2=np.array([7.215377e02, 0.0, 6.095593e02, 4.485728e01, 0.0, 7.215377e02, 1.728540e02,
-                     2.163791e-01, 0.0, 0.0, 1.0, 2.745884e-03]),
-        P3=np.array([7.215377e02, 0.0, 6.095593e02, -3.395242e02, 0.0, 7.215377e02, 1.728540e02,
-                     2.199936e00, 0.0, 0.0, 1.0, 2.729905e-03]),
-        R0_rect=np.array([9.999239e-01, 9.837760e-03, -7.445048e-03, -9.869795e-03, 9.999421e-01,
-                          -4.278459e-03, 7.402527e-03, 4.351614e-03, 9.999631e-01]),
-        Tr_velo_to_cam=np.array([7.533745e-03, -9.999714e-01, -6.166020e-04, -4.069766e-03,
-                                 1.480249e-02, 7.280733e-04, -9.998902e-01, -7.631618e-02,
-                                 9.998621e-01, 7.523790e-03, 1.480755e-02, -2.717806e-01]),
-        Tr_imu_to_velo=np.array([9.999976e-01, 7.553071e-04, -2.035826e-03, -8.086759e-01,
-                                 -7.854027e-04, 9.998898e-01, -1.482298e-02, 3.195559e-01,
-                                 2.024406e-03, 1.482454e-02, 9.998881e-01, -7.997231e-01]),
-    )  # fmt: skip
+        P0=np.array(
+            [
+                7.215377e02,
+                0.0,
+                6.095593e02,
+                0.0,
+                0.0,
+                7.215377e02,
+                1.728540e02,
+                0.0,
+                0.0,
+                0.0,
+                1.0,
+                0.0,
+            ]
+        ),
+        P1=np.array(
+            [
+                7.215377e02,
+                0.0,
+                6.095593e02,
+                -3.875744e02,
+                0.0,
+                7.215377e02,
+                1.728540e02,
+                0.0,
+                0.0,
+                0.0,
+                1.0,
+                0.0,
+            ]
+        ),
+        P2=np.array(
+            [
+                7.215377e02,
+                0.0,
+                6.095593e02,
+                4.485728e01,
+                0.0,
+                7.215377e02,
+                1.728540e02,
+                2.163791e-01,
+                0.0,
+                0.0,
+                1.0,
+                2.745884e-03,
+            ]
+        ),
+        P3=np.array(
+            [
+                7.215377e02,
+                0.0,
+                6.095593e02,
+                -3.395242e02,
+                0.0,
+                7.215377e02,
+                1.728540e02,
+                2.199936e00,
+                0.0,
+                0.0,
+                1.0,
+                2.729905e-03,
+            ]
+        ),
+        R0_rect=np.array(
+            [
+                9.999239e-01,
+                9.837760e-03,
+                -7.445048e-03,
+                -9.869795e-03,
+                9.999421e-01,
+                -4.278459e-03,
+                7.402527e-03,
+                4.351614e-03,
+                9.999631e-01,
+            ]
+        ),
+        Tr_velo_to_cam=np.array(
+            [
+                7.533745e-03,
+                -9.999714e-01,
+                -6.166020e-04,
+                -4.069766e-03,
+                1.480249e-02,
+                7.280733e-04,
+                -9.998902e-01,
+                -7.631618e-02,
+                9.998621e-01,
+                7.523790e-03,
+                1.480755e-02,
+                -2.717806e-01,
+            ]
+        ),
+        Tr_imu_to_velo=np.array(
+            [
+                9.999976e-01,
+                7.553071e-04,
+                -2.035826e-03,
+                -8.086759e-01,
+                -7.854027e-04,
+                9.998898e-01,
+                -1.482298e-02,
+                3.195559e-01,
+                2.024406e-03,
+                1.482454e-02,
+                9.998881e-01,
+                -7.997231e-01,
+            ]
+        ),
+    )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -286,8 +388,9 @@ def parse_label_line(line: str, where: str = '<label>') -> KittiObject:
     if v[1] != int(v[1]):
         raise DataError(f'{where}: occluded must be an integer, got {fields[2]}')
     if fields[0] != 'DontCare' and min(v[7:10]) < 0:  # DontCare has -1 sizes by convention
-        raise DataError(f'{where}: {fields[0]} has a negative size (h w l = '
-                        f'{" ".join(fields[8:11])})')  # fmt: skip
+        raise DataError(
+            f'{where}: {fields[0]} has a negative size (h w l = {" ".join(fields[8:11])})'
+        )
     return KittiObject(
         type=fields[0],
         truncated=v[0],
@@ -526,8 +629,10 @@ def boxes_to_objects(
     names = list(class_names)
     bad = (boxes.label < 0) | (boxes.label >= len(names))
     if bad.any():
-        raise DataError(f'boxes_to_objects: label {int(boxes.label[bad][0])} is not an index '
-                        f'into the {len(names)} class names')  # fmt: skip
+        raise DataError(
+            f'boxes_to_objects: label {int(boxes.label[bad][0])} is not an index '
+            f'into the {len(names)} class names'
+        )
     d = boxes.data
     bottom = d[:, :3].copy()
     bottom[:, 2] -= d[:, 5] / 2
@@ -592,8 +697,10 @@ def list_frames(split_dir: str | Path, imageset: str | Path | None = None) -> li
     if as_path.is_file() or '/' in name or name.endswith('.txt'):
         set_file = as_path
     else:
-        candidates = [split_dir.parent / 'ImageSets' / f'{name}.txt',
-                      split_dir / 'ImageSets' / f'{name}.txt']  # fmt: skip
+        candidates = [
+            split_dir.parent / 'ImageSets' / f'{name}.txt',
+            split_dir / 'ImageSets' / f'{name}.txt',
+        ]
         set_file = next((c for c in candidates if c.is_file()), candidates[0])
     text = read_text_file(set_file, 'image set')
     frames = [line.strip() for line in text.splitlines() if line.strip()]

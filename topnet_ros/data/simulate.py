@@ -115,8 +115,11 @@ class Randomisation:
 
     def sensor(self, base: Hdl64) -> Hdl64:
         """The frame's sensor (its jitters drawn when its rays are made)."""
-        return replace(base, elevation_jitter_deg=self.elevation_jitter_deg,
-                       azimuth_jitter_deg=self.azimuth_jitter_deg)  # fmt: skip
+        return replace(
+            base,
+            elevation_jitter_deg=self.elevation_jitter_deg,
+            azimuth_jitter_deg=self.azimuth_jitter_deg,
+        )
 
 
 @dataclass(frozen=True)
@@ -220,8 +223,9 @@ def simulate_frame(seed: int, index: int, config: SimConfig | None = None) -> Si
     """
     config = SimConfig() if config is None else config
     ss = frame_seed_sequence(seed, index)
-    rng_pose, rng_scene, rng_sensor, rng_returns, rng_random = (np.random.default_rng(s)
-                                                                for s in ss.spawn(5))  # fmt: skip
+    rng_pose, rng_scene, rng_sensor, rng_returns, rng_random = (
+        np.random.default_rng(s) for s in ss.spawn(5)
+    )
     sensor = config.sensor
     returns = config.returns
     if config.randomise is not None:
@@ -251,10 +255,24 @@ def simulate_frame(seed: int, index: int, config: SimConfig | None = None) -> Si
     rays = sensor.rays(rng_sensor, pose)
     lap('rays')
     t, code, cos_inc = rc.cast_rays(
-        rays.origins_world, rays.dirs_world, _T_MAX_M, rays.ray_ids, a.prim_type, a.prim_par,
-        a.prim_obj, a.plane_start, a.plane_count, a.planes, bins[0], bins[1], scene.ground,
-        scene.band_edges, scene.band_offsets, scene.band_slopes, hash_seed,
-    )  # fmt: skip
+        rays.origins_world,
+        rays.dirs_world,
+        _T_MAX_M,
+        rays.ray_ids,
+        a.prim_type,
+        a.prim_par,
+        a.prim_obj,
+        a.plane_start,
+        a.plane_count,
+        a.planes,
+        bins[0],
+        bins[1],
+        scene.ground,
+        scene.band_edges,
+        scene.band_offsets,
+        scene.band_slopes,
+        hash_seed,
+    )
     lap('cast')
     hit = np.isfinite(t)
     t_noisy = t[hit] + rng_returns.normal(0.0, sensor.range_noise_m, int(hit.sum()))
@@ -316,12 +334,15 @@ def write_frame(split_dir: Path, index: int, frame: SimFrame) -> None:
     for sub in ('calib', 'label_2', 'velodyne'):
         with writing(split_dir / sub, 'the data set'):
             (split_dir / sub).mkdir(parents=True, exist_ok=True)
-    _replace_atomically(lambda p: kitti.write_calib(p, frame.calib),
-                        split_dir / 'calib' / f'{name}.txt')  # fmt: skip
-    _replace_atomically(lambda p: kitti.write_label(p, frame.labels.objects),
-                        split_dir / 'label_2' / f'{name}.txt')  # fmt: skip
-    _replace_atomically(lambda p: kitti.write_velodyne(p, frame.points),
-                        split_dir / 'velodyne' / f'{name}.bin')  # fmt: skip
+    _replace_atomically(
+        lambda p: kitti.write_calib(p, frame.calib), split_dir / 'calib' / f'{name}.txt'
+    )
+    _replace_atomically(
+        lambda p: kitti.write_label(p, frame.labels.objects), split_dir / 'label_2' / f'{name}.txt'
+    )
+    _replace_atomically(
+        lambda p: kitti.write_velodyne(p, frame.points), split_dir / 'velodyne' / f'{name}.bin'
+    )
 
 
 def _frame_done(split_dir: Path, index: int) -> bool:
@@ -339,8 +360,9 @@ def _work(job: tuple[str, int, int, SimConfig]) -> int:
     return index
 
 
-def split_frames(indices: list[int] | np.ndarray, seed: int,
-                 val_fraction: float) -> tuple[list[str], list[str]]:  # fmt: skip
+def split_frames(
+    indices: list[int] | np.ndarray, seed: int, val_fraction: float
+) -> tuple[list[str], list[str]]:
     """Train / val frame ids of frame ``indices``: each frame's side is fixed by (seed, index),
     so a data set grown with ``--start`` keeps every earlier frame where it was.
 

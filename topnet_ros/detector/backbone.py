@@ -234,8 +234,9 @@ class LightBackbone(nn.Module):
     ) -> None:
         super().__init__()
         if len(widths) != 4 or len(blocks) != 4:
-            raise ConfigError(f'light backbone needs 4 widths and 4 block counts, got '
-                              f'{widths} and {blocks}')  # fmt: skip
+            raise ConfigError(
+                f'light backbone needs 4 widths and 4 block counts, got {widths} and {blocks}'
+            )
         if stride not in (8, 16):
             raise ConfigError(f'light backbone stride must be 8 or 16 cells, got {stride}')
         self.stride = stride

@@ -51,9 +51,14 @@ class AxisAlignedCoder:
         bw, bh = boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]
         bx, by = boxes[:, 0] + bw / 2, boxes[:, 1] + bh / 2
         return torch.stack(
-            [wx * (bx - rx) / rw, wy * (by - ry) / rh, ww * torch.log(bw / rw),
-             wh * torch.log(bh / rh)], dim=1
-        )  # fmt: skip
+            [
+                wx * (bx - rx) / rw,
+                wy * (by - ry) / rh,
+                ww * torch.log(bw / rw),
+                wh * torch.log(bh / rh),
+            ],
+            dim=1,
+        )
 
     def decode(self, codes: Tensor, reference: Tensor) -> Tensor:
         """(N, 4) codes against (N, 4) references -> (N, 4) [x1, y1, x2, y2]."""
@@ -73,13 +78,13 @@ class RotatedCoder:
 
     def __init__(self, encoding: str, weights: tuple[float, ...]) -> None:
         if encoding not in ENCODINGS:
-            raise ConfigError(f'box encoding must be one of {sorted(ENCODINGS)}, got '
-                              f'{encoding!r}')  # fmt: skip
+            raise ConfigError(f'box encoding must be one of {sorted(ENCODINGS)}, got {encoding!r}')
         self.encoding = encoding
         self._encode, self._decode, self.code_size, self._log_terms = ENCODINGS[encoding]
         if len(weights) != self.code_size or any(not (w > 0) for w in weights):
-            raise ConfigError(f'{encoding} code weights must be {self.code_size} values > 0, '
-                              f'got {weights}')  # fmt: skip
+            raise ConfigError(
+                f'{encoding} code weights must be {self.code_size} values > 0, got {weights}'
+            )
         self.weights = tuple(float(w) for w in weights)
 
     @property

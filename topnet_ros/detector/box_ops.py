@@ -108,8 +108,9 @@ def _convex_intersection_area(pa: torch.Tensor, pb: torch.Tensor) -> torch.Tenso
     ea, eb = pa.roll(-1, dims=1) - pa, pb.roll(-1, dims=1) - pb
     len_a, len_b = ea.norm(dim=-1), eb.norm(dim=-1)  # (P, 4)
 
-    def inside(points: torch.Tensor, poly: torch.Tensor, edges: torch.Tensor,
-               lengths: torch.Tensor) -> torch.Tensor:  # fmt: skip
+    def inside(
+        points: torch.Tensor, poly: torch.Tensor, edges: torch.Tensor, lengths: torch.Tensor
+    ) -> torch.Tensor:
         # Signed distance of each point (P, 4) to each edge line (P, 4): >= 0 on the inner side.
         rel = points[:, :, None, :] - poly[:, None, :, :]  # (P, points, edges, 2)
         dist = _cross(edges[:, None, :, :], rel) / lengths[:, None, :].clamp(min=1e-300)
@@ -130,8 +131,7 @@ def _convex_intersection_area(pa: torch.Tensor, pb: torch.Tensor) -> torch.Tenso
     # Tolerances as distances along each edge (the same _EDGE_EPS metres).
     tol_t = _EDGE_EPS / len_a[:, :, None].clamp(min=1e-300)
     tol_u = _EDGE_EPS / len_b[:, None, :].clamp(min=1e-300)
-    crossing = (~parallel & (t >= -tol_t) & (t <= 1 + tol_t) & (u >= -tol_u)
-                & (u <= 1 + tol_u))  # fmt: skip
+    crossing = ~parallel & (t >= -tol_t) & (t <= 1 + tol_t) & (u >= -tol_u) & (u <= 1 + tol_u)
     cross_pts = pa[:, :, None, :] + t[..., None] * r  # (P, 4, 4, 2)
 
     pts = torch.cat([pa, pb, cross_pts.reshape(-1, 16, 2)], dim=1)  # (P, 24, 2)
@@ -226,8 +226,9 @@ def _greedy_nms(iou: torch.Tensor, scores: torch.Tensor, iou_threshold: float) -
     return torch.as_tensor(np.array(keep, dtype=np.int64), device=scores.device)
 
 
-def _nms_args(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor | None,
-              cols: int, name: str) -> None:  # fmt: skip
+def _nms_args(
+    boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor | None, cols: int, name: str
+) -> None:
     _check(boxes, cols, name)
     if scores.dim() != 1 or scores.shape[0] != boxes.shape[0]:
         raise DataError(f'{name}: scores must be ({boxes.shape[0]},), got {tuple(scores.shape)}')
@@ -341,9 +342,16 @@ def encode_b1(
     xp, yp, dp = _proposal_frame(proposals, 'encode_b1 proposals')
     yaw2 = 2 * boxes[:, 4]
     codes = torch.stack(
-        [(boxes[:, 0] - xp) / dp, (boxes[:, 1] - yp) / dp, torch.log(boxes[:, 2] / dp),
-         torch.log(boxes[:, 3] / dp), torch.sin(yaw2), torch.cos(yaw2)], dim=1
-    )  # fmt: skip
+        [
+            (boxes[:, 0] - xp) / dp,
+            (boxes[:, 1] - yp) / dp,
+            torch.log(boxes[:, 2] / dp),
+            torch.log(boxes[:, 3] / dp),
+            torch.sin(yaw2),
+            torch.cos(yaw2),
+        ],
+        dim=1,
+    )
     return codes * _weights(weights, codes, 6)
 
 
@@ -359,9 +367,15 @@ def decode_b1(
     xp, yp, dp = _proposal_frame(proposals, 'decode_b1 proposals')
     yaw = fold_yaw(torch.atan2(codes[:, 4], codes[:, 5]) / 2)
     return torch.stack(
-        [xp + codes[:, 0] * dp, yp + codes[:, 1] * dp, torch.exp(codes[:, 2]) * dp,
-         torch.exp(codes[:, 3]) * dp, yaw], dim=1
-    )  # fmt: skip
+        [
+            xp + codes[:, 0] * dp,
+            yp + codes[:, 1] * dp,
+            torch.exp(codes[:, 2]) * dp,
+            torch.exp(codes[:, 3]) * dp,
+            yaw,
+        ],
+        dim=1,
+    )
 
 
 def encode_b2(
@@ -380,9 +394,15 @@ def encode_b2(
     _pair_check(boxes, proposals, 5, 'encode_b2')
     xp, yp, dp = _proposal_frame(proposals, 'encode_b2 proposals')
     codes = torch.stack(
-        [(boxes[:, 0] - xp) / dp, (boxes[:, 1] - yp) / dp, torch.log(boxes[:, 2] / dp),
-         torch.log(boxes[:, 3] / dp), wrap_yaw(boxes[:, 4])], dim=1
-    )  # fmt: skip
+        [
+            (boxes[:, 0] - xp) / dp,
+            (boxes[:, 1] - yp) / dp,
+            torch.log(boxes[:, 2] / dp),
+            torch.log(boxes[:, 3] / dp),
+            wrap_yaw(boxes[:, 4]),
+        ],
+        dim=1,
+    )
     return codes * _weights(weights, codes, 5)
 
 
@@ -394,9 +414,15 @@ def decode_b2(
     codes = codes / _weights(weights, codes, 5)
     xp, yp, dp = _proposal_frame(proposals, 'decode_b2 proposals')
     return torch.stack(
-        [xp + codes[:, 0] * dp, yp + codes[:, 1] * dp, torch.exp(codes[:, 2]) * dp,
-         torch.exp(codes[:, 3]) * dp, codes[:, 4]], dim=1
-    )  # fmt: skip
+        [
+            xp + codes[:, 0] * dp,
+            yp + codes[:, 1] * dp,
+            torch.exp(codes[:, 2]) * dp,
+            torch.exp(codes[:, 3]) * dp,
+            codes[:, 4],
+        ],
+        dim=1,
+    )
 
 
 def encode_b3(
@@ -425,10 +451,15 @@ def encode_b3(
     # The side's middle lies half a width to the right of the centre.
     mx, my = boxes[:, 0] + half_w * dy, boxes[:, 1] - half_w * dx
     codes = torch.stack(
-        [(mx - half_l * dx - xp) / dp, (my - half_l * dy - yp) / dp,
-         (mx + half_l * dx - xp) / dp, (my + half_l * dy - yp) / dp,
-         torch.log(boxes[:, 3] / dp)], dim=1
-    )  # fmt: skip
+        [
+            (mx - half_l * dx - xp) / dp,
+            (my - half_l * dy - yp) / dp,
+            (mx + half_l * dx - xp) / dp,
+            (my + half_l * dy - yp) / dp,
+            torch.log(boxes[:, 3] / dp),
+        ],
+        dim=1,
+    )
     return codes * _weights(weights, codes, 5)
 
 

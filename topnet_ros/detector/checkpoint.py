@@ -160,8 +160,9 @@ def read_checkpoint(path: str | Path) -> dict[str, Any]:
     try:
         content = torch.load(path, map_location='cpu', weights_only=True)
     except Exception as err:  # torch raises many kinds for a corrupt or foreign file
-        raise ModelError(f'model file {path} cannot be read as a weights-only torch file: '
-                         f'{_load_failure(err)}') from None  # fmt: skip
+        raise ModelError(
+            f'model file {path} cannot be read as a weights-only torch file: {_load_failure(err)}'
+        ) from None
     parse_description(content, str(path))
     weights_of(content, str(path))
     return content
@@ -215,8 +216,10 @@ def parse_description(content: Any, source: str) -> ModelDescription:
     if not isinstance(content, Mapping) or content.get('format') != FORMAT:
         raise ModelError(f'model file {source} is not a {FORMAT} file (no format tag)')
     if content.get('version') != VERSION:
-        raise ModelError(f'model file {source} has format version {content.get("version")}; '
-                         f'this code reads version {VERSION}')  # fmt: skip
+        raise ModelError(
+            f'model file {source} has format version {content.get("version")}; '
+            f'this code reads version {VERSION}'
+        )
     missing = [k for k in ('model_config', 'feature_set') if k not in content]
     if missing:
         raise ModelError(f'model file {source} lacks {missing}')
@@ -233,8 +236,10 @@ def parse_description(content: Any, source: str) -> ModelDescription:
     except ConfigError as err:
         raise ModelError(f'model file {source}: bad configuration: {err}') from None
     if features.name != config.features:
-        raise ModelError(f'model file {source}: feature set {features.name!r} does not match '
-                         f'the configuration ({config.features!r})')  # fmt: skip
+        raise ModelError(
+            f'model file {source}: feature set {features.name!r} does not match '
+            f'the configuration ({config.features!r})'
+        )
     return ModelDescription(config, features, dict(metadata))
 
 
@@ -264,8 +269,12 @@ def _check_value(hint: Any, value: Any, where: str) -> None:
         for k, (item_hint, item) in enumerate(zip(args, value)):
             _check_value(item_hint, item, f'{where}[{k}]')
         return
-    kinds = {float: ('a number', (int, float)), int: ('an integer', (int,)),
-             bool: ('true or false', (bool,)), str: ('a string', (str,))}  # fmt: skip
+    kinds = {
+        float: ('a number', (int, float)),
+        int: ('an integer', (int,)),
+        bool: ('true or false', (bool,)),
+        str: ('a string', (str,)),
+    }
     if hint not in kinds:  # a config field of a kind this check does not know yet
         raise TypeError(f'{where}: no check for fields of type {hint!r}')
     what, types = kinds[hint]
@@ -293,8 +302,9 @@ def _check_metadata(metadata: Any) -> None:
     for name, value in tuned.items():
         number = isinstance(value, int | float) and not isinstance(value, bool)
         if not isinstance(name, str) or not number or not 0.0 <= value <= 1.0:
-            raise _Entry(f'metadata.score_thresholds.{name} must be a number in [0, 1], got '
-                         f'{_short(value)}')  # fmt: skip
+            raise _Entry(
+                f'metadata.score_thresholds.{name} must be a number in [0, 1], got {_short(value)}'
+            )
 
 
 def _short(value: Any) -> str:
@@ -312,12 +322,15 @@ def weights_of(content: Mapping[str, Any], source: str = '<dict>') -> dict[str, 
     state = content.get('state_dict')
     if not isinstance(state, Mapping):
         got = 'nothing' if state is None else type(state).__name__
-        raise ModelError(f'model file {source}: state_dict must be a mapping of names to '
-                         f'tensors, got {got}')  # fmt: skip
+        raise ModelError(
+            f'model file {source}: state_dict must be a mapping of names to tensors, got {got}'
+        )
     for key, value in state.items():
         if not isinstance(key, str) or not isinstance(value, torch.Tensor):
-            raise ModelError(f'model file {source}: state_dict[{_short(key)}] must be a '
-                             f'tensor, got {type(value).__name__}')  # fmt: skip
+            raise ModelError(
+                f'model file {source}: state_dict[{_short(key)}] must be a '
+                f'tensor, got {type(value).__name__}'
+            )
     prefix = 'module.'
     if state and all(k.startswith(prefix) for k in state):
         return {k[len(prefix) :]: v for k, v in state.items()}
@@ -345,23 +358,31 @@ def model_from_checkpoint(
     except (MemoryError, RuntimeError, OverflowError, TypeError) as err:
         # Layer sizes too large to allocate or past what torch takes (types are checked).
         reason = ' '.join(str(err).split())[:200]  # torch's texts run over several lines
-        raise ModelError(f'model file {source}: the {config.name!r} model cannot be built: '
-                         f'{type(err).__name__}: {reason}') from None  # fmt: skip
+        raise ModelError(
+            f'model file {source}: the {config.name!r} model cannot be built: '
+            f'{type(err).__name__}: {reason}'
+        ) from None
     expected = model.state_dict()
     missing = [k for k in expected if k not in state]
     unexpected = [k for k in state if k not in expected]
     if missing or unexpected:
-        raise ModelError(f'model file {source}: weights do not fit the {config.name!r} model '
-                         f'(missing {missing[:5]}, unexpected {unexpected[:5]})')  # fmt: skip
-    shapes = [f'{k} has shape {tuple(v.shape)}, the model {tuple(expected[k].shape)}'
-              for k, v in state.items() if v.shape != expected[k].shape]  # fmt: skip
+        raise ModelError(
+            f'model file {source}: weights do not fit the {config.name!r} model '
+            f'(missing {missing[:5]}, unexpected {unexpected[:5]})'
+        )
+    shapes = [
+        f'{k} has shape {tuple(v.shape)}, the model {tuple(expected[k].shape)}'
+        for k, v in state.items()
+        if v.shape != expected[k].shape
+    ]
     if shapes:
-        raise ModelError(f'model file {source}: weights do not fit the {config.name!r} model: '
-                         + '; '.join(shapes[:3]))  # fmt: skip
+        raise ModelError(
+            f'model file {source}: weights do not fit the {config.name!r} model: '
+            + '; '.join(shapes[:3])
+        )
     model.load_state_dict(state, strict=True)
     model.to(device).eval()
-    return LoadedModel(model, config, description.feature_set, description.metadata,
-                       Path(source))  # fmt: skip
+    return LoadedModel(model, config, description.feature_set, description.metadata, Path(source))
 
 
 @contextlib.contextmanager

@@ -45,11 +45,15 @@ class Matcher:
         top_k_min_iou: float = 0.0,
     ) -> None:
         if not 0.0 <= negative_iou <= positive_iou <= 1.0:
-            raise ConfigError(f'matcher: need 0 <= negative_iou {negative_iou} <= positive_iou '
-                              f'{positive_iou} <= 1')  # fmt: skip
+            raise ConfigError(
+                f'matcher: need 0 <= negative_iou {negative_iou} <= positive_iou '
+                f'{positive_iou} <= 1'
+            )
         if int(top_k) < 1 or not 0.0 <= top_k_min_iou <= 1.0:
-            raise ConfigError(f'matcher: need top_k >= 1 and 0 <= top_k_min_iou <= 1, got '
-                              f'{top_k} and {top_k_min_iou}')  # fmt: skip
+            raise ConfigError(
+                f'matcher: need top_k >= 1 and 0 <= top_k_min_iou <= 1, got '
+                f'{top_k} and {top_k_min_iou}'
+            )
         self.positive_iou = positive_iou
         self.negative_iou = negative_iou
         self.force_match = force_match
@@ -79,8 +83,10 @@ class Matcher:
             matches[best_iou < self.negative_iou] = BELOW_NEGATIVE
         else:
             if negative_iou.shape != (iou.shape[0],):
-                raise ValueError(f'matcher: {tuple(negative_iou.shape)} negative thresholds '
-                                 f'for {iou.shape[0]} boxes')  # fmt: skip
+                raise ValueError(
+                    f'matcher: {tuple(negative_iou.shape)} negative thresholds '
+                    f'for {iou.shape[0]} boxes'
+                )
             near = (iou >= negative_iou.to(iou.dtype)[:, None]).any(dim=0)  # (N,)
             matches[~near & (best_iou < self.positive_iou)] = BELOW_NEGATIVE
         box_best_iou, box_best = iou.max(dim=1) if n > 0 else (None, None)  # (M,)
@@ -92,8 +98,9 @@ class Matcher:
             # Between equal IoUs max and topk may choose differently: the best is topk's.
             box_best_iou, box_best = top_iou[:, 0], top[:, 0]
             claimed = torch.zeros_like(iou, dtype=torch.bool)
-            claimed.scatter_(1, top[:, 1:], (top_iou[:, 1:] >= self.top_k_min_iou)
-                             & (top_iou[:, 1:] > 0))  # fmt: skip
+            claimed.scatter_(
+                1, top[:, 1:], (top_iou[:, 1:] >= self.top_k_min_iou) & (top_iou[:, 1:] > 0)
+            )
             claim_iou = torch.where(claimed, iou, torch.full_like(iou, -1.0))
             best_claim, claimant = claim_iou.max(dim=0)  # (N,)
             take = (best_claim >= 0) & (matches < 0)

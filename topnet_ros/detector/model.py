@@ -82,8 +82,15 @@ class DetectorLosses:
 
     def as_floats(self) -> dict[str, float]:
         """Every term as a Python float, for logs."""
-        names = ('rpn_objectness', 'rpn_box', 'classification', 'axis_box', 'rotated_box',
-                 'heading', 'total')  # fmt: skip
+        names = (
+            'rpn_objectness',
+            'rpn_box',
+            'classification',
+            'axis_box',
+            'rotated_box',
+            'heading',
+            'total',
+        )
         return {name: float(getattr(self, name).detach()) for name in names}
 
 
@@ -93,9 +100,13 @@ def _build_backbone(
     """The feature extractor for ``det`` (explicit, one branch per kind)."""
     if det.backbone == 'light':
         return LightBackbone(
-            in_channels, det.light_widths, det.light_blocks,  # type: ignore[arg-type]
-            det.light_channels, det.feature_stride, det.norm,
-        )  # fmt: skip
+            in_channels,
+            det.light_widths,  # type: ignore[arg-type]
+            det.light_blocks,  # type: ignore[arg-type]
+            det.light_channels,
+            det.feature_stride,
+            det.norm,
+        )
     if det.backbone == 'inception_v2':
         return InceptionV2Trunk(in_channels, det.norm, det.inception_depth_multiplier)
     return ResNetTrunk(det.backbone, in_channels, det.norm)
@@ -114,8 +125,9 @@ def _build_head(det: DetectorConfig, channels: int) -> tuple[nn.Module, int]:
     elif det.box_head == 'inception_v2_mixed5':
         head = InceptionV2Mixed5Head(channels, det.norm, det.inception_depth_multiplier)
     else:
-        head = LightBoxHead(channels, det.crop_size // 2, det.light_head_channels,
-                            det.light_head_hidden)  # fmt: skip
+        head = LightBoxHead(
+            channels, det.crop_size // 2, det.light_head_channels, det.light_head_hidden
+        )
     return head, int(head.out_channels)
 
 
@@ -166,16 +178,19 @@ class TopNetDetector(nn.Module):
         self.config = config
         self.feature_set = config.feature_set if feature_set is None else feature_set
         if self.feature_set.name != config.features:
-            raise ConfigError(f'model {config.name!r}: feature set {self.feature_set.name!r} is '
-                              f'not the configured {config.features!r}')  # fmt: skip
+            raise ConfigError(
+                f'model {config.name!r}: feature set {self.feature_set.name!r} is '
+                f'not the configured {config.features!r}'
+            )
         det = config.detector
         self.in_channels = self.feature_set.channels
         self.backbone = _build_backbone(det, self.in_channels)
         # The second stage's network is initialised right after the backbone, before the RPN
         # head, as Faster R-CNN's box head always was: the order fixes what a seed gives.
         head, head_channels = _build_head(det, int(self.backbone.out_channels))
-        anchors = AnchorGenerator(det.anchor_sizes_m, det.anchor_ratios, det.feature_stride,
-                                  config.grid)  # fmt: skip
+        anchors = AnchorGenerator(
+            det.anchor_sizes_m, det.anchor_ratios, det.feature_stride, config.grid
+        )
         axis_coder = AxisAlignedCoder(det.axis_code_weights)  # type: ignore[arg-type]
         rotated_coder = RotatedCoder(det.box_encoding, det.rotated_code_weights)
         self.rpn = RegionProposalNetwork(
@@ -201,18 +216,25 @@ class TopNetDetector(nn.Module):
             config, head, head_channels, axis_coder, rotated_coder
         )
         self.postprocessor = Postprocessor(
-            axis_coder, rotated_coder, [det.score_threshold] * config.num_classes, det.nms,
-            det.nms_iou, det.max_detections, config.class_heights_m,
-        )  # fmt: skip
+            axis_coder,
+            rotated_coder,
+            [det.score_threshold] * config.num_classes,
+            det.nms,
+            det.nms_iou,
+            det.max_detections,
+            config.class_heights_m,
+        )
         self.feature_shape = feature_shape(config.grid, det.feature_stride)
 
     def _check_images(self, images: Tensor) -> None:
         expected = (self.in_channels, *self.config.grid.shape)
         if not isinstance(images, Tensor) or images.dim() != 4 or images.shape[1:] != expected:
             got = tuple(images.shape) if isinstance(images, Tensor) else type(images).__name__
-            raise DataError(f'detector {self.config.name!r}: images must be (B, {expected[0]}, '
-                            f'{expected[1]}, {expected[2]}) for features {self.config.features} '
-                            f'on {self.config.grid}, got {got}')  # fmt: skip
+            raise DataError(
+                f'detector {self.config.name!r}: images must be (B, {expected[0]}, '
+                f'{expected[1]}, {expected[2]}) for features {self.config.features} '
+                f'on {self.config.grid}, got {got}'
+            )
 
     def forward(
         self, images: Tensor, targets: Sequence[FrameTargets] | None = None
@@ -276,9 +298,12 @@ class TopNetDetector(nn.Module):
         post = self.postprocessor
         if score_thresholds is not None or nms_iou is not None:
             post = Postprocessor(
-                post.axis_coder, post.rotated_coder,
+                post.axis_coder,
+                post.rotated_coder,
                 post.score_thresholds if score_thresholds is None else score_thresholds,
-                post.nms, post.nms_iou if nms_iou is None else nms_iou, post.max_detections,
+                post.nms,
+                post.nms_iou if nms_iou is None else nms_iou,
+                post.max_detections,
                 post.class_heights_m,
-            )  # fmt: skip
+            )
         return post(output.roi, output.rois, ground_z_m)

@@ -47,7 +47,7 @@ from topnet_ros.detector.checkpoint import (
     read_checkpoint,
 )
 from topnet_ros.detector.model import DetectorOutput, TopNetDetector
-from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput
+from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput, RoIHeads
 from topnet_ros.detector.rpn import RPNOutput
 from topnet_ros.errors import ConfigError, ModelError
 from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
@@ -99,6 +99,11 @@ class ExportedParts(nn.Module):
 
     def __init__(self, model: TopNetDetector) -> None:
         super().__init__()
+        if not isinstance(model.roi_heads, RoIHeads):
+            raise ConfigError(
+                'ONNX export takes a Faster R-CNN second stage (crops and a box head); '
+                f'this model has {type(model.roi_heads).__name__} (R-FCN, preset net2)'
+            )
         self.model = model
 
     def forward(self, image: Tensor, features_in: Tensor, rois: Tensor) -> tuple[Tensor, ...]:
@@ -106,6 +111,7 @@ class ExportedParts(nn.Module):
         features = m.backbone(image)  # (1, F, H, W)
         objectness, deltas = m.rpn.head(features)  # (1, N), (1, N, 4)
         heads = m.roi_heads
+        assert isinstance(heads, RoIHeads)  # checked in __init__
         grid = heads.crop.lattice(rois, features_in.shape[2], features_in.shape[3])
         out = heads.predictor(heads.head(heads.crop.crop_image(features_in, grid)))
         heading = out.heading_logits

@@ -55,8 +55,10 @@ class Postprocessor:
         class_heights_m: Sequence[float],
     ) -> None:
         if len(score_thresholds) != len(class_heights_m):
-            raise ConfigError(f'postprocess: {len(score_thresholds)} score thresholds for '
-                              f'{len(class_heights_m)} classes')  # fmt: skip
+            raise ConfigError(
+                f'postprocess: {len(score_thresholds)} score thresholds for '
+                f'{len(class_heights_m)} classes'
+            )
         if nms not in ('rotated', 'axis_aligned'):
             raise ConfigError(f"postprocess: nms must be 'rotated' or 'axis_aligned', got {nms!r}")
         if not 0.0 <= nms_iou <= 1.0 or any(not 0.0 <= t <= 1.0 for t in score_thresholds):
@@ -81,8 +83,9 @@ class Postprocessor:
         for count in batch.per_image:
             sl = slice(start, start + count)
             start += count
-            result.append(self._image(output, batch.rois[sl], probs[sl], sl, thresholds,
-                                      heights, ground_z_m))  # fmt: skip
+            result.append(
+                self._image(output, batch.rois[sl], probs[sl], sl, thresholds, heights, ground_z_m)
+            )
         return result
 
     def _image(
@@ -120,8 +123,9 @@ class Postprocessor:
         labels = cls_idx[keep].cpu()
         height = heights[labels]
         z = ground_z_m + height / 2
-        data = torch.stack([bev[:, 0], bev[:, 1], z, bev[:, 2], bev[:, 3], height, bev[:, 4]],
-                           dim=1)  # fmt: skip
+        data = torch.stack(
+            [bev[:, 0], bev[:, 1], z, bev[:, 2], bev[:, 3], height, bev[:, 4]], dim=1
+        )
         return Boxes(data.numpy(), labels.numpy(), scores[keep].cpu().numpy())
 
 

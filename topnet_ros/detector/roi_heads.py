@@ -55,8 +55,9 @@ class RoIBatch:
     def batch_index(self) -> Tensor:
         """(R,) int64 image of each RoI."""
         counts = torch.tensor(self.per_image, device=self.rois.device)
-        return torch.repeat_interleave(torch.arange(len(self.per_image),
-                                                    device=self.rois.device), counts)  # fmt: skip
+        return torch.repeat_interleave(
+            torch.arange(len(self.per_image), device=self.rois.device), counts
+        )
 
 
 @dataclass(frozen=True)
@@ -143,8 +144,13 @@ class RoICrop(nn.Module):
         n = self.crop_size
         # The RoIs stacked along H: one grid_sample call per image; float32 sampling, as
         # bf16 positions would be off by a tenth of a feature cell.
-        out = F.grid_sample(features.float(), grid.reshape(1, -1, n, 2), mode='bilinear',
-                            padding_mode='zeros', align_corners=False)  # fmt: skip
+        out = F.grid_sample(
+            features.float(),
+            grid.reshape(1, -1, n, 2),
+            mode='bilinear',
+            padding_mode='zeros',
+            align_corners=False,
+        )
         # 2 x 2 max-pool as two elementwise maxima over a view: F.max_pool2d on this tall,
         # narrow map is some 20 times slower on a CPU. Each RoI is a block of n (even) rows,
         # so no window straddles two RoIs.
@@ -183,8 +189,12 @@ class BoxPredictor(nn.Module):
         self.axis = nn.Linear(in_features, num_classes * 4)
         self.rotated = nn.Linear(in_features, num_classes * rotated_code_size)
         self.heading = nn.Linear(in_features, num_classes * 2) if heading else None
-        for layer, std in ((self.cls, 0.01), (self.axis, 0.001), (self.rotated, 0.001),
-                           (self.heading, 0.01)):  # fmt: skip
+        for layer, std in (
+            (self.cls, 0.01),
+            (self.axis, 0.001),
+            (self.rotated, 0.001),
+            (self.heading, 0.01),
+        ):
             if layer is not None:
                 nn.init.normal_(layer.weight, std=std)
                 nn.init.zeros_(layer.bias)

@@ -154,8 +154,10 @@ class RegionProposalNetwork(nn.Module):
         anchors = self.anchor_generator.anchors(features.device)
         if anchors.shape[0] != logits.shape[1]:
             # Only a feature map of another size than the grid's gets here.
-            raise ValueError(f'RPN: {logits.shape[1]} predictions for {anchors.shape[0]} anchors;'
-                             f' the feature map does not fit the grid {self.spec}')  # fmt: skip
+            raise ValueError(
+                f'RPN: {logits.shape[1]} predictions for {anchors.shape[0]} anchors;'
+                f' the feature map does not fit the grid {self.spec}'
+            )
         return RPNOutput(logits, deltas, anchors)
 
     @torch.no_grad()
@@ -169,9 +171,14 @@ class RegionProposalNetwork(nn.Module):
             scores, order = logits.topk(min(pre_nms, logits.numel()))
             boxes = self.coder.decode(deltas[order], output.anchors[order])
             boxes = torch.stack(
-                [boxes[:, 0].clamp(x0, x1), boxes[:, 1].clamp(y0, y1),
-                 boxes[:, 2].clamp(x0, x1), boxes[:, 3].clamp(y0, y1)], dim=1
-            )  # fmt: skip
+                [
+                    boxes[:, 0].clamp(x0, x1),
+                    boxes[:, 1].clamp(y0, y1),
+                    boxes[:, 2].clamp(x0, x1),
+                    boxes[:, 3].clamp(y0, y1),
+                ],
+                dim=1,
+            )
             size = torch.minimum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
             big = (size >= self.min_size_m) & (size > 0)
             boxes, scores = boxes[big], scores[big]
@@ -205,8 +212,9 @@ class RegionProposalNetwork(nn.Module):
         anchors = output.anchors
         obj_terms, box_terms = [], []
         # float32 losses whatever the autocast dtype of the predictions.
-        for logits, deltas, target in zip(output.objectness.float(), output.deltas.float(),
-                                          targets):  # fmt: skip
+        for logits, deltas, target in zip(
+            output.objectness.float(), output.deltas.float(), targets
+        ):
             hulls = target.hulls.to(anchors.device)
             matches = self.match(box_ops.box_iou(hulls, anchors), target.boxes)  # (N,)
             negative = matches == BELOW_NEGATIVE

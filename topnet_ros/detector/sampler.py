@@ -30,8 +30,10 @@ class BalancedSampler:
         self, batch_size: int, positive_fraction: float, balance_objects: bool = False
     ) -> None:
         if batch_size < 1 or not 0.0 < positive_fraction <= 1.0:
-            raise ConfigError(f'sampler: need batch_size >= 1 and 0 < positive_fraction <= 1, '
-                              f'got {batch_size} and {positive_fraction}')  # fmt: skip
+            raise ConfigError(
+                f'sampler: need batch_size >= 1 and 0 < positive_fraction <= 1, '
+                f'got {batch_size} and {positive_fraction}'
+            )
         self.batch_size = batch_size
         self.positive_fraction = positive_fraction
         self.balance_objects = balance_objects

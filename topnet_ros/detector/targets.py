@@ -41,8 +41,10 @@ class FrameTargets:
         if self.boxes.dim() != 2 or self.boxes.shape[1] != 5:
             raise DataError(f'FrameTargets: boxes must be (M, 5), got {tuple(self.boxes.shape)}')
         if self.labels.shape != (self.boxes.shape[0],):
-            raise DataError(f'FrameTargets: {self.boxes.shape[0]} boxes but labels of shape '
-                            f'{tuple(self.labels.shape)}')  # fmt: skip
+            raise DataError(
+                f'FrameTargets: {self.boxes.shape[0]} boxes but labels of shape '
+                f'{tuple(self.labels.shape)}'
+            )
         if self.labels.dtype != torch.int64:
             object.__setattr__(self, 'labels', self.labels.long())
         if self.boxes.dtype != torch.float32:
@@ -77,8 +79,9 @@ class FrameTargets:
     @classmethod
     def empty(cls, device: torch.device | str = 'cpu') -> FrameTargets:
         """A frame without objects."""
-        return cls(torch.zeros((0, 5), device=device), torch.zeros(0, dtype=torch.int64,
-                                                                    device=device))  # fmt: skip
+        return cls(
+            torch.zeros((0, 5), device=device), torch.zeros(0, dtype=torch.int64, device=device)
+        )
 
     def __len__(self) -> int:
         return int(self.boxes.shape[0])

@@ -198,8 +198,9 @@ def build_grid(
     except (TypeError, ValueError):
         height = math.nan
     if not math.isfinite(height):
-        raise ConfigError(f'build_grid: sensor_height must be a finite number of m, got '
-                          f'{sensor_height!r}')  # fmt: skip
+        raise ConfigError(
+            f'build_grid: sensor_height must be a finite number of m, got {sensor_height!r}'
+        )
     sensor_height = height
     origin = _checked_origin(origin_xy)
 
@@ -220,15 +221,25 @@ def build_grid(
 
     layers, observed = _output_arrays(spec, out)
     with _scratch(spec.shape) as work:
-        reduce_points(points, point_mask, spec, work.detections, work.intensity_sum,
-                      work.z_min, work.z_max)  # fmt: skip
+        reduce_points(
+            points, point_mask, spec, work.detections, work.intensity_sum, work.z_min, work.z_max
+        )
         cast_rays(points, ray_mask, spec, work.rays, origin)
         _finalise(
-            work.detections, work.intensity_sum, work.z_min, work.z_max, work.rays,
-            layers['intensity'], layers['z_min'], layers['z_max'],
-            layers['detections'], layers['observations'], layers['path_length'],
-            layers['decay_rate'], observed,
-        )  # fmt: skip
+            work.detections,
+            work.intensity_sum,
+            work.z_min,
+            work.z_max,
+            work.rays,
+            layers['intensity'],
+            layers['z_min'],
+            layers['z_max'],
+            layers['detections'],
+            layers['observations'],
+            layers['path_length'],
+            layers['decay_rate'],
+            observed,
+        )
     result = GridMap(
         spec=spec,
         features=features,
@@ -290,8 +301,19 @@ def reduce_points(
         z_min: (rows, cols) float32 running minimum z (start at +inf).
         z_max: (rows, cols) float32 running maximum z (start at -inf).
     """
-    _reduce_points(points, mask, spec.x_range[0], spec.y_range[0], spec.cell_size,
-                   spec.rows, spec.cols, detections, intensity_sum, z_min, z_max)  # fmt: skip
+    _reduce_points(
+        points,
+        mask,
+        spec.x_range[0],
+        spec.y_range[0],
+        spec.cell_size,
+        spec.rows,
+        spec.cols,
+        detections,
+        intensity_sum,
+        z_min,
+        z_max,
+    )
 
 
 def _checked_points(points: object) -> np.ndarray:
@@ -413,9 +435,20 @@ def _reduce_points(
 
 @numba.njit(cache=True, nogil=True)
 def _finalise(
-    det, isum, zmin, zmax, rays,
-    out_intensity, out_zmin, out_zmax, out_det, out_obs, out_path, out_decay, observed,
-):  # pragma: no cover  # fmt: skip
+    det,
+    isum,
+    zmin,
+    zmax,
+    rays,
+    out_intensity,
+    out_zmin,
+    out_zmax,
+    out_det,
+    out_obs,
+    out_path,
+    out_decay,
+    observed,
+):  # pragma: no cover
     # Accumulators -> layers, and back to their reset values in the same pass.
     for i in range(det.shape[0]):
         for j in range(det.shape[1]):

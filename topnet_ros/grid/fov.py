@@ -74,8 +74,9 @@ class AngleFov(FovCrop):
             out.fill(True)
             return out
         lo, hi = math.radians(self.min_deg), math.radians(self.max_deg)
-        _angle_mask(points, math.cos(lo), math.sin(lo), math.cos(hi), math.sin(hi),
-                    span > 180.0, out)  # fmt: skip
+        _angle_mask(
+            points, math.cos(lo), math.sin(lo), math.cos(hi), math.sin(hi), span > 180.0, out
+        )
         return out
 
 

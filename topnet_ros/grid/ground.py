@@ -252,8 +252,7 @@ def _tangents(n):  # pragma: no cover
     ax = np.array([1.0, 0.0, 0.0]) if abs(n[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
     u = ax - _dot3(ax, n) * n
     u /= math.sqrt(_dot3(u, u))
-    v = np.array([n[1] * u[2] - n[2] * u[1], n[2] * u[0] - n[0] * u[2],
-                  n[0] * u[1] - n[1] * u[0]])  # fmt: skip
+    v = np.array([n[1] * u[2] - n[2] * u[1], n[2] * u[0] - n[0] * u[2], n[0] * u[1] - n[1] * u[0]])
     return u, v
 
 

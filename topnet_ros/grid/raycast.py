@@ -68,10 +68,19 @@ def cast_rays(
         origin_xy: ray origin (m), in the sensor frame.
     """
     _cast_rays(
-        points, mask, float(origin_xy[0]), float(origin_xy[1]),
-        spec.x_range[0], spec.y_range[0], spec.x_range[1], spec.y_range[1],
-        spec.cell_size, spec.rows, spec.cols, rays.reshape(-1),
-    )  # fmt: skip
+        points,
+        mask,
+        float(origin_xy[0]),
+        float(origin_xy[1]),
+        spec.x_range[0],
+        spec.y_range[0],
+        spec.x_range[1],
+        spec.y_range[1],
+        spec.cell_size,
+        spec.rows,
+        spec.cols,
+        rays.reshape(-1),
+    )
 
 
 @numba.njit(cache=True, nogil=True, inline='always')

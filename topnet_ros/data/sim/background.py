@@ -55,8 +55,9 @@ class Side:
     level: float
 
 
-def _place(buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: float,
-           yaw_rel: float = 0.0) -> Placement:  # fmt: skip
+def _place(
+    buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: float, yaw_rel: float = 0.0
+) -> Placement:
     x, y = road.to_world(u, lat)
     return Placement(buf, x, y, z, road.psi + yaw_rel, -1)
 
@@ -85,24 +86,44 @@ def add_building_row(
         uc = u + length / 2
         albedo = mt.draw_albedo(rng, mt.FACADE)
         p = _place(buf, road, uc, lat, z_of(uc, lat))
-        p.box((0.0, 0.0, height / 2 - 0.3), (length / 2, depth / 2, height / 2 + 0.3),
-              mt.FACADE, albedo)  # fmt: skip
+        p.box(
+            (0.0, 0.0, height / 2 - 0.3),
+            (length / 2, depth / 2, height / 2 + 0.3),
+            mt.FACADE,
+            albedo,
+        )
         if rng.random() < 0.4:  # a shop front, entrance or balcony row in front
             off = side.sign * (-depth / 2 - 0.3)
-            p.box((rng.uniform(-length / 3, length / 3), off, 1.2),
-                  (min(3.0, length / 3), 0.3, 1.2), mt.GLASS, mt.draw_albedo(rng, mt.GLASS),
-                  transp=0.3)  # fmt: skip
+            p.box(
+                (rng.uniform(-length / 3, length / 3), off, 1.2),
+                (min(3.0, length / 3), 0.3, 1.2),
+                mt.GLASS,
+                mt.draw_albedo(rng, mt.GLASS),
+                transp=0.3,
+            )
         u += length
 
 
-def add_tree(buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: float,
-             rng: np.random.Generator, scale: float = 1.0) -> None:  # fmt: skip
+def add_tree(
+    buf: PrimitiveBuffer,
+    road: RoadFrame,
+    u: float,
+    lat: float,
+    z: float,
+    rng: np.random.Generator,
+    scale: float = 1.0,
+) -> None:
     """A tree: trunk and a crown that rays partly pass and enter."""
     p = _place(buf, road, u, lat, z, rng.uniform(0, math.pi))
     trunk_h = rng.uniform(1.8, 3.5) * scale
     trunk_r = rng.uniform(0.1, 0.25) * scale
-    p.vcyl((0.0, 0.0, trunk_h / 2 + 0.05), (trunk_r, trunk_r), trunk_h / 2 + 0.05, mt.BARK,
-           mt.draw_albedo(rng, mt.BARK))  # fmt: skip
+    p.vcyl(
+        (0.0, 0.0, trunk_h / 2 + 0.05),
+        (trunk_r, trunk_r),
+        trunk_h / 2 + 0.05,
+        mt.BARK,
+        mt.draw_albedo(rng, mt.BARK),
+    )
     rx = rng.uniform(1.5, 3.5) * scale
     ry = rx * rng.uniform(0.8, 1.2)
     rz = rng.uniform(1.5, 4.0) * scale
@@ -114,14 +135,27 @@ def add_tree(buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: flo
         semi = (rx * rng.uniform(0.4, 0.7), ry * rng.uniform(0.4, 0.7), rz * rng.uniform(0.4, 0.7))
         # No lobe hangs below the main crown (1.2 rx is the farthest reach sideways).
         off[2] = max(off[2], semi[2] - rz)
-        p.ellipsoid((off[0], off[1], trunk_h + rz * 0.85 + off[2]), semi, mt.FOLIAGE, foliage,
-                    transp=transp, depth=0.35)  # fmt: skip
-    p.ellipsoid((0.0, 0.0, trunk_h + rz * 0.85), (rx, ry, rz), mt.FOLIAGE, foliage,
-                transp=transp, depth=0.35)  # fmt: skip
+        p.ellipsoid(
+            (off[0], off[1], trunk_h + rz * 0.85 + off[2]),
+            semi,
+            mt.FOLIAGE,
+            foliage,
+            transp=transp,
+            depth=0.35,
+        )
+    p.ellipsoid(
+        (0.0, 0.0, trunk_h + rz * 0.85),
+        (rx, ry, rz),
+        mt.FOLIAGE,
+        foliage,
+        transp=transp,
+        depth=0.35,
+    )
 
 
-def add_bush(buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: float,
-             rng: np.random.Generator) -> None:  # fmt: skip
+def add_bush(
+    buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: float, rng: np.random.Generator
+) -> None:
     """A bush: a low, partly transparent crown on the ground."""
     p = _place(buf, road, u, lat, z, rng.uniform(0, math.pi))
     r = rng.uniform(0.4, 1.5)
@@ -136,8 +170,15 @@ def add_bush(buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: flo
     )
 
 
-def add_pole(buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: float,
-             rng: np.random.Generator, facing: float) -> None:  # fmt: skip
+def add_pole(
+    buf: PrimitiveBuffer,
+    road: RoadFrame,
+    u: float,
+    lat: float,
+    z: float,
+    rng: np.random.Generator,
+    facing: float,
+) -> None:
     """A street light, traffic sign or post; signs face the traffic (retro-reflective)."""
     p = _place(buf, road, u, lat, z)
     kind = rng.random()
@@ -151,8 +192,9 @@ def add_pole(buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: flo
         h = rng.uniform(2.2, 3.2)
         p.vcyl((0.0, 0.0, h / 2), (0.04, 0.04), h / 2, mt.METAL, metal)
         size = rng.uniform(0.3, 0.45)
-        p.box((0.0, 0.0, h + size * 0.5), (0.015, size, size), mt.SIGN,
-              mt.draw_albedo(rng, mt.SIGN))  # fmt: skip
+        p.box(
+            (0.0, 0.0, h + size * 0.5), (0.015, size, size), mt.SIGN, mt.draw_albedo(rng, mt.SIGN)
+        )
     else:  # bollard or short post
         h = rng.uniform(0.6, 1.2)
         p.vcyl((0.0, 0.0, h / 2), (0.07, 0.07), h / 2, mt.METAL, metal)
@@ -176,35 +218,55 @@ def add_fence(
         p = _place(buf, road, uc, lat, z_of(uc, lat))
         if kind == 0:  # metal fence
             h = rng.uniform(1.0, 2.0)
-            p.box((0.0, 0.0, h / 2), (length / 2, 0.03, h / 2), mt.METAL,
-                  mt.draw_albedo(rng, mt.METAL), transp=rng.uniform(0.4, 0.8))  # fmt: skip
+            p.box(
+                (0.0, 0.0, h / 2),
+                (length / 2, 0.03, h / 2),
+                mt.METAL,
+                mt.draw_albedo(rng, mt.METAL),
+                transp=rng.uniform(0.4, 0.8),
+            )
         elif kind == 1:  # wall
             h = rng.uniform(0.6, 2.5)
-            p.box((0.0, 0.0, h / 2 - 0.1), (length / 2, 0.15, h / 2 + 0.1), mt.CONCRETE,
-                  mt.draw_albedo(rng, mt.CONCRETE))  # fmt: skip
+            p.box(
+                (0.0, 0.0, h / 2 - 0.1),
+                (length / 2, 0.15, h / 2 + 0.1),
+                mt.CONCRETE,
+                mt.draw_albedo(rng, mt.CONCRETE),
+            )
         else:  # hedge
             h = rng.uniform(0.8, 2.2)
-            p.box((0.0, 0.0, h / 2), (length / 2, rng.uniform(0.3, 0.8), h / 2), mt.FOLIAGE,
-                  mt.draw_albedo(rng, mt.FOLIAGE), transp=rng.uniform(0.05, 0.3),
-                  depth=0.25)  # fmt: skip
+            p.box(
+                (0.0, 0.0, h / 2),
+                (length / 2, rng.uniform(0.3, 0.8), h / 2),
+                mt.FOLIAGE,
+                mt.draw_albedo(rng, mt.FOLIAGE),
+                transp=rng.uniform(0.05, 0.3),
+                depth=0.25,
+            )
         u += length + (rng.uniform(2.0, 10.0) if rng.random() < 0.3 else 0.0)
 
 
-def add_clutter(buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: float,
-                rng: np.random.Generator) -> None:  # fmt: skip
+def add_clutter(
+    buf: PrimitiveBuffer, road: RoadFrame, u: float, lat: float, z: float, rng: np.random.Generator
+) -> None:
     """Small things at the roadside: bins, boxes, bike stands, planters, hydrants."""
     p = _place(buf, road, u, lat, z, rng.uniform(0, math.pi))
     kind = rng.integers(4)
     if kind == 0:  # wheelie bin
         p.box((0.0, 0.0, 0.5), (0.3, 0.3, 0.5), mt.PLASTIC, mt.draw_albedo(rng, mt.PLASTIC))
     elif kind == 1:  # planter or low block
-        p.box((0.0, 0.0, 0.3), (rng.uniform(0.3, 1.0), 0.4, 0.3), mt.CONCRETE,
-              mt.draw_albedo(rng, mt.CONCRETE))  # fmt: skip
+        p.box(
+            (0.0, 0.0, 0.3),
+            (rng.uniform(0.3, 1.0), 0.4, 0.3),
+            mt.CONCRETE,
+            mt.draw_albedo(rng, mt.CONCRETE),
+        )
     elif kind == 2:  # hydrant / post box
         p.vcyl((0.0, 0.0, 0.45), (0.15, 0.15), 0.45, mt.METAL, mt.draw_albedo(rng, mt.METAL))
     else:  # bike stand with a parked bike frame
-        p.box((0.0, 0.0, 0.4), (0.9, 0.03, 0.4), mt.METAL, mt.draw_albedo(rng, mt.METAL),
-              transp=0.5)  # fmt: skip
+        p.box(
+            (0.0, 0.0, 0.4), (0.9, 0.03, 0.4), mt.METAL, mt.draw_albedo(rng, mt.METAL), transp=0.5
+        )
 
 
 def add_backdrop(
@@ -254,5 +316,9 @@ def add_cross_row(
             continue
         height = rng.uniform(5.0, 20.0)
         p = _place(buf, road, uc, mid, z_of(uc, mid))
-        p.box((0.0, 0.0, height / 2 - 0.3), (depth / 2, width / 2, height / 2 + 0.3),
-              mt.FACADE, mt.draw_albedo(rng, mt.FACADE))  # fmt: skip
+        p.box(
+            (0.0, 0.0, height / 2 - 0.3),
+            (depth / 2, width / 2, height / 2 + 0.3),
+            mt.FACADE,
+            mt.draw_albedo(rng, mt.FACADE),
+        )

@@ -113,8 +113,14 @@ def image_box(
     width, height = image_size
     if x2 < 0 or y2 < 0 or x1 > width - 1 or y1 > height - 1:
         return None
-    out = np.array([np.clip(x1, 0, width - 1), np.clip(y1, 0, height - 1),
-                    np.clip(x2, 0, width - 1), np.clip(y2, 0, height - 1)])  # fmt: skip
+    out = np.array(
+        [
+            np.clip(x1, 0, width - 1),
+            np.clip(y1, 0, height - 1),
+            np.clip(x2, 0, width - 1),
+            np.clip(y2, 0, height - 1),
+        ]
+    )
     if out[2] <= out[0] or out[3] <= out[1]:
         return None
     return out
@@ -131,17 +137,21 @@ def _box_volume_samples(box: np.ndarray, n: int = 6) -> np.ndarray:
     return np.stack([x.ravel(), y.ravel(), z.ravel()], axis=1)
 
 
-def truncation(box: np.ndarray, calib: kitti.Calibration,
-               image_size: tuple[int, int] = kitti.KITTI_IMAGE_SIZE) -> float:  # fmt: skip
+def truncation(
+    box: np.ndarray, calib: kitti.Calibration, image_size: tuple[int, int] = kitti.KITTI_IMAGE_SIZE
+) -> float:
     """Fraction of a sensor-frame box's volume outside image_2 (or behind the camera)."""
     pts = _box_volume_samples(box)
     uv, depth = calib.project_velo_to_image(pts)
     width, height = image_size
     with np.errstate(invalid='ignore'):
         inside = (
-            (depth > kitti.NEAR_PLANE_M) & (uv[:, 0] >= 0) & (uv[:, 0] < width)
-            & (uv[:, 1] >= 0) & (uv[:, 1] < height)
-        )  # fmt: skip
+            (depth > kitti.NEAR_PLANE_M)
+            & (uv[:, 0] >= 0)
+            & (uv[:, 0] < width)
+            & (uv[:, 1] >= 0)
+            & (uv[:, 1] < height)
+        )
     return float(1.0 - inside.mean())
 
 
@@ -167,8 +177,16 @@ def occlusion_level(visible: float, rules: LabelRules) -> int:
 
 
 def _dontcare(bbox: np.ndarray) -> kitti.KittiObject:
-    return kitti.KittiObject('DontCare', -1.0, -1, -10.0, _round_bbox(bbox), (-1.0, -1.0, -1.0),
-                             (-1000.0, -1000.0, -1000.0), -10.0)  # fmt: skip
+    return kitti.KittiObject(
+        'DontCare',
+        -1.0,
+        -1,
+        -10.0,
+        _round_bbox(bbox),
+        (-1.0, -1.0, -1.0),
+        (-1000.0, -1000.0, -1000.0),
+        -10.0,
+    )
 
 
 def _round_bbox(bbox: np.ndarray) -> tuple[float, float, float, float]:
@@ -218,18 +236,35 @@ def label_scene(
         targets = np.full(len(dirs), i, np.int32)
         ray_ids = np.arange(len(dirs), dtype=np.int64) + 10_000_000 * (i + 1)
         meets, sees = rc.cast_rays_visibility(
-            origins_w, dirs_w, targets, 200.0, ray_ids, a.prim_type, a.prim_par, a.prim_obj,
-            a.plane_start, a.plane_count, a.planes, bins[0], bins[1], scene.ground,
-            scene.band_edges, scene.band_offsets, scene.band_slopes, seed,
-        )  # fmt: skip
+            origins_w,
+            dirs_w,
+            targets,
+            200.0,
+            ray_ids,
+            a.prim_type,
+            a.prim_par,
+            a.prim_obj,
+            a.plane_start,
+            a.plane_count,
+            a.planes,
+            bins[0],
+            bins[1],
+            scene.ground,
+            scene.band_edges,
+            scene.band_offsets,
+            scene.band_slopes,
+            seed,
+        )
         visible = float(sees.sum() / meets.sum()) if meets.any() else 0.0
         trunc = truncation(box, calib)
         dist = float(np.linalg.norm(box[:3]))
         height_px = bbox[3] - bbox[1]
         good = (
-            height_px >= rules.min_height_px and dist <= rules.max_distance_m
-            and trunc <= rules.max_truncation and visible >= rules.min_visible
-        )  # fmt: skip
+            height_px >= rules.min_height_px
+            and dist <= rules.max_distance_m
+            and trunc <= rules.max_truncation
+            and visible >= rules.min_visible
+        )
         if good:
             o = kitti.boxes_to_objects(
                 Boxes(box[None], np.array([SIM_CLASSES.index(obj.cls)])), calib, SIM_CLASSES

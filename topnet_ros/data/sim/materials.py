@@ -26,10 +26,27 @@ SIGN, PLASTIC, TARP, SOIL = range(16, 20)
 N_MATERIALS = 20
 
 MATERIAL_NAMES = (
-    'asphalt', 'concrete', 'grass', 'marking', 'paint', 'glass', 'tyre', 'plate',
-    'reflector', 'interior', 'cloth', 'skin', 'metal', 'facade', 'foliage', 'bark',
-    'sign', 'plastic', 'tarp', 'soil',
-)  # fmt: skip
+    'asphalt',
+    'concrete',
+    'grass',
+    'marking',
+    'paint',
+    'glass',
+    'tyre',
+    'plate',
+    'reflector',
+    'interior',
+    'cloth',
+    'skin',
+    'metal',
+    'facade',
+    'foliage',
+    'bark',
+    'sign',
+    'plastic',
+    'tarp',
+    'soil',
+)
 
 
 @dataclass(frozen=True)
@@ -165,8 +182,9 @@ class ReturnModel:
 TEXTURED = (ASPHALT, CONCRETE, GRASS, SOIL, FACADE)
 
 
-def texture(xy: np.ndarray, seed: int, cell_m: float = 1.5, dark_share: float = 0.15
-            ) -> np.ndarray:  # fmt: skip
+def texture(
+    xy: np.ndarray, seed: int, cell_m: float = 1.5, dark_share: float = 0.15
+) -> np.ndarray:
     """Patchy albedo factors at world points xy (N, 2): per cell of ``cell_m`` a factor,
     dark (0.15-0.7) for ``dark_share`` of the cells, else 0.85-1.2; deterministic in seed."""
     ij = np.floor(np.asarray(xy, np.float64) / cell_m).astype(np.int64)

@@ -73,10 +73,19 @@ class PrimitiveBuffer:
         return len(self.types)
 
     def _add(
-        self, typ: int, centre: np.ndarray, yaw: float, abc: tuple[float, float, float],
-        radius: float, obj: int, mat: int, albedo: float, transp: float, depth: float,
+        self,
+        typ: int,
+        centre: np.ndarray,
+        yaw: float,
+        abc: tuple[float, float, float],
+        radius: float,
+        obj: int,
+        mat: int,
+        albedo: float,
+        transp: float,
+        depth: float,
         planes: np.ndarray | None = None,
-    ) -> None:  # fmt: skip
+    ) -> None:
         row = [0.0] * rc.N_PAR
         row[rc.P_CX], row[rc.P_CY], row[rc.P_CZ] = (float(v) for v in centre)
         row[rc.P_COS], row[rc.P_SIN] = math.cos(yaw), math.sin(yaw)
@@ -96,38 +105,98 @@ class PrimitiveBuffer:
             self._n_planes += len(planes)
 
     def add_convex(
-        self, centre: np.ndarray, yaw: float, planes: np.ndarray, radius: float, obj: int,
-        mat: int, albedo: float, transp: float = 0.0, depth: float = 0.0,
-    ) -> None:  # fmt: skip
+        self,
+        centre: np.ndarray,
+        yaw: float,
+        planes: np.ndarray,
+        radius: float,
+        obj: int,
+        mat: int,
+        albedo: float,
+        transp: float = 0.0,
+        depth: float = 0.0,
+    ) -> None:
         """A convex polytope: (K, 4) planes [nx ny nz d] (inside: n . p <= d), local frame."""
         planes = np.asarray(planes, np.float64).reshape(-1, 4)
-        self._add(rc.PRIM_CONVEX, centre, yaw, (0.0, 0.0, 0.0), radius, obj, mat, albedo,
-                  transp, depth, planes)  # fmt: skip
+        self._add(
+            rc.PRIM_CONVEX,
+            centre,
+            yaw,
+            (0.0, 0.0, 0.0),
+            radius,
+            obj,
+            mat,
+            albedo,
+            transp,
+            depth,
+            planes,
+        )
 
     def add_ellipsoid(
-        self, centre: np.ndarray, yaw: float, semi: tuple[float, float, float], obj: int,
-        mat: int, albedo: float, transp: float = 0.0, depth: float = 0.0,
-    ) -> None:  # fmt: skip
+        self,
+        centre: np.ndarray,
+        yaw: float,
+        semi: tuple[float, float, float],
+        obj: int,
+        mat: int,
+        albedo: float,
+        transp: float = 0.0,
+        depth: float = 0.0,
+    ) -> None:
         """An ellipsoid with semi-axes along local x, y, z (m)."""
         radius = max(semi[0], semi[1])
-        self._add(rc.PRIM_ELLIPSOID, centre, yaw, semi, radius, obj, mat, albedo,
-                  transp, depth)  # fmt: skip
+        self._add(rc.PRIM_ELLIPSOID, centre, yaw, semi, radius, obj, mat, albedo, transp, depth)
 
     def add_vcyl(
-        self, centre: np.ndarray, yaw: float, radii: tuple[float, float], half_height: float,
-        obj: int, mat: int, albedo: float, transp: float = 0.0, depth: float = 0.0,
-    ) -> None:  # fmt: skip
+        self,
+        centre: np.ndarray,
+        yaw: float,
+        radii: tuple[float, float],
+        half_height: float,
+        obj: int,
+        mat: int,
+        albedo: float,
+        transp: float = 0.0,
+        depth: float = 0.0,
+    ) -> None:
         """A vertical elliptic cylinder: radii along local x, y and half its height (m)."""
-        self._add(rc.PRIM_VCYL, centre, yaw, (radii[0], radii[1], half_height),
-                  max(radii), obj, mat, albedo, transp, depth)  # fmt: skip
+        self._add(
+            rc.PRIM_VCYL,
+            centre,
+            yaw,
+            (radii[0], radii[1], half_height),
+            max(radii),
+            obj,
+            mat,
+            albedo,
+            transp,
+            depth,
+        )
 
     def add_hcyl(
-        self, centre: np.ndarray, yaw: float, radius: float, half_length: float, obj: int,
-        mat: int, albedo: float, transp: float = 0.0,
-    ) -> None:  # fmt: skip
+        self,
+        centre: np.ndarray,
+        yaw: float,
+        radius: float,
+        half_length: float,
+        obj: int,
+        mat: int,
+        albedo: float,
+        transp: float = 0.0,
+    ) -> None:
         """A cylinder whose axis is the local y axis (a wheel across a vehicle)."""
-        self._add(rc.PRIM_HCYL, centre, yaw, (radius, half_length, 0.0),
-                  math.hypot(radius, half_length), obj, mat, albedo, transp, 0.0)  # fmt: skip
+        self._add(
+            rc.PRIM_HCYL,
+            centre,
+            yaw,
+            (radius, half_length, 0.0),
+            math.hypot(radius, half_length),
+            obj,
+            mat,
+            albedo,
+            transp,
+            0.0,
+        )
 
     def arrays(self) -> SceneArrays:
         """The collected primitives as contiguous arrays."""
@@ -227,23 +296,49 @@ class Placement:
         return np.array([self.x + c * lx - s * ly, self.y + s * lx + c * ly, self.z + lz])
 
     def box(
-        self, centre: tuple[float, float, float], half: tuple[float, float, float], mat: int,
-        albedo: float, rot: np.ndarray | None = None, transp: float = 0.0, depth: float = 0.0,
-    ) -> None:  # fmt: skip
+        self,
+        centre: tuple[float, float, float],
+        half: tuple[float, float, float],
+        mat: int,
+        albedo: float,
+        rot: np.ndarray | None = None,
+        transp: float = 0.0,
+        depth: float = 0.0,
+    ) -> None:
         """A box at ``centre`` (object frame) with half extents ``half`` along ``rot``."""
         rot = np.eye(3) if rot is None else rot
-        corners = np.array(
-            [[sx * half[0], sy * half[1], sz * half[2]]
-             for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)]
-        ) @ rot.T  # fmt: skip
+        corners = (
+            np.array(
+                [
+                    [sx * half[0], sy * half[1], sz * half[2]]
+                    for sx in (-1, 1)
+                    for sy in (-1, 1)
+                    for sz in (-1, 1)
+                ]
+            )
+            @ rot.T
+        )
         radius = float(np.max(np.hypot(corners[:, 0], corners[:, 1])))
-        self.buf.add_convex(self.to_world(centre), self.yaw, box_planes(half, rot), radius,
-                            self.obj, mat, albedo, transp, depth)  # fmt: skip
+        self.buf.add_convex(
+            self.to_world(centre),
+            self.yaw,
+            box_planes(half, rot),
+            radius,
+            self.obj,
+            mat,
+            albedo,
+            transp,
+            depth,
+        )
 
     def rod(
-        self, p0: tuple[float, float, float], p1: tuple[float, float, float],
-        thickness: tuple[float, float], mat: int, albedo: float,
-    ) -> None:  # fmt: skip
+        self,
+        p0: tuple[float, float, float],
+        p1: tuple[float, float, float],
+        thickness: tuple[float, float],
+        mat: int,
+        albedo: float,
+    ) -> None:
         """A square-section bar from ``p0`` to ``p1`` (object frame): limbs, frame tubes."""
         a = np.asarray(p0, np.float64)
         b = np.asarray(p1, np.float64)
@@ -253,13 +348,24 @@ class Placement:
             return
         rot = rotation_between(np.array([0.0, 0.0, 1.0]), axis / length)
         # Keep the bar's first cross axis horizontal where possible (limbs face forward).
-        self.box(tuple((a + b) / 2.0), (thickness[0] / 2, thickness[1] / 2, length / 2),
-                 mat, albedo, rot)  # fmt: skip
+        self.box(
+            tuple((a + b) / 2.0),
+            (thickness[0] / 2, thickness[1] / 2, length / 2),
+            mat,
+            albedo,
+            rot,
+        )
 
     def prism(
-        self, profile_xz: np.ndarray, half_width: float, mat: int, albedo: float,
-        taper_rad: float = 0.0, y: float = 0.0, transp: float = 0.0,
-    ) -> None:  # fmt: skip
+        self,
+        profile_xz: np.ndarray,
+        half_width: float,
+        mat: int,
+        albedo: float,
+        taper_rad: float = 0.0,
+        y: float = 0.0,
+        transp: float = 0.0,
+    ) -> None:
         """A side profile (object-frame x, z points) extruded across y, centred at ``y``."""
         profile_xz = np.asarray(profile_xz, np.float64)
         centre_x = 0.5 * (profile_xz[:, 0].min() + profile_xz[:, 0].max())
@@ -268,29 +374,64 @@ class Placement:
         z_low = float(local[:, 1].min())
         planes, hull = prism_planes(local, half_width, taper_rad, z_low)
         radius = float(np.max(np.hypot(np.abs(hull[:, 0]), half_width)))
-        self.buf.add_convex(self.to_world((centre_x, y, centre_z)), self.yaw, planes, radius,
-                            self.obj, mat, albedo, transp)  # fmt: skip
+        self.buf.add_convex(
+            self.to_world((centre_x, y, centre_z)),
+            self.yaw,
+            planes,
+            radius,
+            self.obj,
+            mat,
+            albedo,
+            transp,
+        )
 
     def ellipsoid(
-        self, centre: tuple[float, float, float], semi: tuple[float, float, float], mat: int,
-        albedo: float, transp: float = 0.0, depth: float = 0.0,
-    ) -> None:  # fmt: skip
+        self,
+        centre: tuple[float, float, float],
+        semi: tuple[float, float, float],
+        mat: int,
+        albedo: float,
+        transp: float = 0.0,
+        depth: float = 0.0,
+    ) -> None:
         """An ellipsoid at ``centre`` (object frame), semi-axes along the object's axes."""
-        self.buf.add_ellipsoid(self.to_world(centre), self.yaw, semi, self.obj, mat, albedo,
-                               transp, depth)  # fmt: skip
+        self.buf.add_ellipsoid(
+            self.to_world(centre), self.yaw, semi, self.obj, mat, albedo, transp, depth
+        )
 
     def vcyl(
-        self, centre: tuple[float, float, float], radii: tuple[float, float],
-        half_height: float, mat: int, albedo: float, transp: float = 0.0, depth: float = 0.0,
-    ) -> None:  # fmt: skip
+        self,
+        centre: tuple[float, float, float],
+        radii: tuple[float, float],
+        half_height: float,
+        mat: int,
+        albedo: float,
+        transp: float = 0.0,
+        depth: float = 0.0,
+    ) -> None:
         """A vertical (elliptic) cylinder centred at ``centre`` (object frame)."""
-        self.buf.add_vcyl(self.to_world(centre), self.yaw, radii, half_height, self.obj, mat,
-                          albedo, transp, depth)  # fmt: skip
+        self.buf.add_vcyl(
+            self.to_world(centre),
+            self.yaw,
+            radii,
+            half_height,
+            self.obj,
+            mat,
+            albedo,
+            transp,
+            depth,
+        )
 
     def wheel(
-        self, centre: tuple[float, float, float], radius: float, half_width: float, mat: int,
-        albedo: float, transp: float = 0.0,
-    ) -> None:  # fmt: skip
+        self,
+        centre: tuple[float, float, float],
+        radius: float,
+        half_width: float,
+        mat: int,
+        albedo: float,
+        transp: float = 0.0,
+    ) -> None:
         """A wheel (cylinder across the object's y axis) centred at ``centre``."""
-        self.buf.add_hcyl(self.to_world(centre), self.yaw, radius, half_width, self.obj, mat,
-                          albedo, transp)  # fmt: skip
+        self.buf.add_hcyl(
+            self.to_world(centre), self.yaw, radius, half_width, self.obj, mat, albedo, transp
+        )

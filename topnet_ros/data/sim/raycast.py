@@ -431,10 +431,31 @@ def build_azimuth_bins(prim_par, pad, n_bins):
 
 @numba.njit(cache=True)
 def _cast_one(
-    i, ox, oy, oz, dx, dy, dz, t_max, ray_id, target, prim_type, prim_par, prim_obj,
-    plane_start, plane_count, planes, bin_start, bin_items, ground, band_edges, band_offsets,
-    band_slopes, use_ground, seed,
-):  # fmt: skip
+    i,
+    ox,
+    oy,
+    oz,
+    dx,
+    dy,
+    dz,
+    t_max,
+    ray_id,
+    target,
+    prim_type,
+    prim_par,
+    prim_obj,
+    plane_start,
+    plane_count,
+    planes,
+    bin_start,
+    bin_items,
+    ground,
+    band_edges,
+    band_offsets,
+    band_slopes,
+    use_ground,
+    seed,
+):
     """Nearest hit of one ray; also the nearest hit on object ``target`` (if >= 0)."""
     n_bins = bin_start.shape[0] - 1
     best_t = t_max
@@ -491,9 +512,24 @@ def _cast_one(
 
 @numba.njit(cache=True)
 def cast_rays(
-    origins, dirs, t_max, ray_ids, prim_type, prim_par, prim_obj, plane_start, plane_count,
-    planes, bin_start, bin_items, ground, band_edges, band_offsets, band_slopes, seed,
-):  # fmt: skip
+    origins,
+    dirs,
+    t_max,
+    ray_ids,
+    prim_type,
+    prim_par,
+    prim_obj,
+    plane_start,
+    plane_count,
+    planes,
+    bin_start,
+    bin_items,
+    ground,
+    band_edges,
+    band_offsets,
+    band_slopes,
+    seed,
+):
     """First hit of each ray with the scene.
 
     Args:
@@ -512,11 +548,31 @@ def cast_rays(
     out_cos = np.empty(n, np.float64)
     for i in range(n):
         t, code, cos_inc, _ = _cast_one(
-            i, origins[i, 0], origins[i, 1], origins[i, 2], dirs[i, 0], dirs[i, 1],
-            dirs[i, 2], t_max, ray_ids[i], -1, prim_type, prim_par, prim_obj, plane_start,
-            plane_count, planes, bin_start, bin_items, ground, band_edges, band_offsets,
-            band_slopes, True, seed,
-        )  # fmt: skip
+            i,
+            origins[i, 0],
+            origins[i, 1],
+            origins[i, 2],
+            dirs[i, 0],
+            dirs[i, 1],
+            dirs[i, 2],
+            t_max,
+            ray_ids[i],
+            -1,
+            prim_type,
+            prim_par,
+            prim_obj,
+            plane_start,
+            plane_count,
+            planes,
+            bin_start,
+            bin_items,
+            ground,
+            band_edges,
+            band_offsets,
+            band_slopes,
+            True,
+            seed,
+        )
         out_t[i] = t
         out_code[i] = code
         out_cos[i] = cos_inc
@@ -525,10 +581,25 @@ def cast_rays(
 
 @numba.njit(cache=True)
 def cast_rays_visibility(
-    origins, dirs, targets, t_max, ray_ids, prim_type, prim_par, prim_obj, plane_start,
-    plane_count, planes, bin_start, bin_items, ground, band_edges, band_offsets, band_slopes,
+    origins,
+    dirs,
+    targets,
+    t_max,
+    ray_ids,
+    prim_type,
+    prim_par,
+    prim_obj,
+    plane_start,
+    plane_count,
+    planes,
+    bin_start,
+    bin_items,
+    ground,
+    band_edges,
+    band_offsets,
+    band_slopes,
     seed,
-):  # fmt: skip
+):
     """For each ray, whether it meets object ``targets[i]`` and whether it sees it first.
 
     Returns:
@@ -540,11 +611,31 @@ def cast_rays_visibility(
     sees = np.zeros(n, np.bool_)
     for i in range(n):
         t, code, _, t_target = _cast_one(
-            i, origins[i, 0], origins[i, 1], origins[i, 2], dirs[i, 0], dirs[i, 1],
-            dirs[i, 2], t_max, ray_ids[i], targets[i], prim_type, prim_par, prim_obj,
-            plane_start, plane_count, planes, bin_start, bin_items, ground, band_edges,
-            band_offsets, band_slopes, True, seed,
-        )  # fmt: skip
+            i,
+            origins[i, 0],
+            origins[i, 1],
+            origins[i, 2],
+            dirs[i, 0],
+            dirs[i, 1],
+            dirs[i, 2],
+            t_max,
+            ray_ids[i],
+            targets[i],
+            prim_type,
+            prim_par,
+            prim_obj,
+            plane_start,
+            plane_count,
+            planes,
+            bin_start,
+            bin_items,
+            ground,
+            band_edges,
+            band_offsets,
+            band_slopes,
+            True,
+            seed,
+        )
         if t_target < np.inf:
             meets[i] = True
             if code >= 0 and prim_obj[code] == targets[i]:

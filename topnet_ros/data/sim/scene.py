@@ -57,23 +57,31 @@ class SizeDistribution:
 
 # KITTI's typical dimensions (h, w, l) per class; maxima of length and width from Table I.
 CLASS_SIZES: dict[str, SizeDistribution] = {
-    'Car': SizeDistribution((1.53, 1.63, 3.88), (0.14, 0.10, 0.43), (1.30, 1.40, 3.00),
-                            (2.05, 2.04, 6.67)),
-    'Van': SizeDistribution((2.21, 1.90, 5.08), (0.32, 0.17, 0.60), (1.70, 1.60, 4.00),
-                            (3.00, 2.52, 6.91)),
-    'Truck': SizeDistribution((3.25, 2.59, 10.1), (0.45, 0.20, 2.80), (2.50, 2.20, 6.00),
-                              (4.00, 3.01, 16.79)),
-    'Pedestrian': SizeDistribution((1.76, 0.66, 0.84), (0.11, 0.14, 0.23), (1.40, 0.45, 0.45),
-                                   (2.00, 1.20, 1.44)),
-    'Person_sitting': SizeDistribution((1.27, 0.59, 0.80), (0.10, 0.10, 0.20),
-                                       (1.00, 0.45, 0.55), (1.50, 0.78, 1.33)),
-    'Cyclist': SizeDistribution((1.74, 0.60, 1.76), (0.09, 0.12, 0.17), (1.50, 0.45, 1.40),
-                                (2.00, 0.93, 2.17)),
-    'Tram': SizeDistribution((3.53, 2.54, 16.1), (0.20, 0.10, 6.00), (3.20, 2.40, 10.0),
-                             (3.80, 2.81, 35.24)),
-    'Misc': SizeDistribution((1.90, 1.50, 3.60), (0.60, 0.50, 2.50), (0.80, 0.60, 1.00),
-                             (3.00, 2.68, 12.6)),
-}  # fmt: skip
+    'Car': SizeDistribution(
+        (1.53, 1.63, 3.88), (0.14, 0.10, 0.43), (1.30, 1.40, 3.00), (2.05, 2.04, 6.67)
+    ),
+    'Van': SizeDistribution(
+        (2.21, 1.90, 5.08), (0.32, 0.17, 0.60), (1.70, 1.60, 4.00), (3.00, 2.52, 6.91)
+    ),
+    'Truck': SizeDistribution(
+        (3.25, 2.59, 10.1), (0.45, 0.20, 2.80), (2.50, 2.20, 6.00), (4.00, 3.01, 16.79)
+    ),
+    'Pedestrian': SizeDistribution(
+        (1.76, 0.66, 0.84), (0.11, 0.14, 0.23), (1.40, 0.45, 0.45), (2.00, 1.20, 1.44)
+    ),
+    'Person_sitting': SizeDistribution(
+        (1.27, 0.59, 0.80), (0.10, 0.10, 0.20), (1.00, 0.45, 0.55), (1.50, 0.78, 1.33)
+    ),
+    'Cyclist': SizeDistribution(
+        (1.74, 0.60, 1.76), (0.09, 0.12, 0.17), (1.50, 0.45, 1.40), (2.00, 0.93, 2.17)
+    ),
+    'Tram': SizeDistribution(
+        (3.53, 2.54, 16.1), (0.20, 0.10, 6.00), (3.20, 2.40, 10.0), (3.80, 2.81, 35.24)
+    ),
+    'Misc': SizeDistribution(
+        (1.90, 1.50, 3.60), (0.60, 0.50, 2.50), (0.80, 0.60, 1.00), (3.00, 2.68, 12.6)
+    ),
+}
 
 # What lines a side of the street beyond the sidewalk, and how often.
 FRONTAGES = ('building', 'garden', 'vegetation', 'lot', 'open')
@@ -194,8 +202,9 @@ class Scene:
         return band_offset(self.band_edges, self.band_offsets, self.band_slopes, lat)
 
 
-def band_offset(edges: np.ndarray, offsets: np.ndarray, slopes: np.ndarray,
-                lat: np.ndarray | float) -> np.ndarray:  # fmt: skip
+def band_offset(
+    edges: np.ndarray, offsets: np.ndarray, slopes: np.ndarray, lat: np.ndarray | float
+) -> np.ndarray:
     """Ground offset at lateral road positions ``lat`` (m) of banded ground."""
     lat = np.asarray(lat, np.float64)
     band = np.searchsorted(edges, lat, side='right')
@@ -230,8 +239,11 @@ def _separated(a: np.ndarray, b: np.ndarray) -> np.ndarray:
         edges = np.roll(poly, -1, axis=-2) - poly  # (·, 4, 2)
         normals = np.stack([-edges[..., 1], edges[..., 0]], axis=-1)[..., :2, :]
         for k in range(2):
-            n = normals[:, k] if normals.shape[0] == len(b) else np.repeat(
-                normals[:, k], len(b), axis=0)  # fmt: skip
+            n = (
+                normals[:, k]
+                if normals.shape[0] == len(b)
+                else np.repeat(normals[:, k], len(b), axis=0)
+            )
             pa = np.einsum('mj,ij->mi', n, a)
             pb = np.einsum('mj,mij->mi', n, b)
             apart |= (pa.max(1) < pb.min(1)) | (pb.max(1) < pa.min(1))
@@ -301,8 +313,9 @@ def _draw_layout(rng: np.random.Generator) -> tuple[_Layout, float]:
     return _Layout(lanes, lane_w, parking, sides, kerbs), ego_lat
 
 
-def _draw_ground(rng: np.random.Generator, cfg: SceneConfig, height_m: float,
-                 road: bg.RoadFrame) -> np.ndarray:  # fmt: skip
+def _draw_ground(
+    rng: np.random.Generator, cfg: SceneConfig, height_m: float, road: bg.RoadFrame
+) -> np.ndarray:
     g = np.zeros(rc.N_GROUND)
     g[rc.G_Z0] = -height_m
     g[rc.G_GX] = rng.normal(cfg.slope_mean[0], cfg.slope_std[0])
@@ -340,8 +353,9 @@ def _bands(
     kerb_r = road(right.kerb_lat) - ref + right.level
     kerb_l = road(left.kerb_lat) - ref + left.level
     edges = np.array([right.outer_lat, right.kerb_lat, crown, left.kerb_lat, left.outer_lat])
-    offsets = np.array([kerb_r, kerb_r, -camber * crown - ref, camber * crown - ref,
-                        kerb_l, kerb_l])  # fmt: skip
+    offsets = np.array(
+        [kerb_r, kerb_r, -camber * crown - ref, camber * crown - ref, kerb_l, kerb_l]
+    )
     slopes = np.array([0.0, 0.0, camber, -camber, 0.0, 0.0])
     mats, albedo = [], []
     for band, side in ((0, right), (1, right), (2, None), (3, None), (4, left), (5, left)):
@@ -350,8 +364,13 @@ def _bands(
         elif band in (1, 4):
             mat = mt.CONCRETE if side.frontage != 'open' else mt.GRASS
         else:
-            mat = {'building': mt.CONCRETE, 'garden': mt.GRASS, 'vegetation': mt.GRASS,
-                   'lot': mt.ASPHALT, 'open': mt.GRASS}[side.frontage]  # fmt: skip
+            mat = {
+                'building': mt.CONCRETE,
+                'garden': mt.GRASS,
+                'vegetation': mt.GRASS,
+                'lot': mt.ASPHALT,
+                'open': mt.GRASS,
+            }[side.frontage]
         mats.append(mat)
         albedo.append(mt.draw_albedo(rng, mat))
     albedo[3] = albedo[2]  # one road surface
@@ -399,8 +418,21 @@ def generate_scene(
     edges, offsets, slopes, band_mat, band_alb = _bands(layout, rng, ego_lat, camber)
     buf = PrimitiveBuffer()
     occ = _Occupancy()
-    occ.add(footprint(np.array([sum(_EGO_X) / 2, sum(_EGO_Y) / 2, 0, _EGO_X[1] - _EGO_X[0],
-                                _EGO_Y[1] - _EGO_Y[0], 0, 0.0])))  # fmt: skip
+    occ.add(
+        footprint(
+            np.array(
+                [
+                    sum(_EGO_X) / 2,
+                    sum(_EGO_Y) / 2,
+                    0,
+                    _EGO_X[1] - _EGO_X[0],
+                    _EGO_Y[1] - _EGO_Y[0],
+                    0,
+                    0.0,
+                ]
+            )
+        )
+    )
 
     def z_of(u: float, lat: float) -> float:
         x, y = road.to_world(u, lat)
@@ -480,28 +512,45 @@ def _behind(side: bg.Side, back_lat: float) -> bg.Side:
     return bg.Side(side.sign, side.kerb_lat, back_lat, 'building', side.level)
 
 
-def _tree_or_bush(street: _Street, u: float, lat: float, p_tree: float,
-                  tree_scale: float = 1.0) -> None:  # fmt: skip
+def _tree_or_bush(
+    street: _Street, u: float, lat: float, p_tree: float, tree_scale: float = 1.0
+) -> None:
     """A tree with probability ``p_tree``, else a bush, at road position (u, lat)."""
     if street.rng.random() < p_tree:
-        bg.add_tree(street.buf, street.road, u, lat, street.z_of(u, lat), street.rng,
-                    scale=tree_scale)  # fmt: skip
+        bg.add_tree(
+            street.buf, street.road, u, lat, street.z_of(u, lat), street.rng, scale=tree_scale
+        )
     else:
         bg.add_bush(street.buf, street.road, u, lat, street.z_of(u, lat), street.rng)
 
 
 def _building_frontage(street: _Street, side: bg.Side) -> None:
     """Buildings right behind the sidewalk."""
-    bg.add_building_row(street.buf, street.road, side, street.z_of, street.rng, street.span,
-                        street.rng.uniform(0.0, 1.5))  # fmt: skip
+    bg.add_building_row(
+        street.buf,
+        street.road,
+        side,
+        street.z_of,
+        street.rng,
+        street.span,
+        street.rng.uniform(0.0, 1.5),
+    )
 
 
 def _garden_frontage(street: _Street, side: bg.Side) -> None:
     """Front gardens: a fence, wall or hedge at the sidewalk, houses behind, bushes."""
     s, out, rng = side.sign, side.outer_lat, street.rng
     bg.add_fence(street.buf, street.road, side, street.z_of, rng, street.span, out + s * 0.3)
-    bg.add_building_row(street.buf, street.road, side, street.z_of, rng, street.span,
-                        rng.uniform(3.0, 8.0), gaps=0.35)  # fmt: skip
+    bg.add_building_row(
+        street.buf,
+        street.road,
+        side,
+        street.z_of,
+        rng,
+        street.span,
+        rng.uniform(3.0, 8.0),
+        gaps=0.35,
+    )
     for u in np.arange(*street.span, rng.uniform(4.0, 10.0) / street.dens):
         lat = out + s * rng.uniform(1.0, 3.0)
         _tree_or_bush(street, u + rng.uniform(-1, 1), lat, 0.4, tree_scale=0.7)
@@ -525,8 +574,9 @@ def _vegetation_frontage(street: _Street, side: bg.Side) -> None:
 def _lot_frontage(street: _Street, side: bg.Side) -> None:
     """A parking lot (its cars are placed with the objects), the buildings far back."""
     back = side.outer_lat + side.sign * street.rng.uniform(18.0, 30.0)
-    bg.add_building_row(street.buf, street.road, _behind(side, back), street.z_of, street.rng,
-                        street.span, 0.0)  # fmt: skip
+    bg.add_building_row(
+        street.buf, street.road, _behind(side, back), street.z_of, street.rng, street.span, 0.0
+    )
 
 
 def _open_frontage(street: _Street, side: bg.Side) -> None:
@@ -550,8 +600,9 @@ _FRONTAGE_BUILDERS: dict[str, Callable[[_Street, bg.Side], None]] = {
 def _add_backdrop(street: _Street, side: bg.Side) -> None:
     """What shows through the gaps: the next row of buildings or a tree line behind."""
     back = side.outer_lat + side.sign * street.rng.uniform(14.0, 30.0)
-    bg.add_backdrop(street.buf, street.road, _behind(side, back), street.z_of, street.rng,
-                    street.span)  # fmt: skip
+    bg.add_backdrop(
+        street.buf, street.road, _behind(side, back), street.z_of, street.rng, street.span
+    )
 
 
 def _add_sidewalk_trees(street: _Street, side: bg.Side) -> None:
@@ -605,13 +656,29 @@ def _add_street_ends(street: _Street, layout: _Layout) -> None:
         if rng.random() < 0.85:
             u_end = sign * rng.uniform(30.0, 90.0)
             gap = (right.outer_lat - rng.uniform(0, 4), left.outer_lat + rng.uniform(0, 4))
-            bg.add_cross_row(street.buf, street.road, street.z_of, rng, u_end,
-                             (gap[0] - 60.0, gap[1] + 60.0), gap, sign)  # fmt: skip
+            bg.add_cross_row(
+                street.buf,
+                street.road,
+                street.z_of,
+                rng,
+                u_end,
+                (gap[0] - 60.0, gap[1] + 60.0),
+                gap,
+                sign,
+            )
             # The road goes on through the gap and bends: more of the town beyond.
             if rng.random() < 0.7:
                 u_far = u_end + sign * rng.uniform(15.0, 50.0)
-                bg.add_cross_row(street.buf, street.road, street.z_of, rng, u_far,
-                                 (gap[0] - 20.0, gap[1] + 20.0), (0.0, 0.0), sign)  # fmt: skip
+                bg.add_cross_row(
+                    street.buf,
+                    street.road,
+                    street.z_of,
+                    rng,
+                    u_far,
+                    (gap[0] - 20.0, gap[1] + 20.0),
+                    (0.0, 0.0),
+                    sign,
+                )
 
 
 def _draw_position(
@@ -653,8 +720,10 @@ def _draw_position(
         edge = -direction * (layout.lane_width / 2 - 0.6)
         # Mostly along the lane; some turning, crossing or weaving.
         spread = 0.06 if rng.random() < 0.5 else 0.8
-        return (lat + edge + rng.normal(0, 0.2),
-                (0.0 if direction > 0 else math.pi) + rng.normal(0, spread))  # fmt: skip
+        return (
+            lat + edge + rng.normal(0, 0.2),
+            (0.0 if direction > 0 else math.pi) + rng.normal(0, spread),
+        )
     side = layout.sides[rng.integers(2)]
     if cls == 'Pedestrian' and r < 0.08:  # crossing the road
         lat = rng.uniform(layout.sides[0].kerb_lat, layout.sides[1].kerb_lat)
@@ -701,15 +770,24 @@ def _place_objects(
         kerbside = np.isin(band, (2, 3))
         if len(set(np.where(kerbside, 2, band).tolist())) > 1 and cls != 'Pedestrian':
             return False
-        z_bottom = float(np.min(_ground_base(ground, corners[:, 0], corners[:, 1])
-                                + band_offset(*bands, corner_lat)))  # fmt: skip
+        z_bottom = float(
+            np.min(
+                _ground_base(ground, corners[:, 0], corners[:, 1])
+                + band_offset(*bands, corner_lat)
+            )
+        )
         box[2] = z_bottom + h / 2
         if quantise is not None:
             box = np.asarray(quantise(box), np.float64)
         occ.add(footprint(box, margin))
         idx = len(objects)
-        BUILDERS[cls](Placement(buf, box[0], box[1], box[2] - box[5] / 2, box[6], idx),
-                      box[3], box[4], box[5], rng)  # fmt: skip
+        BUILDERS[cls](
+            Placement(buf, box[0], box[1], box[2] - box[5] / 2, box[6], idx),
+            box[3],
+            box[4],
+            box[5],
+            rng,
+        )
         objects.append(SceneObject(cls, box))
         return True
 
@@ -733,8 +811,7 @@ def _place_objects(
 
     # Parked rows add cars and vans; the free placements draw them less often, so that the
     # labelled classes keep Table I's mix.
-    free = freq * np.array([cfg.row_vehicle_weight if c in ('Car', 'Van') else 1.0
-                            for c in names])  # fmt: skip
+    free = freq * np.array([cfg.row_vehicle_weight if c in ('Car', 'Van') else 1.0 for c in names])
     free /= free.sum()
     # Parking lots: rows of cars side by side, nose to the road or away from it.
     if 'Car' in cfg.class_frequency and cfg.class_frequency['Car'] > 0:

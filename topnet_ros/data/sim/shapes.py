@@ -25,9 +25,13 @@ def _albedos(rng: np.random.Generator, *materials: int) -> list[float]:
 
 
 def _wheels(
-    p: Placement, axles_x: list[float], radius: float, half_width: float, track_half: float,
+    p: Placement,
+    axles_x: list[float],
+    radius: float,
+    half_width: float,
+    track_half: float,
     albedo: float,
-) -> None:  # fmt: skip
+) -> None:
     for ax in axles_x:
         for side in (-1.0, 1.0):
             p.wheel((ax, side * track_half, radius), radius, half_width, mt.TYRE, albedo)
@@ -42,11 +46,19 @@ def build_car(p: Placement, l: float, w: float, h: float, rng: np.random.Generat
     belt = h * rng.uniform(0.56, 0.63)
     hood = belt - rng.uniform(0.02, 0.1)
     nose = rng.uniform(0.15, 0.3)
-    body = np.array([
-        [-hl + 0.12, clearance], [hl - nose * 0.8, clearance], [hl, clearance + 0.22],
-        [hl, hood - 0.18], [hl - nose, hood], [hl - 1.0, belt], [-hl + 0.25, belt],
-        [-hl, belt - 0.12], [-hl, clearance + 0.18],
-    ])  # fmt: skip
+    body = np.array(
+        [
+            [-hl + 0.12, clearance],
+            [hl - nose * 0.8, clearance],
+            [hl, clearance + 0.22],
+            [hl, hood - 0.18],
+            [hl - nose, hood],
+            [hl - 1.0, belt],
+            [-hl + 0.25, belt],
+            [-hl, belt - 0.12],
+            [-hl, clearance + 0.18],
+        ]
+    )
     p.prism(body, hw, mt.PAINT, paint)
     # Cabin: windscreen and rear window lean in, the sides lean in by ~10 degrees.
     top = h - _INSET
@@ -60,16 +72,22 @@ def build_car(p: Placement, l: float, w: float, h: float, rng: np.random.Generat
         front_top, rear_top = mid + 0.4, mid - 0.4
     taper = math.radians(rng.uniform(6.0, 14.0))
     cab_hw = hw - 0.04
-    cabin = np.array([[rear_base, belt], [front_base, belt], [front_top, top],
-                      [rear_top, top]])  # fmt: skip
+    cabin = np.array([[rear_base, belt], [front_base, belt], [front_top, top], [rear_top, top]])
     p.prism(cabin, cab_hw, mt.GLASS, glass, taper, transp=0.35)
     roof_hw = cab_hw - math.tan(taper) * rise - 0.005
-    p.box((0.5 * (front_top + rear_top), 0.0, top - 0.03),
-          (0.5 * (front_top - rear_top) + 0.02, roof_hw, 0.03), mt.PAINT, paint)  # fmt: skip
+    p.box(
+        (0.5 * (front_top + rear_top), 0.0, top - 0.03),
+        (0.5 * (front_top - rear_top) + 0.02, roof_hw, 0.03),
+        mt.PAINT,
+        paint,
+    )
     # Seats and dashboard behind the glass.
-    p.box((0.5 * (front_base + rear_base), 0.0, belt + 0.15),
-          (0.5 * (front_base - rear_base) - 0.2, cab_hw - 0.15, 0.2), mt.INTERIOR,
-          interior)  # fmt: skip
+    p.box(
+        (0.5 * (front_base + rear_base), 0.0, belt + 0.15),
+        (0.5 * (front_base - rear_base) - 0.2, cab_hw - 0.15, 0.2),
+        mt.INTERIOR,
+        interior,
+    )
     axle_f = hl - rng.uniform(0.75, 0.95)
     axle_r = -hl + rng.uniform(0.65, 0.9)
     _wheels(p, [axle_f, axle_r], r, 0.1, hw - 0.11, tyre)
@@ -84,8 +102,12 @@ def _plates_and_lights(
     for sign in (-1.0, 1.0):
         p.box((sign * (hl - 0.006), 0.0, z_plate + 0.06), (0.006, 0.26, 0.06), mt.PLATE, plate)
     for side in (-1.0, 1.0):
-        p.box((-hl + 0.006, side * (hw - 0.15), z_plate + 0.2), (0.006, 0.12, 0.06),
-              mt.REFLECTOR, refl)  # fmt: skip
+        p.box(
+            (-hl + 0.006, side * (hw - 0.15), z_plate + 0.2),
+            (0.006, 0.12, 0.06),
+            mt.REFLECTOR,
+            refl,
+        )
 
 
 def build_van(p: Placement, l: float, w: float, h: float, rng: np.random.Generator) -> None:
@@ -97,8 +119,16 @@ def build_van(p: Placement, l: float, w: float, h: float, rng: np.random.Generat
     top = h - _INSET
     belt = h * rng.uniform(0.45, 0.55)
     nose = rng.uniform(0.5, 0.9)
-    lower = np.array([[-hl, clearance], [hl - 0.2, clearance], [hl, clearance + 0.3],
-                      [hl, belt - 0.1], [hl - nose * 0.6, belt], [-hl, belt]])  # fmt: skip
+    lower = np.array(
+        [
+            [-hl, clearance],
+            [hl - 0.2, clearance],
+            [hl, clearance + 0.3],
+            [hl, belt - 0.1],
+            [hl - nose * 0.6, belt],
+            [-hl, belt],
+        ]
+    )
     p.prism(lower, hw, mt.PAINT, paint)
     screen_x = hl - nose
     cab_len = rng.uniform(1.2, 1.6)
@@ -111,11 +141,11 @@ def build_van(p: Placement, l: float, w: float, h: float, rng: np.random.Generat
         ]
     )
     p.prism(front, hw - 0.02, mt.GLASS, glass, math.radians(3.0), transp=0.3)
-    rear = np.array([[-hl, belt], [screen_x - cab_len, belt], [screen_x - cab_len, top],
-                     [-hl, top]])  # fmt: skip
+    rear = np.array(
+        [[-hl, belt], [screen_x - cab_len, belt], [screen_x - cab_len, top], [-hl, top]]
+    )
     p.prism(rear, hw - 0.02, mt.PAINT, paint, math.radians(2.0))
-    _wheels(p, [hl - rng.uniform(0.8, 1.0), -hl + rng.uniform(0.8, 1.1)], r, 0.11,
-            hw - 0.12, tyre)  # fmt: skip
+    _wheels(p, [hl - rng.uniform(0.8, 1.0), -hl + rng.uniform(0.8, 1.1)], r, 0.11, hw - 0.12, tyre)
     _plates_and_lights(p, hl, hw, clearance + 0.25, rng)
 
 
@@ -128,17 +158,26 @@ def build_truck(p: Placement, l: float, w: float, h: float, rng: np.random.Gener
     cab_len = rng.uniform(1.8, 2.4)
     cab_top = min(top, rng.uniform(2.7, 3.3))
     cab_x0 = hl - cab_len
-    cab = np.array([[cab_x0, 0.5], [hl, 0.5], [hl, cab_top * 0.55],
-                    [hl - 0.25, cab_top], [cab_x0, cab_top]])  # fmt: skip
+    cab = np.array(
+        [[cab_x0, 0.5], [hl, 0.5], [hl, cab_top * 0.55], [hl - 0.25, cab_top], [cab_x0, cab_top]]
+    )
     p.prism(cab, hw - 0.02, mt.PAINT, paint)
-    p.box((hl - 0.006 - 0.12, 0.0, cab_top * 0.72), (0.1, hw - 0.2, cab_top * 0.14),
-          mt.GLASS, glass, transp=0.2)  # fmt: skip
+    p.box(
+        (hl - 0.006 - 0.12, 0.0, cab_top * 0.72),
+        (0.1, hw - 0.2, cab_top * 0.14),
+        mt.GLASS,
+        glass,
+        transp=0.2,
+    )
     cargo_x1 = cab_x0 - rng.uniform(0.15, 0.4)
-    p.box((0.5 * (cargo_x1 - hl), 0.0, 0.8), (0.5 * (cargo_x1 + hl), 0.45, 0.15),
-          mt.METAL, metal)  # fmt: skip
+    p.box((0.5 * (cargo_x1 - hl), 0.0, 0.8), (0.5 * (cargo_x1 + hl), 0.45, 0.15), mt.METAL, metal)
     bed = rng.uniform(1.0, 1.3)
-    p.box((0.5 * (cargo_x1 - hl), 0.0, 0.5 * (bed + top)),
-          (0.5 * (cargo_x1 + hl), hw, 0.5 * (top - bed)), mt.TARP, tarp)  # fmt: skip
+    p.box(
+        (0.5 * (cargo_x1 - hl), 0.0, 0.5 * (bed + top)),
+        (0.5 * (cargo_x1 + hl), hw, 0.5 * (top - bed)),
+        mt.TARP,
+        tarp,
+    )
     axles = [hl - 0.9 * cab_len * 0.7, -hl + 1.2]
     if l > 8.5:
         axles.append(-hl + 1.2 + 2 * r + 0.1)
@@ -159,17 +198,29 @@ def build_tram(p: Placement, l: float, w: float, h: float, rng: np.random.Genera
         x1 = -hl + (k + 1) * sec_len - (0.15 if k < n_sec - 1 else 0.0)
         chamf0 = 0.6 if k == 0 else 0.0
         chamf1 = 0.6 if k == n_sec - 1 else 0.0
-        body = np.array([[x0 + chamf0 * 0.3, low], [x1 - chamf1 * 0.3, low], [x1, win_lo],
-                         [x0, win_lo]])  # fmt: skip
+        body = np.array(
+            [[x0 + chamf0 * 0.3, low], [x1 - chamf1 * 0.3, low], [x1, win_lo], [x0, win_lo]]
+        )
         p.prism(body, hw, mt.PAINT, paint)
-        band = np.array([[x0, win_lo], [x1, win_lo], [x1 - chamf1 * 0.5, win_hi],
-                         [x0 + chamf0 * 0.5, win_hi]])  # fmt: skip
+        band = np.array(
+            [[x0, win_lo], [x1, win_lo], [x1 - chamf1 * 0.5, win_hi], [x0 + chamf0 * 0.5, win_hi]]
+        )
         p.prism(band, hw - 0.02, mt.GLASS, glass, transp=0.3)
-        roof = np.array([[x0 + chamf0 * 0.5, win_hi], [x1 - chamf1 * 0.5, win_hi],
-                         [x1 - chamf1, top], [x0 + chamf0, top]])  # fmt: skip
+        roof = np.array(
+            [
+                [x0 + chamf0 * 0.5, win_hi],
+                [x1 - chamf1 * 0.5, win_hi],
+                [x1 - chamf1, top],
+                [x0 + chamf0, top],
+            ]
+        )
         p.prism(roof, hw - 0.05, mt.PAINT, paint, math.radians(8.0))
-        p.box((0.5 * (x0 + x1), 0.0, low * 0.5), (min(1.2, 0.4 * sec_len), hw - 0.3, low * 0.45),
-              mt.METAL, metal)  # fmt: skip
+        p.box(
+            (0.5 * (x0 + x1), 0.0, low * 0.5),
+            (min(1.2, 0.4 * sec_len), hw - 0.3, low * 0.45),
+            mt.METAL,
+            metal,
+        )
 
 
 def build_misc(p: Placement, l: float, w: float, h: float, rng: np.random.Generator) -> None:
@@ -180,16 +231,16 @@ def build_misc(p: Placement, l: float, w: float, h: float, rng: np.random.Genera
     top = h - _INSET
     if kind == 0 and l > 1.8:  # trailer with a drawbar
         bar = min(1.0, 0.3 * l)
-        p.box((-bar / 2, 0.0, 0.5 * (0.4 + top)), (hl - bar / 2, hw, 0.5 * (top - 0.4)),
-              mt.TARP, a)  # fmt: skip
+        p.box(
+            (-bar / 2, 0.0, 0.5 * (0.4 + top)), (hl - bar / 2, hw, 0.5 * (top - 0.4)), mt.TARP, a
+        )
         p.rod((hl - bar, 0.0, 0.45), (hl - 0.12, 0.0, 0.4), (0.08, 0.08), mt.METAL, metal)
         p.box((hl - 0.08, 0.0, 0.4), (0.07, 0.06, 0.06), mt.METAL, metal)  # the coupling
         r = min(0.3, 0.2)
         p.wheel((-bar / 2, hw - 0.08, r), r, 0.07, mt.TYRE, tyre)
         p.wheel((-bar / 2, -hw + 0.08, r), r, 0.07, mt.TYRE, tyre)
     elif kind == 1:  # container or skip with a sloped side
-        prof = np.array([[-hl, 0.0], [hl, 0.0], [hl, top * 0.8], [hl - 0.3 * hl, top],
-                         [-hl, top]])  # fmt: skip
+        prof = np.array([[-hl, 0.0], [hl, 0.0], [hl, top * 0.8], [hl - 0.3 * hl, top], [-hl, top]])
         p.prism(prof, hw, mt.METAL, metal)
     else:  # a cart or stack: box on a smaller base
         p.box((0.0, 0.0, 0.1), (hl * 0.8, hw * 0.8, 0.1 - 0.005), mt.METAL, metal)
@@ -216,8 +267,13 @@ def _person(
         p.rod(tuple(hip), tuple(foot), (0.16, 0.15), mt.CLOTH, cloth2)
         p.box((foot[0] + 0.04, foot[1], 0.04), (0.12, 0.05, 0.04 - 0.005), mt.CLOTH, cloth2)
     # Torso with clothes: about 0.42 m across the shoulders, 0.28 m deep.
-    p.vcyl((0.0, 0.0, 0.5 * (hip_z + shoulder_z)), (0.14, min(0.21, w / 2 - 0.05)),
-           0.5 * (shoulder_z - hip_z) + 0.02, mt.CLOTH, cloth)  # fmt: skip
+    p.vcyl(
+        (0.0, 0.0, 0.5 * (hip_z + shoulder_z)),
+        (0.14, min(0.21, w / 2 - 0.05)),
+        0.5 * (shoulder_z - hip_z) + 0.02,
+        mt.CLOTH,
+        cloth,
+    )
     arm_len = 0.36 * h
     arm_y = min(w / 2 - 0.07, 0.23)
     for side, sgn in ((-1.0, -1.0), (1.0, 1.0)):
@@ -254,22 +310,42 @@ def build_person_sitting(
     hip = (back_x + 0.15, 0.0, seat_z + 0.08)
     knee_x = min(hl - 0.08, hip[0] + 0.42)
     for side in (-1.0, 1.0):
-        p.rod((hip[0], side * 0.1, hip[2]), (knee_x, side * 0.1, hip[2]), (0.14, 0.14),
-              mt.CLOTH, cloth2)  # fmt: skip
+        p.rod(
+            (hip[0], side * 0.1, hip[2]),
+            (knee_x, side * 0.1, hip[2]),
+            (0.14, 0.14),
+            mt.CLOTH,
+            cloth2,
+        )
         # Feet forward: the shin leans out to the front of the box.
-        p.rod((knee_x, side * 0.1, hip[2]), (hl - 0.07, side * 0.1, 0.05), (0.11, 0.11),
-              mt.CLOTH, cloth2)  # fmt: skip
+        p.rod(
+            (knee_x, side * 0.1, hip[2]),
+            (hl - 0.07, side * 0.1, 0.05),
+            (0.11, 0.11),
+            mt.CLOTH,
+            cloth2,
+        )
     head_r = 0.1
     shoulder_z = top - 2 * head_r - 0.06
-    p.vcyl((hip[0], 0.0, 0.5 * (hip[2] + shoulder_z)), (0.12, 0.18),
-           0.5 * (shoulder_z - hip[2]), mt.CLOTH, cloth)  # fmt: skip
+    p.vcyl(
+        (hip[0], 0.0, 0.5 * (hip[2] + shoulder_z)),
+        (0.12, 0.18),
+        0.5 * (shoulder_z - hip[2]),
+        mt.CLOTH,
+        cloth,
+    )
     arm_y = min(0.22, w / 2 - 0.07)
     for side in (-1.0, 1.0):
-        p.rod((hip[0], side * arm_y, shoulder_z - 0.03),
-              (min(hip[0] + 0.3, hl - 0.06), side * arm_y, hip[2] + 0.12), (0.08, 0.08),
-              mt.CLOTH, cloth)  # fmt: skip
-    p.ellipsoid((hip[0] + 0.02, 0.0, top - head_r), (head_r * 0.9, head_r * 0.8, head_r),
-                mt.SKIN, skin)  # fmt: skip
+        p.rod(
+            (hip[0], side * arm_y, shoulder_z - 0.03),
+            (min(hip[0] + 0.3, hl - 0.06), side * arm_y, hip[2] + 0.12),
+            (0.08, 0.08),
+            mt.CLOTH,
+            cloth,
+        )
+    p.ellipsoid(
+        (hip[0] + 0.02, 0.0, top - head_r), (head_r * 0.9, head_r * 0.8, head_r), mt.SKIN, skin
+    )
 
 
 def build_cyclist(p: Placement, l: float, w: float, h: float, rng: np.random.Generator) -> None:
@@ -316,8 +392,9 @@ def build_cyclist(p: Placement, l: float, w: float, h: float, rng: np.random.Gen
     p.ellipsoid(tuple(head_c), (head_r * 0.9, head_r * 0.8, head_r), mt.SKIN, skin)
     crank = rng.uniform(0.0, 2.0 * math.pi)
     for side, ph in ((-1.0, 0.0), (1.0, math.pi)):
-        pedal = np.array([bb[0] + 0.17 * math.cos(crank + ph), side * 0.12,
-                          bb[2] + 0.17 * math.sin(crank + ph)])  # fmt: skip
+        pedal = np.array(
+            [bb[0] + 0.17 * math.cos(crank + ph), side * 0.12, bb[2] + 0.17 * math.sin(crank + ph)]
+        )
         h_ = np.array([hip[0], side * 0.1, hip[2]])
         knee = _knee(h_, pedal, 0.44, 0.44)
         p.rod(tuple(h_), tuple(knee), (0.15, 0.15), mt.CLOTH, cloth2)
