@@ -49,6 +49,7 @@ from msg_adapters.families import RclpyFamily
 from topnet_ros.errors import ConfigError, ModelError
 from topnet_ros.node_core import (
     OUTPUT_TOPICS,
+    DetectorPipeline,
     NodeConfig,
     NodeCore,
     OutputTopic,
@@ -115,7 +116,7 @@ class DetectorNode(Node):
         self,
         *,
         parameter_overrides: list[Parameter] | None = None,
-        pipeline: Any = None,
+        pipeline: DetectorPipeline | None = None,
         context: Any = None,
     ) -> None:
         super().__init__(NODE_NAME, parameter_overrides=parameter_overrides, context=context)
@@ -139,7 +140,7 @@ class DetectorNode(Node):
         self.pub_diagnostics = self._publisher(OUTPUT_TOPICS.diagnostics)
         self._update_publishers()
         self._make_subscription()
-        self._tf_buffer = None
+        self._tf_buffer: Any = None  # a tf2_ros.Buffer once target_frame is set
         if self.config.target_frame:
             self._start_tf()
         self.pipeline = pipeline if pipeline is not None else load_pipeline(self.config)

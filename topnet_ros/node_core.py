@@ -14,7 +14,7 @@ from collections import deque
 from collections.abc import Mapping
 from dataclasses import dataclass, field, fields
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple, Protocol
 
 import numpy as np
 
@@ -24,14 +24,38 @@ from msg_adapters.detections import to_detection3d_array, to_label_info, to_mark
 from msg_adapters.families import MessageFamily, copy_header, make_header, stamp_to_ns
 from msg_adapters.grid import to_grid_map, to_occupancy_grids
 from msg_adapters.pointcloud2 import from_xyzi, to_xyzi
-from topnet_ros.config import GRID_LAYERS, PAPER_CLASSES
+from topnet_ros.config import GRID_LAYERS, PAPER_CLASSES, FeatureSet, GridSpec
 from topnet_ros.errors import ConfigError
 from topnet_ros.grid.fov import AngleFov
 from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 from topnet_ros.synthetic import street_scan
 
 if TYPE_CHECKING:
-    from topnet_ros.pipeline import PipelineResult
+    from topnet_ros.pipeline import Pipeline, PipelineResult
+
+
+class DetectorPipeline(Protocol):
+    """What NodeCore and the node use of a pipeline; topnet_ros.pipeline.Pipeline is one."""
+
+    score_thresholds: tuple[float, ...]
+
+    @property
+    def class_names(self) -> tuple[str, ...]: ...
+
+    @property
+    def grid_spec(self) -> GridSpec: ...
+
+    @property
+    def feature_set(self) -> FeatureSet: ...
+
+    def retune(
+        self, *, score_thresholds: Mapping[str, float], nms_iou: float | None, height_gate: bool
+    ) -> None: ...
+
+    def __call__(
+        self, points: np.ndarray, fov: Any = ..., origin_xy: tuple[float, float] = ...
+    ) -> PipelineResult: ...
+
 
 # Classes with their own score threshold parameter (score_threshold.<lower-case name>).
 THRESHOLD_CLASSES = PAPER_CLASSES
@@ -404,7 +428,7 @@ def parameter_specs() -> dict[str, ParameterSpec]:
     return specs
 
 
-def load_pipeline(config: NodeConfig) -> Any:
+def load_pipeline(config: NodeConfig) -> Pipeline:
     """The Pipeline of ``config.model_path`` (the built-in model when empty), as the node runs it.
 
     The node and bag replay both build their pipeline here, so they cannot differ.
@@ -561,13 +585,14 @@ class NodeCore:
     pending, so received = processed + bad + dropped + pending at any time.
 
     Args:
-        pipeline: a topnet_ros.pipeline.Pipeline (or anything with the same call and
-            ``class_names``, ``grid_spec``, ``score_thresholds``, ``retune``).
+        pipeline: a topnet_ros.pipeline.Pipeline (or any DetectorPipeline).
         config: the node's parameters.
         family: the message family (RclpyFamily in the node, RosbagsFamily in replay).
     """
 
-    def __init__(self, pipeline: Any, config: NodeConfig, family: MessageFamily) -> None:
+    def __init__(
+        self, pipeline: DetectorPipeline, config: NodeConfig, family: MessageFamily
+    ) -> None:
         self.pipeline = pipeline
         self.config = config
         self.family = family
