@@ -78,14 +78,18 @@ ROSDEP_KEYS = {
     'tf2_ros': 'tf2_ros_py',
 }
 ROS_PACKAGES = {'rclpy', 'rcl_interfaces', 'launch', 'launch_ros', 'ament_index_python'}
+# Optional: setup.py's 'onnx' extra, imported only inside functions that say how to get
+# them (an ONNX model file needs them; the node runs .pt files without).
+OPTIONAL = {'onnx', 'onnxruntime'}
 OWN = {'topnet_ros', 'msg_adapters'}
 
 
-def _imported_modules(paths: list[Path]) -> set[str]:
-    """Top-level names of every import statement (lazy ones included) in ``paths``."""
+def _imported_modules(paths: list[Path], top_level_only: bool = False) -> set[str]:
+    """Top-level names of every import statement (lazy ones too, unless told) in ``paths``."""
     names = set()
     for path in paths:
-        for node in ast.walk(ast.parse(path.read_text())):
+        tree = ast.parse(path.read_text())
+        for node in tree.body if top_level_only else ast.walk(tree):
             if isinstance(node, ast.Import):
                 names |= {a.name.split('.')[0] for a in node.names}
             elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
@@ -106,6 +110,11 @@ def test_package_xml_declares_what_the_code_imports() -> None:
     code += list((ROOT / 'msg_adapters').rglob('*.py')) + list((ROOT / 'launch').glob('*.py'))
     imported = _imported_modules(code)
     messages = {m for m in imported if m.endswith('_msgs')}
+    top_level = _imported_modules(code, top_level_only=True)
+    assert not top_level & OPTIONAL, 'optional packages imported at module level'
+    setup = (ROOT / 'setup.py').read_text()
+    assert all(f"'{name}>=" in setup for name in OPTIONAL), 'an optional one not an extra'
+    imported -= OPTIONAL
     unknown = imported - set(ROSDEP_KEYS) - ROS_PACKAGES - messages
     assert not unknown, f'add the rosdep keys of {unknown} to package.xml and ROSDEP_KEYS'
     # Message classes the node builds by name (the offline commands use rosbags' own).

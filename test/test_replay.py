@@ -37,6 +37,7 @@ DETECTIONS = OUTPUT_TOPICS.detections.bag_topic()
 MARKERS = OUTPUT_TOPICS.markers.bag_topic()
 GRID_MAP = OUTPUT_TOPICS.grid_map.bag_topic()
 LABEL_INFO = OUTPUT_TOPICS.label_info.bag_topic()
+OBJECTS = OUTPUT_TOPICS.objects.bag_topic()
 DIAGNOSTICS = OUTPUT_TOPICS.diagnostics.bag_topic()
 CLASSES = ('Car', 'Pedestrian', 'Cyclist')
 
@@ -144,7 +145,8 @@ def test_replay_writes_what_node_core_builds(tmp_path: Path) -> None:
     in_bag = tmp_path / 'in.bag'
     kitti2bag.convert(make_object_layout(tmp_path / 'kitti'), in_bag, progress=False)
     out_bag = tmp_path / 'out.bag'
-    replay.replay_bag(in_bag, out_bag, rosbags_core(), progress=False)
+    config = NodeConfig(publish_objects=True)  # every output the node has
+    replay.replay_bag(in_bag, out_bag, rosbags_core(config=config), progress=False)
     with bagio.BagReader(out_bag) as reader:
         written: dict[str, list[bytes]] = {}
         for conn, _, raw in reader.messages():
@@ -159,17 +161,18 @@ def test_replay_writes_what_node_core_builds(tmp_path: Path) -> None:
             assert qos.depth == output.depth and qos.reliability.name == 'RELIABLE', name
             assert (qos.durability.name == 'TRANSIENT_LOCAL') == output.transient_local, name
     typestore = jazzy_typestore()
-    core = rosbags_core()
+    core = rosbags_core(config=config)
     for k, (_, cloud) in enumerate(outputs(in_bag)[kitti2bag.CLOUD_TOPIC]):
         out = core.process(cloud)
         expected = {
             DETECTIONS: (out.detections, 'vision_msgs/msg/Detection3DArray'),
             MARKERS: (out.markers, 'visualization_msgs/msg/MarkerArray'),
             GRID_MAP: (out.grid_map, 'grid_map_msgs/msg/GridMap'),
+            OBJECTS: (out.objects, 'autoware_perception_msgs/msg/DetectedObjects'),
         }
         for layer, grid in out.grids.items():
             expected[OUTPUT_TOPICS.grid.bag_topic(layer)] = (grid, 'nav_msgs/msg/OccupancyGrid')
-        assert len(expected) == 3 + len(NodeConfig().publish_layers)
+        assert len(expected) == 4 + len(NodeConfig().publish_layers)
         for topic, (msg, msgtype) in expected.items():
             assert written[topic][k] == bytes(typestore.serialize_cdr(msg, msgtype)), topic
     label_info = core.label_info(1_000_000_000)
@@ -371,10 +374,16 @@ def test_sigterm_and_sighup_leave_a_valid_bag_of_what_was_done(
     signum: int,
     monkeypatch: pytest.MonkeyPatch,
     capsys: pytest.CaptureFixture,
+    request: pytest.FixtureRequest,
 ) -> None:
     """timeout, systemd and docker stop with SIGTERM, a closed terminal sends SIGHUP: the
     replay ends as on Ctrl-C, with the shell's exit code of the signal."""
     in_bag = five_frame_bag(tmp_path)
+    if signal.getsignal(signum) is signal.SIG_IGN:
+        # Under nohup the suite inherits an ignored SIGHUP, which a replay keeps ignored (the
+        # next test); give this one the disposition a terminal gives, and put it back after.
+        signal.signal(signum, signal.SIG_DFL)
+        request.addfinalizer(lambda: signal.signal(signum, signal.SIG_IGN))
     handler_before = signal.getsignal(signum)
 
     def stop(call: int) -> None:

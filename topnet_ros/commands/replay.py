@@ -163,6 +163,8 @@ def output_topics(config: Any) -> list[str]:
     topics += [out.grid.bag_topic(name) for name in config.publish_layers]
     if config.publish_grid_map:
         topics.append(out.grid_map.bag_topic())
+    if config.publish_objects:
+        topics.append(out.objects.bag_topic())
     topics.append(out.diagnostics.bag_topic())
     return topics
 
@@ -313,8 +315,7 @@ def _replay_loop(
             summary.stopped, summary.exit_code = interrupt.reason(), interrupt.exit_code()
             return
         except Exception as err:  # as in the node: one cloud never ends the run
-            core.bad += 1
-            core.last_error = f'internal error: {err!r}'
+            core.count_bad(f'internal error: {err!r}')  # in the diagnostics window too
             _reject(summary, core.last_error)
             bar.update(1)
             continue
@@ -384,6 +385,8 @@ def _write_outputs(
         _write(writer, OUTPUT_TOPICS.grid, log_ns, grid, layer)
     if out.grid_map is not None:
         _write(writer, OUTPUT_TOPICS.grid_map, log_ns, out.grid_map)
+    if out.objects is not None:
+        _write(writer, OUTPUT_TOPICS.objects, log_ns, out.objects)
     summary.processed += 1
     summary.last_stamp_ns = out.stamp_ns
 
