@@ -115,8 +115,10 @@ def points_in_box(points: np.ndarray, box: np.ndarray, margin_m: float = 0.0) ->
         box: (7,) [x, y, z, length, width, height, yaw].
         margin_m: growth of the footprint, m.
     """
-    dx = points[:, 0] - box[0]
-    dy = points[:, 1] - box[1]
+    # float64 throughout: numpy 1.x would keep float32 points - a float64 scalar in float32,
+    # and a point on a box's face would fall on the other side than under numpy 2.
+    dx = points[:, 0].astype(np.float64) - float(box[0])
+    dy = points[:, 1].astype(np.float64) - float(box[1])
     c, s = math.cos(box[6]), math.sin(box[6])
     along = dx * c + dy * s
     across = -dx * s + dy * c
@@ -124,7 +126,7 @@ def points_in_box(points: np.ndarray, box: np.ndarray, margin_m: float = 0.0) ->
 
 
 def _in_height(points: np.ndarray, box: np.ndarray) -> np.ndarray:
-    return np.abs(points[:, 2] - box[2]) <= box[5] / 2
+    return np.abs(points[:, 2].astype(np.float64) - float(box[2])) <= float(box[5]) / 2
 
 
 class ObjectBank:
