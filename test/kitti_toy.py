@@ -55,7 +55,8 @@ def box_surface_points(box: np.ndarray, spacing: float, rng: np.random.Generator
 
 def toy_frame(rng: np.random.Generator, n_cars: int = 3, n_pedestrians: int = 2) -> tuple:
     """One scene: (points (N, 4) float32, Boxes with labels 0 = Car, 1 = Pedestrian)."""
-    boxes, labels = [], []
+    boxes: list[list[float]] = []
+    labels: list[int] = []
     for cls, count in (('Car', n_cars), ('Pedestrian', n_pedestrians)):
         length, width, height = SIZES[cls]
         for _ in range(count):

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Iterable
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 import pytest
@@ -12,7 +14,7 @@ from kitti_toy import toy_model_config, write_toy_split
 
 from topnet_ros.boxes import Boxes
 from topnet_ros.commands import cli
-from topnet_ros.data.dataset import GridFrameDataset, ignore_boxes, target_boxes
+from topnet_ros.data.dataset import GridFrame, GridFrameDataset, ignore_boxes, target_boxes
 from topnet_ros.data.kitti import read_calib, read_label
 from topnet_ros.detector.adapt import batch_norms, reestimate_batch_norm
 from topnet_ros.detector.checkpoint import load_model, save_model
@@ -81,7 +83,8 @@ def test_topnet_adapt_writes_a_model_with_the_scans_statistics(
         features=model.feature_set,
         labels=False,
     )
-    reestimate_batch_norm(model.backbone, [torch.from_numpy(f.grid.to_tensor()) for f in dataset])
+    frames = cast(Iterable[GridFrame], dataset)  # a Dataset iterates by __getitem__
+    reestimate_batch_norm(model.backbone, [torch.from_numpy(f.grid.to_tensor()) for f in frames])
     for mine, theirs in zip(batch_norms(model), batch_norms(adapted.model), strict=True):
         torch.testing.assert_close(mine.running_mean, theirs.running_mean)
         torch.testing.assert_close(mine.running_var, theirs.running_var)

@@ -13,7 +13,7 @@ from topnet_ros.data.augment import Augmentation
 
 def test_flip_mirrors_y_and_yaw() -> None:
     points = np.array([[10.0, 2.0, -1.0, 0.5]], np.float32)
-    boxes = Boxes(np.array([[10.0, 2.0, -1.0, 4.0, 1.8, 1.5, 0.3]]), label=[0])
+    boxes = Boxes(np.array([[10.0, 2.0, -1.0, 4.0, 1.8, 1.5, 0.3]]), label=np.array([0]))
     aug = Augmentation(flip=True, angle_rad=0.0)
     np.testing.assert_allclose(aug.apply_points(points), [[10.0, -2.0, -1.0, 0.5]])
     out = aug.apply_boxes(boxes)

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -32,6 +33,8 @@ def model_dict(seed: int, config: ModelConfig | None = None) -> dict:
     # Batch-norm running statistics that differ per model, as after training.
     for module in model.modules():
         if isinstance(module, torch.nn.BatchNorm2d):
+            assert module.running_mean is not None and module.running_var is not None
+            assert module.num_batches_tracked is not None  # norms that track statistics
             module.running_mean.uniform_(-1, 1)
             module.running_var.uniform_(0.5, 2)
             module.num_batches_tracked.fill_(seed + 1)
@@ -115,6 +118,7 @@ def test_training_settings_may_differ_and_are_recorded() -> None:
 
 def _changed(config: DetectorConfig, name: str) -> DetectorConfig:
     value = getattr(config, name)
+    new: Any  # the field's own type
     if isinstance(value, bool):
         new = not value
     elif isinstance(value, int):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import pytest
 import torch
@@ -72,7 +73,9 @@ def test_ten_centimetre_grid_rounds_up_and_last_centre_is_the_border() -> None:
 
 @pytest.mark.parametrize('bad', [dict(sizes_m=()), dict(ratios=(0.0,)), dict(sizes_m=(-1.0,))])
 def test_bad_anchor_parameters_are_refused(bad: dict) -> None:
-    args = dict(sizes_m=PAPER_SIZES, ratios=PAPER_RATIOS, stride=16, spec=GridSpec())
+    args: dict[str, Any] = dict(
+        sizes_m=PAPER_SIZES, ratios=PAPER_RATIOS, stride=16, spec=GridSpec()
+    )
     args.update(bad)
     with pytest.raises(ConfigError):
         AnchorGenerator(**args)

@@ -6,6 +6,7 @@ import copy
 import dataclasses
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import pytest
 import torch
@@ -58,7 +59,7 @@ def test_model_file_round_trip(tmp_path: Path) -> None:
 
 
 # The paper's other meta-architecture and extractors, small (an 80 x 80 grid: 5 x 5 at stride 16).
-PAPER_PARTS: dict[str, dict[str, object]] = {
+PAPER_PARTS: dict[str, dict[str, Any]] = {
     'rfcn': dict(
         meta_architecture='rfcn',
         backbone='resnet18',
@@ -368,8 +369,8 @@ def test_unwritable_model_file_is_one_line(
         'fdopen',
         lambda fd, mode: io.BufferedWriter(FullDisk(fdopen(fd, mode, buffering=0), 20_000)),
     )
-    out = tmp_path / 'full' / 'm.pt'
-    assert cli.main(['export', str(src), str(out)]) == 1
-    said = f'{out}: cannot write the model file: No space left on device (ENOSPC)\n'
+    full = tmp_path / 'full' / 'm.pt'
+    assert cli.main(['export', str(src), str(full)]) == 1
+    said = f'{full}: cannot write the model file: No space left on device (ENOSPC)\n'
     assert capsys.readouterr().err == f'topnet export: error: {said}'
-    assert list(out.parent.iterdir()) == []  # no part of a file left behind
+    assert list(full.parent.iterdir()) == []  # no part of a file left behind

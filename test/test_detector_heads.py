@@ -86,6 +86,7 @@ GT = FrameTargets(
 
 def perfect_output(roi_heads: RoIHeads, batch: RoIBatch, logit: float = 20.0) -> RoIHeadOutput:
     """The predictions a perfect second stage would make for ``batch``."""
+    assert batch.labels is not None and batch.boxes is not None  # a batch sampled with targets
     r, k = batch.rois.shape[0], 3
     cls = torch.full((r, k + 1), -logit)
     cls[torch.arange(r), batch.labels] = logit
@@ -159,6 +160,7 @@ def test_only_positives_pay_box_losses_and_classes_pick_their_codes() -> None:
     roi_heads = heads('B1', heading=True)
     batch = roi_heads.select([GT.hulls], [GT])
     out = perfect_output(roi_heads, batch)
+    assert batch.labels is not None
     # Garbage in the codes of the wrong classes and of background RoIs changes nothing.
     axis, rot = out.axis_deltas.clone(), out.rotated_deltas.clone()
     wrong = torch.ones_like(axis, dtype=torch.bool)
@@ -179,6 +181,7 @@ def test_second_stage_sampling_quarter_positives() -> None:
     near = torch.cat([hulls + 0.05 * torch.randn(3, 4) for _ in range(20)])  # 60 positives
     far = torch.tensor([[18.0, 8.0, 20.0, 10.0]]).repeat(100, 1)  # 100 negatives
     batch = roi_heads.select([torch.cat([near, far])], [GT])
+    assert batch.labels is not None
     assert batch.per_image == (64,)
     assert int((batch.labels > 0).sum()) == 16
     iou = box_ops.box_iou(batch.rois, hulls).max(dim=1).values
@@ -189,6 +192,7 @@ def test_second_stage_sampling_quarter_positives() -> None:
 
 def test_ground_truth_hulls_join_the_proposals_when_asked() -> None:
     batch = heads('B1', heading=False, add_gt=True).select([torch.zeros((0, 4))], [GT])
+    assert batch.labels is not None
     assert int((batch.labels > 0).sum()) == 3
     batch = heads('B1', heading=False, add_gt=False).select([torch.zeros((0, 4))], [GT])
     assert batch.rois.shape == (0, 4)

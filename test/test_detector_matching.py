@@ -66,7 +66,7 @@ def test_forced_match_gives_the_pedestrian_a_positive() -> None:
     matches = Matcher(0.7, 0.3, force_match=True)(iou)
     positives = (matches >= 0).nonzero().squeeze(1)
     assert positives.numel() == 1
-    k = positives.item()
+    k = int(positives.item())  # the anchor index
     assert iou[0, k].item() == pytest.approx(iou.max().item())
     # The positive is one of the 1.75 m anchors of feature cell (4, 12).
     assert k // 12 == 4 * 25 + 12 and k % 12 < 3

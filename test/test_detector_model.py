@@ -4,9 +4,12 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from typing import Any, cast
 
+import numpy as np
 import pytest
 import torch
+from torch import nn
 
 from topnet_ros.boxes import Boxes
 from topnet_ros.config import (
@@ -18,16 +21,19 @@ from topnet_ros.config import (
     model_preset,
     with_detector_settings,
 )
+from topnet_ros.detector.backbone import Bottleneck
 from topnet_ros.detector.inception import InceptionV2Mixed5Head, InceptionV2Trunk
 from topnet_ros.detector.model import DetectorOutput, TopNetDetector
 from topnet_ros.detector.rfcn import RFCNHeads
+from topnet_ros.detector.roi_heads import RoIHeads
+from topnet_ros.detector.sampler import BalancedSampler
 from topnet_ros.detector.targets import FrameTargets
 from topnet_ros.errors import ConfigError, DataError
 
 SMALL_GRID = GridSpec((0.0, 24.0), (-12.0, 12.0), 0.15)  # 160 x 160 cells
 
 
-def small_config(**changes: object) -> ModelConfig:
+def small_config(**changes: Any) -> ModelConfig:
     """The default preset's architecture, narrower, on a small grid (fast tests)."""
     det = dataclasses.replace(
         model_preset('default').detector,
@@ -226,9 +232,10 @@ def test_feature_alias_is_stored_canonically() -> None:
 def test_net1_builds_resnet101_with_its_conv5_head() -> None:
     model = TopNetDetector(model_preset('net1'))
     # ResNet-101 conv1-conv4 ends in 1024 channels; conv5 on the crops in 2048.
+    roi_heads = cast(RoIHeads, model.roi_heads)  # net1 is a Faster R-CNN
     assert model.backbone.out_channels == 1024
-    assert model.roi_heads.head.out_channels == 2048
-    assert model.roi_heads.predictor.cls.out_features == 7
+    assert roi_heads.head.out_channels == 2048
+    assert roi_heads.predictor.cls.out_features == 7
 
 
 def test_net2_builds_rfcn_on_resnet101() -> None:
@@ -237,7 +244,8 @@ def test_net2_builds_rfcn_on_resnet101() -> None:
     assert isinstance(heads, RFCNHeads) and model.backbone.out_channels == 1024
     # conv5 (2048) on the whole map, reduced to 1024, then 3 x 3 groups of maps: 7 class
     # logits, 6 x 4 axis-aligned and 6 x 6 B1 codes (6 classes).
-    assert heads.conv5[-1].conv3.out_channels == 2048
+    conv5 = cast(nn.Sequential, heads.conv5)  # a ResNet stage: bottleneck units in order
+    assert cast(Bottleneck, conv5[-1]).conv3.out_channels == 2048
     assert heads.predictor.reduce.out_channels == 1024
     assert heads.predictor.cls.out_channels == 9 * 7
     assert heads.predictor.axis.out_channels == 9 * 6 * 4
@@ -268,6 +276,7 @@ def test_forward_shapes_and_one_return_type() -> None:
     r = out.rois.rois.shape[0]
     assert out.rois.labels is None and r == out.proposals[0].shape[0]
     assert out.roi.cls_logits.shape == (r, 4) and out.roi.rotated_deltas.shape == (r, 3, 6)
+    assert out.roi.heading_logits is not None  # the default preset predicts headings
     assert out.roi.heading_logits.shape == (r, 3, 2)
     model.train()
     out_train = model(image, [target])
@@ -391,7 +400,7 @@ def test_ignore_regions_are_neither_objects_nor_background() -> None:
     region = torch.tensor([[20.0, -8.0, 3.9, 1.6, 0.0]])
     boxes = Boxes(
         torch.cat([target.boxes, region]).double().numpy()[:, [0, 1, 0, 2, 3, 2, 4]],
-        [0, 1, 2, IGNORE],
+        np.array([0, 1, 2, IGNORE]),
     )
     boxes.data[:, 2] = -1.0
     boxes.data[:, 5] = 1.5
@@ -399,17 +408,24 @@ def test_ignore_regions_are_neither_objects_nor_background() -> None:
     assert len(with_ignore) == 3 and with_ignore.ignore.shape == (1, 5)
     torch.testing.assert_close(with_ignore.ignore, region)
     with pytest.raises(DataError, match='ignore'):
-        FrameTargets.from_boxes(Boxes(boxes.data[:1], [-2]), 3)
+        FrameTargets.from_boxes(Boxes(boxes.data[:1], np.array([-2])), 3)
     model = TopNetDetector(small_config()).train()
     seen: dict[str, list[torch.Tensor]] = {'rpn': [], 'roi': []}
     for name, part in (('rpn', model.rpn), ('roi', model.roi_heads)):
         sampler = part.sampler
 
-        def spy(positive, negative, *args, _name=name, _sampler=sampler, **kwargs):  # type: ignore[no-untyped-def]
+        def spy(
+            positive: torch.Tensor,
+            negative: torch.Tensor,
+            *args: Any,
+            _name: str = name,
+            _sampler: BalancedSampler = sampler,
+            **kwargs: Any,
+        ) -> tuple[torch.Tensor, torch.Tensor]:
             seen[_name].append(negative.clone())
             return _sampler(positive, negative, *args, **kwargs)
 
-        part.sampler = spy
+        part.sampler = spy  # type: ignore[assignment]  # a spy that calls the real sampler
     for targets in ([target], [with_ignore]):
         torch.manual_seed(0)
         output = model(image, targets)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from typing import cast
 
 import numpy as np
 import pytest
@@ -230,7 +231,7 @@ def test_loss_trains_the_position_sensitive_maps() -> None:
     assert bool(torch.isfinite(total)) and losses.rotated_box.item() > 0
     total.backward()
     for layer in (
-        heads.conv5,
+        cast(nn.Conv2d, heads.conv5),  # rfcn_heads's stand-in for conv5
         heads.predictor.reduce,
         heads.predictor.cls,
         heads.predictor.rotated,

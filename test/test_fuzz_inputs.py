@@ -104,7 +104,7 @@ def model_file_cases(good: dict[str, Any]) -> Iterator[tuple[str, Any]]:
     described = list(_paths(description))
     weights = sorted(good['state_dict'])
     for k in range(70):
-        content = copy.deepcopy(good)
+        content: Any = copy.deepcopy(good)  # mangled below, into other types too
         kind = k % 7
         if kind in (0, 1):  # a described entry takes a value of another kind
             path = described[rng.integers(len(described))]

@@ -95,7 +95,9 @@ def test_an_empty_cloud_gives_defined_empty_layers() -> None:
         tensor = grid.to_tensor()
         assert tensor.shape == (len(FEATURE_SETS[name].layers), *ODD.shape)
         assert not tensor.any()
-    assert build_grid(np.zeros((0, 4), dtype=np.float32), ODD, 'F1*').ground_fit.fitted is False
+    star = build_grid(np.zeros((0, 4), dtype=np.float32), ODD, 'F1*')
+    assert star.ground_fit is not None  # F1* always reports its fit
+    assert star.ground_fit.fitted is False
 
 
 def test_points_outside_the_grid_only_cast_rays() -> None:
@@ -146,6 +148,7 @@ def test_f1_star_removes_ground_from_points_but_keeps_its_rays() -> None:
     full = build_grid(points, spec, 'F1', fov=None)
     star = build_grid(points, spec, 'F1star', fov=None)
     assert star.features.name == 'F1*' and full.ground_plane is None
+    assert star.ground_plane is not None and star.ground_fit is not None
     a, b, c, d = star.ground_plane
     assert star.ground_fit.fitted and abs(d / c - 1.73) < 0.01 and abs(a) + abs(b) < 0.01
     assert star.ground_points == 4000  # every road point and no block point
@@ -222,7 +225,7 @@ def test_bad_arguments_raise_config_errors() -> None:
     with pytest.raises(ConfigError, match='GridSpec'):
         build_grid(points, (0.0, 60.0))  # type: ignore[arg-type]
     with pytest.raises(ConfigError, match='origin_xy'):
-        build_grid(points, ODD, origin_xy=(0.0,))
+        build_grid(points, ODD, origin_xy=(0.0,))  # type: ignore[arg-type]  # one coordinate
     with pytest.raises(ConfigError, match='sensor_height'):
         build_grid(points, ODD, sensor_height=float('nan'))
     with pytest.raises(ConfigError, match='fov'):

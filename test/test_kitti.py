@@ -196,7 +196,7 @@ def test_box_behind_camera_gets_empty_2d_box() -> None:
     calib = default_calibration()
     boxes = Boxes(
         np.array([[-10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0], [10.0, 0.0, -1.0, 4.0, 1.8, 1.5, 0.0]]),
-        label=[0, 0],
+        label=np.array([0, 0]),
     )
     objects = boxes_to_objects(boxes, calib, ('Car',))
     assert objects[0].bbox == (0.0, 0.0, 0.0, 0.0)
@@ -256,7 +256,9 @@ def test_the_two_near_plane_rules() -> None:
     # The back face's edges (BOX_EDGES 2, 6, 10, 11) lie wholly behind the plane.
     assert np.flatnonzero(~visible[0]).tolist() == [2, 6, 10, 11]
     assert np.isnan(cut[~visible]).all() and not np.isnan(cut[visible]).any()
-    assert image_box(cube.data[0], pinhole(), (200, 100)).tolist() == [0, 0, 199, 99]
+    clipped = image_box(cube.data[0], pinhole(), (200, 100))
+    assert clipped is not None
+    assert clipped.tolist() == [0, 0, 199, 99]
     # Uncut, as result files have it: only the front corners count.
     kept, visible = project_box_edges(cube, pinhole(), cut=False)
     np.testing.assert_allclose(image_extent(kept)[0], [-50, -60, 150, 140])

@@ -8,6 +8,7 @@ import struct
 import zlib
 from dataclasses import replace
 from pathlib import Path
+from typing import Any, Protocol, cast
 
 import numpy as np
 import pytest
@@ -98,8 +99,10 @@ def make_object_layout(
     return root
 
 
-def decode_all(bag: Path) -> dict[str, list[tuple[int, object]]]:
-    topics: dict[str, list[tuple[int, object]]] = {}
+def decode_all(bag: Path) -> dict[str, list[tuple[int, Any]]]:
+    """(log time ns, message) by topic; the messages are rosbags dataclasses of the bag's own
+    definitions (read_messages gives them as Any)."""
+    topics: dict[str, list[tuple[int, Any]]] = {}
     names = [
         kitti2bag.CLOUD_TOPIC,
         kitti2bag.TF_STATIC_TOPIC,
@@ -182,13 +185,34 @@ def test_tf_static_is_transient_local(tmp_path: Path) -> None:
     root = make_object_layout(tmp_path / 'kitti')
     bag = tmp_path / 'out.bag'
     kitti2bag.convert(root, bag, progress=False)
+    from rosbags.interfaces import ConnectionExtRosbag2
     from rosbags.rosbag2 import Reader
 
-    with Reader(bag) as reader:
-        qos = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+    with Reader(bag) as reader:  # a rosbag2 reader's connections have rosbag2 extensions
+        qos = {
+            c.topic: cast(ConnectionExtRosbag2, c.ext).offered_qos_profiles
+            for c in reader.connections
+        }
     assert qos['/tf_static'][0].durability.name == 'TRANSIENT_LOCAL'
     assert qos['/tf_static'][0].reliability.name == 'RELIABLE'
     assert qos['/kitti/velo/pointcloud'][0].durability.name == 'VOLATILE'
+
+
+class _XYZ(Protocol):
+    x: float
+    y: float
+    z: float
+
+
+class _XYZW(_XYZ, Protocol):
+    w: float
+
+
+class _Transform(Protocol):
+    """The fields of geometry_msgs/Transform that the test reads."""
+
+    rotation: _XYZW
+    translation: _XYZ
 
 
 def quaternion_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
@@ -224,7 +248,7 @@ def test_tf_tree_projects_like_the_calibration(tmp_path: Path) -> None:
     frames = {(t.header.frame_id, t.child_frame_id): t.transform for t in tf.transforms}
     assert set(frames) == {('imu_link', 'velo_link'), ('velo_link', 'camera_color_left')}
 
-    def matrix(transform: object) -> np.ndarray:
+    def matrix(transform: _Transform) -> np.ndarray:
         r, t = transform.rotation, transform.translation
         m = np.eye(4)
         m[:3, :3] = quaternion_matrix(r.x, r.y, r.z, r.w)
@@ -479,6 +503,7 @@ def test_converted_bag_reads_with_the_independent_mcap_reader(tmp_path: Path) ->
     with mcap_file.open('rb') as f:
         reader = make_reader(f)
         summary = reader.get_summary()
+        assert summary is not None  # a finished MCAP file has its summary section
         schemas = {c.topic: summary.schemas[c.schema_id] for c in summary.channels.values()}
         for _schema, channel, message in reader.iter_messages(log_time_order=True):
             counts[channel.topic] = counts.get(channel.topic, 0) + 1

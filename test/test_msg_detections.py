@@ -113,7 +113,7 @@ def test_bad_boxes_and_class_ids_raise(family) -> None:
     with pytest.raises(MessageError, match='NaN or inf'):
         to_detection3d_array(Boxes(bad, boxes.label, boxes.score), CLASSES, header, family)
     with pytest.raises(MessageError, match='must be topnet_ros.boxes.Boxes'):
-        to_detection3d_array(boxes.data, CLASSES, header, family)
+        to_detection3d_array(boxes.data, CLASSES, header, family)  # type: ignore[arg-type]  # an array, not Boxes
     msg = to_detection3d_array(boxes, CLASSES, header, family)
     with pytest.raises(MessageError, match="class_id 'Cyclist', not in"):
         from_detection3d_array(msg, CLASSES[:2])

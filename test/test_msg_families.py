@@ -121,9 +121,9 @@ def test_header_rejects_bad_stamps(family) -> None:
         make_stamp(family, 2**31 * 10**9)
     for bad in (1.5, '12', True):
         with pytest.raises(MessageError, match='integer number of nanoseconds'):
-            make_stamp(family, bad)
+            make_stamp(family, bad)  # type: ignore[arg-type]  # not an int on purpose
     with pytest.raises(MessageError, match='frame_id'):
-        make_header(family, 0, None)
+        make_header(family, 0, None)  # type: ignore[arg-type]  # no frame_id on purpose
 
 
 def test_to_plain_describes_nested_messages(family) -> None:

@@ -210,7 +210,12 @@ def test_values_survive_exactly_for_a_hand_written_cloud(family) -> None:
         width=2,
         big=True,
     )
-    values = {'x': [[1], [-300]], 'y': [[2], [400]], 'z': [[-3], [5]], 'intensity': [[255], [7]]}
+    values: dict[str, list[list[float]]] = {
+        'x': [[1], [-300]],
+        'y': [[2], [400]],
+        'z': [[-3], [5]],
+        'intensity': [[255], [7]],
+    }
     points, _ = to_xyzi(make_cloud(family, layout, values))
     np.testing.assert_array_equal(points, [[1, 2, -3, 255], [-300, 400, 5, 7]])
 

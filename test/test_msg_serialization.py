@@ -123,9 +123,9 @@ def check_decodes(typename: str, msg: Any) -> None:
         for name, layer in layers.items():
             np.testing.assert_array_equal(back[name], np.where(observed, layer, np.nan))
     elif typename == 'vision_msgs/msg/Detection3DArray':
-        back = from_detection3d_array(msg, CLASSES)
-        np.testing.assert_allclose(back.data, boxes().data, atol=1e-12)
-        np.testing.assert_array_equal(back.label, boxes().label)
+        back_boxes = from_detection3d_array(msg, CLASSES)
+        np.testing.assert_allclose(back_boxes.data, boxes().data, atol=1e-12)
+        np.testing.assert_array_equal(back_boxes.label, boxes().label)
     elif typename == 'visualization_msgs/msg/MarkerArray':
         assert [m.text for m in msg.markers] == ['', '', 'Car 0.80', '', 'Pedestrian 0.45']
     elif typename == 'vision_msgs/msg/LabelInfo':

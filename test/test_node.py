@@ -86,11 +86,12 @@ class Probe:
             self.got[topic] = []
             self.node.create_subscription(kind, topic, self.got[topic].append, profile)
 
-    def wait(self, executor, until: Callable[[], bool], timeout: float = 20.0) -> bool:
+    def wait(self, executor, until: Callable[[], object], timeout: float = 20.0) -> bool:
+        """Spin until ``until()`` is true (any truthy value) or the timeout; whether it is."""
         deadline = time.monotonic() + timeout
         while not until() and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.05)
-        return until()
+        return bool(until())
 
 
 def spin_up(context, node, probe) -> SingleThreadedExecutor:
@@ -117,7 +118,11 @@ def test_node_publishes_every_output_with_the_cloud_stamp(context, model_file) -
     stamps = [1_700_000_000_000_000_000 + k * 100_000_000 for k in range(3)]
     for k, stamp in enumerate(stamps):
         probe.pub.publish(cloud_msg(k, stamp))
-        assert probe.wait(executor, lambda n=k + 1: len(probe.got['detections']) >= n)
+
+        def arrived(n: int = k + 1) -> bool:
+            return len(probe.got['detections']) >= n
+
+        assert probe.wait(executor, arrived)
     assert probe.wait(executor, lambda: len(probe.got['grid/observations']) >= 3)
     assert probe.wait(executor, lambda: probe.got['label_info'] and probe.got['/diagnostics'])
     assert [stamp_to_ns(m.header) for m in probe.got['detections']] == stamps

@@ -119,6 +119,7 @@ def test_bad_clouds_are_counted_not_raised(typestore, model_file) -> None:
     for bad in (short, no_xyz):
         out = core.process(bad)
         assert out.error is not None and out.detections is None
+    assert core.last_error is not None
     assert 'row_step' in core.last_error or 'x' in core.last_error
     assert core.process(good).error is None
     assert (core.bad, core.processed, core.received) == (2, 1, 3)

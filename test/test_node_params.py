@@ -5,6 +5,7 @@ from __future__ import annotations
 import re
 import sys
 from pathlib import Path
+from typing import cast
 
 import yaml
 
@@ -71,7 +72,9 @@ def test_rviz_config_shows_the_node_topics() -> None:
     # The walkthrough: the node in the root namespace, its input remapped.
     walkthrough = (ROOT / 'README.md').read_text().split('### Walkthrough', 1)[1]
     launch_line = next(line for line in walkthrough.splitlines() if 'ros2 launch' in line)
-    remapped = re.search(r'\bpoints:=(\S+)', launch_line).group(1)
+    remap = re.search(r'\bpoints:=(\S+)', launch_line)
+    assert remap is not None
+    remapped = remap.group(1)
     assert 'qos_reliability:=reliable' in launch_line  # bag play publishes reliably
     assert displays['rviz_default_plugins/PointCloud2']['Topic']['Value'] == remapped
     markers = displays['rviz_default_plugins/MarkerArray']['Topic']['Value']
@@ -90,7 +93,7 @@ def test_launch_file_declares_its_arguments_and_runs_the_detector() -> None:
     tree = ast.parse(source)
     calls = [n for n in ast.walk(tree) if isinstance(n, ast.Call)]
     declared = {
-        c.args[0].value
+        cast(ast.Constant, c.args[0]).value  # the argument's name, a string literal
         for c in calls
         if getattr(c.func, 'id', None) == 'DeclareLaunchArgument' and c.args
     }

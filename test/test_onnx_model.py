@@ -12,6 +12,7 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 import pytest
@@ -35,6 +36,7 @@ from topnet_ros.detector.onnx_model import (  # noqa: E402
     read_onnx,
     write_metadata,
 )
+from topnet_ros.detector.roi_heads import RoIHeads  # noqa: E402
 from topnet_ros.errors import ConfigError, ModelError  # noqa: E402
 from topnet_ros.node_core import NodeConfig, load_pipeline  # noqa: E402
 from topnet_ros.pipeline import Pipeline, default_model_path  # noqa: E402
@@ -44,7 +46,7 @@ SCORE_TOL = 1e-4
 THRESHOLD_MARGIN = 1e-3
 
 
-def tiny_config(name: str = 'tiny', **changes: object) -> ModelConfig:
+def tiny_config(name: str = 'tiny', **changes: Any) -> ModelConfig:
     det = dataclasses.replace(
         model_preset('default').detector,
         light_widths=(4, 8, 8, 16),
@@ -57,12 +59,13 @@ def tiny_config(name: str = 'tiny', **changes: object) -> ModelConfig:
     return ModelConfig(name, SPEC, 'F1', det, ('Car', 'Pedestrian', 'Cyclist'))
 
 
-def tiny_model(seed: int = 0, **changes: object) -> TopNetDetector:
+def tiny_model(seed: int = 0, **changes: Any) -> TopNetDetector:
     torch.manual_seed(seed)
     model = TopNetDetector(tiny_config(**changes)).eval()
     # Random batch-norm statistics, so that the export of eval-mode norms is exercised.
     for m in model.modules():
         if isinstance(m, torch.nn.BatchNorm2d):
+            assert m.running_mean is not None and m.running_var is not None  # tracked stats
             m.running_mean.uniform_(-0.5, 0.5)
             m.running_var.uniform_(0.5, 2.0)
             m.weight.data.uniform_(0.5, 1.5)  # not the zeros of a residual branch's start
@@ -88,11 +91,12 @@ def test_both_parts_compute_what_the_torch_network_does(
         features = model.backbone(image)
         objectness, deltas = model.rpn.head(features)
         rois = model.rpn.proposals(model.rpn(features))[0]
-        crops = model.roi_heads.crop(features, rois, (rois.shape[0],))
-        expected = model.roi_heads.predictor(model.roi_heads.head(crops))
+        roi_heads = cast(RoIHeads, model.roi_heads)  # the default preset's Faster R-CNN heads
+        crops = roi_heads.crop(features, rois, (rois.shape[0],))
+        expected = roi_heads.predictor(roi_heads.head(crops))
     got = detector.part1(image.numpy())
-    for ours, theirs in zip(got, (features, objectness, deltas)):
-        np.testing.assert_allclose(ours, theirs.numpy(), rtol=1e-4, atol=1e-5)
+    for array, tensor in zip(got, (features, objectness, deltas)):
+        np.testing.assert_allclose(array, tensor.numpy(), rtol=1e-4, atol=1e-5)
     assert rois.shape[0] > 10
     out = detector.part2(features.numpy(), rois.numpy())  # the same RoIs into part 2
     for ours, theirs in zip(

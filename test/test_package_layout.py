@@ -62,7 +62,9 @@ def test_package_xml() -> None:
     root = ET.parse(ROOT / 'package.xml').getroot()
     assert root.get('format') == '3'
     assert root.findtext('name') == 'topnet_ros'
-    assert root.find('export').findtext('build_type') == 'ament_python'
+    export = root.find('export')
+    assert export is not None
+    assert export.findtext('build_type') == 'ament_python'
     assert (ROOT / 'resource' / 'topnet_ros').is_file()
 
 

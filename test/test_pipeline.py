@@ -211,10 +211,10 @@ def test_tuned_thresholds_of_the_file_fill_what_is_not_given(tmp_path: Path) -> 
     got = Pipeline.from_checkpoint(tuned, tuned_thresholds=True).score_thresholds
     assert got == (0.8, default, 0.55)
     # What the caller names wins; a plain number or sequence replaces them all.
-    got = Pipeline.from_checkpoint(tuned, tuned_thresholds=True, score_thresholds={'Car': 0.2})
-    assert got.score_thresholds == (0.2, default, 0.55)
-    got = Pipeline.from_checkpoint(tuned, tuned_thresholds=True, score_thresholds=0.05)
-    assert got.score_thresholds == (0.05,) * 3
+    pipe = Pipeline.from_checkpoint(tuned, tuned_thresholds=True, score_thresholds={'Car': 0.2})
+    assert pipe.score_thresholds == (0.2, default, 0.55)
+    pipe = Pipeline.from_checkpoint(tuned, tuned_thresholds=True, score_thresholds=0.05)
+    assert pipe.score_thresholds == (0.05,) * 3
     # A file without tuned thresholds: the config's.
     assert Pipeline.from_checkpoint(plain, tuned_thresholds=True).score_thresholds == (
         (default,) * 3

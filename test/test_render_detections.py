@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -146,7 +147,7 @@ def reference_edges(data: np.ndarray, calib, size: tuple[int, int]) -> list:
     from topnet_ros.data.kitti import box_corners_cam
 
     corners = box_corners_cam(Boxes(data[None]), calib)[0]
-    out = []
+    out: list[tuple[np.ndarray, np.ndarray, np.floating] | None] = []
     t = np.linspace(0.0, 1.0, 4001)
     for a, b in BOX_EDGES:
         pts = corners[a] + t[:, None] * (corners[b] - corners[a])
@@ -336,7 +337,7 @@ def test_render_a_kitti_frame_with_detections_and_photo(
     seen = []
     call = Pipeline.__call__
 
-    def spy(self: Pipeline, points: np.ndarray, fov: object = None, **kwargs: object) -> object:
+    def spy(self: Pipeline, points: np.ndarray, fov: object = None, **kwargs: Any) -> object:
         result = call(self, points, fov, **kwargs)
         seen.append((fov, result))
         return result

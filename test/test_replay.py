@@ -8,13 +8,14 @@ import re
 import signal
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, cast
 
 import numpy as np
 import pytest
 
 pytest.importorskip('rosbags')
 
+from rosbags.interfaces import Connection, ConnectionExtRosbag2
 from rosbags.rosbag2 import StoragePlugin, Writer
 from test_kitti2bag import make_object_layout, make_raw_drive, scan
 
@@ -77,6 +78,11 @@ class StandInPipeline:
         table = np.array(rows).reshape(-1, 9)
         boxes = Boxes(table[:, :7], table[:, 7], table[:, 8])
         return SimpleNamespace(grid=grid, detections=boxes, timings_ms={'grid': 0.0})
+
+
+def _rosbag2_ext(conn: Connection) -> ConnectionExtRosbag2:
+    """The extension of a rosbag2 bag's connection (rosbags types it for rosbag1 too)."""
+    return cast(ConnectionExtRosbag2, conn.ext)
 
 
 def rosbags_core(pipeline: Any = None, config: NodeConfig | None = None) -> NodeCore:
@@ -298,14 +304,14 @@ def test_copy_input_copies_every_input_message(tmp_path: Path) -> None:
     summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), copy_input=True, progress=False)
     with bagio.BagReader(in_bag) as reader:
         raw_in = [(c.topic, t, bytes(d)) for c, t, d in reader.messages()]
-        qos_in = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+        qos_in = {c.topic: _rosbag2_ext(c).offered_qos_profiles for c in reader.connections}
     with bagio.BagReader(out_bag) as reader:
         raw_out = [
             (c.topic, t, bytes(d))
             for c, t, d in reader.messages()
             if c.topic.startswith('/kitti') or c.topic == '/tf_static'
         ]
-        qos_out = {c.topic: c.ext.offered_qos_profiles for c in reader.connections}
+        qos_out = {c.topic: _rosbag2_ext(c).offered_qos_profiles for c in reader.connections}
     assert summary.copied == len(raw_in)
     assert sorted(raw_out) == sorted(raw_in)  # byte for byte, at the same log times
     assert qos_out['/tf_static'] == qos_in['/tf_static']
@@ -342,6 +348,7 @@ def assert_valid_partial(out_bag: Path, n: int) -> None:
     with mcap_file.open('rb') as f:
         summary = make_reader(f).get_summary()
     assert summary is not None  # the file was finished, index and all
+    assert summary.statistics is not None
     counts = {
         summary.channels[c].topic: v for c, v in summary.statistics.channel_message_counts.items()
     }
@@ -451,6 +458,7 @@ def test_corrupt_cloud_stops_with_a_valid_bag(tmp_path: Path) -> None:
     out_bag = tmp_path / 'out.bag'
     summary = replay.replay_bag(in_bag, out_bag, rosbags_core(), progress=False)
     assert summary.processed == 2 and summary.clouds_read == 2
+    assert summary.stopped is not None
     assert summary.stopped.startswith('cloud 3 (/kitti/velo/pointcloud at log time 1.2')
     assert 'corrupt' in summary.stopped
     assert_valid_partial(out_bag, 2)
@@ -516,14 +524,16 @@ def test_full_disk_leaves_a_valid_bag_of_what_reached_it(
     assert topnet_main(argv) == 1
     text = capsys.readouterr().out
     assert 'No space left on device (ENOSPC); closed as a valid bag of the' in text
-    kept = {}
+    kept: dict[str, list[tuple[int, bytes]]] = {}
     for topic, log_ns, data in raw_messages(out_bag):  # rosbags opens it, metadata.yaml too
         kept.setdefault(topic, []).append((log_ns, data))
-    reference = {}
+    reference: dict[str, list[tuple[int, bytes]]] = {}
     for topic, log_ns, data in raw_messages(whole):
         reference.setdefault(topic, []).append((log_ns, data))
     clouds = len(kept[kitti2bag.CLOUD_TOPIC])
-    processed = int(re.search(r'stopped early after (\d+) of 30 clouds', text)[1])
+    stopped = re.search(r'stopped early after (\d+) of 30 clouds', text)
+    assert stopped is not None
+    processed = int(stopped[1])
     # Lost: the chunk in the making when the disk filled (1 MiB, four clouds' outputs here).
     assert 5 <= processed - 5 <= clouds < processed
     assert len(kept[DETECTIONS]) in (clouds - 1, clouds)
@@ -736,6 +746,7 @@ def test_eval_bag_pairs_labels_with_detections(tmp_path: Path) -> None:
             np.testing.assert_allclose(a.location, b.location, atol=1e-9)
             np.testing.assert_allclose(a.bbox, b.bbox, atol=1e-6)
             assert math.isclose(a.rotation_y, b.rotation_y, abs_tol=1e-9)
+            assert a.score is not None  # a detection's label line has a score
             assert math.isclose(a.score, 0.9, rel_tol=1e-6)
     got, ref = evaluate(gt, det), evaluate(ref_gt, ref_det)
     assert got.to_json_dict() == ref.to_json_dict()

@@ -185,10 +185,10 @@ def test_objects_out_of_view_are_not_labelled_and_clear_ones_in_view_are(frames)
                 assert k in labelled
 
 
-def test_difficulty_levels_come_in_realistic_proportions(frames) -> None:
-    levels = Counter()
-    occlusion = Counter()
-    per_class = Counter()
+def test_difficulty_levels_come_in_realistic_proportions(frames: list[sim.SimFrame]) -> None:
+    levels: Counter[str] = Counter()
+    occlusion: Counter[int] = Counter()
+    per_class: Counter[str] = Counter()
     for f in frames:
         objs, _ = _labelled(f)
         for o in objs:
@@ -214,7 +214,7 @@ def test_every_class_can_be_simulated_and_labelled() -> None:
     cfg = sim.SimConfig(
         scene=SceneConfig(class_frequency={c: 1.0 for c in SIM_CLASSES}, objects_mean=25.0)
     )
-    seen = Counter()
+    seen: Counter[str] = Counter()
     for i in range(4):
         f = sim.simulate_frame(9, i, cfg)
         seen.update(o.type for o in f.labels.objects)
@@ -286,16 +286,16 @@ def test_interrupted_run_leaves_only_whole_frames(tmp_path: Path, monkeypatch) -
 
 
 def test_split_is_stable_and_near_the_asked_share() -> None:
-    train, val = sim.split_frames(range(2000), 1, 0.2)
+    train, val = sim.split_frames(list(range(2000)), 1, 0.2)
     assert len(train) + len(val) == 2000 and not set(train) & set(val)
     assert len(val) / 2000 == pytest.approx(0.2, abs=0.03)
     # A frame's side depends on (seed, index) only.
-    sub_train, sub_val = sim.split_frames(range(500, 700), 1, 0.2)
+    sub_train, sub_val = sim.split_frames(list(range(500, 700)), 1, 0.2)
     assert set(sub_val) == {v for v in val if 500 <= int(v) < 700}
-    assert sim.split_frames(range(2000), 2, 0.2)[1] != val
-    assert sim.split_frames(range(10), 1, 0.0)[1] == []
+    assert sim.split_frames(list(range(2000)), 2, 0.2)[1] != val
+    assert sim.split_frames(list(range(10)), 1, 0.0)[1] == []
     with pytest.raises(ConfigError, match='val_fraction'):
-        sim.split_frames(range(3), 1, 1.5)
+        sim.split_frames(list(range(3)), 1, 1.5)
 
 
 def test_several_jobs_write_the_same_bytes(tmp_path: Path) -> None:

@@ -14,6 +14,7 @@ def test_parse_and_apply() -> None:
     changes = parse_class_frequency('Pedestrian=25, Cyclist=15')
     assert changes == {'Pedestrian': 25.0, 'Cyclist': 15.0}
     config = config_with_class_frequency(changes)
+    assert config is not None  # some frequencies changed
     frequency = config.scene.class_frequency
     assert frequency['Pedestrian'] == 25.0 and frequency['Cyclist'] == 15.0
     assert frequency['Car'] == TABLE_I_FREQUENCY['Car']  # the others as in Table I

@@ -11,6 +11,12 @@ from topnet_ros.data.sim import raycast as rc
 from topnet_ros.data.sim.primitives import Placement, PrimitiveBuffer, box_planes, prism_planes
 
 
+def _xyz(v: np.ndarray) -> tuple[float, float, float]:
+    """The three components of a point or direction, as the kernels take them (mypy cannot
+    count the parameters a star-unpacked array fills)."""
+    return v[0], v[1], v[2]
+
+
 def _inside(arr, k: int, p: np.ndarray) -> np.ndarray:
     """Plain point-in-primitive test from the definitions in raycast.py; p (M, 3) -> (M,)."""
     par = arr.prim_par[k]
@@ -92,8 +98,8 @@ def test_primitive_entry_matches_marching_reference(seed: int) -> None:
             d = (target - o) / np.linalg.norm(target - o)
             t_in, t_out, nx, ny, nz = rc._intersect(
                 k,
-                *o,
-                *d,
+                *_xyz(o),
+                *_xyz(d),
                 arr.prim_type,
                 arr.prim_par,
                 arr.plane_start,
@@ -150,7 +156,7 @@ def test_ground_hit_matches_marching_reference(bumps: bool) -> None:
         az = rng.uniform(-math.pi, math.pi)
         d = np.array([math.cos(el) * math.cos(az), math.cos(el) * math.sin(az), math.sin(el)])
         o = np.array([0.0, 0.0, 0.2])
-        t, code, nx, ny, nz = rc._ground_hit(*o, *d, 100.0, g, edges, offsets, slopes)
+        t, code, nx, ny, nz = rc._ground_hit(*_xyz(o), *_xyz(d), 100.0, g, edges, offsets, slopes)
         ref = _reference_entry(
             lambda p: p[:, 2] < _ground_ref(g, edges, offsets, slopes, p), o, d, 100.0, step=0.002
         )
@@ -231,8 +237,8 @@ def test_cast_rays_is_the_nearest_of_all_primitives_and_ground() -> None:
         for k in range(len(arr.prim_type)):
             t_in, t_out, *_ = rc._intersect(
                 k,
-                *origins[i],
-                *dirs[i],
+                *_xyz(origins[i]),
+                *_xyz(dirs[i]),
                 arr.prim_type,
                 arr.prim_par,
                 arr.plane_start,
@@ -241,7 +247,9 @@ def test_cast_rays_is_the_nearest_of_all_primitives_and_ground() -> None:
             )
             if t_in <= t_out and t_in > 0 and t_in < best:
                 best, best_code = t_in, k
-        tg, gcode, *_ = rc._ground_hit(*origins[i], *dirs[i], 100.0, g, edges, offsets, slopes)
+        tg, gcode, *_ = rc._ground_hit(
+            *_xyz(origins[i]), *_xyz(dirs[i]), 100.0, g, edges, offsets, slopes
+        )
         if 0 <= tg < best:
             best, best_code = tg, gcode
         assert code[i] == best_code

@@ -6,6 +6,7 @@ import io
 import json
 from collections import Counter
 from pathlib import Path
+from typing import TextIO, TypedDict
 
 import numpy as np
 import pytest
@@ -26,6 +27,14 @@ from topnet_ros.data.sources import (
 )
 from topnet_ros.detector.checkpoint import load_model, read_checkpoint
 from topnet_ros.errors import ConfigError, DataError
+
+
+class _TrainOptions(TypedDict, total=False):
+    """Keyword arguments of train() that a test shares between its calls."""
+
+    device: str
+    progress: bool
+    log: TextIO
 
 
 @pytest.fixture(scope='module')
@@ -204,7 +213,7 @@ def test_a_run_trains_on_two_sources_with_pasting_and_resumes(
         iters=4, val_every=4, checkpoint_every=2, log_every=1, workers=0, precision='fp32', seed=3
     )
     out = _quiet()
-    common = {'device': 'cpu', 'progress': False, 'log': out}
+    common: _TrainOptions = {'device': 'cpu', 'progress': False, 'log': out}
     straight = train(sources, tmp_path / 'a', toy_model_config(), config, **common)
     text = out.getvalue()
     assert 'sim (4 frames, weight 2), real (3 frames, weight 1)' in text

@@ -5,6 +5,7 @@ from __future__ import annotations
 import csv
 import io
 from pathlib import Path
+from typing import TextIO, TypedDict
 
 import numpy as np
 import pytest
@@ -39,6 +40,18 @@ def toy_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _quiet() -> io.StringIO:
     return io.StringIO()
+
+
+class _RunOptions(TypedDict, total=False):
+    """Keyword arguments of train() that a test shares between its calls."""
+
+    val_split: str
+    device: str
+    progress: bool
+
+
+class _TrainOptions(_RunOptions, total=False):
+    log: TextIO
 
 
 def test_schedule_is_the_papers_scaled_to_the_run() -> None:
@@ -161,7 +174,7 @@ def _state(model: torch.nn.Module) -> dict[str, torch.Tensor]:
 
 def test_resume_gives_the_weights_of_an_uninterrupted_run(toy_root: Path, tmp_path: Path) -> None:
     model_config = toy_model_config()
-    common = dict(val_split='none', device='cpu', progress=False)
+    common: _RunOptions = dict(val_split='none', device='cpu', progress=False)
     straight = train(toy_root, tmp_path / 'a', model_config, _config(), log=_quiet(), **common)
     # Stopped half way (gridding in a worker process this time), then resumed.
     first = train(
@@ -174,6 +187,7 @@ def test_resume_gives_the_weights_of_an_uninterrupted_run(toy_root: Path, tmp_pa
         **common,
     )
     assert first.iteration == 2
+    assert first.exported is not None
     assert load_model(first.exported).metadata['finished'] is False
     resumed = train(toy_root, tmp_path / 'b', None, None, resume=True, log=_quiet(), **common)
     assert resumed.iteration == 4
@@ -234,7 +248,7 @@ def test_checkpoint_holds_what_resume_and_shipping_need(toy_root: Path, tmp_path
 
 
 def test_init_from_starts_a_new_run_from_exported_weights(toy_root: Path, tmp_path: Path) -> None:
-    common = dict(val_split='none', device='cpu', progress=False, log=_quiet())
+    common: _TrainOptions = dict(val_split='none', device='cpu', progress=False, log=_quiet())
     train(toy_root, tmp_path / 'one', toy_model_config(), _config(iters=2), **common)
     exported = tmp_path / 'one' / 'model.pt'
     start = load_model(exported).model.state_dict()
@@ -265,7 +279,7 @@ def test_init_from_starts_a_new_run_from_exported_weights(toy_root: Path, tmp_pa
 
 def test_init_from_into_a_preset_with_new_training_options(toy_root: Path, tmp_path: Path):
     # The next chunk of a run whose preset gained a training-only option keeps the weights.
-    common = dict(val_split='none', device='cpu', progress=False, log=_quiet())
+    common: _TrainOptions = dict(val_split='none', device='cpu', progress=False, log=_quiet())
     old = toy_model_config()
     old = ModelConfig(
         old.name,
@@ -301,7 +315,7 @@ def test_init_partial_takes_the_weights_that_fit_another_feature_set(
 ) -> None:
     # Transfer to F3 (3 input layers instead of F1's 5): only the first convolution starts
     # fresh; every other weight is the file's.
-    common = dict(val_split='none', device='cpu', progress=False, log=_quiet())
+    common: _TrainOptions = dict(val_split='none', device='cpu', progress=False, log=_quiet())
     train(toy_root, tmp_path / 'one', toy_model_config(), _config(iters=1), **common)
     exported = tmp_path / 'one' / 'model.pt'
     start = load_model(exported).model.state_dict()
@@ -354,7 +368,7 @@ def test_a_time_budget_stops_with_a_checkpoint_and_an_export(
     toy_root: Path, tmp_path: Path
 ) -> None:
     run = tmp_path / 'run'
-    common = dict(val_split='none', device='cpu', progress=False, log=_quiet())
+    common: _TrainOptions = dict(val_split='none', device='cpu', progress=False, log=_quiet())
     result = train(
         toy_root,
         run,

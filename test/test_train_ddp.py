@@ -11,6 +11,7 @@ import os
 import subprocess
 import sys
 from pathlib import Path
+from typing import cast
 
 import pytest
 import torch
@@ -97,7 +98,7 @@ def test_two_gloo_processes_average_their_gradients(tmp_path: Path) -> None:
         frames += ids
         targets = [FrameTargets.from_boxes(b, config.num_classes) for b in boxes]
         model.loss(model(images, targets), targets).total.backward()
-        grads.append({n: p.grad.clone() for n, p in model.named_parameters()})
+        grads.append({n: cast(torch.Tensor, p.grad).clone() for n, p in model.named_parameters()})
     assert frames[0] != frames[1]  # the two processes saw different frames
     mean = {n: (grads[0][n] + grads[1][n]) / 2 for n in grads[0]}
     norm = torch.linalg.vector_norm(
