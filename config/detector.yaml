@@ -4,6 +4,8 @@
   ros__parameters:
     # model file: .pt (torch) or .onnx (ONNX Runtime); empty: the built-in model [read-only]
     model_path: ''
+    # auto: by the model file (.onnx on ONNX Runtime, else torch); onnx: a .pt model runs on ONNX Runtime, exported once into the cache; torch: .pt files only [auto, torch, onnx; read-only]
+    backend: 'auto'
     # where the network runs: auto (cuda if present), cpu or cuda [auto, cpu, cuda; read-only]
     device: 'auto'
     # CPU threads of the network (torch or ONNX Runtime); 0: torch's default (all cores) [0 .. 1024; read-only]

@@ -185,6 +185,13 @@ class NodeConfig:
     model_path: str = _fixed(
         '', 'model file: .pt (torch) or .onnx (ONNX Runtime); empty: the built-in model', _MODEL
     )
+    backend: str = _fixed(
+        'auto',
+        'auto: by the model file (.onnx on ONNX Runtime, else torch); onnx: a .pt model runs '
+        'on ONNX Runtime, exported once into the cache; torch: .pt files only',
+        _MODEL,
+        choices=('auto', 'torch', 'onnx'),
+    )
     device: str = _fixed(
         'auto',
         'where the network runs: auto (cuda if present), cpu or cuda',
@@ -439,7 +446,11 @@ def load_pipeline(config: NodeConfig) -> Pipeline:
 
     if config.num_threads > 0:
         torch.set_num_threads(config.num_threads)
+    from topnet_ros.detector.onnx_model import is_onnx_path, onnx_copy
+
     path = model_file(config)
+    if config.backend == 'onnx' and not is_onnx_path(path):
+        path = onnx_copy(path)
     return Pipeline.from_checkpoint(
         path,
         device=config.device,
@@ -455,14 +466,27 @@ def model_file(config: NodeConfig) -> Path:
     """The model file ``config`` names, or the built-in one.
 
     Raises:
-        ConfigError: the file does not exist (checked before anything is loaded).
+        ConfigError: the file does not exist, or the backend cannot run it (checked before
+            anything is loaded).
     """
+    from topnet_ros.detector.onnx_model import is_onnx_path
     from topnet_ros.pipeline import default_model_path
 
     path = Path(config.model_path) if config.model_path else default_model_path()
     if not path.is_file():
         what = 'parameter model_path' if config.model_path else 'the built-in model'
         raise ConfigError(f'{what}: {path} does not exist')
+    if config.backend == 'torch' and is_onnx_path(path):
+        raise ConfigError(f'parameter backend torch: model_path {path} is an ONNX file')
+    if config.backend == 'onnx' or is_onnx_path(path):
+        import importlib.util
+
+        missing = [m for m in ('onnx', 'onnxruntime') if importlib.util.find_spec(m) is None]
+        if missing:
+            raise ConfigError(
+                f'{"an ONNX model_path" if is_onnx_path(path) else "parameter backend onnx"} '
+                f'needs {" and ".join(missing)}: pip install onnx onnxruntime'
+            )
     return path
 
 

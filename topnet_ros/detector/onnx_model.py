@@ -27,7 +27,9 @@ configuration. The ONNX files load with the optional extra ``pip install 'topnet
 
 from __future__ import annotations
 
+import hashlib
 import json
+import os
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -49,7 +51,7 @@ from topnet_ros.detector.checkpoint import (
 from topnet_ros.detector.model import DetectorOutput, TopNetDetector
 from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput, RoIHeads
 from topnet_ros.detector.rpn import RPNOutput
-from topnet_ros.errors import ConfigError, ModelError
+from topnet_ros.errors import ConfigError, ModelError, writing
 from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 
 ONNX_LAYOUT = 'two_parts_v1'
@@ -207,6 +209,43 @@ def export_checkpoint_onnx(
     content = read_checkpoint(source)
     loaded = model_from_checkpoint(content, 'cpu', str(source))
     return export_model(loaded.model, destination, {**loaded.metadata, **dict(metadata or {})})
+
+
+def cache_dir() -> Path:
+    """Where onnx_copy keeps its exports: $TOPNET_CACHE, else $XDG_CACHE_HOME/topnet_ros
+    (default ~/.cache/topnet_ros)."""
+    if os.environ.get('TOPNET_CACHE'):
+        return Path(os.environ['TOPNET_CACHE'])
+    base = os.environ.get('XDG_CACHE_HOME') or str(Path.home() / '.cache')
+    return Path(base) / 'topnet_ros'
+
+
+def onnx_copy(source: str | Path) -> Path:
+    """The ONNX export of the model file ``source``, made once and kept in cache_dir().
+
+    The copy is named by the source's stem and the SHA-256 of its bytes, so a changed file
+    gets a new export; it is written to a temporary name and renamed, so a copy that exists
+    is whole.
+
+    Raises:
+        ModelError / ConfigError: ``source`` cannot be read or exported (see export_model).
+        OutputError: the cache cannot be written.
+    """
+    source = Path(source)
+    digest = hashlib.sha256(source.read_bytes()).hexdigest()[:16]
+    folder = cache_dir()
+    target = folder / f'{source.stem}-{digest}.onnx'
+    if target.is_file():
+        return target
+    with writing(target, 'the ONNX copy of the model'):
+        folder.mkdir(parents=True, exist_ok=True)
+        partial = target.with_name(f'.{target.name}.{os.getpid()}.partial.onnx')
+        try:
+            export_checkpoint_onnx(source, partial)
+            os.replace(partial, target)
+        finally:
+            partial.unlink(missing_ok=True)
+    return target
 
 
 def write_metadata(proto: Any, values: Mapping[str, str]) -> None:

@@ -1,0 +1,85 @@
+"""The node's `backend` parameter: a .pt model on ONNX Runtime through a cached export."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from topnet_ros.errors import ConfigError
+from topnet_ros.node_core import NodeConfig, load_pipeline, model_file
+
+pytest.importorskip('onnxruntime')
+from test_onnx_model import SPEC, tiny_model
+
+from topnet_ros.detector.checkpoint import save_model
+from topnet_ros.detector.model import TopNetDetector
+from topnet_ros.detector.onnx_model import OnnxDetector, export_model
+
+
+@pytest.fixture
+def cache(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Path:
+    folder = tmp_path / 'cache'
+    monkeypatch.setenv('TOPNET_CACHE', str(folder))
+    return folder
+
+
+def _scan() -> np.ndarray:
+    rng = np.random.default_rng(0)
+    pts = rng.uniform((1.0, -10.0, -1.7, 0.0), (SPEC.x_range[1], 10.0, 0.5, 1.0), (4000, 4))
+    return pts.astype(np.float32)
+
+
+def test_backend_onnx_runs_a_pt_file_on_onnx_runtime_exported_once(
+    tmp_path: Path, cache: Path
+) -> None:
+    pt = save_model(tmp_path / 'tiny.pt', tiny_model())
+    config = NodeConfig(model_path=str(pt), backend='onnx', height_gate=False)
+    onnx_pipe = load_pipeline(config)
+    assert isinstance(onnx_pipe.model, OnnxDetector)
+    (copy,) = cache.glob('*.onnx')
+    assert copy.name.startswith('tiny-') and not list(cache.glob('.*partial*'))
+    stamp = copy.stat().st_mtime_ns
+    # Loaded again: the same copy, not a second export.
+    assert isinstance(load_pipeline(config).model, OnnxDetector)
+    assert [p.stat().st_mtime_ns for p in cache.glob('*.onnx')] == [stamp]
+    # The same detections as the torch backend on the same file.
+    torch_pipe = load_pipeline(NodeConfig(model_path=str(pt), height_gate=False))
+    assert isinstance(torch_pipe.model, TopNetDetector)
+    torch_pipe.score_thresholds = onnx_pipe.score_thresholds = (0.0,) * 3
+    a, b = torch_pipe(_scan()).detections, onnx_pipe(_scan()).detections
+    assert len(a) == len(b) > 0
+    np.testing.assert_allclose(b.data, a.data, atol=1e-3)
+    # Another file (other weights) gets its own copy.
+    save_model(pt, tiny_model(seed=1))
+    load_pipeline(config)
+    assert len(list(cache.glob('tiny-*.onnx'))) == 2
+
+
+def test_backend_torch_refuses_an_onnx_file(tmp_path: Path) -> None:
+    path = export_model(tiny_model(), tmp_path / 'm.onnx')
+    with pytest.raises(ConfigError, match='backend torch.*ONNX file'):
+        model_file(NodeConfig(model_path=str(path), backend='torch'))
+
+
+def test_backend_onnx_without_onnxruntime_is_refused_before_loading(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    pt = save_model(tmp_path / 'tiny.pt', tiny_model())
+    real = importlib.util.find_spec
+
+    def find_spec(name: str, *args: Any) -> Any:
+        return None if name == 'onnxruntime' else real(name, *args)
+
+    monkeypatch.setattr(importlib.util, 'find_spec', find_spec)
+    with pytest.raises(ConfigError, match='backend onnx needs onnxruntime: pip install'):
+        model_file(NodeConfig(model_path=str(pt), backend='onnx'))
+    model_file(NodeConfig(model_path=str(pt)))  # torch needs neither
+
+
+def test_backend_takes_its_choices_only() -> None:
+    with pytest.raises(ConfigError, match='backend'):
+        NodeConfig(backend='tensorrt')
