@@ -469,7 +469,7 @@ def model_file(config: NodeConfig) -> Path:
         ConfigError: the file does not exist, or the backend cannot run it (checked before
             anything is loaded).
     """
-    from topnet_ros.detector.onnx_model import is_onnx_path
+    from topnet_ros.detector.onnx_model import is_onnx_path, missing_packages
     from topnet_ros.pipeline import default_model_path
 
     path = Path(config.model_path) if config.model_path else default_model_path()
@@ -479,9 +479,7 @@ def model_file(config: NodeConfig) -> Path:
     if config.backend == 'torch' and is_onnx_path(path):
         raise ConfigError(f'parameter backend torch: model_path {path} is an ONNX file')
     if config.backend == 'onnx' or is_onnx_path(path):
-        import importlib.util
-
-        missing = [m for m in ('onnx', 'onnxruntime') if importlib.util.find_spec(m) is None]
+        missing = missing_packages()
         if missing:
             raise ConfigError(
                 f'{"an ONNX model_path" if is_onnx_path(path) else "parameter backend onnx"} '

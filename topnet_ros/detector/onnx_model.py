@@ -28,6 +28,7 @@ configuration. The ONNX files load with the optional extra ``pip install 'topnet
 from __future__ import annotations
 
 import hashlib
+import importlib.util
 import json
 import os
 from collections.abc import Iterator, Mapping, Sequence
@@ -85,6 +86,12 @@ def _import_ort() -> Any:
     except ImportError:
         raise ModelError(INSTALL_HINT) from None
     return onnxruntime
+
+
+def missing_packages() -> list[str]:
+    """The ONNX backend's packages (onnx, onnxruntime) that are not installed, found without
+    importing them (a cheap check before anything loads)."""
+    return [name for name in ('onnx', 'onnxruntime') if importlib.util.find_spec(name) is None]
 
 
 def is_onnx_path(path: str | Path) -> bool:
