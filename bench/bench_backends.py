@@ -29,7 +29,6 @@ os.environ.setdefault('OMP_NUM_THREADS', '1')
 os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
 
 import argparse
-import platform
 import statistics
 import tempfile
 import time
@@ -39,13 +38,14 @@ from typing import Any
 
 import numpy as np
 import torch
+from benchlib import cpu_name, random_scan
 
 from msg_adapters import RosbagsFamily, make_header
 from msg_adapters.pointcloud2 import from_xyzi, to_xyzi
 from msg_adapters.typestore import jazzy_typestore
 from topnet_ros.boxes import Boxes
 from topnet_ros.detector.checkpoint import load_model
-from topnet_ros.pipeline import Pipeline, cpu_has_fast_bf16, default_model_path
+from topnet_ros.pipeline import Pipeline, default_model_path
 
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = ROOT.parent / 'shared' / 'kitti-samples' / 'training' / 'velodyne'
@@ -54,41 +54,13 @@ ROWS = ('torch-fp32', 'torch-bf16', 'compile-fp32', 'onnx-fp32', 'onnx-int8dyn',
 STAGES = ('decode', 'grid', 'network', 'post')
 
 
-def cpu_name() -> str:
-    """The CPU's model name and the vector extensions that matter here."""
-    name, flags = platform.processor() or platform.machine(), set()
-    try:
-        for line in Path('/proc/cpuinfo').read_text().splitlines():
-            key, _, value = line.partition(':')
-            if key.strip() == 'model name':
-                name = value.strip()
-            elif key.strip() == 'flags':
-                flags = set(value.split())
-                break
-    except OSError:
-        pass
-    wanted = ('avx2', 'fma', 'avx512f', 'avx512_vnni', 'avx_vnni', 'avx512_bf16', 'amx_bf16')
-    have = [f for f in wanted if f in flags]
-    return f'{name} [{" ".join(have) or "no AVX2"}]; native bf16: {cpu_has_fast_bf16()}'
-
-
 def load_scans(folder: Path, limit: int) -> list[np.ndarray]:
     """(N, 4) float32 KITTI velodyne scans of ``folder``, or one synthetic scan."""
     files = sorted(folder.glob('*.bin'))[:limit] if folder.is_dir() else []
     if files:
         return [np.fromfile(p, dtype=np.float32).reshape(-1, 4) for p in files]
     print(f'(no scans at {folder}: one synthetic scan)')
-    rng = np.random.default_rng(0)
-    n = 120_000
-    points = np.column_stack(
-        [
-            rng.uniform(-60, 60, n),
-            rng.uniform(-60, 60, n),
-            rng.uniform(-1.8, 1.0, n),
-            rng.uniform(0, 1, n),
-        ]
-    )
-    return [points.astype(np.float32)]
+    return [random_scan()]
 
 
 def same_detections(a: Boxes, b: Boxes, thresholds: tuple[float, ...]) -> bool:

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from benchlib import random_scan
 
 from topnet_ros.config import MODEL_PRESETS
 from topnet_ros.detector.checkpoint import load_model
@@ -52,17 +53,7 @@ def load_scans() -> list[tuple[str, np.ndarray]]:
             for p in sorted(velodyne.glob('*.bin'))
         ]
     print(f'(no KITTI samples at {SAMPLES}: one synthetic scan)')
-    rng = np.random.default_rng(0)
-    n = 120_000
-    points = np.column_stack(
-        [
-            rng.uniform(-60, 60, n),
-            rng.uniform(-60, 60, n),
-            rng.uniform(-1.8, 1.0, n),
-            rng.uniform(0, 1, n),
-        ]
-    )
-    return [('synthetic', points.astype(np.float32))]
+    return [('synthetic', random_scan())]
 
 
 def time_pipeline(

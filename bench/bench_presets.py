@@ -32,10 +32,10 @@ os.environ.setdefault('OMP_NUM_THREADS', '1')
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import torch
+from benchlib import cpu_label
 
 from topnet_ros.commands.train import DistContext, StepSchedule, TrainConfig, Trainer
 from topnet_ros.config import MODEL_PRESETS, model_preset
@@ -45,23 +45,6 @@ from topnet_ros.data.simulate import simulate_frame
 from topnet_ros.detector.model import TopNetDetector
 from topnet_ros.grid import build_grid
 from topnet_ros.grid.fov import ImageFov
-from topnet_ros.pipeline import cpu_has_fast_bf16
-
-
-def cpu_label() -> str:
-    """'model name, N cores, AVX2 / AVX-512, native bf16 or not' of this machine."""
-    name, flags = 'unknown CPU', set()
-    cpuinfo = Path('/proc/cpuinfo')
-    if cpuinfo.is_file():
-        for line in cpuinfo.read_text().splitlines():
-            key, _, value = line.partition(':')
-            if key.strip() == 'model name' and name == 'unknown CPU':
-                name = value.strip()
-            elif key.strip() == 'flags' and not flags:
-                flags = set(value.split())
-    vector = 'AVX-512' if 'avx512f' in flags else 'AVX2' if 'avx2' in flags else 'no AVX2'
-    bf16 = 'native bf16' if cpu_has_fast_bf16() else 'no native bf16'
-    return f'{name}, {os.cpu_count()} cores, {vector}, {bf16}'
 
 
 def inference_ms(
@@ -97,7 +80,6 @@ def loss_curve(
         StepSchedule(lr, train.iters),
         train,
         None,
-        config,
         sys.stdout,
     )
     return [float(trainer.step(i, images, [boxes])[-1]) for i in range(steps)]
