@@ -45,3 +45,27 @@ def street_cloud(seed: int = 0, n: int = 20000) -> np.ndarray:
         rng.uniform(0, 1, k - k // 2),
     ]
     return np.concatenate([ground, car, wall]).astype(np.float32)
+
+
+def box_scan(seed: int = 0) -> np.ndarray:
+    """Ground points and a box-shaped object within 12 m (inside the tiny test models'
+    grids), (N, 4) float32."""
+    rng = np.random.default_rng(seed)
+    road_z = -KITTI_SENSOR_HEIGHT_M
+    ground = np.column_stack(
+        [
+            rng.uniform(1, 12, 3000),
+            rng.uniform(-6, 6, 3000),
+            np.full(3000, road_z),
+            rng.uniform(0, 0.3, 3000),
+        ]
+    )
+    car = np.column_stack(
+        [
+            rng.uniform(5, 9, 800),
+            rng.uniform(-1, 1, 800),
+            rng.uniform(-1.7, -0.3, 800),
+            rng.uniform(0, 1, 800),
+        ]
+    )
+    return np.concatenate([ground, car]).astype(np.float32)

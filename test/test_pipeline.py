@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from node_fixtures import box_scan as scan
 
 from topnet_ros.boxes import Boxes
 from topnet_ros.config import GridSpec, ModelConfig, feature_set, model_preset
@@ -16,7 +17,6 @@ from topnet_ros.detector.model import TopNetDetector
 from topnet_ros.detector.postprocess import gate_heights, measure_heights
 from topnet_ros.errors import ConfigError, DataError, ModelError
 from topnet_ros.grid import build_grid
-from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 from topnet_ros.pipeline import Pipeline, PipelineResult, class_thresholds, default_model_path
 
 SPEC = GridSpec((0.0, 12.0), (-6.0, 6.0), 0.15)
@@ -39,29 +39,6 @@ def tiny_config(features: str = 'F1') -> ModelConfig:
 def model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
     torch.manual_seed(0)
     return save_model(tmp_path_factory.mktemp('m') / 'tiny.pt', TopNetDetector(tiny_config()))
-
-
-def scan(seed: int = 0) -> np.ndarray:
-    """Ground points and a box-shaped object, (N, 4) float32."""
-    rng = np.random.default_rng(seed)
-    road_z = -KITTI_SENSOR_HEIGHT_M
-    ground = np.column_stack(
-        [
-            rng.uniform(1, 12, 3000),
-            rng.uniform(-6, 6, 3000),
-            np.full(3000, road_z),
-            rng.uniform(0, 0.3, 3000),
-        ]
-    )
-    car = np.column_stack(
-        [
-            rng.uniform(5, 9, 800),
-            rng.uniform(-1, 1, 800),
-            rng.uniform(-1.7, -0.3, 800),
-            rng.uniform(0, 1, 800),
-        ]
-    )
-    return np.concatenate([ground, car]).astype(np.float32)
 
 
 def test_result_and_properties(model_file: Path) -> None:

@@ -15,6 +15,7 @@ import pytest
 
 pytest.importorskip('rosbags')
 
+from node_fixtures import box_scan
 from rosbags.interfaces import Connection, ConnectionExtRosbag2
 from rosbags.rosbag2 import StoragePlugin, Writer
 from test_kitti2bag import make_object_layout, make_raw_drive, scan
@@ -29,7 +30,6 @@ from topnet_ros.commands.cli import main as topnet_main
 from topnet_ros.config import GridSpec, feature_set
 from topnet_ros.errors import DataError
 from topnet_ros.grid import build_grid
-from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
 from topnet_ros.node_core import OUTPUT_TOPICS, NodeConfig, NodeCore
 
 FRAMES5 = ('000000', '000001', '000002', '000003', '000004')
@@ -830,29 +830,6 @@ def tiny_model_file(path: Path) -> Path:
     return save_model(path, TopNetDetector(config))
 
 
-def near_scan(seed: int) -> np.ndarray:
-    """Ground and a box-shaped object inside the tiny model's grid, (N, 4) float32."""
-    rng = np.random.default_rng(seed)
-    road_z = -KITTI_SENSOR_HEIGHT_M
-    ground = np.column_stack(
-        [
-            rng.uniform(1, 12, 3000),
-            rng.uniform(-6, 6, 3000),
-            np.full(3000, road_z),
-            rng.uniform(0, 0.3, 3000),
-        ]
-    )
-    car = np.column_stack(
-        [
-            rng.uniform(5, 9, 800),
-            rng.uniform(-1, 1, 800),
-            rng.uniform(-1.7, -0.3, 800),
-            rng.uniform(0, 1, 800),
-        ]
-    )
-    return np.concatenate([ground, car]).astype(np.float32)
-
-
 def test_replay_with_the_real_pipeline(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """topnet replay --model M: the boxes of calling the Pipeline of M directly, per cloud."""
     pytest.importorskip('torch')
@@ -863,7 +840,7 @@ def test_replay_with_the_real_pipeline(tmp_path: Path, capsys: pytest.CaptureFix
     msgs = []
     for k in range(3):
         t = 2_000_000_000 + k * 100_000_000
-        cloud = from_xyzi(near_scan(k), make_header(family, t, 'velo_link'), family)
+        cloud = from_xyzi(box_scan(k), make_header(family, t, 'velo_link'), family)
         msgs.append((kitti2bag.CLOUD_TOPIC, replay.POINTCLOUD2, t, cloud))
     in_bag = tmp_path / 'in.bag'
     write_bag(in_bag, msgs, 'mcap')
