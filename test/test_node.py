@@ -124,6 +124,9 @@ def test_node_publishes_every_output_with_the_cloud_stamp(context, model_file) -
 
         assert probe.wait(executor, arrived)
     assert probe.wait(executor, lambda: len(probe.got['grid/observations']) >= 3)
+    # A report sent after the clouds: one sent before (a cold numba cache makes the first
+    # cloud slow) would count none of them.
+    probe.got['/diagnostics'].clear()
     assert probe.wait(executor, lambda: probe.got['label_info'] and probe.got['/diagnostics'])
     assert [stamp_to_ns(m.header) for m in probe.got['detections']] == stamps
     assert all(m.header.frame_id == 'velo_link' for m in probe.got['detections'])
