@@ -445,3 +445,41 @@ def test_encodings_reject_mismatched_rows() -> None:
         decode_b1(boxes, proposals)
     with pytest.raises(DataError, match='expected 5 values, got 6'):
         encode_b3(boxes, proposals, B1_LAB_WEIGHTS)
+
+
+def plain_iou_matrix(b: np.ndarray) -> np.ndarray:
+    """Axis-aligned IoU of every pair of [x1 y1 x2 y2] boxes, one pair at a time (float64)."""
+    n = len(b)
+    iou = np.zeros((n, n))
+    for i in range(n):
+        for j in range(n):
+            ix = max(min(b[i, 2], b[j, 2]) - max(b[i, 0], b[j, 0]), 0.0)
+            iy = max(min(b[i, 3], b[j, 3]) - max(b[i, 1], b[j, 1]), 0.0)
+            inter = ix * iy
+            area_i = (b[i, 2] - b[i, 0]) * (b[i, 3] - b[i, 1])
+            area_j = (b[j, 2] - b[j, 0]) * (b[j, 3] - b[j, 1])
+            union = area_i + area_j - inter
+            iou[i, j] = inter / union if union > 0 else 0.0
+    return iou
+
+
+@pytest.mark.parametrize('seed', [0, 1, 2])
+def test_rpn_greedy_nms_top_is_the_plain_nms_truncated(seed: int) -> None:
+    # The RPN's NMS (boxes already best first) keeps the first max_kept boxes of the plain
+    # greedy NMS and of box_ops.nms; duplicates and nested boxes make many suppressions.
+    from topnet_ros.detector.rpn import greedy_nms_top
+
+    rng = np.random.default_rng(seed)
+    n = 300
+    lo = rng.uniform(0, 20, (n, 2))
+    b = np.column_stack([lo, lo + rng.uniform(0.3, 5.0, (n, 2))])
+    b[n // 2 :: 7] = b[: len(b[n // 2 :: 7])]  # exact duplicates: IoU 1
+    b = b.astype(np.float32).astype(np.float64)  # the RPN's boxes are float32
+    iou = plain_iou_matrix(b)
+    scores = np.linspace(1.0, 0.0, n)  # best first, as the RPN passes them
+    for threshold in (0.0, 0.3, 0.7):
+        full = ref_nms(iou, scores, threshold)
+        assert full == nms(torch.from_numpy(b), torch.from_numpy(scores), threshold).tolist()
+        for max_kept in (1, 25, n):
+            got = greedy_nms_top(torch.from_numpy(b).float(), threshold, max_kept).tolist()
+            assert got == full[:max_kept], (threshold, max_kept)

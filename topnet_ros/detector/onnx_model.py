@@ -1,6 +1,6 @@
 """ONNX model files: the detector's network as an ONNX graph, run by ONNX Runtime.
 
-The RPN's proposals end in a greedy NMS (numpy, ``rpn.greedy_nms_top``) and the second stage
+The RPN's proposals end in a greedy NMS (numba, ``rpn.greedy_nms_top``) and the second stage
 runs on what it keeps, so the network is exported as two parts in one graph, not connected
 to each other::
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 import torch
 import torch.nn.functional as F
@@ -59,25 +60,49 @@ def greedy_nms_top(boxes: Tensor, iou_threshold: float, max_kept: int) -> Tensor
     """
     if len(boxes) == 0:
         return torch.zeros(0, dtype=torch.int64, device=boxes.device)
-    b = boxes.detach().cpu().numpy().astype(np.float64)
-    x1, y1, x2, y2 = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
-    area = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
-    alive = np.ones(len(b), dtype=bool)
-    keep: list[int] = []
-    # One iteration per kept box (at most max_kept), each vectorised over the candidates.
-    while len(keep) < max_kept:
-        i = int(np.argmax(alive))
-        if not alive[i]:
+    b = np.ascontiguousarray(boxes.detach().cpu().numpy(), dtype=np.float64)
+    keep = np.empty(min(max_kept, len(b)), dtype=np.int64)
+    kept = _greedy_nms_top(b, float(iou_threshold), keep)
+    return torch.as_tensor(keep[:kept], device=boxes.device)
+
+
+@numba.njit(cache=True, nogil=True)
+def _greedy_nms_top(b, iou_threshold, keep):  # pragma: no cover
+    # One pass over the live candidates after each kept box, in float64; a negative overlap
+    # counts as 0, an IoU with a zero union is 0. Returns how many indices of keep it filled.
+    n = b.shape[0]
+    area = np.empty(n)
+    for j in range(n):
+        w = b[j, 2] - b[j, 0]
+        h = b[j, 3] - b[j, 1]
+        area[j] = (0.0 if w < 0.0 else w) * (0.0 if h < 0.0 else h)
+    alive = np.ones(n, dtype=np.bool_)
+    kept = 0
+    first = 0
+    while kept < keep.shape[0]:
+        while first < n and not alive[first]:
+            first += 1
+        if first == n:
             break
-        keep.append(i)
-        ix = np.clip(np.minimum(x2[i], x2) - np.maximum(x1[i], x1), 0, None)
-        iy = np.clip(np.minimum(y2[i], y2) - np.maximum(y1[i], y1), 0, None)
-        inter = ix * iy
-        union = area[i] + area - inter
-        iou = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
-        alive &= iou <= iou_threshold
+        i = first
+        keep[kept] = i
+        kept += 1
         alive[i] = False
-    return torch.as_tensor(np.array(keep, dtype=np.int64), device=boxes.device)
+        for j in range(i + 1, n):
+            if not alive[j]:
+                continue
+            ix = min(b[i, 2], b[j, 2]) - max(b[i, 0], b[j, 0])
+            iy = min(b[i, 3], b[j, 3]) - max(b[i, 1], b[j, 1])
+            if ix < 0.0:
+                ix = 0.0
+            if iy < 0.0:
+                iy = 0.0
+            inter = ix * iy
+            union = area[i] + area[j] - inter
+            iou = inter / union if union > 0.0 else 0.0
+            if not iou <= iou_threshold:
+                alive[j] = False
+    return kept
 
 
 class RPNHead(nn.Module):
