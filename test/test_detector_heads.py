@@ -21,6 +21,7 @@ from topnet_ros.detector.roi_heads import (
     RoIHeadOutput,
     RoIHeads,
     RoITraining,
+    crop_image_numpy,
     heading_choice,
 )
 from topnet_ros.detector.sampler import BalancedSampler
@@ -198,15 +199,18 @@ def test_ground_truth_hulls_join_the_proposals_when_asked() -> None:
     assert batch.rois.shape == (0, 4)
 
 
-def test_crop_samples_bilinearly_at_bin_centres_then_max_pools() -> None:
+@pytest.mark.parametrize('inference', [False, True], ids=['grid_sample', 'numba'])
+def test_crop_samples_bilinearly_at_bin_centres_then_max_pools(inference: bool) -> None:
     # A feature map that is linear in position: channel 0 = row index, channel 1 = column.
+    # With gradients the crop is grid_sample's, in inference on a CPU the numba one.
     rows, cols = 20, 20
     feats = torch.zeros(1, 2, rows, cols)
     feats[0, 0] = torch.arange(rows, dtype=torch.float32)[:, None]
     feats[0, 1] = torch.arange(cols, dtype=torch.float32)[None, :]
     crop = RoICrop(SPEC, 8, 14)  # feature cell = 1.2 m
     roi = torch.tensor([[4.0, -6.0, 10.0, 1.0]])
-    out = crop(feats, roi, (1,))
+    with torch.set_grad_enabled(not inference):
+        out = crop(feats, roi, (1,))
     assert out.shape == (1, 2, 7, 7)
     # Plain reference: sample i sits at x1 + (i + 0.5) (x2 - x1) / 14; in feature cells
     # u = (x - x_min) / 1.2, and bilinear on a linear map gives u - 0.5 (cell centres at
@@ -217,6 +221,23 @@ def test_crop_samples_bilinearly_at_bin_centres_then_max_pools() -> None:
         v = (y1 + (2 * a + 1 + 0.5) * (y2 - y1) / 14 - SPEC.y_range[0]) / 1.2 - 0.5
         assert out[0, 0, a, 0].item() == pytest.approx(u, abs=1e-5)
         assert out[0, 1, 0, a].item() == pytest.approx(v, abs=1e-5)
+
+
+@pytest.mark.parametrize('n', [14, 6])
+def test_numba_crop_equals_grid_sample(n: int) -> None:
+    # Odd map sizes, RoIs inside, across the border and wholly outside (zeros), tiny ones.
+    rng = np.random.default_rng(n)
+    feats = torch.from_numpy(rng.standard_normal((1, 5, 13, 17)).astype(np.float32))
+    crop = RoICrop(SPEC, 8, n)
+    lo = rng.uniform((-6.0, -16.0), (16.0, 12.0), (40, 2))
+    rois = np.column_stack([lo, lo + rng.uniform(0.05, 9.0, (40, 2))])
+    rois[-1] = [-9.0, -9.0, -8.0, -8.0]  # outside the map: every sample reads 0
+    grid = crop.lattice(torch.from_numpy(rois.astype(np.float32)), 13, 17)
+    want = crop.crop_image(feats, grid).numpy()
+    got = crop_image_numpy(feats.numpy(), grid.numpy())
+    assert got.shape == want.shape == (40, 5, n // 2, n // 2)
+    np.testing.assert_allclose(got, want, rtol=0, atol=2e-6)
+    assert not got[-1].any() and got[:-1].any()
 
 
 def test_small_rois_are_cropped_over_the_minimum_extent() -> None:

@@ -359,3 +359,31 @@ def test_static_quantization_needs_calibration(
     with pytest.raises(ModelError, match='quantization must be'):
         quantize_onnx(tiny[1], tmp_path / 'q.onnx', 'int4')
     assert not (tmp_path / 'q.onnx').exists()
+
+
+def test_part2_runs_its_crops_in_numba_and_agrees_with_the_whole_graph(
+    tiny: tuple[TopNetDetector, Path], tmp_path: Path
+) -> None:
+    # The detector cuts part 2 at its crops tensor and crops in numba; the graph's own
+    # GridSample crop (the whole part 2) must give the same predictions. int8 copies too.
+    model, path = tiny
+    images = [
+        np.random.default_rng(i)
+        .normal(size=(1, model.in_channels, *SPEC.shape))
+        .astype(np.float32)
+        for i in range(2)
+    ]
+    for file in (path, quantize_onnx(path, tmp_path / 'st.onnx', 'int8_static', images)):
+        detector = load_onnx_model(file)
+        assert detector._head is not None, file
+        features = detector.part1(images[0])[0]
+        rois = model.rpn.proposals(model.rpn(torch.from_numpy(features)))[0].numpy()
+        assert rois.shape[0] > 10
+        split = detector.part2(features, rois)
+        whole = detector._sessions[1].run(None, {'features_in': features, 'rois': rois})
+        for ours, theirs in zip(
+            (split.cls_logits, split.axis_deltas, split.rotated_deltas, split.heading_logits),
+            whole,
+        ):
+            assert ours is not None
+            np.testing.assert_allclose(ours.numpy(), theirs, rtol=1e-4, atol=2e-5)

@@ -50,7 +50,7 @@ from topnet_ros.detector.checkpoint import (
     read_checkpoint,
 )
 from topnet_ros.detector.model import DetectorOutput, TopNetDetector
-from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput, RoIHeads
+from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput, RoIHeads, crop_image_numpy
 from topnet_ros.detector.rpn import RPNOutput
 from topnet_ros.errors import ConfigError, ModelError, writing
 from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
@@ -387,6 +387,26 @@ def read_onnx(path: str | Path) -> OnnxFile:
     return OnnxFile(proto, skeleton, dict(metadata), quantization, path)
 
 
+# The first operator of a box head on its crops, in a float graph or a quantised one.
+_HEAD_ENTRY_OPS = frozenset(
+    ('Conv', 'QuantizeLinear', 'DynamicQuantizeLinear', 'QLinearConv', 'ConvInteger')
+)
+
+
+def _crops_tensor(proto: Any) -> str | None:
+    """The name of part 2's crops tensor (R, C, n / 2, n / 2): the input of the first
+    convolution (or quantisation) downstream of 'features_in'; None if there is none."""
+    downstream = {'features_in'}
+    for node in proto.graph.node:  # topologically sorted, as ONNX requires
+        if not any(name in downstream for name in node.input):
+            continue
+        if node.op_type in _HEAD_ENTRY_OPS:
+            entry = str(node.input[0])
+            return entry if entry in downstream and entry != 'features_in' else None
+        downstream.update(node.output)
+    return None
+
+
 def execution_providers(device: str, available: Sequence[str]) -> list[str]:
     """ONNX Runtime execution providers for ``device`` ('cpu', 'cuda[:N]' or 'auto').
 
@@ -431,6 +451,7 @@ class OnnxDetector:
     threads: int | None = None
     providers: list[str] = field(init=False)
     _sessions: tuple[Any, Any] = field(init=False, repr=False)
+    _head: tuple[str, Any] | None = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         ort = _import_ort()
@@ -459,7 +480,69 @@ class OnnxDetector:
                     f'model file {self.file.path}: ONNX Runtime cannot run it: {_one_line(err)}'
                 ) from None
         self._sessions = (sessions[0], sessions[1])
+        self._head = self._head_session(options)
         self._empty = self._empty_output()
+
+    def _head_session(self, options: Any) -> tuple[str, Any] | None:
+        """Part 2 from its crops on: the crop-and-pool then runs in numba (crop_image_numpy),
+        some 4 times faster than ONNX Runtime's GridSample and slices. None where the graph
+        has no such tensor, or where the split does not give what the whole part 2 gives
+        (checked once, on a probe), so that part 2 then runs whole."""
+        heads = self.skeleton.roi_heads
+        crops = _crops_tensor(self.file.proto)
+        if crops is None or not isinstance(heads, RoIHeads):
+            return None
+        onnx, ort = _import_onnx(), _import_ort()
+        half = self.config.detector.crop_size // 2
+        proto = onnx.ModelProto()
+        proto.CopyFrom(self.file.proto)
+        # The extractor needs the cut tensor's type, which the exporter does not record.
+        proto.graph.value_info.append(
+            onnx.helper.make_tensor_value_info(
+                crops,
+                onnx.TensorProto.FLOAT,
+                ['rois', int(self.skeleton.backbone.out_channels), half, half],
+            )
+        )
+        try:
+            part = onnx.utils.Extractor(proto).extract_model([crops], list(PART2_OUTPUTS))
+            session = ort.InferenceSession(
+                part.SerializeToString(),
+                options,
+                providers=self.providers,
+                provider_options=_provider_options(self.providers, self.device),
+            )
+        except Exception:  # onnx's and onnxruntime's own kinds: fall back to the whole part
+            return None
+        features = np.random.default_rng(0).uniform(0, 1, self._features_shape())
+        features = features.astype(np.float32)
+        (x0, x1), (y0, y1) = self.config.grid.x_range, self.config.grid.y_range
+        rois = np.array(
+            [
+                [x0 + 1, y0 + 1, x0 + 5, y0 + 3],
+                [(x0 + x1) / 2, (y0 + y1) / 2, (x0 + x1) / 2 + 1, (y0 + y1) / 2 + 2],
+            ],
+            dtype=np.float32,
+        )
+        whole = self._sessions[1].run(None, {'features_in': features, 'rois': rois})
+        try:
+            split = session.run(None, {crops: self._crop(features, rois)})
+        except Exception:  # onnxruntime's kinds: the cut tensor was not the crops
+            return None
+        agree = len(split) == len(whole) and all(
+            np.allclose(a, b, rtol=1e-3, atol=1e-4) for a, b in zip(whole, split)
+        )
+        return (crops, session) if agree else None
+
+    def _features_shape(self) -> tuple[int, int, int, int]:
+        rows, cols = self.skeleton.feature_shape
+        return (1, int(self.skeleton.backbone.out_channels), rows, cols)
+
+    def _crop(self, features: np.ndarray, rois: np.ndarray) -> np.ndarray:
+        heads = self.skeleton.roi_heads
+        assert isinstance(heads, RoIHeads)  # _head_session checked it
+        grid = heads.crop.lattice(torch.from_numpy(rois), features.shape[2], features.shape[3])
+        return crop_image_numpy(features, grid.numpy())
 
     @property
     def config(self) -> ModelConfig:
@@ -510,10 +593,12 @@ class OnnxDetector:
         """Second-stage predictions of (R, 4) float32 RoIs on part 1's features."""
         if rois.shape[0] == 0:
             return self._empty
-        cls, axis, rotated, heading = (
-            torch.from_numpy(a)
-            for a in self._sessions[1].run(None, {'features_in': features, 'rois': rois})
-        )
+        if self._head is not None:
+            crops, session = self._head
+            outputs = session.run(None, {crops: self._crop(features, rois)})
+        else:
+            outputs = self._sessions[1].run(None, {'features_in': features, 'rois': rois})
+        cls, axis, rotated, heading = (torch.from_numpy(a) for a in outputs)
         return RoIHeadOutput(
             cls, axis, rotated, heading if self.config.detector.heading_classifier else None
         )
