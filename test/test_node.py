@@ -22,6 +22,7 @@ pytestmark = pytest.mark.ros
 from diagnostic_msgs.msg import DiagnosticArray  # noqa: E402
 from nav_msgs.msg import OccupancyGrid  # noqa: E402
 from rclpy.executors import SingleThreadedExecutor  # noqa: E402
+from rclpy.node import Node  # noqa: E402
 from rclpy.parameter import Parameter, parameter_dict_from_yaml_file  # noqa: E402
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy  # noqa: E402
 from sensor_msgs.msg import PointCloud2  # noqa: E402
@@ -51,10 +52,27 @@ def model_file(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 @pytest.fixture()
-def context():
+def context(monkeypatch: pytest.MonkeyPatch):
+    """A fresh rclpy context; every node made in the test is destroyed at its end, also when
+    the test failed (its traceback keeps the nodes referenced, and live nodes of a failed
+    test would otherwise answer the next test's probes in the same domain)."""
     ctx = rclpy.Context()
     rclpy.init(context=ctx)
+    made: list = []
+    plain_init = Node.__init__
+
+    def tracked_init(self, *args, **kwargs) -> None:
+        plain_init(self, *args, **kwargs)
+        made.append(self)
+
+    monkeypatch.setattr(Node, '__init__', tracked_init)
     yield ctx
+    monkeypatch.undo()
+    for node in reversed(made):
+        try:
+            node.destroy_node()
+        except Exception:  # destroyed by the test already, or half made: nothing to free
+            pass
     rclpy.try_shutdown(context=ctx)
 
 
