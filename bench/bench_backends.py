@@ -9,15 +9,21 @@ ratios hold even where the absolute times do not. Stages, median milliseconds a 
 - network: backbone, RPN, proposals (NMS) and second stage;
 - post: decoding, thresholds, rotated NMS, heights from the grid and the height check.
 
-Rows: torch eager fp32 (today's path, the baseline of every ratio), torch eager bf16,
+Rows: torch-before (torch eager fp32 as it ran before the numba RoI crop and proposal NMS:
+grid_sample crops, the NMS in numpy passes; kept as the issue's baseline), torch eager fp32
+(today's path, the baseline of every ratio when torch-before is not asked for), torch eager bf16,
 torch.compile fp32 (inductor, on the backbone), ONNX Runtime fp32, and ONNX Runtime int8
 (dynamic, and static calibrated on --calibration scans); "same" counts the scans whose
 detections equal the baseline's within test_onnx_model.py's tolerance. Then, as a second
 measure, two threads: the gridding of the next cloud overlaps the network on the current
 one (a stream of every scan, --repeats times), milliseconds a scan of wall time.
 
+A row ``NAME@LABEL`` runs row NAME on the model of ``--candidate LABEL=FILE`` instead (a
+lighter model beside the shipped one); "same" compares only rows of the same model.
+
     python bench/bench_backends.py [--model FILE] [--scans DIR] [--calibration DIR]
                                    [--repeats 5] [--rows torch-fp32,onnx-fp32,...]
+                                   [--candidate LABEL=FILE ...]
 """
 
 from __future__ import annotations
@@ -29,6 +35,7 @@ os.environ.setdefault('OMP_NUM_THREADS', '1')
 os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
 
 import argparse
+import contextlib
 import statistics
 import tempfile
 import time
@@ -50,7 +57,15 @@ from topnet_ros.pipeline import Pipeline, default_model_path
 ROOT = Path(__file__).resolve().parent.parent
 SAMPLES = ROOT.parent / 'shared' / 'kitti-samples' / 'training' / 'velodyne'
 CALIBRATION = ROOT.parent / 'shared' / 'kitti-real' / 'unlabeled' / 'testing' / 'velodyne'
-ROWS = ('torch-fp32', 'torch-bf16', 'compile-fp32', 'onnx-fp32', 'onnx-int8dyn', 'onnx-int8st')
+ROWS = (
+    'torch-before',
+    'torch-fp32',
+    'torch-bf16',
+    'compile-fp32',
+    'onnx-fp32',
+    'onnx-int8dyn',
+    'onnx-int8st',
+)
 STAGES = ('decode', 'grid', 'network', 'post')
 
 
@@ -82,47 +97,102 @@ def same_detections(a: Boxes, b: Boxes, thresholds: tuple[float, ...]) -> bool:
     return not (clear(b) & ~used).any()
 
 
+def numpy_greedy_nms_top(boxes: torch.Tensor, iou_threshold: float, max_kept: int) -> Any:
+    """The RPN's greedy NMS as it ran before (one vectorised numpy pass per kept box)."""
+    if len(boxes) == 0:
+        return torch.zeros(0, dtype=torch.int64)
+    b = boxes.detach().cpu().numpy().astype(np.float64)
+    x1, y1, x2, y2 = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
+    area = np.clip(x2 - x1, 0, None) * np.clip(y2 - y1, 0, None)
+    alive = np.ones(len(b), dtype=bool)
+    keep: list[int] = []
+    while len(keep) < max_kept:
+        i = int(np.argmax(alive))
+        if not alive[i]:
+            break
+        keep.append(i)
+        ix = np.clip(np.minimum(x2[i], x2) - np.maximum(x1[i], x1), 0, None)
+        iy = np.clip(np.minimum(y2[i], y2) - np.maximum(y1[i], y1), 0, None)
+        inter = ix * iy
+        union = area[i] + area - inter
+        iou = np.divide(inter, union, out=np.zeros_like(inter), where=union > 0)
+        alive &= iou <= iou_threshold
+        alive[i] = False
+    return torch.as_tensor(np.array(keep, dtype=np.int64))
+
+
+@contextlib.contextmanager
+def torch_before(pipe: Pipeline) -> Any:
+    """The torch path before the numba crop and NMS, for the rows run inside it."""
+    from topnet_ros.detector import roi_heads, rpn
+
+    crop = getattr(pipe.model.roi_heads, 'crop', None)
+
+    def grid_sample_crop(features: np.ndarray, grid: np.ndarray) -> np.ndarray:
+        assert crop is not None
+        return crop.crop_image(torch.from_numpy(features), torch.from_numpy(grid)).numpy()
+
+    saved = rpn.greedy_nms_top, roi_heads.crop_image_numpy
+    rpn.greedy_nms_top = numpy_greedy_nms_top  # type: ignore[assignment]
+    roi_heads.crop_image_numpy = grid_sample_crop  # type: ignore[assignment]
+    try:
+        yield
+    finally:
+        rpn.greedy_nms_top, roi_heads.crop_image_numpy = saved
+
+
 def build_rows(args: argparse.Namespace, scratch: Path) -> dict[str, Pipeline | str]:
     """Row name -> its pipeline, or why it could not be built."""
     rows: dict[str, Pipeline | str] = {}
     wanted = args.rows.split(',')
-    onnx_path = scratch / 'model.onnx'
-    for name in wanted:
+    for spec in wanted:
+        name, _, label = spec.partition('@')
         try:
-            if name == 'torch-fp32':
-                rows[name] = Pipeline.from_checkpoint(args.model, precision='fp32')
-            elif name == 'torch-bf16':
-                rows[name] = Pipeline.from_checkpoint(args.model, precision='bf16')
-            elif name == 'compile-fp32':
-                model = load_model(args.model).model
-                model.backbone = torch.compile(model.backbone)  # type: ignore[assignment]
-                rows[name] = Pipeline(model, model.config, precision='fp32')
-            elif name.startswith('onnx'):
-                from topnet_ros.detector.onnx_model import export_model, quantize_onnx
-
-                if not onnx_path.exists():
-                    export_model(load_model(args.model).model, onnx_path)
-                path = onnx_path
-                if name == 'onnx-int8dyn':
-                    path = quantize_onnx(onnx_path, scratch / 'dyn.onnx', 'int8_dynamic')
-                elif name == 'onnx-int8st':
-                    fp32 = Pipeline.from_checkpoint(onnx_path)
-                    images = [fp32(p).grid.to_tensor()[None] for p in args.calibration_scans]
-                    path = quantize_onnx(onnx_path, scratch / 'st.onnx', 'int8_static', images)
-                rows[name] = Pipeline.from_checkpoint(path)
-            else:
-                rows[name] = f'unknown row (known: {", ".join(ROWS)})'
+            if label and label not in args.candidates:
+                raise ValueError(f'no --candidate {label}=FILE')
+            model_file = args.candidates[label] if label else args.model
+            rows[spec] = build_row(name, model_file, args, scratch / (label or 'model'))
         except Exception as err:  # a row that does not build is reported, not fatal
-            rows[name] = f'{type(err).__name__}: {str(err).splitlines()[0][:90]}'
+            rows[spec] = f'{type(err).__name__}: {str(err).splitlines()[0][:90]}'
     return rows
 
 
-def run_one(pipe: Pipeline, msg: Any) -> tuple[dict[str, float], Boxes]:
+def build_row(name: str, model_file: Path, args: argparse.Namespace, scratch: Path) -> Any:
+    """The pipeline of row ``name`` on ``model_file`` (exports go to ``scratch``)."""
+    scratch.mkdir(exist_ok=True)
+    onnx_path = scratch / 'model.onnx'
+    if name in ('torch-fp32', 'torch-before'):
+        return Pipeline.from_checkpoint(model_file, precision='fp32')
+    if name == 'torch-bf16':
+        return Pipeline.from_checkpoint(model_file, precision='bf16')
+    if name == 'compile-fp32':
+        model = load_model(model_file).model
+        model.backbone = torch.compile(model.backbone)  # type: ignore[assignment]
+        return Pipeline(model, model.config, precision='fp32')
+    if name.startswith('onnx'):
+        from topnet_ros.detector.onnx_model import export_model, quantize_onnx
+
+        if not onnx_path.exists():
+            export_model(load_model(model_file).model, onnx_path)
+        path = onnx_path
+        if name == 'onnx-int8dyn':
+            path = quantize_onnx(onnx_path, scratch / 'dyn.onnx', 'int8_dynamic')
+        elif name == 'onnx-int8st':
+            fp32 = Pipeline.from_checkpoint(onnx_path)
+            images = [fp32(p).grid.to_tensor()[None] for p in args.calibration_scans]
+            path = quantize_onnx(onnx_path, scratch / 'st.onnx', 'int8_static', images)
+        if name in ('onnx-fp32', 'onnx-int8dyn', 'onnx-int8st'):
+            return Pipeline.from_checkpoint(path)
+    return f'unknown row (known: {", ".join(ROWS)})'
+
+
+def run_one(pipe: Pipeline, msg: Any, before: bool = False) -> tuple[dict[str, float], Boxes]:
     """One cloud message through decode and the pipeline: stage times (ms), detections."""
     t0 = time.perf_counter()
     points, _ = to_xyzi(msg)
     decode = (time.perf_counter() - t0) * 1e3
-    result = pipe(points)
+    with torch_before(pipe) if before else contextlib.nullcontext():
+        result = pipe(points)
     t = result.timings_ms
     times = {
         'decode': decode,
@@ -180,7 +250,20 @@ def main() -> int:
     parser.add_argument('--repeats', type=int, default=5, help='timed runs per scan and row')
     parser.add_argument('--rows', default=','.join(ROWS), help='comma-separated')
     parser.add_argument('--no-two-threads', action='store_true')
+    parser.add_argument(
+        '--candidate',
+        action='append',
+        default=[],
+        metavar='LABEL=FILE',
+        help='another model file for rows NAME@LABEL (repeatable)',
+    )
     args = parser.parse_args()
+    args.candidates = {}
+    for item in args.candidate:
+        label, sep, file = item.partition('=')
+        if not sep or not label or not file:
+            parser.error(f'--candidate takes LABEL=FILE, got {item!r}')
+        args.candidates[label] = Path(file)
     torch.set_num_threads(1)
     scans = load_scans(args.scans, args.max_scans)
     args.calibration_scans = load_scans(args.calibration, 16)
@@ -196,32 +279,32 @@ def main() -> int:
         pipes = {k: v for k, v in rows.items() if isinstance(v, Pipeline)}
         times: dict[str, dict[str, list[float]]] = {k: {} for k in pipes}
         same: dict[str, list[bool]] = {k: [] for k in pipes}
-        for pipe in pipes.values():  # warm-up: numba, oneDNN plans, inductor compilation
+        before = {name: name.partition('@')[0] == 'torch-before' for name in pipes}
+        for name, pipe in pipes.items():  # warm-up: numba, oneDNN plans, inductor compilation
             for msg in msgs:
-                run_one(pipe, msg)
+                run_one(pipe, msg, before[name])
         for _ in range(args.repeats):
             for msg in msgs:
-                base: Boxes | None = None
+                base: dict[str, Boxes] = {}  # the first row's detections per model
                 for name, pipe in pipes.items():
-                    t, dets = run_one(pipe, msg)
+                    t, dets = run_one(pipe, msg, before[name])
                     for key, value in t.items():
                         times[name].setdefault(key, []).append(value)
-                    if base is None:
-                        base = dets
-                    same[name].append(same_detections(base, dets, pipe.score_thresholds))
+                    ref = base.setdefault(name.partition('@')[2], dets)
+                    same[name].append(same_detections(ref, dets, pipe.score_thresholds))
         baseline = next(iter(pipes), None)
         print(
-            f'{"backend":14} {"decode":>7} {"grid":>7} {"network":>8} {"post":>7} '
+            f'{"backend":18} {"decode":>7} {"grid":>7} {"network":>8} {"post":>7} '
             f'{"total":>8} {"x base":>7} {"same":>6}'
         )
         base_total = statistics.median(times[baseline]['total']) if baseline else float('nan')
         for name, row in rows.items():
             if not isinstance(row, Pipeline):
-                print(f'{name:14} failed: {row}')
+                print(f'{name:18} failed: {row}')
                 continue
             med = {k: statistics.median(v) for k, v in times[name].items()}
             print(
-                f'{name:14} {med["decode"]:7.1f} {med["grid"]:7.1f} {med["network"]:8.1f} '
+                f'{name:18} {med["decode"]:7.1f} {med["grid"]:7.1f} {med["network"]:8.1f} '
                 f'{med["post"]:7.1f} {med["total"]:8.1f} {base_total / med["total"]:6.2f}x '
                 f'{sum(same[name]):>3}/{len(same[name])}'
             )
@@ -231,19 +314,19 @@ def main() -> int:
                 f'two threads (gridding of the next cloud beside the network), stream of '
                 f'{len(stream)} clouds, wall ms a cloud:'
             )
-            streams = {
-                name: two_threads(pipes[name], stream)
-                for name in ('torch-fp32', 'onnx-fp32', 'onnx-int8st')
-                if name in pipes
-            }
-            base_one = streams['torch-fp32'][0] if 'torch-fp32' in streams else float('nan')
+            streams = {}
+            for name in pipes:
+                if name.partition('@')[0] in ('torch-before', 'torch-fp32', 'onnx-fp32'):
+                    with torch_before(pipes[name]) if before[name] else contextlib.nullcontext():
+                        streams[name] = two_threads(pipes[name], stream)
+            base_one = streams[baseline][0] if baseline in streams else float('nan')
             for name, (one, two) in streams.items():
                 print(
-                    f'  {name:12} one thread {one:7.1f}   two threads {two:7.1f}   '
-                    f'{one / two:4.2f}x its one thread, {base_one / two:4.2f}x torch-fp32 '
+                    f'  {name:16} one thread {one:7.1f}   two threads {two:7.1f}   '
+                    f'{one / two:4.2f}x its one thread, {base_one / two:4.2f}x {baseline} '
                     f'on one'
                 )
-    print('(ms per scan, medians; "x base": torch-fp32 total / row total, same run)')
+    print(f'(ms per scan, medians; "x base": {baseline} total / row total, same run)')
     return 0
 
 
