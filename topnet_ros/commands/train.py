@@ -67,12 +67,14 @@ from topnet_ros.data.sources import (
     resolve_sources,
 )
 from topnet_ros.detector.checkpoint import (
+    load_model,
     model_file_dict,
     model_from_checkpoint,
     read_checkpoint,
     save_checkpoint,
     save_model,
 )
+from topnet_ros.detector.distill import Distiller
 from topnet_ros.detector.model import DetectorLosses, TopNetDetector
 from topnet_ros.detector.targets import FrameTargets
 from topnet_ros.errors import ConfigError, DataError, ModelError, TopnetError
@@ -179,6 +181,19 @@ class TrainConfig:
         default=KITTI_SENSOR_HEIGHT_M,
         metadata=_flag('--sensor-height', 'velodyne height above the ground, m', float),
     )
+    distill_from: str = field(
+        default='',
+        metadata=_flag(
+            '--distill-from',
+            'a trained model file to distil from (its features and RPN objectness; the '
+            "student keeps the teacher's grid, feature map and anchors)",
+            str,
+        ),
+    )
+    distill_weight: float = field(
+        default=1.0,
+        metadata=_flag('--distill-weight', 'factor on the distillation loss', float),
+    )
 
     def __post_init__(self) -> None:
         counts = {
@@ -196,7 +211,13 @@ class TrainConfig:
                 raise ConfigError(f'train: {name} must be an integer >= {low}, got {value!r}')
         if self.lr is not None and not (math.isfinite(self.lr) and self.lr > 0):
             raise ConfigError(f'train: lr must be > 0, got {self.lr}')
-        for name in ('momentum', 'weight_decay', 'clip_grad_norm', 'max_rotation_deg'):
+        for name in (
+            'momentum',
+            'weight_decay',
+            'clip_grad_norm',
+            'max_rotation_deg',
+            'distill_weight',
+        ):
             value = float(getattr(self, name))
             if not (math.isfinite(value) and value >= 0):
                 raise ConfigError(f'train: {name} must be >= 0, got {value}')
@@ -981,6 +1002,10 @@ class Trainer:
         self.last_saved: Path | None = None
         # (iteration, frames, class -> threshold) of the latest validation.
         self.tuned_thresholds: tuple[int, int, dict[str, float]] | None = None
+        self.distiller: Distiller | None = None
+        if config.distill_from:
+            teacher = load_model(config.distill_from, ctx.device).model
+            self.distiller = Distiller(teacher, model, config.distill_weight)
 
     @property
     def ckpt_dir(self) -> Path:
@@ -1087,6 +1112,11 @@ class Trainer:
         ):
             output = self.net(images, targets)
             losses: DetectorLosses = self.model.loss(output, targets)
+            total = losses.total
+            if self.distiller is not None:
+                # Logged within 'total' only, beside the detection terms.
+                distilled = self.distiller.loss(images, output.rpn.objectness)
+                losses = replace(losses, total=total + distilled)
         self.optimizer.zero_grad(set_to_none=True)
         losses.total.backward()
         if self.config.clip_grad_norm > 0:
