@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from topnet_ros.errors import ConfigError
-from topnet_ros.node_core import NodeConfig, load_pipeline, model_file
+from topnet_ros.node_core import NodeConfig, backend_hint, load_pipeline, model_file
 
 pytest.importorskip('onnxruntime')
 from test_onnx_model import SPEC, tiny_model
@@ -83,3 +83,16 @@ def test_backend_onnx_without_onnxruntime_is_refused_before_loading(
 def test_backend_takes_its_choices_only() -> None:
     with pytest.raises(ConfigError, match='backend'):
         NodeConfig(backend='tensorrt')
+
+
+def test_a_torch_pipeline_in_fp32_on_a_cpu_gets_the_onnx_hint(tmp_path: Path, cache: Path) -> None:
+    pt = save_model(tmp_path / 'tiny.pt', tiny_model())
+    auto = NodeConfig(model_path=str(pt), device='cpu')
+    torch_pipe = load_pipeline(auto)
+    torch_pipe.autocast_dtype = None  # fp32, as on a CPU without native bf16
+    hint = backend_hint(auto, torch_pipe)
+    assert hint is not None and 'backend:=onnx' in hint
+    # Not where the user chose the backend, nor for a pipeline on ONNX Runtime already.
+    assert backend_hint(NodeConfig(model_path=str(pt), backend='torch'), torch_pipe) is None
+    onnx_config = NodeConfig(model_path=str(pt), backend='onnx')
+    assert backend_hint(auto, load_pipeline(onnx_config)) is None

@@ -55,6 +55,7 @@ from topnet_ros.node_core import (
     OutputTopic,
     ParameterSpec,
     Wanted,
+    backend_hint,
     load_pipeline,
     model_file,
     parameter_specs,
@@ -146,6 +147,9 @@ class DetectorNode(Node):
         self.pipeline = pipeline if pipeline is not None else load_pipeline(self.config)
         self.core = NodeCore(self.pipeline, self.config, self.family)
         self._report_model()
+        hint = backend_hint(self.config, self.pipeline)
+        if hint:
+            self.get_logger().info(hint)
         seconds = self.core.warm_up(self._enabled())
         self.get_logger().info(f'warmed up on a synthetic scan in {seconds:.1f} s')
         self._worker = threading.Thread(target=self._work, name='topnet_worker', daemon=True)

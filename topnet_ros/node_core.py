@@ -462,6 +462,27 @@ def load_pipeline(config: NodeConfig) -> Pipeline:
     )
 
 
+def backend_hint(config: NodeConfig, pipeline: Any) -> str | None:
+    """A line for the start-up log where ONNX Runtime would run the model faster than the
+    torch backend the node chose: ``backend`` auto, a .pt model in fp32 on a CPU (no native
+    bf16 there, or precision fixed) and onnx and onnxruntime installed; None otherwise."""
+    from topnet_ros.detector.onnx_model import OnnxDetector, missing_packages
+
+    model = getattr(pipeline, 'model', None)
+    device = getattr(pipeline, 'device', None)
+    if config.backend != 'auto' or model is None or isinstance(model, OnnxDetector):
+        return None
+    if device is None or device.type != 'cpu' or pipeline.autocast_dtype is not None:
+        return None
+    if missing_packages():
+        return None
+    return (
+        'the network runs on torch in fp32 on this CPU; -p backend:=onnx runs the same model on '
+        'ONNX Runtime (exported once into the cache), 1.2-1.5 times as fast a scan on a CPU '
+        'without native bf16 (README, ONNX export and backends)'
+    )
+
+
 def model_file(config: NodeConfig) -> Path:
     """The model file ``config`` names, or the built-in one.
 
