@@ -485,7 +485,7 @@ class OnnxDetector:
 
     def _head_session(self, options: Any) -> tuple[str, Any] | None:
         """Part 2 from its crops on: the crop-and-pool then runs in numba (crop_image_numpy),
-        some 4 times faster than ONNX Runtime's GridSample and slices. None where the graph
+        3-5 times faster than ONNX Runtime's GridSample and slices. None where the graph
         has no such tensor, or where the split does not give what the whole part 2 gives
         (checked once, on a probe), so that part 2 then runs whole."""
         heads = self.skeleton.roi_heads

@@ -166,7 +166,7 @@ class RoICrop(nn.Module):
         _, channels, rows, cols = features.shape
         n = self.crop_size
         grid = self.lattice(rois, rows, cols)  # (R, n, n, 2)
-        # Inference on a CPU: the separable numba crop (4-5x faster than grid_sample here,
+        # Inference on a CPU: the separable numba crop (3-5x faster than grid_sample here,
         # the same values to float32 rounding); training keeps grid_sample's gradients.
         fast = not torch.is_grad_enabled() and features.device.type == 'cpu'
         crops = []
