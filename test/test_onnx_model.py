@@ -327,17 +327,18 @@ def test_execution_providers() -> None:
         execution_providers('tpu', gpu)
 
 
+def random_images(model: TopNetDetector, count: int = 2) -> list[np.ndarray]:
+    """(1, C, rows, cols) float32 normal noise of the model's input, seeds 0..count - 1."""
+    shape = (1, model.in_channels, *SPEC.shape)
+    return [np.random.default_rng(i).normal(size=shape).astype(np.float32) for i in range(count)]
+
+
 @pytest.mark.parametrize('mode', ['int8_dynamic', 'int8_static'])
 def test_int8_copies_load_and_say_so(
     tiny: tuple[TopNetDetector, Path], tmp_path: Path, mode: str
 ) -> None:
     model, path = tiny
-    images = [
-        np.random.default_rng(i)
-        .normal(size=(1, model.in_channels, *SPEC.shape))
-        .astype(np.float32)
-        for i in range(2)
-    ]
+    images = random_images(model)
     out = quantize_onnx(path, tmp_path / f'{mode}.onnx', mode, images)
     file = read_onnx(out)
     assert file.quantization == mode
@@ -367,12 +368,7 @@ def test_part2_runs_its_crops_in_numba_and_agrees_with_the_whole_graph(
     # The detector cuts part 2 at its crops tensor and crops in numba; the graph's own
     # GridSample crop (the whole part 2) must give the same predictions. int8 copies too.
     model, path = tiny
-    images = [
-        np.random.default_rng(i)
-        .normal(size=(1, model.in_channels, *SPEC.shape))
-        .astype(np.float32)
-        for i in range(2)
-    ]
+    images = random_images(model)
     for file in (path, quantize_onnx(path, tmp_path / 'st.onnx', 'int8_static', images)):
         detector = load_onnx_model(file)
         assert detector._head is not None, file

@@ -478,7 +478,7 @@ def backend_hint(config: NodeConfig, pipeline: Any) -> str | None:
         return None
     return (
         'the network runs on torch in fp32 on this CPU; -p backend:=onnx runs the same model on '
-        'ONNX Runtime (exported once into the cache), 1.2-1.5 times as fast a scan on a CPU '
+        'ONNX Runtime (exported once into the cache), 1.2-1.3 times as fast a scan on a CPU '
         'without native bf16 (README, ONNX export and backends)'
     )
 

@@ -1112,11 +1112,10 @@ class Trainer:
         ):
             output = self.net(images, targets)
             losses: DetectorLosses = self.model.loss(output, targets)
-            total = losses.total
             if self.distiller is not None:
                 # Logged within 'total' only, beside the detection terms.
                 distilled = self.distiller.loss(images, output.rpn.objectness)
-                losses = replace(losses, total=total + distilled)
+                losses = replace(losses, total=losses.total + distilled)
         self.optimizer.zero_grad(set_to_none=True)
         losses.total.backward()
         if self.config.clip_grad_norm > 0:

@@ -50,7 +50,7 @@ from topnet_ros.detector.checkpoint import (
     read_checkpoint,
 )
 from topnet_ros.detector.model import DetectorOutput, TopNetDetector
-from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput, RoIHeads, crop_image_numpy
+from topnet_ros.detector.roi_heads import RoIBatch, RoIHeadOutput, RoIHeads
 from topnet_ros.detector.rpn import RPNOutput
 from topnet_ros.errors import ConfigError, ModelError, writing
 from topnet_ros.kitti_constants import KITTI_SENSOR_HEIGHT_M
@@ -484,15 +484,17 @@ class OnnxDetector:
         self._empty = self._empty_output()
 
     def _head_session(self, options: Any) -> tuple[str, Any] | None:
-        """Part 2 from its crops on: the crop-and-pool then runs in numba (crop_image_numpy),
-        3-5 times faster than ONNX Runtime's GridSample and slices. None where the graph
-        has no such tensor, or where the split does not give what the whole part 2 gives
-        (checked once, on a probe), so that part 2 then runs whole."""
+        """Part 2 from its crops on: the crop-and-pool then runs as RoICrop's inference path
+        (roi_heads.crop_image_numpy, numba), 3-5 times faster than ONNX Runtime's GridSample
+        and slices. None where the graph has no such tensor, or where the split does not give
+        what the whole part 2 gives (checked once, on a probe), so that part 2 then runs
+        whole."""
         heads = self.skeleton.roi_heads
         crops = _crops_tensor(self.file.proto)
         if crops is None or not isinstance(heads, RoIHeads):
             return None
         onnx, ort = _import_onnx(), _import_ort()
+        _, example, rois_t = _example_inputs(self.skeleton)
         half = self.config.detector.crop_size // 2
         proto = onnx.ModelProto()
         proto.CopyFrom(self.file.proto)
@@ -501,7 +503,7 @@ class OnnxDetector:
             onnx.helper.make_tensor_value_info(
                 crops,
                 onnx.TensorProto.FLOAT,
-                ['rois', int(self.skeleton.backbone.out_channels), half, half],
+                ['rois', example.shape[1], half, half],
             )
         )
         try:
@@ -514,16 +516,10 @@ class OnnxDetector:
             )
         except Exception:  # onnx's and onnxruntime's own kinds: fall back to the whole part
             return None
-        features = np.random.default_rng(0).uniform(0, 1, self._features_shape())
+        # The export's example RoIs on random features (zeros would crop nothing).
+        features = np.random.default_rng(0).uniform(0, 1, tuple(example.shape))
         features = features.astype(np.float32)
-        (x0, x1), (y0, y1) = self.config.grid.x_range, self.config.grid.y_range
-        rois = np.array(
-            [
-                [x0 + 1, y0 + 1, x0 + 5, y0 + 3],
-                [(x0 + x1) / 2, (y0 + y1) / 2, (x0 + x1) / 2 + 1, (y0 + y1) / 2 + 2],
-            ],
-            dtype=np.float32,
-        )
+        rois = rois_t.numpy()
         whole = self._sessions[1].run(None, {'features_in': features, 'rois': rois})
         try:
             split = session.run(None, {crops: self._crop(features, rois)})
@@ -534,15 +530,13 @@ class OnnxDetector:
         )
         return (crops, session) if agree else None
 
-    def _features_shape(self) -> tuple[int, int, int, int]:
-        rows, cols = self.skeleton.feature_shape
-        return (1, int(self.skeleton.backbone.out_channels), rows, cols)
-
     def _crop(self, features: np.ndarray, rois: np.ndarray) -> np.ndarray:
+        """The torch backend's inference crop (RoICrop without gradients: numba)."""
         heads = self.skeleton.roi_heads
         assert isinstance(heads, RoIHeads)  # _head_session checked it
-        grid = heads.crop.lattice(torch.from_numpy(rois), features.shape[2], features.shape[3])
-        return crop_image_numpy(features, grid.numpy())
+        with torch.no_grad():
+            crops = heads.crop(torch.from_numpy(features), torch.from_numpy(rois), (len(rois),))
+        return crops.numpy()
 
     @property
     def config(self) -> ModelConfig:

@@ -184,7 +184,9 @@ class RoICrop(nn.Module):
             start += count
         if not crops:
             return features.new_zeros((0, channels, n // 2, n // 2), dtype=torch.float32)
-        return torch.cat(crops).contiguous()  # (R, C, n / 2, n / 2)
+        # One image (inference): no concatenation, which would copy the crops once more.
+        out = crops[0] if len(crops) == 1 else torch.cat(crops)
+        return out.contiguous()  # (R, C, n / 2, n / 2)
 
 
 def crop_image_numpy(features: np.ndarray, grid: np.ndarray) -> np.ndarray:
