@@ -391,27 +391,38 @@ def _count_table(count_max: float) -> np.ndarray:
 _LINEAR, _COUNT, _LOG, _DECAY = 0, 1, 2, 3
 
 
+@numba.njit(cache=True, nogil=True, inline='always')
+def _clip01(y):  # pragma: no cover
+    # Into [0, 1]; NaN (an empty height) becomes 0.
+    if not y > 0.0:
+        return 0.0
+    return min(y, 1.0)
+
+
 @numba.njit(cache=True, nogil=True)
 def _normalise(src, mode, a, b, table, dst):  # pragma: no cover
     # LINEAR: clip(a v + b); COUNT: table[v]; LOG: clip(b log1p(a v)); DECAY: 1 - exp(-a v).
-    # NaN (an empty height) becomes 0.
+    # One loop per mode, so that the per-cell work has no branch on the mode (the linear
+    # one then runs in SIMD lanes).
     last = table.shape[0] - 1
-    for i in range(src.shape[0]):
-        for j in range(src.shape[1]):
-            v = np.float64(src[i, j])
-            if mode == 0:
-                y = a * v + b
-            elif mode == 1:
-                y = 1.0 if v >= last else table[max(int(v), 0)]
-            elif mode == 2:
-                y = b * math.log1p(a * max(v, 0.0))
-            else:
-                y = 1.0 - math.exp(-a * max(v, 0.0))
-            if not y > 0.0:  # also NaN
-                y = 0.0
-            elif y > 1.0:
-                y = 1.0
-            dst[i, j] = y
+    rows, cols = src.shape
+    if mode == 0:
+        for i in range(rows):
+            for j in range(cols):
+                dst[i, j] = _clip01(a * np.float64(src[i, j]) + b)
+    elif mode == 1:
+        for i in range(rows):
+            for j in range(cols):
+                v = np.float64(src[i, j])
+                dst[i, j] = _clip01(1.0 if v >= last else table[max(int(v), 0)])
+    elif mode == 2:
+        for i in range(rows):
+            for j in range(cols):
+                dst[i, j] = _clip01(b * math.log1p(a * max(np.float64(src[i, j]), 0.0)))
+    else:
+        for i in range(rows):
+            for j in range(cols):
+                dst[i, j] = _clip01(1.0 - math.exp(-a * max(np.float64(src[i, j]), 0.0)))
 
 
 @numba.njit(cache=True, nogil=True)

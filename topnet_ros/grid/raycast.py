@@ -169,11 +169,20 @@ def _cast_rays(
         ny = abs(lj - j)
         # Parameters where the ray leaves the current cell through its next x / y line; inf
         # once that axis has no step left, so the comparison below never overshoots.
-        tx = (x_min + (i + bi) * cell - ox) * inv_dx if nx > 0 else np.inf
-        ty = (y_min + (j + bj) * cell - oy) * inv_dy if ny > 0 else np.inf
-        k = 2 * (i * cols + j)
-        kx = 2 * si * cols
-        ky = 2 * sj
+        # The next x / y grid line as a float counter: the same value as (i + bi) * cell,
+        # without an integer conversion a step.
+        gx = np.float64(i + bi)
+        gy = np.float64(j + bj)
+        fsi = np.float64(si)
+        fsj = np.float64(sj)
+        tx = (x_min + gx * cell - ox) * inv_dx if nx > 0 else np.inf
+        ty = (y_min + gy * cell - oy) * inv_dy if ny > 0 else np.inf
+        # Unsigned flat indices: numba then skips its negative-index wrap-around on each of
+        # the four accesses a step (a negative stride wraps modulo 2**64 and stays exact).
+        k = np.uint64(2 * (i * cols + j))
+        kx = np.uint64(2 * si * cols)
+        ky = np.uint64(2 * sj)
+        one = np.uint64(1)
         t = t0
         for _ in range(nx + ny):
             # x first on a tie: the corner cell then gets zero length.
@@ -182,28 +191,28 @@ def _cast_rays(
                 piece = (tn - t) * length
                 if piece > MIN_PIECE_M:
                     acc[k] += 1.0
-                    acc[k + 1] += piece
+                    acc[k + one] += piece
                 t = tn
                 k += kx
-                i += si
+                gx += fsi
                 nx -= 1
-                tx = (x_min + (i + bi) * cell - ox) * inv_dx if nx > 0 else np.inf
+                tx = (x_min + gx * cell - ox) * inv_dx if nx > 0 else np.inf
             else:
                 tn = min(max(ty, t), t1)
                 piece = (tn - t) * length
                 if piece > MIN_PIECE_M:
                     acc[k] += 1.0
-                    acc[k + 1] += piece
+                    acc[k + one] += piece
                 t = tn
                 k += ky
-                j += sj
+                gy += fsj
                 ny -= 1
-                ty = (y_min + (j + bj) * cell - oy) * inv_dy if ny > 0 else np.inf
+                ty = (y_min + gy * cell - oy) * inv_dy if ny > 0 else np.inf
         # The last cell: the rest of the ray inside the grid; observed anyway if it ends here.
         piece = (t1 - t) * length
         if piece > MIN_PIECE_M:
             acc[k] += 1.0
-            acc[k + 1] += piece
+            acc[k + one] += piece
         elif end_in and not missed_end:
             acc[k] += 1.0
         if missed_end:  # rounding put the end cell off the walk: it is observed all the same
