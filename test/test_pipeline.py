@@ -83,6 +83,26 @@ def test_pipeline_equals_the_stages_run_by_hand(model_file: Path) -> None:
     assert pipe.detect(grid).data.shape == got.data.shape
 
 
+def test_scans_in_a_row_and_from_two_threads_do_not_share_an_input(model_file: Path) -> None:
+    # The input array is reused scan after scan (one per thread): a scan's detections must
+    # not depend on the scan before it, nor on another thread's scan at the same time.
+    from concurrent.futures import ThreadPoolExecutor
+
+    def fresh(points: np.ndarray) -> Boxes:
+        p = Pipeline.from_checkpoint(model_file, score_thresholds=0.0, precision='fp32')
+        return p(points, fov=None).detections
+
+    scans = [scan(i) for i in range(4)]
+    want = [fresh(points) for points in scans]
+    pipe = Pipeline.from_checkpoint(model_file, score_thresholds=0.0, precision='fp32')
+    for points, boxes in zip(scans * 2, want * 2):
+        np.testing.assert_array_equal(pipe(points, fov=None).detections.data, boxes.data)
+    with ThreadPoolExecutor(2) as pool:
+        got = list(pool.map(lambda points: pipe(points, fov=None).detections, scans * 3))
+    for boxes, expected in zip(got, want * 3):
+        np.testing.assert_array_equal(boxes.data, expected.data)
+
+
 def test_bf16_pipeline_runs(model_file: Path) -> None:
     pipe = Pipeline.from_checkpoint(model_file, score_thresholds=0.0, precision='bf16')
     assert pipe.autocast_dtype == torch.bfloat16

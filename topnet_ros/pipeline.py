@@ -10,6 +10,7 @@ and the class names: a pipeline asked for another grid or other features refuses
 
 from __future__ import annotations
 
+import threading
 import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -217,6 +218,10 @@ class Pipeline:
             raise ConfigError(f'sensor_height must be finite, got {sensor_height}')
         self.height_gate = bool(height_gate)
         self.source = source
+        # The network input is written into one array per thread, reused scan after scan:
+        # fresh pages for it cost 1.5 ms a scan at 0.15 m (page faults), more than the
+        # normalisation itself. Nothing downstream keeps the input.
+        self._inputs = threading.local()
 
     @classmethod
     def from_checkpoint(
@@ -395,7 +400,12 @@ class Pipeline:
         return self._detect(grid, {}, time.perf_counter())
 
     def _detect(self, grid: GridMap, timings: dict[str, float], t: float) -> Boxes:
-        tensor = torch.from_numpy(grid.to_tensor())[None].to(self.device)  # (1, C, rows, cols)
+        buffer = getattr(self._inputs, 'array', None)
+        shape = (grid.features.channels, *grid.spec.shape)
+        self._inputs.array = grid.to_tensor(
+            buffer if buffer is not None and buffer.shape == shape else None
+        )
+        tensor = torch.from_numpy(self._inputs.array)[None].to(self.device)  # (1, C, rows, cols)
         self._sync()
         t1 = time.perf_counter()
         timings['tensor'] = (t1 - t) * 1e3
