@@ -29,6 +29,7 @@ from topnet_ros.detector.checkpoint import save_model  # noqa: E402
 from topnet_ros.detector.model import TopNetDetector  # noqa: E402
 from topnet_ros.detector.onnx_model import (  # noqa: E402
     OnnxDetector,
+    boundary_layers,
     execution_providers,
     export_model,
     load_onnx_model,
@@ -350,6 +351,88 @@ def test_int8_copies_load_and_say_so(
     assert np.corrcoef(a.ravel(), b.ravel())[0, 1] > 0.9
     with pytest.raises(ModelError, match='quantised already'):
         quantize_onnx(out, tmp_path / 'again.onnx', mode, images)
+
+
+def test_boundary_layers_are_the_first_after_the_grid_and_the_last_before_each_output(
+    tiny: tuple[TopNetDetector, Path],
+) -> None:
+    proto = onnx.load(str(tiny[1]))
+    # By hand from the network: the stem conv reads the grid; the RPN's objectness and
+    # delta convs and the four predictor layers write the outputs. The smooth conv before
+    # ``features`` and the box head's fc2 (whose output shape feeds a Reshape) are inside.
+    assert boundary_layers(proto) == sorted(
+        [
+            '/backbone/stages.0/stages.0.0/Conv',
+            '/head/objectness/Conv',
+            '/head/deltas/Conv',
+            '/predictor/cls/Gemm',
+            '/predictor/axis/Gemm',
+            '/predictor/rotated/Gemm',
+            '/predictor/heading/Gemm',
+        ]
+    )
+    names = {n.name for n in proto.graph.node}
+    assert '/backbone/smooth/smooth.0/Conv' in names and '/head/fc2/Gemm' in names
+
+
+def test_static_int8_keeps_the_boundary_layers_float(
+    tiny: tuple[TopNetDetector, Path], tmp_path: Path
+) -> None:
+    model, path = tiny
+    kept = set(boundary_layers(onnx.load(str(path))))
+    out = quantize_onnx(path, tmp_path / 'st.onnx', 'int8_static', random_images(model))
+    proto = onnx.load(str(out))
+    producer = {o: n.op_type for n in proto.graph.node for o in n.output}
+    compute = [n for n in proto.graph.node if n.op_type in ('Conv', 'Gemm')]
+    assert len(compute) > len(kept) + 5
+    for node in compute:
+        # QDQ: a quantised layer reads its weight through a DequantizeLinear.
+        quantised = producer.get(node.input[1]) == 'DequantizeLinear'
+        assert quantised == (node.name not in kept), node.name
+
+
+def test_export_cli_writes_a_calibrated_int8_copy(tmp_path: Path) -> None:
+    from topnet_ros.data.kitti import write_velodyne
+
+    model = tiny_model()
+    pt = save_model(tmp_path / 'm.pt', model)
+    scans = tmp_path / 'split' / 'velodyne'
+    scans.mkdir(parents=True)
+    rng = np.random.default_rng(3)
+    for i in range(3):
+        xyz = rng.uniform((0.5, -5.5, -1.5), (11.5, 5.5, 0.5), (400, 3))
+        write_velodyne(scans / f'{i:06d}.bin', np.column_stack([xyz, rng.uniform(0, 1, 400)]))
+    out = tmp_path / 'm8.onnx'
+    args = ['export', str(pt), str(out), '--int8', 'static', '--calibration']
+    assert cli.main([*args, str(scans.parent), '--calibration-scans', '2']) == 0
+    assert read_onnx(out).quantization == 'int8_static'
+    assert read_onnx(out).config == model.config
+    assert Pipeline.from_checkpoint(out).class_names == ('Car', 'Pedestrian', 'Cyclist')
+    assert cli.main(['export', str(pt), str(tmp_path / 'd.onnx'), '--int8', 'dynamic']) == 0
+    assert read_onnx(tmp_path / 'd.onnx').quantization == 'int8_dynamic'
+
+
+@pytest.mark.parametrize(
+    'extra, message',
+    [
+        (['--int8', 'static'], 'needs --calibration'),
+        (['--int8', 'static', '--calibration', 'nowhere'], 'calibration folder not found'),
+        (['--int8', 'static', '--calibration', '.'], 'no velodyne .bin scans'),
+        (['--calibration', '.'], 'is for --int8 static'),
+    ],
+)
+def test_export_cli_int8_refusals_name_the_problem(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: Any, extra: list[str], message: str
+) -> None:
+    monkeypatch.chdir(tmp_path)
+    pt = save_model(tmp_path / 'm.pt', tiny_model())
+    out = tmp_path / 'm8.onnx'
+    out.write_bytes(b'earlier')
+    assert cli.main(['export', str(pt), str(out), *extra]) != 0
+    assert message in capsys.readouterr().err
+    assert out.read_bytes() == b'earlier'
+    assert cli.main(['export', str(pt), str(tmp_path / 'm8.pt'), '--int8', 'static']) != 0
+    assert 'does not end in .onnx' in capsys.readouterr().err
 
 
 def test_static_quantization_needs_calibration(

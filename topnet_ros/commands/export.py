@@ -4,15 +4,25 @@ The output's suffix picks the format: ``.onnx`` writes an ONNX graph for ONNX Ru
 TensorRT with the configuration in its metadata (topnet_ros.detector.onnx_model; needs the
 ``onnx`` extra), any other suffix a torch model file (weights and configuration, ``.pt``).
 The input is a model file or a training checkpoint.
+
+``--int8 static`` (or ``dynamic``) writes an int8 copy of the ONNX graph instead
+(onnx_model.quantize_onnx); static calibrates its activation ranges on the grids of the
+velodyne scans of ``--calibration DIR`` (a folder of KITTI .bin scans, or a KITTI split that
+holds a ``velodyne/`` folder), gridded as the model grids them.
 """
 
 from __future__ import annotations
 
 import argparse
+import tempfile
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
+from topnet_ros.data.kitti import read_velodyne
 from topnet_ros.detector.checkpoint import export_checkpoint, load_model
+from topnet_ros.errors import ConfigError, DataError
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -22,16 +32,46 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         'output', type=Path, help='file to write: .onnx (ONNX), else a torch model file (.pt)'
     )
     parser.add_argument('--note', default=None, help='free text stored in the metadata')
+    parser.add_argument(
+        '--int8',
+        choices=('static', 'dynamic'),
+        default=None,
+        help='.onnx only: write an int8 copy (static: activation ranges calibrated on '
+        '--calibration scans, the first and last layers kept float32; dynamic: weights only)',
+    )
+    parser.add_argument(
+        '--calibration',
+        type=Path,
+        default=None,
+        metavar='DIR',
+        help='velodyne .bin scans for --int8 static (a folder of them, or a KITTI split '
+        'with a velodyne/ folder)',
+    )
+    parser.add_argument(
+        '--calibration-scans',
+        type=int,
+        default=16,
+        metavar='N',
+        help='how many scans of --calibration to use, in file order (default 16)',
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     """``topnet export CHECKPOINT OUTPUT``: write the model file and say what it holds."""
     extra = {'note': args.note} if args.note else None
     loaded: Any
-    if args.output.suffix.lower() == '.onnx':
+    is_onnx = args.output.suffix.lower() == '.onnx'
+    if args.int8 and not is_onnx:
+        raise ConfigError(f'--int8 writes ONNX files; {args.output} does not end in .onnx')
+    if args.calibration is not None and args.int8 != 'static':
+        raise ConfigError('--calibration is for --int8 static')
+    if is_onnx:
         from topnet_ros.detector.onnx_model import export_checkpoint_onnx, read_onnx
 
-        out = export_checkpoint_onnx(args.checkpoint, args.output, extra)
+        if args.int8:
+            out = _export_int8(args, extra)
+        else:
+            out = export_checkpoint_onnx(args.checkpoint, args.output, extra)
         loaded = read_onnx(out)
     else:
         out = export_checkpoint(args.checkpoint, args.output, extra)
@@ -41,5 +81,37 @@ def run(args: argparse.Namespace) -> int:
     print(
         f'{out}: model {config.name!r}, {config.features} at {config.grid.cell_size} m, '
         f'classes {list(config.class_names)}, {size_mb:.1f} MB'
+        + (f', int8 {args.int8}' if args.int8 else '')
     )
     return 0
+
+
+def calibration_scans(folder: Path, count: int) -> list[Path]:
+    """The first ``count`` velodyne .bin files of ``folder`` (or of ``folder/velodyne``)."""
+    if count < 1:
+        raise ConfigError(f'--calibration-scans must be at least 1, got {count}')
+    if not folder.is_dir():
+        raise DataError(f'{folder}: calibration folder not found')
+    files = sorted(folder.glob('*.bin')) or sorted((folder / 'velodyne').glob('*.bin'))
+    if not files:
+        raise DataError(f'{folder}: no velodyne .bin scans in it or in {folder / "velodyne"}')
+    return files[:count]
+
+
+def _export_int8(args: argparse.Namespace, extra: dict[str, Any] | None) -> Path:
+    from topnet_ros.detector.onnx_model import export_checkpoint_onnx, quantize_onnx
+    from topnet_ros.pipeline import Pipeline
+
+    images: list[np.ndarray] = []
+    if args.int8 == 'static':
+        if args.calibration is None:
+            raise ConfigError('--int8 static needs --calibration DIR (velodyne scans)')
+        scans = calibration_scans(args.calibration, args.calibration_scans)
+    with tempfile.TemporaryDirectory() as tmp:
+        fp32 = export_checkpoint_onnx(args.checkpoint, Path(tmp) / 'fp32.onnx', extra)
+        if args.int8 == 'static':
+            pipe = Pipeline.from_checkpoint(fp32)
+            for scan in scans:
+                images.append(pipe(read_velodyne(scan)).grid.to_tensor()[None])
+            print(f'calibrating on {len(images)} scans of {args.calibration}')
+        return quantize_onnx(fp32, args.output, f'int8_{args.int8}', images)

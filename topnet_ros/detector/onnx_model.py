@@ -634,6 +634,60 @@ def load_onnx_model(
     return OnnxDetector(read_onnx(path), device, threads)
 
 
+# Layers that compute (and so get quantised); the rest only move or reshape tensors.
+_COMPUTE_OPS = frozenset({'Conv', 'ConvTranspose', 'Gemm', 'MatMul'})
+# Nodes whose output is a shape, not data: the walks of boundary_layers stop there.
+_SHAPE_OPS = frozenset({'Shape', 'Size'})
+# Percentile of the activations calibrated to for int8_static (ONNX Runtime's histogram).
+STATIC_PERCENTILE = 99.999
+
+
+def boundary_layers(
+    proto: Any,
+    inputs: Sequence[str] = PART1_INPUTS,
+    outputs: Sequence[str] = ('objectness', 'deltas', *PART2_OUTPUTS),
+) -> list[str]:
+    """Names of the compute nodes next to the network's ends: kept float by int8_static.
+
+    The first layer after each of ``inputs`` (it sees the raw grid cells: five layers of very
+    different ranges, few channels, little time) and the last before each of ``outputs``
+    (scores and box deltas, whose rounding moves boxes and thresholds), found by walking
+    the graph through nodes that only move or reshape tensors. ``features`` is left out of
+    the outputs on purpose: it is the input of the second stage, not a result.
+    """
+    consumers: dict[str, list[Any]] = {}
+    producer: dict[str, Any] = {}
+    for node in proto.graph.node:
+        for name in node.input:
+            consumers.setdefault(name, []).append(node)
+        for name in node.output:
+            producer[name] = node
+    found: set[str] = set()
+    seen: set[str] = set()
+    todo = [n for name in inputs for n in consumers.get(name, [])]
+    while todo:
+        node = todo.pop()
+        if node.name in seen:
+            continue
+        seen.add(node.name)
+        if node.op_type in _COMPUTE_OPS:
+            found.add(node.name)
+        elif node.op_type not in _SHAPE_OPS:
+            todo += [n for out in node.output for n in consumers.get(out, [])]
+    seen.clear()
+    todo = [producer[name] for name in outputs if name in producer]
+    while todo:
+        node = todo.pop()
+        if node.name in seen:
+            continue
+        seen.add(node.name)
+        if node.op_type in _COMPUTE_OPS:
+            found.add(node.name)
+        elif node.op_type not in _SHAPE_OPS:
+            todo += [producer[i] for i in node.input if i in producer]
+    return sorted(found)
+
+
 def quantize_onnx(
     source: str | Path,
     destination: str | Path,
@@ -646,8 +700,11 @@ def quantize_onnx(
         source: a float32 ONNX model file (export_model).
         destination: the .onnx file to write.
         mode: 'int8_dynamic' (weights int8, activations quantised per run) or 'int8_static'
-            (QDQ: activation ranges calibrated on ``calibration_images``, weights per
-            channel).
+            (QDQ: weights per channel, activation ranges calibrated on
+            ``calibration_images`` to their STATIC_PERCENTILE percentile, so that a few
+            extreme cells do not coarsen the steps of all the others; the boundary_layers,
+            the first after the grid and the last before each score and box output, stay
+            float32).
         calibration_images: (1, C, rows, cols) float32 grid tensors (GridMap.to_tensor);
             part 2 is calibrated on their features and proposals.
 
@@ -689,6 +746,9 @@ def quantize_onnx(
                 per_channel=True,
                 reduce_range=True,
                 op_types_to_quantize=['Conv', 'MatMul', 'Gemm'],
+                nodes_to_exclude=boundary_layers(file.proto),
+                calibrate_method=q.CalibrationMethod.Percentile,
+                extra_options={'CalibPercentile': STATIC_PERCENTILE},
             )
         proto = onnx.load(str(tmp))
         props = {p.key: p.value for p in file.proto.metadata_props}
