@@ -14,12 +14,15 @@ grid_sample crops, the NMS in numpy passes; kept as the issue's baseline), torch
 (today's path, the baseline of every ratio when torch-before is not asked for), torch eager bf16,
 torch.compile fp32 (inductor, on the backbone), ONNX Runtime fp32, and ONNX Runtime int8
 (dynamic, and static calibrated on --calibration scans); "same" counts the scans whose
-detections equal the baseline's within test_onnx_model.py's tolerance. Then, as a second
+detections equal the first row's of the same model within test_onnx_model.py's tolerance
+("ref." on that row itself). Then, as a second
 measure, two threads: the gridding of the next cloud overlaps the network on the current
 one (a stream of every scan, --repeats times), milliseconds a scan of wall time.
 
 A row ``NAME@LABEL`` runs row NAME on the model of ``--candidate LABEL=FILE`` instead (a
-lighter model beside the shipped one); "same" compares only rows of the same model.
+lighter model beside the shipped one); "same" compares only rows of the same model. Row
+``onnx@LABEL`` runs a candidate that is an ONNX file as it is (an int8 copy made with other
+settings, say), its quantisation read from its metadata.
 
     python bench/bench_backends.py [--model FILE] [--scans DIR] [--calibration DIR]
                                    [--repeats 5] [--rows torch-fp32,onnx-fp32,...]
@@ -65,6 +68,7 @@ ROWS = (
     'onnx-fp32',
     'onnx-int8dyn',
     'onnx-int8st',
+    'onnx',
 )
 STAGES = ('decode', 'grid', 'network', 'post')
 
@@ -169,6 +173,10 @@ def build_row(name: str, model_file: Path, args: argparse.Namespace, scratch: Pa
         model = load_model(model_file).model
         model.backbone = torch.compile(model.backbone)  # type: ignore[assignment]
         return Pipeline(model, model.config, precision='fp32')
+    if name == 'onnx':
+        if model_file.suffix.lower() != '.onnx':
+            return f'row onnx runs an .onnx file as it is; {model_file} is not one'
+        return Pipeline.from_checkpoint(model_file)
     if name.startswith('onnx'):
         from topnet_ros.detector.onnx_model import export_model, quantize_onnx
 
@@ -279,6 +287,9 @@ def main() -> int:
         pipes = {k: v for k, v in rows.items() if isinstance(v, Pipeline)}
         times: dict[str, dict[str, list[float]]] = {k: {} for k in pipes}
         same: dict[str, list[bool]] = {k: [] for k in pipes}
+        first = {}  # the first row of each model: the one its other rows are compared with
+        for name in pipes:
+            first.setdefault(name.partition('@')[2], name)
         before = {name: name.partition('@')[0] == 'torch-before' for name in pipes}
         for name, pipe in pipes.items():  # warm-up: numba, oneDNN plans, inductor compilation
             for msg in msgs:
@@ -303,10 +314,13 @@ def main() -> int:
                 print(f'{name:18} failed: {row}')
                 continue
             med = {k: statistics.median(v) for k, v in times[name].items()}
+            agree = f'{sum(same[name])}/{len(same[name])}'
+            if first[name.partition('@')[2]] == name:
+                agree = 'ref.'  # compared with itself
             print(
                 f'{name:18} {med["decode"]:7.1f} {med["grid"]:7.1f} {med["network"]:8.1f} '
                 f'{med["post"]:7.1f} {med["total"]:8.1f} {base_total / med["total"]:6.2f}x '
-                f'{sum(same[name]):>3}/{len(same[name])}'
+                f'{agree:>6}'
             )
         if not args.no_two_threads:
             stream = msgs * args.repeats
@@ -316,7 +330,8 @@ def main() -> int:
             )
             streams = {}
             for name in pipes:
-                if name.partition('@')[0] in ('torch-before', 'torch-fp32', 'onnx-fp32'):
+                kind = name.partition('@')[0]
+                if kind in ('torch-before', 'torch-fp32', 'onnx-fp32', 'onnx-int8st', 'onnx'):
                     with torch_before(pipes[name]) if before[name] else contextlib.nullcontext():
                         streams[name] = two_threads(pipes[name], stream)
             base_one = streams[baseline][0] if baseline in streams else float('nan')
