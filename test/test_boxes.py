@@ -483,3 +483,48 @@ def test_rpn_greedy_nms_top_is_the_plain_nms_truncated(seed: int) -> None:
         for max_kept in (1, 25, n):
             got = greedy_nms_top(torch.from_numpy(b).float(), threshold, max_kept).tolist()
             assert got == full[:max_kept], (threshold, max_kept)
+
+
+def test_numba_polygon_intersection_equals_the_torch_one() -> None:
+    from topnet_ros.detector.box_ops import (
+        _convex_intersection_area,
+        box_corners_nb,
+        convex_intersection_area_nb,
+    )
+
+    rng = np.random.default_rng(7)
+    n = 400
+    a = np.column_stack(
+        [rng.uniform(0, 3, (n, 2)), rng.uniform(0.3, 3, (n, 2)), rng.uniform(-3.2, 3.2, n)]
+    )
+    b = np.column_stack(
+        [rng.uniform(0, 3, (n, 2)), rng.uniform(0.3, 3, (n, 2)), rng.uniform(-3.2, 3.2, n)]
+    )
+    # Degenerate pairs the tolerances exist for: the same box, a shared edge, a corner
+    # touch, one inside the other, the same box described turned by 90 degrees (length and
+    # width swapped), two thin boxes crossing at right angles.
+    special = [
+        ((1, 1, 2, 1, 0), (1, 1, 2, 1, 0)),
+        ((0, 0, 2, 2, 0), (2, 0, 2, 2, 0)),
+        ((0, 0, 2, 2, 0), (2, 2, 2, 2, 0)),
+        ((0, 0, 4, 4, 0.3), (0.2, 0.1, 1, 1, 1.1)),
+        ((0, 0, 3, 1, 0), (0, 0, 1, 3, math.pi / 2)),
+        ((5, 0, 6, 0.5, math.pi / 4), (5, 0, 6, 0.5, -math.pi / 4)),
+    ]
+    a = np.vstack([a, [p for p, _ in special]])
+    b = np.vstack([b, [q for _, q in special]])
+    want = _convex_intersection_area(
+        corners(torch.from_numpy(a)), corners(torch.from_numpy(b))
+    ).numpy()
+    qa, qb = np.empty((4, 2)), np.empty((4, 2))
+    got = np.empty(len(a))
+    for k in range(len(a)):
+        box_corners_nb(a[k], qa)
+        box_corners_nb(b[k], qb)
+        np.testing.assert_allclose(qa, corners(torch.from_numpy(a[k : k + 1]))[0].numpy())
+        got[k] = convex_intersection_area_nb(qa, qb)
+    assert (want > 0).sum() > 100  # most random pairs overlap: the clipping is exercised
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-12)
+    # By hand: the same box (2 m2), a shared edge and a corner (0), the small box inside (1),
+    # the 3 x 1 box as 1 x 3 turned (3), the cross (a 0.5 x 0.5 square: 0.25).
+    np.testing.assert_allclose(got[n:], [2.0, 0.0, 0.0, 1.0, 3.0, 0.25], atol=1e-9)

@@ -239,3 +239,48 @@ def test_implausible_heights_are_dropped_cars_have_no_limits() -> None:
     # An unknown label (-1) has no limits.
     unknown = Boxes(heights.data[[1, 4]], np.array([-1, -1]), np.array([0.9, 0.8]))
     assert len(gate_heights(unknown, span[[1, 4]], spans, limits)) == 2
+
+
+@pytest.mark.parametrize('counts', [False, True])
+def test_point_spans_equal_a_plain_search_over_every_cell(counts: bool) -> None:
+    # Random heights in random cells and random boxes (some across the border): each box's
+    # span is the highest z_max minus the lowest z_min of the occupied cells whose centre
+    # lies inside it, found here by testing every cell of the grid.
+    rng = np.random.default_rng(5)
+    rows, cols = SPEC.shape
+    occupied = rng.random(SPEC.shape) < 0.2
+    z_min = rng.uniform(-2.0, 0.0, SPEC.shape).astype(np.float32)
+    z_max = (z_min + rng.uniform(0.0, 2.5, SPEC.shape)).astype(np.float32)
+    n = 60
+    data = np.column_stack(
+        [
+            rng.uniform(-1.0, 25.0, n),
+            rng.uniform(-13.0, 13.0, n),
+            np.zeros(n),
+            rng.uniform(0.4, 5.0, n),
+            rng.uniform(0.4, 2.5, n),
+            np.ones(n),
+            rng.uniform(-math.pi, math.pi, n),
+        ]
+    )
+    dets = Boxes(data, np.zeros(n, dtype=np.int64), rng.random(n))
+    layer = rng.integers(1, 5, SPEC.shape) * occupied if counts else occupied
+    span = measure_heights(dets, SPEC, z_min, z_max, layer, (1.56,), None, -1.73)[1]
+    ii, jj = np.nonzero(occupied)
+    cx = SPEC.x_range[0] + (ii + 0.5) * SPEC.cell_size
+    cy = SPEC.y_range[0] + (jj + 0.5) * SPEC.cell_size
+    seen = 0
+    for k in range(n):
+        x, y, _, length, width, _, yaw = data[k]
+        along = np.cos(yaw) * (cx - x) + np.sin(yaw) * (cy - y)
+        across = -np.sin(yaw) * (cx - x) + np.cos(yaw) * (cy - y)
+        inside = (np.abs(along) <= length / 2) & (np.abs(across) <= width / 2)
+        if not inside.any():
+            assert np.isnan(span[k])
+            continue
+        seen += 1
+        want = float(z_max[ii[inside], jj[inside]].max()) - float(
+            z_min[ii[inside], jj[inside]].min()
+        )
+        assert span[k] == pytest.approx(want, abs=1e-12)
+    assert seen > n // 2

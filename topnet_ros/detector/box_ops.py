@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Sequence
 
+import numba
 import numpy as np
 import torch
 
@@ -21,6 +22,7 @@ from topnet_ros.errors import DataError
 # Points closer than this (m) to a polygon's edge count as on it: touching and aligned edges
 # must give exactly the shared vertices, whatever the rounding of the corner coordinates.
 _EDGE_EPS = 1e-9
+_UNIT = np.asarray(UNIT_CORNERS, dtype=np.float64)  # (4, 2), for the numba kernels
 # Pairs computed per chunk in the polygon intersection (24 candidate points each).
 _PAIR_CHUNK = 1 << 16
 
@@ -151,6 +153,100 @@ def _convex_intersection_area(pa: torch.Tensor, pb: torch.Tensor) -> torch.Tenso
     rel = torch.where(valid[..., None], rel, rel[:, :1, :])
     area = _cross(rel, rel.roll(-1, dims=1)).sum(dim=1) / 2
     return torch.where(count >= 3, area.clamp(min=0), torch.zeros_like(area))
+
+
+@numba.njit(cache=True, nogil=True)
+def box_corners_nb(box, out):  # pragma: no cover
+    """``corners`` of one BEV box (5,) float64 into ``out`` (4, 2), for numba callers."""
+    c, s = math.cos(box[4]), math.sin(box[4])
+    for k in range(4):
+        lx = _UNIT[k, 0] * box[2]
+        ly = _UNIT[k, 1] * box[3]
+        out[k, 0] = box[0] + c * lx - s * ly
+        out[k, 1] = box[1] + s * lx + c * ly
+
+
+@numba.njit(cache=True, nogil=True)
+def convex_intersection_area_nb(pa, pb):  # pragma: no cover
+    """``_convex_intersection_area`` of one pair of (4, 2) CCW quadrilaterals, in numba.
+
+    The same candidates, tolerances, ordering and shoelace sum, one pair at a time (for the
+    few pairs an NMS has to compute, where torch's per-call overhead is most of the cost).
+    """
+    ea = np.empty((4, 2))
+    eb = np.empty((4, 2))
+    len_a = np.empty(4)
+    len_b = np.empty(4)
+    for k in range(4):
+        n = (k + 1) % 4
+        ea[k, 0] = pa[n, 0] - pa[k, 0]
+        ea[k, 1] = pa[n, 1] - pa[k, 1]
+        eb[k, 0] = pb[n, 0] - pb[k, 0]
+        eb[k, 1] = pb[n, 1] - pb[k, 1]
+        len_a[k] = math.sqrt(ea[k, 0] * ea[k, 0] + ea[k, 1] * ea[k, 1])
+        len_b[k] = math.sqrt(eb[k, 0] * eb[k, 0] + eb[k, 1] * eb[k, 1])
+    pts = np.empty((24, 2))
+    valid = np.zeros(24, np.bool_)
+    for k in range(4):
+        pts[k] = pa[k]
+        pts[4 + k] = pb[k]
+        a_in, b_in = True, True
+        for e in range(4):
+            da = (eb[e, 0] * (pa[k, 1] - pb[e, 1]) - eb[e, 1] * (pa[k, 0] - pb[e, 0])) / max(
+                len_b[e], 1e-300
+            )
+            db = (ea[e, 0] * (pb[k, 1] - pa[e, 1]) - ea[e, 1] * (pb[k, 0] - pa[e, 0])) / max(
+                len_a[e], 1e-300
+            )
+            a_in = a_in and da >= -_EDGE_EPS
+            b_in = b_in and db >= -_EDGE_EPS
+        valid[k] = a_in
+        valid[4 + k] = b_in
+    for i in range(4):
+        for j in range(4):
+            slot = 8 + 4 * i + j
+            rx, ry = ea[i, 0], ea[i, 1]
+            sx, sy = eb[j, 0], eb[j, 1]
+            qx, qy = pb[j, 0] - pa[i, 0], pb[j, 1] - pa[i, 1]
+            denom = rx * sy - ry * sx
+            parallel = abs(denom) <= 1e-12 * max(len_a[i] * len_b[j], 1e-300)
+            safe = 1.0 if parallel else denom
+            t = (qx * sy - qy * sx) / safe
+            u = (qx * ry - qy * rx) / safe
+            tol_t = _EDGE_EPS / max(len_a[i], 1e-300)
+            tol_u = _EDGE_EPS / max(len_b[j], 1e-300)
+            pts[slot, 0] = pa[i, 0] + t * rx
+            pts[slot, 1] = pa[i, 1] + t * ry
+            valid[slot] = (
+                not parallel and t >= -tol_t and t <= 1 + tol_t and u >= -tol_u and u <= 1 + tol_u
+            )
+    count = 0
+    cx, cy = 0.0, 0.0
+    for k in range(24):
+        if valid[k]:
+            count += 1
+            cx += pts[k, 0]
+            cy += pts[k, 1]
+    if count < 3:
+        return 0.0
+    cx /= count
+    cy /= count
+    angle = np.empty(24)
+    for k in range(24):
+        angle[k] = math.atan2(pts[k, 1] - cy, pts[k, 0] - cx) if valid[k] else 10.0
+    order = np.argsort(angle, kind='mergesort')
+    # Relative to a corner of a, invalid slots (sorted last) repeating the first point.
+    x0, y0 = pts[order[0], 0] - pa[0, 0], pts[order[0], 1] - pa[0, 1]
+    area = 0.0
+    px, py = x0, y0
+    for k in range(1, 25):
+        if k < 24 and valid[order[k]]:
+            nx, ny = pts[order[k], 0] - pa[0, 0], pts[order[k], 1] - pa[0, 1]
+        else:
+            nx, ny = x0, y0
+        area += px * ny - py * nx
+        px, py = nx, ny
+    return max(area / 2, 0.0)
 
 
 def rotated_intersection_pairs(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:

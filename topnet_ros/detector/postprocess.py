@@ -11,8 +11,10 @@ whose points span too little.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
+import numba
 import numpy as np
 import torch
 from torch import Tensor
@@ -137,8 +139,10 @@ def rotated_nms(
     The same result as ``box_ops.nms_rotated``. A rotated intersection is at most
     the intersection of the two axis-aligned hulls, so ``IoU <= h / (A + B - h)`` with ``h``
     the hull intersection and ``A``, ``B`` the box areas: pairs whose bound is at or below
-    the threshold cannot suppress each other and skip the exact polygon clipping, which is
-    what costs (some microseconds a pair).
+    the threshold cannot suppress each other and skip the exact polygon clipping. The loop
+    over pairs runs in numba (``box_ops.convex_intersection_area_nb``, the same polygon code
+    as the torch one): some 0.1 ms for the candidates of a KITTI scan, where the torch
+    version's small tensor operations took 2 ms.
 
     Args:
         boxes: (N, 5) [x, y, length, width, yaw].
@@ -153,28 +157,54 @@ def rotated_nms(
     if n == 0:
         return torch.zeros(0, dtype=torch.int64, device=boxes.device)
     order = torch.argsort(scores, descending=True, stable=True)
-    b = boxes[order].double()
-    hull = box_ops.axis_aligned_hull(b)
-    lo = torch.maximum(hull[:, None, :2], hull[None, :, :2])
-    hi = torch.minimum(hull[:, None, 2:], hull[None, :, 2:])
-    inter = (hi - lo).clamp(min=0).prod(dim=-1)  # (N, N) hull intersections
-    area = b[:, 2] * b[:, 3]
-    rest = area[:, None] + area[None, :] - inter
-    bound = torch.where(rest > 0, inter / rest.clamp(min=1e-300), torch.inf)
-    pairs = torch.triu(bound > iou_threshold, diagonal=1)  # better box i, worse box j
-    if labels is not None:
-        lab = labels[order]
-        pairs &= lab[:, None] == lab[None, :]
-    ii, jj = pairs.nonzero(as_tuple=True)  # row-major: grouped by i
-    suppress = box_ops.rotated_iou_pairs(b[ii], b[jj]) > iou_threshold
-    sup_i, sup_j = ii[suppress].cpu().numpy(), jj[suppress].cpu().numpy()
-    starts = np.searchsorted(sup_i, np.arange(n + 1))
-    alive = np.ones(n, dtype=bool)
-    # Over candidates in score order (at most MAX_NMS_CANDIDATES), not points or cells.
-    for i in range(n):
-        if alive[i]:
-            alive[sup_j[starts[i] : starts[i + 1]]] = False
+    b = np.ascontiguousarray(boxes[order].detach().cpu().numpy(), dtype=np.float64)
+    if labels is None:
+        lab = np.zeros(n, dtype=np.int64)
+    else:
+        lab = np.ascontiguousarray(labels[order].cpu().numpy(), dtype=np.int64)
+    alive = _rotated_nms_sorted(b, lab, float(iou_threshold))
     return order[torch.from_numpy(np.flatnonzero(alive)).to(order.device)]
+
+
+@numba.njit(cache=True, nogil=True)
+def _rotated_nms_sorted(boxes, labels, threshold):  # pragma: no cover
+    # boxes (N, 5) float64 by decreasing score -> (N,) bool, the boxes NMS keeps.
+    n = boxes.shape[0]
+    hull = np.empty((n, 4))
+    area = np.empty(n)
+    quads = np.empty((n, 4, 2))
+    for k in range(n):
+        c, s = abs(math.cos(boxes[k, 4])), abs(math.sin(boxes[k, 4]))
+        half_x = (c * boxes[k, 2] + s * boxes[k, 3]) / 2
+        half_y = (s * boxes[k, 2] + c * boxes[k, 3]) / 2
+        hull[k, 0] = boxes[k, 0] - half_x
+        hull[k, 1] = boxes[k, 1] - half_y
+        hull[k, 2] = boxes[k, 0] + half_x
+        hull[k, 3] = boxes[k, 1] + half_y
+        area[k] = boxes[k, 2] * boxes[k, 3]
+        box_ops.box_corners_nb(boxes[k], quads[k])
+    alive = np.ones(n, np.bool_)
+    for i in range(n):
+        if not alive[i]:
+            continue
+        for j in range(i + 1, n):
+            if not alive[j] or labels[j] != labels[i]:
+                continue
+            wx = min(hull[i, 2], hull[j, 2]) - max(hull[i, 0], hull[j, 0])
+            wy = min(hull[i, 3], hull[j, 3]) - max(hull[i, 1], hull[j, 1])
+            inter = max(wx, 0.0) * max(wy, 0.0)
+            rest = area[i] + area[j] - inter
+            bound = inter / max(rest, 1e-300) if rest > 0 else np.inf
+            if not bound > threshold:
+                continue
+            exact = 0.0
+            if wx > 0 and wy > 0:
+                exact = box_ops.convex_intersection_area_nb(quads[i], quads[j])
+            union = area[i] + area[j] - exact
+            iou = exact / max(union, 1e-300) if union > 0 else 0.0
+            if iou > threshold:
+                alive[j] = False
+    return alive
 
 
 def measure_heights(
@@ -224,7 +254,11 @@ def measure_heights(
     else:
         ground = np.full(n, ground_z_m)
     prior = np.asarray(class_heights_m, dtype=np.float64)[np.clip(detections.label, 0, None)]
-    hulls = box_ops.axis_aligned_hull(torch.from_numpy(detections.bev())).numpy()
+    # box_ops.axis_aligned_hull's arithmetic, in numpy (no tensors for a few boxes).
+    c, s = np.abs(np.cos(data[:, 6])), np.abs(np.sin(data[:, 6]))
+    half_x = (c * data[:, 3] + s * data[:, 4]) / 2
+    half_y = (s * data[:, 3] + c * data[:, 4]) / 2
+    hulls = np.stack([x - half_x, y - half_y, x + half_x, y + half_y], axis=1)
     cell, x0, y0 = spec.cell_size, spec.x_range[0], spec.y_range[0]
     # Cell index windows of the hulls, clipped to the grid: (N,) each.
     i0 = np.clip(np.floor((hulls[:, 0] - x0) / cell), 0, spec.rows).astype(np.int64)
@@ -233,22 +267,21 @@ def measure_heights(
     j1 = np.clip(np.ceil((hulls[:, 3] - y0) / cell), 0, spec.cols).astype(np.int64)
     top = np.full(n, -np.inf)
     bottom = np.full(n, np.inf)
-    cos, sin = np.cos(data[:, 6]), np.sin(data[:, 6])
-    # One small window per box (a few hundred cells): the loop runs over detections only.
-    for k in range(n):
-        occ = occupied[i0[k] : i1[k], j0[k] : j1[k]]
-        if not occ.any():
-            continue
-        ii, jj = np.nonzero(occ)
-        dx = x0 + (ii + i0[k] + 0.5) * cell - x[k]
-        dy = y0 + (jj + j0[k] + 0.5) * cell - y[k]
-        inside = (np.abs(cos[k] * dx + sin[k] * dy) <= data[k, 3] / 2) & (
-            np.abs(-sin[k] * dx + cos[k] * dy) <= data[k, 4] / 2
-        )
-        if inside.any():
-            rows, cols = ii[inside] + i0[k], jj[inside] + j0[k]
-            top[k] = float(z_max[rows, cols].max())
-            bottom[k] = float(z_min[rows, cols].min())
+    occ = occupied if occupied.dtype == np.bool_ else occupied != 0
+    # One small window per box (a few hundred cells), in numba: the numpy version's calls
+    # per box cost 1 ms a scan.
+    _box_extents(
+        np.ascontiguousarray(data),
+        np.stack([i0, i1, j0, j1], axis=1),
+        x0,
+        y0,
+        cell,
+        occ,
+        z_min,
+        z_max,
+        top,
+        bottom,
+    )
     seen = np.isfinite(top)
     span = np.where(seen, top - bottom, np.nan)  # unseen: -inf - inf, replaced
     bottom = np.where(seen, np.minimum(bottom, ground) if plane else bottom, ground)
@@ -259,6 +292,27 @@ def measure_heights(
     data[:, 2] = bottom + height / 2
     data[:, 5] = height
     return Boxes(data, detections.label, detections.score), span
+
+
+@numba.njit(cache=True, nogil=True)
+def _box_extents(
+    data, windows, x0, y0, cell, occupied, z_min, z_max, top, bottom
+):  # pragma: no cover
+    # The highest z_max and lowest z_min of the occupied cells whose centre lies in box k,
+    # searched in its window [i0, i1) x [j0, j1); boxes without such cells keep -inf / inf.
+    for k in range(data.shape[0]):
+        x, y = data[k, 0], data[k, 1]
+        cos, sin = math.cos(data[k, 6]), math.sin(data[k, 6])
+        half_l, half_w = data[k, 3] / 2, data[k, 4] / 2
+        for i in range(windows[k, 0], windows[k, 1]):
+            dx = x0 + (i + 0.5) * cell - x
+            for j in range(windows[k, 2], windows[k, 3]):
+                if not occupied[i, j]:
+                    continue
+                dy = y0 + (j + 0.5) * cell - y
+                if abs(cos * dx + sin * dy) <= half_l and abs(-sin * dx + cos * dy) <= half_w:
+                    top[k] = max(top[k], np.float64(z_max[i, j]))
+                    bottom[k] = min(bottom[k], np.float64(z_min[i, j]))
 
 
 def gate_heights(
