@@ -71,8 +71,10 @@ def test_bag_clouds_through_nodecore_equal_the_pipeline(tmp_path: Path, typestor
     config = zero_threshold_config(model_file)
     pipeline = load_pipeline(config)
     core = NodeCore(pipeline, config, RosbagsFamily(typestore))
+    kept = []  # each output's grid messages, with what they read when they were made
     for msg, cloud, stamp in zip(read_clouds(tmp_path / 'in', typestore), clouds, stamps):
         out = core.process(msg)
+        kept.append((out, occupancy_grid_to_array(out.grids['observations']).copy()))
         assert out.error is None and out.stamp_ns == stamp
         assert stamp_to_ns(out.detections.header) == stamp
         assert out.detections.header.frame_id == 'velo_link'
@@ -87,6 +89,10 @@ def test_bag_clouds_through_nodecore_equal_the_pipeline(tmp_path: Path, typestor
         assert np.array_equal(occ >= 0, direct.grid.observed)
         assert out.grid_map is not None and len(out.markers.markers) == 1 + 2 * len(got)
     assert core.processed == 3 and core.bad == 0
+    # The core hands each grid back for the next cloud: its messages must not share it.
+    for out, occ in kept:
+        np.testing.assert_array_equal(occupancy_grid_to_array(out.grids['observations']), occ)
+    assert len({np.asarray(out.grid_map.data[0].data).tobytes() for out, _ in kept}) == 3
 
 
 def test_bad_clouds_are_counted_not_raised(typestore, model_file) -> None:

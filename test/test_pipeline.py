@@ -216,3 +216,19 @@ def test_tuned_thresholds_of_the_file_fill_what_is_not_given(tmp_path: Path) -> 
     assert Pipeline.from_checkpoint(plain, tuned_thresholds=True).score_thresholds == (
         (default,) * 3
     )
+
+
+def test_a_recycled_grid_takes_the_next_scan(model_file: Path) -> None:
+    pipe = Pipeline.from_checkpoint(model_file, score_thresholds=0.0, precision='fp32')
+    first = pipe(scan(0), fov=None)
+    want = Pipeline.from_checkpoint(model_file, score_thresholds=0.0, precision='fp32')(
+        scan(1), fov=None
+    )
+    pipe.recycle(first.grid)
+    second = pipe(scan(1), fov=None)
+    assert second.grid is first.grid  # its arrays were reused
+    for name, layer in want.grid.layers.items():
+        np.testing.assert_array_equal(second.grid.layers[name], layer, err_msg=name)
+    np.testing.assert_array_equal(second.detections.data, want.detections.data)
+    # Used once: the next scan gets fresh arrays again.
+    assert pipe(scan(2), fov=None).grid is not first.grid

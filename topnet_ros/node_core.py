@@ -792,6 +792,10 @@ class NodeCore:
             header = make_header(self.family, stamp_ns, frame_id)
         t0 = time.perf_counter()
         messages = self._to_messages(result, header, want)
+        # The messages hold copies: the grid's memory can take the next cloud.
+        recycle = getattr(self.pipeline, 'recycle', None)
+        if recycle is not None:
+            recycle(result.grid)
         timings = {'decode': decode_ms, **result.timings_ms}
         timings['messages'] = (time.perf_counter() - t0) * 1e3
         timings['total'] = (time.perf_counter() - start) * 1e3

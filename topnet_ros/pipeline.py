@@ -218,9 +218,9 @@ class Pipeline:
             raise ConfigError(f'sensor_height must be finite, got {sensor_height}')
         self.height_gate = bool(height_gate)
         self.source = source
-        # The network input is written into one array per thread, reused scan after scan:
-        # fresh pages for it cost 1.5 ms a scan at 0.15 m (page faults), more than the
-        # normalisation itself. Nothing downstream keeps the input.
+        # Per thread: the network input array, reused scan after scan (fresh pages for it
+        # cost 1.5 ms a scan at 0.15 m, more than the normalisation itself; nothing
+        # downstream keeps it), and a grid handed back by recycle().
         self._inputs = threading.local()
 
     @classmethod
@@ -382,12 +382,26 @@ class Pipeline:
         grid_args: dict[str, Any] = {'sensor_height': self.sensor_height, 'origin_xy': origin_xy}
         if fov is not _GRID_DEFAULT:
             grid_args['fov'] = fov
+        spare, self._inputs.spare = getattr(self._inputs, 'spare', None), None
+        if spare is not None and spare.spec == self.grid_spec:
+            grid_args['out'] = spare
         grid = build_grid(points, self.grid_spec, self._feature_set, **grid_args)
         t = time.perf_counter()
         timings['grid'] = (t - start) * 1e3
         detections = self._detect(grid, timings, t)
         timings['total'] = (time.perf_counter() - start) * 1e3
         return PipelineResult(grid, detections, timings)
+
+    def recycle(self, grid: GridMap) -> None:
+        """Hand back the grid of an earlier result that the caller no longer needs.
+
+        The next call from this thread writes its grid into those arrays instead of fresh
+        ones (fresh pages cost 1.5 ms a scan at 0.15 m, 2-4 ms at 0.10 m). The recycled grid
+        and every view of its layers change with that call; the node hands back each grid
+        once its messages (copies) are built.
+        """
+        if isinstance(grid, GridMap):
+            self._inputs.spare = grid
 
     def detect(self, grid: GridMap) -> Boxes:
         """Detections in an already built grid (it must be of the model's spec and features)."""
