@@ -19,6 +19,11 @@ detections equal the first row's of the same model within test_onnx_model.py's t
 measure, two threads: the gridding of the next cloud overlaps the network on the current
 one (a stream of every scan, --repeats times), milliseconds a scan of wall time.
 
+``--baseline-rev REV`` adds a first row ``torch@REV``: the torch fp32 path of the code at git
+revision REV (unpacked into a temporary folder, run in a worker process of its own), fed
+the same scans in the same interleaving; with the revision before the issue's work it is
+"today's torch path" as it ran then, every ratio taken against it.
+
 A row ``NAME@LABEL`` runs row NAME on the model of ``--candidate LABEL=FILE`` instead (a
 lighter model beside the shipped one); "same" compares only rows of the same model. Row
 ``onnx@LABEL`` runs a candidate that is an ONNX file as it is (an int8 copy made with other
@@ -26,7 +31,7 @@ settings, say), its quantisation read from its metadata.
 
     python bench/bench_backends.py [--model FILE] [--scans DIR] [--calibration DIR]
                                    [--repeats 5] [--rows torch-fp32,onnx-fp32,...]
-                                   [--candidate LABEL=FILE ...]
+                                   [--candidate LABEL=FILE ...] [--baseline-rev REV]
 """
 
 from __future__ import annotations
@@ -39,7 +44,10 @@ os.environ.setdefault('OMP_WAIT_POLICY', 'PASSIVE')
 
 import argparse
 import contextlib
+import json
 import statistics
+import subprocess
+import sys
 import tempfile
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -194,6 +202,79 @@ def build_row(name: str, model_file: Path, args: argparse.Namespace, scratch: Pa
     return f'unknown row (known: {", ".join(ROWS)})'
 
 
+# Runs inside the unpacked revision: its own code decodes and detects the scans it is sent.
+_WORKER = r"""
+import json, sys, time
+import numpy as np, torch
+torch.set_num_threads(1)
+from msg_adapters import RosbagsFamily, make_header
+from msg_adapters.pointcloud2 import from_xyzi, to_xyzi
+from msg_adapters.typestore import jazzy_typestore
+from topnet_ros.pipeline import Pipeline
+pipe = Pipeline.from_checkpoint(sys.argv[1], precision='fp32')
+family = RosbagsFamily(jazzy_typestore())
+scans = np.load(sys.argv[2], allow_pickle=False)
+msgs = [from_xyzi(scans[k], make_header(family, 0, 'velodyne'), family) for k in scans.files]
+print('ready', flush=True)
+for line in sys.stdin:
+    msg = msgs[int(line)]
+    t0 = time.perf_counter()
+    points, _ = to_xyzi(msg)
+    decode = (time.perf_counter() - t0) * 1e3
+    r = pipe(points)
+    t = r.timings_ms
+    d = r.detections
+    print(json.dumps({'times': {'decode': decode, 'grid': t['grid'] + t['tensor'],
+        'network': t['network'], 'post': t['postprocess'] + t['heights'],
+        'total': decode + t['total']}, 'data': d.data.tolist(), 'label': d.label.tolist(),
+        'score': d.score.tolist()}), flush=True)
+"""
+
+
+class RevisionRow:
+    """The torch fp32 pipeline of the code at a git revision, in a worker process."""
+
+    def __init__(self, rev: str, model: Path, scans: list[np.ndarray], scratch: Path) -> None:
+        tree = scratch / f'rev-{rev}'
+        tree.mkdir()
+        archive = subprocess.run(
+            ['git', '-C', str(ROOT), 'archive', '--format=tar', rev],
+            check=True,
+            capture_output=True,
+        ).stdout
+        subprocess.run(['tar', '-x', '-C', str(tree)], input=archive, check=True)
+        np.savez(scratch / 'scans.npz', *scans)
+        self.proc = subprocess.Popen(
+            [sys.executable, '-c', _WORKER, str(model.resolve()), str(scratch / 'scans.npz')],
+            cwd=tree,
+            env={**os.environ, 'PYTHONPATH': str(tree)},
+            stdin=subprocess.PIPE,
+            stdout=subprocess.PIPE,
+            text=True,
+        )
+        assert self.proc.stdout is not None
+        if self.proc.stdout.readline().strip() != 'ready':
+            raise RuntimeError(f'revision {rev}: the worker did not start')
+        self.score_thresholds = Pipeline.from_checkpoint(model).score_thresholds
+
+    def run(self, index: int) -> tuple[dict[str, float], Boxes]:
+        assert self.proc.stdin is not None and self.proc.stdout is not None
+        self.proc.stdin.write(f'{index}\n')
+        self.proc.stdin.flush()
+        reply = json.loads(self.proc.stdout.readline())
+        boxes = Boxes(
+            np.asarray(reply['data'], dtype=np.float64).reshape(-1, 7),
+            np.asarray(reply['label'], dtype=np.int64),
+            np.asarray(reply['score'], dtype=np.float64),
+        )
+        return reply['times'], boxes
+
+    def close(self) -> None:
+        if self.proc.stdin is not None:
+            self.proc.stdin.close()
+        self.proc.wait(timeout=30)
+
+
 def run_one(pipe: Pipeline, msg: Any, before: bool = False) -> tuple[dict[str, float], Boxes]:
     """One cloud message through decode and the pipeline: stage times (ms), detections."""
     t0 = time.perf_counter()
@@ -201,6 +282,7 @@ def run_one(pipe: Pipeline, msg: Any, before: bool = False) -> tuple[dict[str, f
     decode = (time.perf_counter() - t0) * 1e3
     with torch_before(pipe) if before else contextlib.nullcontext():
         result = pipe(points)
+    pipe.recycle(result.grid)  # as the node does
     t = result.timings_ms
     times = {
         'decode': decode,
@@ -259,6 +341,12 @@ def main() -> int:
     parser.add_argument('--rows', default=','.join(ROWS), help='comma-separated')
     parser.add_argument('--no-two-threads', action='store_true')
     parser.add_argument(
+        '--baseline-rev',
+        default=None,
+        metavar='REV',
+        help='first row: the torch fp32 path of the code at this git revision (the baseline)',
+    )
+    parser.add_argument(
         '--candidate',
         action='append',
         default=[],
@@ -283,39 +371,58 @@ def main() -> int:
         f'{args.repeats} runs each, interleaved across rows'
     )
     with tempfile.TemporaryDirectory() as tmp:
-        rows = build_rows(args, Path(tmp))
+        rows: dict[str, Any] = {}
+        if args.baseline_rev:
+            name = f'torch@{args.baseline_rev}'
+            try:
+                rows[name] = RevisionRow(args.baseline_rev, args.model, scans, Path(tmp))
+            except Exception as err:  # reported, not fatal
+                rows[name] = f'{type(err).__name__}: {str(err).splitlines()[0][:90]}'
+        rows.update(build_rows(args, Path(tmp)))
         pipes = {k: v for k, v in rows.items() if isinstance(v, Pipeline)}
-        times: dict[str, dict[str, list[float]]] = {k: {} for k in pipes}
-        same: dict[str, list[bool]] = {k: [] for k in pipes}
+        live = {k: v for k, v in rows.items() if isinstance(v, (Pipeline, RevisionRow))}
+        times: dict[str, dict[str, list[float]]] = {k: {} for k in live}
+        same: dict[str, list[bool]] = {k: [] for k in live}
         first = {}  # the first row of each model: the one its other rows are compared with
-        for name in pipes:
-            first.setdefault(name.partition('@')[2], name)
+        for name in live:
+            first.setdefault(name.partition('@')[2] if name in pipes else '', name)
         before = {name: name.partition('@')[0] == 'torch-before' for name in pipes}
-        for name, pipe in pipes.items():  # warm-up: numba, oneDNN plans, inductor compilation
-            for msg in msgs:
-                run_one(pipe, msg, before[name])
+
+        def run_row(name: str, index: int) -> tuple[dict[str, float], Boxes]:
+            row = live[name]
+            if isinstance(row, RevisionRow):
+                return row.run(index)
+            return run_one(row, msgs[index], before[name])
+
+        for name in live:  # warm-up: numba, oneDNN plans, inductor compilation
+            for index in range(len(msgs)):
+                run_row(name, index)
         for _ in range(args.repeats):
-            for msg in msgs:
+            for index in range(len(msgs)):
                 base: dict[str, Boxes] = {}  # the first row's detections per model
-                for name, pipe in pipes.items():
-                    t, dets = run_one(pipe, msg, before[name])
+                for name, row in live.items():
+                    t, dets = run_row(name, index)
                     for key, value in t.items():
                         times[name].setdefault(key, []).append(value)
-                    ref = base.setdefault(name.partition('@')[2], dets)
-                    same[name].append(same_detections(ref, dets, pipe.score_thresholds))
-        baseline = next(iter(pipes), None)
+                    model = name.partition('@')[2] if name in pipes else ''
+                    ref = base.setdefault(model, dets)
+                    same[name].append(same_detections(ref, dets, row.score_thresholds))
+        for row in live.values():
+            if isinstance(row, RevisionRow):
+                row.close()
+        baseline = next(iter(live), None)
         print(
             f'{"backend":18} {"decode":>7} {"grid":>7} {"network":>8} {"post":>7} '
             f'{"total":>8} {"x base":>7} {"same":>6}'
         )
         base_total = statistics.median(times[baseline]['total']) if baseline else float('nan')
         for name, row in rows.items():
-            if not isinstance(row, Pipeline):
+            if name not in live:
                 print(f'{name:18} failed: {row}')
                 continue
             med = {k: statistics.median(v) for k, v in times[name].items()}
             agree = f'{sum(same[name])}/{len(same[name])}'
-            if first[name.partition('@')[2]] == name:
+            if first[name.partition('@')[2] if name in pipes else ''] == name:
                 agree = 'ref.'  # compared with itself
             print(
                 f'{name:18} {med["decode"]:7.1f} {med["grid"]:7.1f} {med["network"]:8.1f} '
@@ -334,7 +441,8 @@ def main() -> int:
                 if kind in ('torch-before', 'torch-fp32', 'onnx-fp32', 'onnx-int8st', 'onnx'):
                     with torch_before(pipes[name]) if before[name] else contextlib.nullcontext():
                         streams[name] = two_threads(pipes[name], stream)
-            base_one = streams[baseline][0] if baseline in streams else float('nan')
+            # Against the baseline's own one-thread stream, or its median scan (a revision row).
+            base_one = streams[baseline][0] if baseline in streams else base_total
             for name, (one, two) in streams.items():
                 print(
                     f'  {name:16} one thread {one:7.1f}   two threads {two:7.1f}   '
