@@ -4,7 +4,7 @@
   ros__parameters:
     # model file: .pt (torch) or .onnx (ONNX Runtime); empty: the built-in model [read-only]
     model_path: ''
-    # auto: by the model file (.onnx on ONNX Runtime, else torch); onnx: a .pt model runs on ONNX Runtime, exported once into the cache; torch: .pt files only [auto, torch, onnx; read-only]
+    # auto: by the model file (.onnx on ONNX Runtime, else torch); onnx: a .pt model runs on ONNX Runtime, exported once into the cache; onnx-int8: an int8 ONNX file on ONNX Runtime (empty model_path: the int8 copy of the built-in model); torch: .pt files only [auto, torch, onnx, onnx-int8; read-only]
     backend: 'auto'
     # where the network runs: auto (cuda if present), cpu or cuda [auto, cpu, cuda; read-only]
     device: 'auto'

@@ -96,3 +96,35 @@ def test_a_torch_pipeline_in_fp32_on_a_cpu_gets_the_onnx_hint(tmp_path: Path, ca
     assert backend_hint(NodeConfig(model_path=str(pt), backend='torch'), torch_pipe) is None
     onnx_config = NodeConfig(model_path=str(pt), backend='onnx')
     assert backend_hint(auto, load_pipeline(onnx_config)) is None
+
+
+def test_backend_onnx_int8_runs_the_shipped_int8_copy_or_an_int8_file(tmp_path: Path) -> None:
+    from topnet_ros.detector.onnx_model import quantize_onnx
+    from topnet_ros.pipeline import default_int8_model_path
+
+    assert model_file(NodeConfig(backend='onnx-int8')) == default_int8_model_path()
+    pipe = load_pipeline(NodeConfig(backend='onnx-int8'))
+    assert isinstance(pipe.model, OnnxDetector)
+    assert pipe.model.file.quantization == 'int8_static'
+    # A user's own model: an int8 ONNX file runs, a float32 one or a .pt file is refused
+    # with the command that makes an int8 copy.
+    model = tiny_model()
+    fp32 = export_model(model, tmp_path / 'm.onnx')
+    images = [np.random.default_rng(0).normal(size=(1, model.in_channels, *SPEC.shape))]
+    int8 = quantize_onnx(
+        fp32, tmp_path / 'm8.onnx', 'int8_static', [i.astype(np.float32) for i in images]
+    )
+    assert model_file(NodeConfig(model_path=str(int8), backend='onnx-int8')) == int8
+    with pytest.raises(ConfigError, match='float32 ONNX file: make one with `topnet export'):
+        model_file(NodeConfig(model_path=str(fp32), backend='onnx-int8'))
+    pt = save_model(tmp_path / 'tiny.pt', model)
+    with pytest.raises(ConfigError, match='runs int8 ONNX files.*--int8 static --calibration'):
+        model_file(NodeConfig(model_path=str(pt), backend='onnx-int8'))
+
+
+def test_the_hint_for_the_built_in_model_names_its_int8_copy(cache: Path) -> None:
+    auto = NodeConfig(device='cpu')
+    pipe = load_pipeline(auto)
+    pipe.autocast_dtype = None
+    hint = backend_hint(auto, pipe)
+    assert hint is not None and 'backend:=onnx-int8' in hint and 'backend:=onnx ' in hint

@@ -188,9 +188,10 @@ class NodeConfig:
     backend: str = _fixed(
         'auto',
         'auto: by the model file (.onnx on ONNX Runtime, else torch); onnx: a .pt model runs '
-        'on ONNX Runtime, exported once into the cache; torch: .pt files only',
+        'on ONNX Runtime, exported once into the cache; onnx-int8: an int8 ONNX file on ONNX '
+        'Runtime (empty model_path: the int8 copy of the built-in model); torch: .pt files only',
         _MODEL,
-        choices=('auto', 'torch', 'onnx'),
+        choices=('auto', 'torch', 'onnx', 'onnx-int8'),
     )
     device: str = _fixed(
         'auto',
@@ -476,10 +477,16 @@ def backend_hint(config: NodeConfig, pipeline: Any) -> str | None:
         return None
     if missing_packages():
         return None
+    builtin = not config.model_path
     return (
         'the network runs on torch in fp32 on this CPU; -p backend:=onnx runs the same model on '
-        'ONNX Runtime (exported once into the cache), 1.2-1.3 times as fast a scan on a CPU '
-        'without native bf16 (README, ONNX export and backends)'
+        'ONNX Runtime (exported once into the cache), 1.3 times as fast a scan on a CPU '
+        'without native bf16'
+        + (
+            ', -p backend:=onnx-int8 its int8 copy, 1.7 times (README, ONNX export and backends)'
+            if builtin
+            else ' (README, ONNX export and backends)'
+        )
     )
 
 
@@ -490,22 +497,36 @@ def model_file(config: NodeConfig) -> Path:
         ConfigError: the file does not exist, or the backend cannot run it (checked before
             anything is loaded).
     """
-    from topnet_ros.detector.onnx_model import is_onnx_path, missing_packages
-    from topnet_ros.pipeline import default_model_path
+    from topnet_ros.detector.onnx_model import is_onnx_path, missing_packages, read_onnx
+    from topnet_ros.pipeline import default_int8_model_path, default_model_path
 
-    path = Path(config.model_path) if config.model_path else default_model_path()
+    int8 = config.backend == 'onnx-int8'
+    if config.model_path:
+        path = Path(config.model_path)
+    else:
+        path = default_int8_model_path() if int8 else default_model_path()
     if not path.is_file():
         what = 'parameter model_path' if config.model_path else 'the built-in model'
         raise ConfigError(f'{what}: {path} does not exist')
     if config.backend == 'torch' and is_onnx_path(path):
         raise ConfigError(f'parameter backend torch: model_path {path} is an ONNX file')
-    if config.backend == 'onnx' or is_onnx_path(path):
+    recipe = (
+        'make one with `topnet export MODEL OUT.onnx --int8 static --calibration DIR` '
+        '(DIR: velodyne scans of your sensor) and set model_path to it'
+    )
+    if int8 and not is_onnx_path(path):
+        raise ConfigError(
+            f'parameter backend onnx-int8 runs int8 ONNX files; {path} is not one: {recipe}'
+        )
+    if config.backend in ('onnx', 'onnx-int8') or is_onnx_path(path):
         missing = missing_packages()
         if missing:
+            what = 'an ONNX model_path' if is_onnx_path(path) else 'parameter backend onnx'
             raise ConfigError(
-                f'{"an ONNX model_path" if is_onnx_path(path) else "parameter backend onnx"} '
-                f'needs {" and ".join(missing)}: pip install onnx onnxruntime'
+                f'{what} needs {" and ".join(missing)}: pip install onnx onnxruntime'
             )
+    if int8 and read_onnx(path).quantization == 'none':
+        raise ConfigError(f'parameter backend onnx-int8: {path} is a float32 ONNX file: {recipe}')
     return path
 
 

@@ -42,6 +42,15 @@ def default_model_path() -> Path:
     return Path(__file__).resolve().parent / 'models' / 'default.pt'
 
 
+def default_int8_model_path() -> Path:
+    """The int8 ONNX copy of the shipped model (topnet_ros/models/default-int8.onnx).
+
+    Static int8 (``topnet export --int8 static``), calibrated on 20 unlabelled real KITTI
+    scans; its metadata names the SHA-256 of the default.pt it was made from.
+    """
+    return Path(__file__).resolve().parent / 'models' / 'default-int8.onnx'
+
+
 def resolve_device(device: str | torch.device) -> torch.device:
     """'cpu', 'cuda[:N]' or 'auto' (CUDA when present) as a torch.device."""
     if isinstance(device, str) and device == 'auto':

@@ -14,6 +14,7 @@ holds a ``velodyne/`` folder), gridded as the model grids them.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -103,10 +104,17 @@ def _export_int8(args: argparse.Namespace, extra: dict[str, Any] | None) -> Path
     from topnet_ros.pipeline import Pipeline
 
     images: list[np.ndarray] = []
+    # Where the copy came from, in its metadata: a stale copy of a changed model shows.
+    try:
+        digest = hashlib.sha256(Path(args.checkpoint).read_bytes()).hexdigest()
+    except OSError:
+        digest = ''  # the export below names what is wrong with the file
+    extra = {**(extra or {}), 'int8_of': {'file': Path(args.checkpoint).name, 'sha256': digest}}
     if args.int8 == 'static':
         if args.calibration is None:
             raise ConfigError('--int8 static needs --calibration DIR (velodyne scans)')
         scans = calibration_scans(args.calibration, args.calibration_scans)
+        extra['calibration'] = f'{len(scans)} velodyne scans of {args.calibration}'
     with tempfile.TemporaryDirectory() as tmp:
         fp32 = export_checkpoint_onnx(args.checkpoint, Path(tmp) / 'fp32.onnx', extra)
         if args.int8 == 'static':
