@@ -207,6 +207,17 @@ def main() -> None:
             f'{d["clouds_pending"]}; missing in the input {d["clouds_missing_in_input"]}: '
             + ('adds up' if parts == d['clouds_received'] == n + 1 else 'DOES NOT ADD UP')
         )
+        # Where the latency goes inside the node; the rest is transport and waiting.
+        stages = [
+            (k[len('latency_') : -len('_ms_mean')], float(v))
+            for k, v in diagnostics[-1].items()
+            if k.startswith('latency_') and k.endswith('_ms_mean')
+        ]
+        if stages:
+            print(
+                'in the node, mean ms of its last 100 clouds: '
+                + ', '.join(f'{stage} {ms:.1f}' for stage, ms in stages)
+            )
     node.send_signal(signal.SIGINT)
     try:
         node.wait(timeout=120)
