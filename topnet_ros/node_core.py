@@ -480,10 +480,11 @@ def backend_hint(config: NodeConfig, pipeline: Any) -> str | None:
     builtin = not config.model_path
     return (
         'the network runs on torch in fp32 on this CPU; -p backend:=onnx runs the same model on '
-        'ONNX Runtime (exported once into the cache), 1.3 times as fast a scan on a CPU '
+        'ONNX Runtime (exported once into the cache), 1.15-1.2 times as fast a scan on a CPU '
         'without native bf16'
         + (
-            ', -p backend:=onnx-int8 its int8 copy, 1.7 times (README, ONNX export and backends)'
+            ', -p backend:=onnx-int8 its int8 copy, 1.5-1.6 times '
+            '(README, ONNX export and backends)'
             if builtin
             else ' (README, ONNX export and backends)'
         )
