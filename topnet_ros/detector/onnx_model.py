@@ -663,13 +663,13 @@ def boundary_layers(
         for name in node.output:
             producer[name] = node
     found: set[str] = set()
-    seen: set[str] = set()
+    seen: set[int] = set()  # by identity: node names may be empty
     todo = [n for name in inputs for n in consumers.get(name, [])]
     while todo:
         node = todo.pop()
-        if node.name in seen:
+        if id(node) in seen:
             continue
-        seen.add(node.name)
+        seen.add(id(node))
         if node.op_type in _COMPUTE_OPS:
             found.add(node.name)
         elif node.op_type not in _SHAPE_OPS:
@@ -678,9 +678,9 @@ def boundary_layers(
     todo = [producer[name] for name in outputs if name in producer]
     while todo:
         node = todo.pop()
-        if node.name in seen:
+        if id(node) in seen:
             continue
-        seen.add(node.name)
+        seen.add(id(node))
         if node.op_type in _COMPUTE_OPS:
             found.add(node.name)
         elif node.op_type not in _SHAPE_OPS:
