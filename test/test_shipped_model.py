@@ -101,3 +101,19 @@ def test_finds_the_labelled_car_of_a_real_scan(
     assert len(cars) > 0, f'no car detected in {frame_id}'
     iou = rotated_iou(torch.from_numpy(labelled.bev()[[index]]), torch.from_numpy(cars))
     assert iou.max().item() >= 0.5, f'{frame_id}: best IoU {iou.max().item():.2f}'
+
+
+def test_the_commands_take_the_shipped_models_by_name(
+    kitti_samples: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    pytest.importorskip('onnxruntime')
+    from topnet_ros.commands import cli
+    from topnet_ros.pipeline import model_path_of
+
+    assert model_path_of('default') == default_model_path()
+    assert model_path_of('default-int8') == default_int8_model_path()
+    assert model_path_of('runs/x/model.pt') == Path('runs/x/model.pt')
+    args = ['eval', '--data', str(kitti_samples), '--workers', '0', '--model']
+    assert cli.main([*args, 'default-int8']) == 0
+    out = capsys.readouterr().out
+    assert 'default-int8.onnx' in out and 'Car' in out

@@ -51,6 +51,19 @@ def default_int8_model_path() -> Path:
     return Path(__file__).resolve().parent / 'models' / 'default-int8.onnx'
 
 
+# The names the commands take for the model files the package ships.
+BUILTIN_MODELS = ('default', 'default-int8')
+
+
+def model_path_of(name: str | Path) -> Path:
+    """A model file by path, or a shipped one by its name in BUILTIN_MODELS."""
+    if str(name) == 'default':
+        return default_model_path()
+    if str(name) == 'default-int8':
+        return default_int8_model_path()
+    return Path(name)
+
+
 def resolve_device(device: str | torch.device) -> torch.device:
     """'cpu', 'cuda[:N]' or 'auto' (CUDA when present) as a torch.device."""
     if isinstance(device, str) and device == 'auto':

@@ -22,7 +22,7 @@ from topnet_ros.data.kitti import list_frames, resolve_split_dir
 from topnet_ros.detector.adapt import reestimate_batch_norm
 from topnet_ros.detector.checkpoint import load_model, save_model
 from topnet_ros.errors import ConfigError, DataError
-from topnet_ros.pipeline import KITTI_SENSOR_HEIGHT_M, default_model_path
+from topnet_ros.pipeline import KITTI_SENSOR_HEIGHT_M, model_path_of
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -54,7 +54,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``topnet adapt``."""
-    source = default_model_path() if args.model == 'default' else Path(args.model)
+    source = model_path_of(args.model)
     if Path(args.output).resolve() == source.resolve():
         raise ConfigError(f'{args.output} is the model to adapt: write another file')
     if args.split is not None and len(args.data) != 1:

@@ -112,7 +112,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         type=Path,
         help='run a model on a KITTI root or split folder first',
     )
-    src.add_argument('--model', metavar='CKPT', type=Path, help='checkpoint for --data')
+    src.add_argument(
+        '--model',
+        metavar='CKPT',
+        help="model file or checkpoint for --data ('default', 'default-int8': the shipped ones)",
+    )
     src.add_argument('--bag', metavar='BAG', type=Path, help='score a replayed rosbag2 bag')
     parser.add_argument(
         '--split',

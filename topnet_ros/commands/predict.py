@@ -28,7 +28,13 @@ from topnet_ros.data.kitti import (
 )
 from topnet_ros.errors import ConfigError, DataError
 from topnet_ros.evaluate import KITTI_CLASSES
-from topnet_ros.pipeline import PRECISIONS, Pipeline, class_thresholds, default_model_path
+from topnet_ros.pipeline import (
+    PRECISIONS,
+    Pipeline,
+    class_thresholds,
+    default_model_path,
+    model_path_of,
+)
 from topnet_ros.recall import ClassCounts, count_detections, merge_counts
 
 
@@ -210,9 +216,10 @@ def predict_for_eval(args: argparse.Namespace) -> ModelRun:
                 '--fold SPLIT MODEL gives the frames and the model of each fold: '
                 'leave --model and --split out'
             )
-        runs = [(split, Path(model)) for split, model in args.fold]
+        runs = [(split, model_path_of(model)) for split, model in args.fold]
     else:
-        runs = [(args.split, Path(args.model) if args.model is not None else default_model_path())]
+        model = model_path_of(args.model) if args.model is not None else default_model_path()
+        runs = [(args.split, model)]
     for _, model in runs:
         if not model.is_file():
             raise DataError(

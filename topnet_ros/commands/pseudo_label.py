@@ -45,7 +45,7 @@ from topnet_ros.data.kitti import (
     write_label,
 )
 from topnet_ros.errors import ConfigError, DataError
-from topnet_ros.pipeline import Pipeline, class_thresholds, default_model_path
+from topnet_ros.pipeline import Pipeline, class_thresholds, model_path_of
 
 DEFAULT_DOUBTFUL = 0.3
 
@@ -69,7 +69,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument('data', type=Path, help='KITTI root or split folder of unlabelled scans')
     parser.add_argument('out', type=Path, help='the KITTI-format folder to write')
     parser.add_argument(
-        '--model', default='default', help="model file ('default': the built-in one)"
+        '--model',
+        default='default',
+        help="model file ('default', 'default-int8': the built-in ones)",
     )
     parser.add_argument('--split', metavar='NAME|FILE', help='frames (default every scan)')
     parser.add_argument(
@@ -135,7 +137,7 @@ def run(args: argparse.Namespace) -> int:
     torch.set_num_threads(args.threads)
     if not 0.0 <= args.doubtful <= 1.0:
         raise ConfigError(f'--doubtful must be in [0, 1], got {args.doubtful}')
-    model = default_model_path() if args.model == 'default' else Path(args.model)
+    model = model_path_of(args.model)
     if not model.is_file():
         raise DataError(f'--model: {model} does not exist')
     split_dir = resolve_split_dir(args.data)

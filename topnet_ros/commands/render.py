@@ -1070,7 +1070,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         '--model',
         metavar='PATH|default',
         help="run this detector on the scan (with the picture's crop) and draw "
-        "its boxes; 'default' is the model shipped with the package",
+        "its boxes; 'default' (or 'default-int8', its int8 copy) is the model shipped with "
+        'the package',
     )
     parser.add_argument(
         '--score-threshold',
@@ -1088,13 +1089,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def load_pipeline(model: str, score_threshold: float | None, sensor_height: float) -> Any:
     """The detector ``--model`` names: a model file, or 'default' for the shipped one."""
-    from topnet_ros.pipeline import Pipeline, default_model_path
+    from topnet_ros.pipeline import BUILTIN_MODELS, Pipeline, model_path_of
 
-    path = default_model_path() if model == 'default' else Path(model)
+    path = model_path_of(model)
     if not path.is_file():
         hint = (
             'the package has no trained model yet'
-            if model == 'default'
+            if model in BUILTIN_MODELS
             else 'give a model file, or --model default'
         )
         raise DataError(f'--model: {path} does not exist ({hint})')
