@@ -410,6 +410,11 @@ def test_export_cli_writes_a_calibrated_int8_copy(tmp_path: Path) -> None:
     assert Pipeline.from_checkpoint(out).class_names == ('Car', 'Pedestrian', 'Cyclist')
     assert cli.main(['export', str(pt), str(tmp_path / 'd.onnx'), '--int8', 'dynamic']) == 0
     assert read_onnx(tmp_path / 'd.onnx').quantization == 'int8_dynamic'
+    # A broken calibration scan is named, and the copy written before stays as it was.
+    before = out.read_bytes()
+    (scans / '000000.bin').write_bytes(b'\x00' * 17)
+    assert cli.main([*args, str(scans.parent)]) == 1
+    assert out.read_bytes() == before
 
 
 @pytest.mark.parametrize(

@@ -120,6 +120,9 @@ def _export_int8(args: argparse.Namespace, extra: dict[str, Any] | None) -> Path
         if args.int8 == 'static':
             pipe = Pipeline.from_checkpoint(fp32)
             for scan in scans:
-                images.append(pipe(read_velodyne(scan)).grid.to_tensor()[None])
+                try:
+                    images.append(pipe(read_velodyne(scan)).grid.to_tensor()[None])
+                except DataError as err:  # NaN points, say: name the scan
+                    raise DataError(f'calibration scan {scan}: {err}') from None
             print(f'calibrating on {len(images)} scans of {args.calibration}')
         return quantize_onnx(fp32, args.output, f'int8_{args.int8}', images)
