@@ -410,6 +410,15 @@ def test_export_cli_writes_a_calibrated_int8_copy(tmp_path: Path) -> None:
     assert Pipeline.from_checkpoint(out).class_names == ('Car', 'Pedestrian', 'Cyclist')
     assert cli.main(['export', str(pt), str(tmp_path / 'd.onnx'), '--int8', 'dynamic']) == 0
     assert read_onnx(tmp_path / 'd.onnx').quantization == 'int8_dynamic'
+    # From the float32 ONNX export: the same int8 copy, its own origin in the metadata.
+    fp32 = tmp_path / 'm.onnx'
+    assert cli.main(['export', str(pt), str(fp32)]) == 0
+    again = tmp_path / 'again8.onnx'
+    more = [*args[3:], str(scans.parent), '--calibration-scans', '2']
+    assert cli.main(['export', str(fp32), str(again), *more]) == 0
+    assert onnx.load(str(again)).graph == onnx.load(str(out)).graph
+    assert read_onnx(again).metadata['int8_of']['file'] == 'm.onnx'
+    assert cli.main(['export', str(fp32), str(tmp_path / 'x.onnx')]) == 1
     # A broken calibration scan is named, and the copy written before stays as it was.
     before = out.read_bytes()
     (scans / '000000.bin').write_bytes(b'\x00' * 17)

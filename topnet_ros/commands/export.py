@@ -3,7 +3,8 @@
 The output's suffix picks the format: ``.onnx`` writes an ONNX graph for ONNX Runtime or
 TensorRT with the configuration in its metadata (topnet_ros.detector.onnx_model; needs the
 ``onnx`` extra), any other suffix a torch model file (weights and configuration, ``.pt``).
-The input is a model file or a training checkpoint.
+The input is a model file or a training checkpoint (for ``--int8``, a float32 ONNX export
+too).
 
 ``--int8 static`` (or ``dynamic``) writes an int8 copy of the ONNX graph instead
 (onnx_model.quantize_onnx); static calibrates its activation ranges on the grids of the
@@ -15,6 +16,7 @@ from __future__ import annotations
 
 import argparse
 import hashlib
+import json
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -28,7 +30,11 @@ from topnet_ros.errors import ConfigError, DataError
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """Arguments of ``topnet export``."""
-    parser.add_argument('checkpoint', type=Path, help='model file or training checkpoint')
+    parser.add_argument(
+        'checkpoint',
+        type=Path,
+        help='model file or training checkpoint (with --int8: a float32 .onnx export too)',
+    )
     parser.add_argument(
         'output', type=Path, help='file to write: .onnx (ONNX), else a torch model file (.pt)'
     )
@@ -66,6 +72,11 @@ def run(args: argparse.Namespace) -> int:
         raise ConfigError(f'--int8 writes ONNX files; {args.output} does not end in .onnx')
     if args.calibration is not None and args.int8 != 'static':
         raise ConfigError('--calibration is for --int8 static')
+    if not args.int8 and args.checkpoint.suffix.lower() == '.onnx':
+        raise ConfigError(
+            f'{args.checkpoint} is an ONNX file already: export takes a model file or a '
+            'training checkpoint (an ONNX file only with --int8, for its int8 copy)'
+        )
     if is_onnx:
         from topnet_ros.detector.onnx_model import export_checkpoint_onnx, read_onnx
 
@@ -100,7 +111,15 @@ def calibration_scans(folder: Path, count: int) -> list[Path]:
 
 
 def _export_int8(args: argparse.Namespace, extra: dict[str, Any] | None) -> Path:
-    from topnet_ros.detector.onnx_model import export_checkpoint_onnx, quantize_onnx
+    import onnx
+
+    from topnet_ros.detector.onnx_model import (
+        export_checkpoint_onnx,
+        is_onnx_path,
+        quantize_onnx,
+        read_onnx,
+        write_metadata,
+    )
     from topnet_ros.pipeline import Pipeline
 
     images: list[np.ndarray] = []
@@ -116,7 +135,15 @@ def _export_int8(args: argparse.Namespace, extra: dict[str, Any] | None) -> Path
         scans = calibration_scans(args.calibration, args.calibration_scans)
         extra['calibration'] = f'{len(scans)} velodyne scans of {args.calibration}'
     with tempfile.TemporaryDirectory() as tmp:
-        fp32 = export_checkpoint_onnx(args.checkpoint, Path(tmp) / 'fp32.onnx', extra)
+        if is_onnx_path(args.checkpoint):  # an ONNX export already: add to its metadata
+            fp32 = Path(tmp) / 'fp32.onnx'
+            file = read_onnx(args.checkpoint)
+            props = {p.key: p.value for p in file.proto.metadata_props}
+            props['metadata'] = json.dumps({**file.metadata, **extra}, default=str)
+            write_metadata(file.proto, props)
+            onnx.save(file.proto, str(fp32))
+        else:
+            fp32 = export_checkpoint_onnx(args.checkpoint, Path(tmp) / 'fp32.onnx', extra)
         if args.int8 == 'static':
             pipe = Pipeline.from_checkpoint(fp32)
             for scan in scans:
