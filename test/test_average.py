@@ -52,8 +52,8 @@ def test_weights_are_the_element_wise_mean() -> None:
             # A plain loop over elements of one tensor as the reference.
             a, b, c = (v.double().flatten().tolist() for v in values)
             want = [(x + y + z) / 3 for x, y, z in zip(a, b, c)]
-            got = value.double().flatten().tolist()
-            assert got == pytest.approx(want, rel=1e-6, abs=1e-7), key
+            got = value.double().flatten().numpy()
+            np.testing.assert_allclose(got, want, rtol=1e-6, atol=1e-7, err_msg=key)
             assert value.dtype == values[0].dtype
         else:
             assert torch.equal(value, values[0]), key  # the batch counters of the first

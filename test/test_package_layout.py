@@ -136,8 +136,8 @@ def test_pyproject_has_no_project_table() -> None:
     assert '[project]' not in text
 
 
-def test_topnet_help_lists_subcommands() -> None:
-    from topnet_ros.commands.cli import available_commands
+def test_topnet_help_lists_subcommands(capsys: pytest.CaptureFixture[str]) -> None:
+    from topnet_ros.commands.cli import available_commands, main
 
     result = subprocess.run(
         [sys.executable, '-m', 'topnet_ros.commands.cli', '--help'], capture_output=True, text=True
@@ -146,11 +146,9 @@ def test_topnet_help_lists_subcommands() -> None:
     names = list(available_commands())
     for name in names:
         assert name in result.stdout
+    # Each subcommand's help in this process (the entry point itself was run above).
     for name in names:
-        sub = subprocess.run(
-            [sys.executable, '-m', 'topnet_ros.commands.cli', name, '--help'],
-            capture_output=True,
-            text=True,
-        )
-        assert sub.returncode == 0, f'topnet {name} --help: {sub.stderr}'
-        assert f'usage: topnet {name}' in sub.stdout
+        with pytest.raises(SystemExit) as done:
+            main([name, '--help'])
+        assert done.value.code == 0, f'topnet {name} --help: {capsys.readouterr().err}'
+        assert f'usage: topnet {name}' in capsys.readouterr().out
