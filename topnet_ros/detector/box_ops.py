@@ -156,6 +156,18 @@ def _convex_intersection_area(pa: torch.Tensor, pb: torch.Tensor) -> torch.Tenso
 
 
 @numba.njit(cache=True, nogil=True)
+def box_hull_nb(box, out):  # pragma: no cover
+    """``axis_aligned_hull`` of one BEV box (5,) float64 into ``out`` (4,), for numba callers."""
+    c, s = abs(math.cos(box[4])), abs(math.sin(box[4]))
+    half_x = (c * box[2] + s * box[3]) / 2
+    half_y = (s * box[2] + c * box[3]) / 2
+    out[0] = box[0] - half_x
+    out[1] = box[1] - half_y
+    out[2] = box[0] + half_x
+    out[3] = box[1] + half_y
+
+
+@numba.njit(cache=True, nogil=True)
 def box_corners_nb(box, out):  # pragma: no cover
     """``corners`` of one BEV box (5,) float64 into ``out`` (4, 2), for numba callers."""
     c, s = math.cos(box[4]), math.sin(box[4])

@@ -662,9 +662,24 @@ def boundary_layers(
             consumers.setdefault(name, []).append(node)
         for name in node.output:
             producer[name] = node
+
+    def downstream(node: Any) -> list[Any]:
+        return [n for out in node.output for n in consumers.get(out, [])]
+
+    def upstream(node: Any) -> list[Any]:
+        return [producer[i] for i in node.input if i in producer]
+
+    first = _nearest_compute([n for name in inputs for n in consumers.get(name, [])], downstream)
+    last = _nearest_compute([producer[name] for name in outputs if name in producer], upstream)
+    return sorted(first | last)
+
+
+def _nearest_compute(start: list[Any], neighbours: Any) -> set[str]:
+    # The names of the compute nodes reached from ``start`` through nodes that only move or
+    # reshape data (not through shape computations), walking to ``neighbours(node)``.
     found: set[str] = set()
     seen: set[int] = set()  # by identity: node names may be empty
-    todo = [n for name in inputs for n in consumers.get(name, [])]
+    todo = list(start)
     while todo:
         node = todo.pop()
         if id(node) in seen:
@@ -673,19 +688,8 @@ def boundary_layers(
         if node.op_type in _COMPUTE_OPS:
             found.add(node.name)
         elif node.op_type not in _SHAPE_OPS:
-            todo += [n for out in node.output for n in consumers.get(out, [])]
-    seen.clear()
-    todo = [producer[name] for name in outputs if name in producer]
-    while todo:
-        node = todo.pop()
-        if id(node) in seen:
-            continue
-        seen.add(id(node))
-        if node.op_type in _COMPUTE_OPS:
-            found.add(node.name)
-        elif node.op_type not in _SHAPE_OPS:
-            todo += [producer[i] for i in node.input if i in producer]
-    return sorted(found)
+            todo += neighbours(node)
+    return found
 
 
 def quantize_onnx(

@@ -174,13 +174,7 @@ def _rotated_nms_sorted(boxes, labels, threshold):  # pragma: no cover
     area = np.empty(n)
     quads = np.empty((n, 4, 2))
     for k in range(n):
-        c, s = abs(math.cos(boxes[k, 4])), abs(math.sin(boxes[k, 4]))
-        half_x = (c * boxes[k, 2] + s * boxes[k, 3]) / 2
-        half_y = (s * boxes[k, 2] + c * boxes[k, 3]) / 2
-        hull[k, 0] = boxes[k, 0] - half_x
-        hull[k, 1] = boxes[k, 1] - half_y
-        hull[k, 2] = boxes[k, 0] + half_x
-        hull[k, 3] = boxes[k, 1] + half_y
+        box_ops.box_hull_nb(boxes[k], hull[k])
         area[k] = boxes[k, 2] * boxes[k, 3]
         box_ops.box_corners_nb(boxes[k], quads[k])
     alive = np.ones(n, np.bool_)
@@ -254,28 +248,16 @@ def measure_heights(
     else:
         ground = np.full(n, ground_z_m)
     prior = np.asarray(class_heights_m, dtype=np.float64)[np.clip(detections.label, 0, None)]
-    # box_ops.axis_aligned_hull's arithmetic, in numpy (no tensors for a few boxes).
-    c, s = np.abs(np.cos(data[:, 6])), np.abs(np.sin(data[:, 6]))
-    half_x = (c * data[:, 3] + s * data[:, 4]) / 2
-    half_y = (s * data[:, 3] + c * data[:, 4]) / 2
-    hulls = np.stack([x - half_x, y - half_y, x + half_x, y + half_y], axis=1)
-    cell, x0, y0 = spec.cell_size, spec.x_range[0], spec.y_range[0]
-    # Cell index windows of the hulls, clipped to the grid: (N,) each.
-    i0 = np.clip(np.floor((hulls[:, 0] - x0) / cell), 0, spec.rows).astype(np.int64)
-    i1 = np.clip(np.ceil((hulls[:, 2] - x0) / cell), 0, spec.rows).astype(np.int64)
-    j0 = np.clip(np.floor((hulls[:, 1] - y0) / cell), 0, spec.cols).astype(np.int64)
-    j1 = np.clip(np.ceil((hulls[:, 3] - y0) / cell), 0, spec.cols).astype(np.int64)
     top = np.full(n, -np.inf)
     bottom = np.full(n, np.inf)
     occ = occupied if occupied.dtype == np.bool_ else occupied != 0
     # One small window per box (a few hundred cells), in numba: the numpy version's calls
     # per box cost 1 ms a scan.
     _box_extents(
-        np.ascontiguousarray(data),
-        np.stack([i0, i1, j0, j1], axis=1),
-        x0,
-        y0,
-        cell,
+        np.ascontiguousarray(detections.bev(), dtype=np.float64),
+        spec.x_range[0],
+        spec.y_range[0],
+        spec.cell_size,
         occ,
         z_min,
         z_max,
@@ -295,18 +277,24 @@ def measure_heights(
 
 
 @numba.njit(cache=True, nogil=True)
-def _box_extents(
-    data, windows, x0, y0, cell, occupied, z_min, z_max, top, bottom
-):  # pragma: no cover
-    # The highest z_max and lowest z_min of the occupied cells whose centre lies in box k,
-    # searched in its window [i0, i1) x [j0, j1); boxes without such cells keep -inf / inf.
-    for k in range(data.shape[0]):
-        x, y = data[k, 0], data[k, 1]
-        cos, sin = math.cos(data[k, 6]), math.sin(data[k, 6])
-        half_l, half_w = data[k, 3] / 2, data[k, 4] / 2
-        for i in range(windows[k, 0], windows[k, 1]):
+def _box_extents(bev, x0, y0, cell, occupied, z_min, z_max, top, bottom):  # pragma: no cover
+    # The highest z_max and lowest z_min of the occupied cells whose centre lies in BEV box
+    # k, searched in the cells of its axis-aligned hull (clipped to the grid); boxes without
+    # such cells keep -inf / inf.
+    rows, cols = occupied.shape
+    hull = np.empty(4)
+    for k in range(bev.shape[0]):
+        box_ops.box_hull_nb(bev[k], hull)
+        i0 = min(max(math.floor((hull[0] - x0) / cell), 0), rows)
+        i1 = min(max(math.ceil((hull[2] - x0) / cell), 0), rows)
+        j0 = min(max(math.floor((hull[1] - y0) / cell), 0), cols)
+        j1 = min(max(math.ceil((hull[3] - y0) / cell), 0), cols)
+        x, y = bev[k, 0], bev[k, 1]
+        cos, sin = math.cos(bev[k, 4]), math.sin(bev[k, 4])
+        half_l, half_w = bev[k, 2] / 2, bev[k, 3] / 2
+        for i in range(i0, i1):
             dx = x0 + (i + 0.5) * cell - x
-            for j in range(windows[k, 2], windows[k, 3]):
+            for j in range(j0, j1):
                 if not occupied[i, j]:
                     continue
                 dy = y0 + (j + 0.5) * cell - y
