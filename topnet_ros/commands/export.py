@@ -65,14 +65,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """``topnet export CHECKPOINT OUTPUT``: write the model file and say what it holds."""
+    from topnet_ros.detector.onnx_model import is_onnx_path
+
     extra = {'note': args.note} if args.note else None
     loaded: Any
-    is_onnx = args.output.suffix.lower() == '.onnx'
+    is_onnx = is_onnx_path(args.output)
     if args.int8 and not is_onnx:
         raise ConfigError(f'--int8 writes ONNX files; {args.output} does not end in .onnx')
     if args.calibration is not None and args.int8 != 'static':
         raise ConfigError('--calibration is for --int8 static')
-    if not args.int8 and args.checkpoint.suffix.lower() == '.onnx':
+    if not args.int8 and is_onnx_path(args.checkpoint):
         raise ConfigError(
             f'{args.checkpoint} is an ONNX file already: export takes a model file or a '
             'training checkpoint (an ONNX file only with --int8, for its int8 copy)'

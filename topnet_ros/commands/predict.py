@@ -32,7 +32,6 @@ from topnet_ros.pipeline import (
     PRECISIONS,
     Pipeline,
     class_thresholds,
-    default_model_path,
     model_path_of,
 )
 from topnet_ros.recall import ClassCounts, count_detections, merge_counts
@@ -218,8 +217,7 @@ def predict_for_eval(args: argparse.Namespace) -> ModelRun:
             )
         runs = [(split, model_path_of(model)) for split, model in args.fold]
     else:
-        model = model_path_of(args.model) if args.model is not None else default_model_path()
-        runs = [(args.split, model)]
+        runs = [(args.split, model_path_of(args.model if args.model is not None else 'default'))]
     for _, model in runs:
         if not model.is_file():
             raise DataError(
