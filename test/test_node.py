@@ -434,7 +434,10 @@ def test_live_parameters_apply_on_the_next_cloud_and_bad_ones_are_refused(
     assert node.config.score_threshold_car == 1.0 and node.config.nms_iou == -1.0
     # The publish switches make and remove publishers.
     set_params(publish_markers=False)
-    assert node.pub_markers is None and not node.count_publishers('detections/markers')
+    assert node.pub_markers is None
+    # rclpy frees a destroyed publisher once the executor no longer holds its QoS-event
+    # handles (its next wait), so the graph may show it for one more turn of the executor.
+    assert probe.wait(executor, lambda: not node.count_publishers('detections/markers'), 5.0)
     set_params(publish_markers=True, **{'score_threshold.car': -1.0})
     assert node.pub_markers is not None
     assert node.pipeline.score_thresholds[0] == node.pipeline.model_score_thresholds[0]
