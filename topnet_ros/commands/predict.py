@@ -261,7 +261,7 @@ def predict_for_eval(args: argparse.Namespace) -> ModelRun:
         det += part_det
         if labels:
             counts.append(count_detections(part_gt, part_det, published))
-        names.append(f'{model} ({pipeline.model_config.name!r})')
+        names.append(f'{model} (preset {pipeline.model_config.name!r})')
     n_det = sum(len(d) for d in det)
     what = (
         f'{len(ids)} frames of {split_dir}, '
